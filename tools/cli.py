@@ -1,0 +1,57 @@
+"""The `quadgp` command: one entry point, one module per subcommand.
+
+Each subcommand module defines ``configure(parser)`` (its options) and ``run(args) -> int``.
+Modules are imported only when their subcommand runs, so ``quadgp --help`` stays fast (torch
+and casadi take a second to import).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+os.environ.setdefault("MAVLINK20", "1")  # before anything imports pymavlink's mavutil
+
+# name -> (module, one-line help). Add a subcommand by adding a line here and a module.
+COMMANDS: dict[str, tuple[str, str]] = {
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="quadgp",
+        description="quadgp: data-driven (GP) MPC for agile quadrotors over MAVLink.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        # configure lazily only for the chosen command: see main()
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        if argv and argv[0] not in ("-h", "--help"):
+            parser.parse_args(argv)  # prints "invalid choice" and exits 2
+        parser.print_help()
+        return 0 if argv else 2
+    name = argv[0]
+    module_name, help_text = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    sub = argparse.ArgumentParser(prog=f"quadgp {name}", description=getattr(module, "DESCRIPTION", help_text),
+                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    module.configure(sub)
+    args = sub.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
