@@ -1,0 +1,765 @@
+"""Mission items as on the MAVLink wire, their validation, and the mission files.
+
+Shared by the vehicle (sitl/mission_protocol.py), the companion (offboard/) and the tools.
+
+`MissionItem` mirrors MISSION_ITEM_INT: x, y are degE7 ints for global frames and metres (NED,
+as on the wire) for local frames. Files: QGC WPL 110 (`.waypoints`, `.txt`, one item per line)
+and QGC `.plan` JSON (mission, geoFence, rallyPoints). Nothing here needs a socket.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field, fields, replace
+from enum import IntEnum
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import frames
+
+
+# --- MAVLink enums used here (values from common.xml) ----------------------------------------
+
+class MissionType(IntEnum):
+    MISSION = 0
+    FENCE = 1
+    RALLY = 2
+    ALL = 255
+
+
+class MissionResult(IntEnum):
+    """MAV_MISSION_RESULT."""
+    ACCEPTED = 0
+    ERROR = 1
+    UNSUPPORTED_FRAME = 2
+    UNSUPPORTED = 3
+    NO_SPACE = 4
+    INVALID = 5
+    INVALID_PARAM1 = 6
+    INVALID_PARAM2 = 7
+    INVALID_PARAM3 = 8
+    INVALID_PARAM4 = 9
+    INVALID_PARAM5_X = 10
+    INVALID_PARAM6_Y = 11
+    INVALID_PARAM7 = 12
+    INVALID_SEQUENCE = 13
+    DENIED = 14
+    OPERATION_CANCELLED = 15
+
+
+_RESULT_WORDS = {
+    MissionResult.ACCEPTED: "accepted",
+    MissionResult.ERROR: "generic error / not accepting mission commands at all right now",
+    MissionResult.UNSUPPORTED_FRAME: "coordinate frame is not supported",
+    MissionResult.UNSUPPORTED: "command is not supported",
+    MissionResult.NO_SPACE: "mission items exceed storage space (too many items)",
+    MissionResult.INVALID: "one of the parameters has an invalid value",
+    MissionResult.INVALID_PARAM1: "param1 has an invalid value",
+    MissionResult.INVALID_PARAM2: "param2 has an invalid value",
+    MissionResult.INVALID_PARAM3: "param3 has an invalid value",
+    MissionResult.INVALID_PARAM4: "param4 has an invalid value",
+    MissionResult.INVALID_PARAM5_X: "x / param5 (latitude or north) has an invalid value",
+    MissionResult.INVALID_PARAM6_Y: "y / param6 (longitude or east) has an invalid value",
+    MissionResult.INVALID_PARAM7: "z / param7 (altitude) has an invalid value",
+    MissionResult.INVALID_SEQUENCE: "mission item received out of sequence",
+    MissionResult.DENIED: "not accepting any mission commands from this communication partner",
+    MissionResult.OPERATION_CANCELLED: "current mission operation cancelled",
+}
+
+
+def result_words(code: int) -> str:
+    """MAV_MISSION_RESULT in words, e.g. 'MAV_MISSION_NO_SPACE (4): mission items exceed ...'."""
+    try:
+        r = MissionResult(int(code))
+    except ValueError:
+        return f"unknown MAV_MISSION_RESULT {int(code)}"
+    return f"MAV_MISSION_{r.name} ({int(r)}): {_RESULT_WORDS[r]}"
+
+
+class Frame(IntEnum):
+    GLOBAL = 0
+    LOCAL_NED = 1
+    MISSION = 2
+    GLOBAL_RELATIVE_ALT = 3
+    LOCAL_ENU = 4
+    GLOBAL_INT = 5
+    GLOBAL_RELATIVE_ALT_INT = 6
+
+
+GLOBAL_FRAMES = frozenset({0, 3, 5, 6, 10, 11})           # x, y are lat/lon
+LOCAL_FRAMES = frozenset({1, 4, 7, 8, 9, 12, 20, 21})      # x, y are metres
+RELATIVE_ALT_FRAMES = frozenset({Frame.GLOBAL_RELATIVE_ALT, Frame.GLOBAL_RELATIVE_ALT_INT})
+AMSL_FRAMES = frozenset({Frame.GLOBAL, Frame.GLOBAL_INT})
+
+
+class Cmd(IntEnum):
+    NAV_WAYPOINT = 16
+    NAV_LOITER_TIME = 19
+    NAV_RETURN_TO_LAUNCH = 20
+    NAV_LAND = 21
+    NAV_TAKEOFF = 22
+    DO_CHANGE_SPEED = 178
+    NAV_FENCE_RETURN_POINT = 5000
+    NAV_FENCE_POLYGON_VERTEX_INCLUSION = 5001
+    NAV_FENCE_POLYGON_VERTEX_EXCLUSION = 5002
+    NAV_FENCE_CIRCLE_INCLUSION = 5003
+    NAV_FENCE_CIRCLE_EXCLUSION = 5004
+    NAV_RALLY_POINT = 5100
+
+
+# Which commands each mission type accepts, and whether they carry a position.
+POSITIONAL_MISSION_CMDS = frozenset({Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME, Cmd.NAV_LAND, Cmd.NAV_TAKEOFF})
+NON_POSITIONAL_MISSION_CMDS = frozenset({Cmd.NAV_RETURN_TO_LAUNCH, Cmd.DO_CHANGE_SPEED})
+FENCE_CMDS = frozenset({Cmd.NAV_FENCE_RETURN_POINT, Cmd.NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                        Cmd.NAV_FENCE_POLYGON_VERTEX_EXCLUSION, Cmd.NAV_FENCE_CIRCLE_INCLUSION,
+                        Cmd.NAV_FENCE_CIRCLE_EXCLUSION})
+RALLY_CMDS = frozenset({Cmd.NAV_RALLY_POINT})
+SUPPORTED_CMDS = {
+    MissionType.MISSION: POSITIONAL_MISSION_CMDS | NON_POSITIONAL_MISSION_CMDS,
+    MissionType.FENCE: FENCE_CMDS,
+    MissionType.RALLY: RALLY_CMDS,
+}
+# Frames the vehicle flies: global relative altitude (the INT one and the float variant's) and
+# local NED. Fence and rally items may also be AMSL global (MAVSDK sends fences in GLOBAL):
+# their altitude is not used. Non-positional items only in MAV_FRAME_MISSION, as PX4.
+MISSION_POSITION_FRAMES = frozenset({Frame.GLOBAL_RELATIVE_ALT, Frame.GLOBAL_RELATIVE_ALT_INT, Frame.LOCAL_NED})
+GEO_POSITION_FRAMES = MISSION_POSITION_FRAMES | AMSL_FRAMES
+
+MAX_LOCAL_DISTANCE = 100_000.0   # m; beyond this a local position is a typo, not a mission
+MAX_ALTITUDE = 10_000.0          # m above home
+
+
+# --- the item ---------------------------------------------------------------------------------
+
+def _key(v):
+    """NaN compares equal to NaN in item equality (unset params are NaN on the wire)."""
+    if isinstance(v, float) and math.isnan(v):
+        return "nan"
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class MissionItem:
+    seq: int
+    frame: int
+    command: int
+    current: int = 0
+    autocontinue: int = 1
+    param1: float = 0.0
+    param2: float = 0.0
+    param3: float = 0.0
+    param4: float = 0.0
+    x: int | float = 0       # degE7 int (global frames), metres float (local), raw int (MISSION)
+    y: int | float = 0
+    z: float = 0.0           # m: relative or AMSL altitude (global), down (local NED)
+    mission_type: int = 0
+
+    def _tuple(self) -> tuple:
+        return tuple(_key(getattr(self, f.name)) for f in fields(self))
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, MissionItem):
+            return NotImplemented
+        return self._tuple() == other._tuple()
+
+    def __hash__(self) -> int:
+        return hash(self._tuple())
+
+    @property
+    def params(self) -> tuple[float, float, float, float]:
+        return (self.param1, self.param2, self.param3, self.param4)
+
+    @property
+    def is_global(self) -> bool:
+        return self.frame in GLOBAL_FRAMES
+
+    @property
+    def is_local(self) -> bool:
+        return self.frame in LOCAL_FRAMES
+
+    @property
+    def lat_deg(self) -> float:
+        return self.x / 1e7
+
+    @property
+    def lon_deg(self) -> float:
+        return self.y / 1e7
+
+    def with_seq(self, seq: int, current: int | None = None) -> "MissionItem":
+        return replace(self, seq=seq, current=self.current if current is None else current)
+
+
+def global_item(seq: int, command: int, lat: float, lon: float, alt: float, *, params=(0.0, 0.0, 0.0, math.nan),
+                frame: int = Frame.GLOBAL_RELATIVE_ALT_INT, current: int = 0, mission_type: int = 0) -> MissionItem:
+    """Convenience constructor taking degrees."""
+    p = tuple(float(v) for v in params) + (0.0,) * (4 - len(params))
+    return MissionItem(seq, int(frame), int(command), current, 1, *p[:4], x=int(round(lat * 1e7)),
+                       y=int(round(lon * 1e7)), z=float(alt), mission_type=int(mission_type))
+
+
+def local_item(seq: int, command: int, north: float, east: float, down: float, *, params=(0.0, 0.0, 0.0, math.nan),
+               current: int = 0) -> MissionItem:
+    p = tuple(float(v) for v in params) + (0.0,) * (4 - len(params))
+    return MissionItem(seq, int(Frame.LOCAL_NED), int(command), current, 1, *p[:4], x=float(north),
+                       y=float(east), z=float(down), mission_type=0)
+
+
+# --- validation -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Rejection:
+    """Why an item or a list was refused: the MAV_MISSION_RESULT to answer and a reason."""
+    result: MissionResult
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{self.reason} [{result_words(self.result)}]"
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _check_position(item: MissionItem) -> Rejection | None:
+    if item.frame in GLOBAL_FRAMES:
+        if not isinstance(item.x, int) or not -900_000_000 <= item.x <= 900_000_000:
+            return Rejection(MissionResult.INVALID_PARAM5_X, f"item {item.seq}: latitude {item.x} degE7 out of range")
+        if not isinstance(item.y, int) or not -1_800_000_000 <= item.y <= 1_800_000_000:
+            return Rejection(MissionResult.INVALID_PARAM6_Y, f"item {item.seq}: longitude {item.y} degE7 out of range")
+    else:
+        if not _finite(item.x) or abs(item.x) > MAX_LOCAL_DISTANCE:
+            return Rejection(MissionResult.INVALID_PARAM5_X, f"item {item.seq}: north {item.x} m not finite or too far")
+        if not _finite(item.y) or abs(item.y) > MAX_LOCAL_DISTANCE:
+            return Rejection(MissionResult.INVALID_PARAM6_Y, f"item {item.seq}: east {item.y} m not finite or too far")
+    return None
+
+
+def _height(item: MissionItem) -> float:
+    """Height above home implied by z (relative and local frames only)."""
+    return -item.z if item.frame in LOCAL_FRAMES else item.z
+
+
+def _check_mission_params(item: MissionItem) -> Rejection | None:
+    c, p1, p2 = item.command, item.param1, item.param2
+    bad = MissionResult
+    if c in (Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME) and not (_finite(p1) and p1 >= 0):
+        return Rejection(bad.INVALID_PARAM1, f"item {item.seq}: hold/loiter time {p1} s must be >= 0")
+    if c == Cmd.NAV_WAYPOINT and not (math.isnan(p2) or p2 >= 0):
+        return Rejection(bad.INVALID_PARAM2, f"item {item.seq}: acceptance radius {p2} m must be >= 0")
+    if c == Cmd.DO_CHANGE_SPEED:
+        if not (_finite(p1) and p1 in (0, 1, 2, 3)):
+            return Rejection(bad.INVALID_PARAM1, f"item {item.seq}: speed type {p1} must be 0..3")
+        if not (_finite(p2) and (p2 > 0 or p2 in (-1, -2))):
+            return Rejection(bad.INVALID_PARAM2, f"item {item.seq}: speed {p2} m/s must be > 0 (or -1, -2)")
+    if not (math.isnan(item.param4) or _finite(item.param4)):
+        return Rejection(bad.INVALID_PARAM4, f"item {item.seq}: yaw {item.param4} must be finite or NaN")
+    if c in POSITIONAL_MISSION_CMDS and c != Cmd.NAV_LAND:
+        if not _finite(item.z) or abs(item.z) > MAX_ALTITUDE:
+            return Rejection(bad.INVALID_PARAM7, f"item {item.seq}: altitude {item.z} m not finite or too large")
+        if item.frame in MISSION_POSITION_FRAMES and _height(item) < 0:
+            return Rejection(bad.INVALID_PARAM7, f"item {item.seq}: altitude {_height(item)} m is below home")
+        if c == Cmd.NAV_TAKEOFF and _height(item) <= 0:
+            return Rejection(bad.INVALID_PARAM7, f"item {item.seq}: take-off altitude must be above home")
+    return None
+
+
+def _check_fence_params(item: MissionItem) -> Rejection | None:
+    c, p1 = item.command, item.param1
+    if c in (Cmd.NAV_FENCE_POLYGON_VERTEX_INCLUSION, Cmd.NAV_FENCE_POLYGON_VERTEX_EXCLUSION):
+        if not (_finite(p1) and p1 >= 3 and float(p1).is_integer()):
+            return Rejection(MissionResult.INVALID_PARAM1, f"item {item.seq}: polygon vertex count {p1} must be an integer >= 3")
+    if c in (Cmd.NAV_FENCE_CIRCLE_INCLUSION, Cmd.NAV_FENCE_CIRCLE_EXCLUSION):
+        if not (_finite(p1) and p1 > 0):
+            return Rejection(MissionResult.INVALID_PARAM1, f"item {item.seq}: circle radius {p1} m must be > 0")
+    return None
+
+
+def check_item(item: MissionItem, mission_type: int | None = None) -> Rejection | None:
+    """Whether the vehicle can store this item; None if it can.
+
+    mission_type is the type of the transfer it arrived in (defaults to the item's own).
+    """
+    mtype = item.mission_type if mission_type is None else mission_type
+    if item.mission_type != mtype:
+        return Rejection(MissionResult.ERROR, f"item {item.seq}: mission_type {item.mission_type} in a type-{mtype} transfer")
+    if mtype not in SUPPORTED_CMDS:
+        return Rejection(MissionResult.UNSUPPORTED, f"mission type {mtype} is not supported (0 mission, 1 fence, 2 rally)")
+    if item.command not in SUPPORTED_CMDS[MissionType(mtype)]:
+        return Rejection(MissionResult.UNSUPPORTED, f"item {item.seq}: command {item.command} not supported in mission type {mtype}")
+    if item.autocontinue not in (0, 1):
+        return Rejection(MissionResult.INVALID, f"item {item.seq}: autocontinue must be 0 or 1")
+    if item.command in NON_POSITIONAL_MISSION_CMDS:
+        if item.frame != Frame.MISSION:
+            return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: command {item.command} needs MAV_FRAME_MISSION (2), got frame {item.frame}")
+    else:
+        allowed = MISSION_POSITION_FRAMES if mtype == MissionType.MISSION else GEO_POSITION_FRAMES
+        if item.frame not in allowed:
+            return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: frame {item.frame} not supported "
+                             f"(use {sorted(int(f) for f in allowed)})")
+        bad = _check_position(item)
+        if bad:
+            return bad
+    for i, p in enumerate(item.params):
+        if isinstance(p, float) and math.isinf(p):
+            return Rejection(MissionResult(MissionResult.INVALID_PARAM1 + i), f"item {item.seq}: param{i + 1} is infinite")
+    if mtype == MissionType.MISSION:
+        return _check_mission_params(item)
+    if mtype == MissionType.FENCE:
+        return _check_fence_params(item)
+    return None
+
+
+def check_items(items: Sequence[MissionItem], mission_type: int) -> Rejection | None:
+    """Whole-list checks on top of check_item: seq 0..n-1 and complete fence polygons."""
+    for i, it in enumerate(items):
+        if it.seq != i:
+            return Rejection(MissionResult.INVALID_SEQUENCE, f"item at position {i} has seq {it.seq}")
+        bad = check_item(it, mission_type)
+        if bad:
+            return bad
+    if mission_type == MissionType.FENCE:
+        return _check_polygons(items)
+    return None
+
+
+def _check_polygons(items: Sequence[MissionItem]) -> Rejection | None:
+    i = 0
+    while i < len(items):
+        it = items[i]
+        if it.command in (Cmd.NAV_FENCE_POLYGON_VERTEX_INCLUSION, Cmd.NAV_FENCE_POLYGON_VERTEX_EXCLUSION):
+            n = int(it.param1)
+            group = items[i:i + n]
+            if len(group) < n or any(g.command != it.command or g.param1 != it.param1 for g in group):
+                return Rejection(MissionResult.INVALID_PARAM1, f"item {it.seq}: polygon of {n} vertices is incomplete")
+            i += n
+        else:
+            i += 1
+    return None
+
+
+# --- MAVLink messages <-> items ---------------------------------------------------------------
+
+def _f32(v) -> float:
+    """Round to float32 as the wire does, so a stored item equals what a download returns."""
+    return float(np.float32(v))
+
+
+def item_from_message(msg) -> MissionItem:
+    """MissionItem from a MISSION_ITEM_INT or (float) MISSION_ITEM message.
+
+    Raises ValueError with the MAV_MISSION_RESULT to answer in .args[1] when a float-variant
+    coordinate cannot be represented (NaN latitude, ...).
+    """
+    is_int = msg.get_type() == "MISSION_ITEM_INT"
+    frame = int(msg.frame)
+    x, y = msg.x, msg.y
+    if frame in GLOBAL_FRAMES:
+        if not is_int:
+            if not math.isfinite(x):
+                raise ValueError(f"item {msg.seq}: latitude {x} is not a number", MissionResult.INVALID_PARAM5_X)
+            if not math.isfinite(y):
+                raise ValueError(f"item {msg.seq}: longitude {y} is not a number", MissionResult.INVALID_PARAM6_Y)
+            x, y = round(x * 1e7), round(y * 1e7)
+        x, y = int(x), int(y)
+    elif frame in LOCAL_FRAMES:
+        # MISSION_ITEM_INT carries local positions as m * 1e4; the float variant as metres.
+        x, y = (x / 1e4, y / 1e4) if is_int else (_f32(x), _f32(y))
+    else:
+        x, y = (int(x), int(y)) if is_int else (_f32(x), _f32(y))
+    return MissionItem(seq=int(msg.seq), frame=frame, command=int(msg.command), current=int(msg.current),
+                       autocontinue=int(msg.autocontinue), param1=_f32(msg.param1), param2=_f32(msg.param2),
+                       param3=_f32(msg.param3), param4=_f32(msg.param4), x=x, y=y, z=_f32(msg.z),
+                       mission_type=int(getattr(msg, "mission_type", 0) or 0))
+
+
+def _int32(v) -> int:
+    return max(-2**31, min(2**31 - 1, int(round(v))))
+
+
+def item_to_message(item: MissionItem, target_system: int, target_component: int, int_variant: bool = True):
+    """The MISSION_ITEM_INT (or float MISSION_ITEM) message object for an item."""
+    from pymavlink.dialects.v20 import common as mav
+    p = (item.param1, item.param2, item.param3, item.param4)
+    if int_variant:
+        if item.frame in LOCAL_FRAMES:
+            x, y = _int32(item.x * 1e4), _int32(item.y * 1e4)
+        else:
+            x, y = _int32(item.x), _int32(item.y)
+        return mav.MAVLink_mission_item_int_message(target_system, target_component, item.seq, item.frame,
+                                                    item.command, item.current, item.autocontinue, *p, x, y,
+                                                    item.z, item.mission_type)
+    if item.frame in GLOBAL_FRAMES:
+        x, y = item.x / 1e7, item.y / 1e7
+    else:
+        x, y = float(item.x), float(item.y)
+    return mav.MAVLink_mission_item_message(target_system, target_component, item.seq, item.frame, item.command,
+                                            item.current, item.autocontinue, *p, x, y, item.z, item.mission_type)
+
+
+# --- positions for the trajectory -------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Home:
+    lat: float   # deg
+    lon: float   # deg
+    alt: float   # m AMSL
+
+
+def item_position_enu(item: MissionItem, home: Home) -> np.ndarray | None:
+    """The item's position in the internal local ENU frame around home (m), or None if it has none.
+
+    Relative-altitude frames give height above home; AMSL frames are taken relative to home.alt.
+    A global NAV_TAKEOFF or NAV_LAND at lat = lon = 0 means "where the vehicle is" (the
+    ArduPilot/MAVProxy convention): east and north are NaN then, for the caller to fill in.
+    """
+    if item.command in NON_POSITIONAL_MISSION_CMDS or item.frame == Frame.MISSION:
+        return None
+    if item.frame == Frame.LOCAL_NED:
+        return frames.ned_to_enu([float(item.x), float(item.y), float(item.z)])
+    if item.frame not in GLOBAL_FRAMES:
+        raise ValueError(f"item {item.seq}: frame {item.frame} has no defined position")
+    alt = home.alt + item.z if item.frame in RELATIVE_ALT_FRAMES else item.z
+    if item.command in (Cmd.NAV_TAKEOFF, Cmd.NAV_LAND) and item.x == 0 and item.y == 0:
+        return np.array([math.nan, math.nan, alt - home.alt])
+    return frames.geodetic_to_enu(item.lat_deg, item.lon_deg, alt, home.lat, home.lon, home.alt)
+
+
+def mission_positions_enu(items: Iterable[MissionItem], home: Home) -> list[tuple[MissionItem, np.ndarray | None]]:
+    return [(it, item_position_enu(it, home)) for it in items]
+
+
+# --- files ------------------------------------------------------------------------------------
+
+class MissionFileError(ValueError):
+    """A mission file that cannot be read or written; the message names the file, line or field."""
+
+
+WPL_HEADER = "QGC WPL 110"
+WPL_SUFFIXES = (".waypoints", ".txt")
+PLAN_SUFFIXES = (".plan",)
+
+
+def _format_of(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix in WPL_SUFFIXES:
+        return "wpl"
+    if suffix in PLAN_SUFFIXES:
+        return "plan"
+    raise MissionFileError(f"{path}: unknown mission file type {suffix!r}; use .waypoints/.txt (QGC WPL 110) or .plan")
+
+
+def read_mission(path, mission_type: int = MissionType.MISSION) -> list[MissionItem]:
+    """Items of one mission type from a .waypoints/.txt or .plan file (seq 0..n-1).
+
+    A WPL file holds one list: its items are given `mission_type`. A .plan file holds all
+    three; the requested one is returned (possibly empty).
+    """
+    return read_mission_file(path, default_type=mission_type).get(int(mission_type), [])
+
+
+def read_mission_file(path, default_type: int = MissionType.MISSION) -> dict[int, list[MissionItem]]:
+    """All item lists in a file, by mission type."""
+    path = Path(path)
+    fmt = _format_of(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise MissionFileError(f"{path}: cannot read: {e}") from e
+    if fmt == "wpl":
+        return {int(default_type): parse_wpl(text, str(path), int(default_type))}
+    return parse_plan(text, str(path))
+
+
+def write_mission(path, items: Sequence[MissionItem], home: Home | None = None) -> None:
+    """Write items (for .plan any mix of mission types; for WPL a single type) to path."""
+    path = Path(path)
+    fmt = _format_of(path)
+    by_type = split_by_type(items)
+    if fmt == "wpl":
+        if len(by_type) > 1:
+            raise MissionFileError(f"{path}: a QGC WPL file holds one list, got mission types {sorted(by_type)}; use a .plan file")
+        text = format_wpl(items)
+    else:
+        text = format_plan(by_type, home)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)   # never leave a half-written mission file behind
+    except OSError as e:
+        raise MissionFileError(f"{path}: cannot write: {e}") from e
+
+
+def split_by_type(items: Iterable[MissionItem]) -> dict[int, list[MissionItem]]:
+    out: dict[int, list[MissionItem]] = {}
+    for it in items:
+        out.setdefault(int(it.mission_type), []).append(it)
+    return out
+
+
+# QGC WPL 110 ---------------------------------------------------------------------------------
+
+_WPL_FIELDS = ("index", "current", "frame", "command", "param1", "param2", "param3", "param4",
+               "x/lat", "y/lon", "z/alt", "autocontinue")
+
+
+def _num(text: str, where: str, name: str, conv: Callable = float):
+    try:
+        v = float(text)
+    except ValueError:
+        raise MissionFileError(f"{where}: field {name!r} is {text!r}, not a number") from None
+    if conv is int:
+        if not math.isfinite(v) or not v.is_integer():
+            raise MissionFileError(f"{where}: field {name!r} is {text!r}, not an integer")
+        return int(v)
+    return v
+
+
+def _coord_from_file(value: float, frame: int, where: str, name: str):
+    """A file's x/y (degrees for global frames, metres for local) to the item's representation."""
+    if frame in GLOBAL_FRAMES:
+        if not math.isfinite(value):
+            raise MissionFileError(f"{where}: field {name!r} is {value}, a global coordinate must be a number")
+        return int(round(value * 1e7))
+    if frame in LOCAL_FRAMES:
+        return _f32(value)
+    return int(round(value)) if math.isfinite(value) else 0
+
+
+def parse_wpl(text: str, source: str = "<text>", mission_type: int = 0) -> list[MissionItem]:
+    lines = text.splitlines()
+    if not lines or lines[0].strip() != WPL_HEADER:
+        first = lines[0].strip() if lines else ""
+        raise MissionFileError(f"{source}:1: expected the header {WPL_HEADER!r}, found {first!r}")
+    items: list[MissionItem] = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        where = f"{source}:{lineno}"
+        parts = line.split()
+        if len(parts) != 12:
+            raise MissionFileError(f"{where}: expected 12 tab-separated fields ({', '.join(_WPL_FIELDS)}), found {len(parts)}")
+        index, current, frame, command = (_num(parts[i], where, _WPL_FIELDS[i], int) for i in range(4))
+        if index != len(items):
+            raise MissionFileError(f"{where}: index {index}, expected {len(items)} (indices must count up from 0)")
+        p = [_f32(_num(parts[i], where, _WPL_FIELDS[i])) for i in range(4, 8)]
+        x = _coord_from_file(_num(parts[8], where, "x/lat"), frame, where, "x/lat")
+        y = _coord_from_file(_num(parts[9], where, "y/lon"), frame, where, "y/lon")
+        z = _f32(_num(parts[10], where, "z/alt"))
+        autocontinue = _num(parts[11], where, "autocontinue", int)
+        items.append(MissionItem(index, frame, command, current, autocontinue, *p, x=x, y=y, z=z,
+                                 mission_type=mission_type))
+    return items
+
+
+def _fmt(v) -> str:
+    if isinstance(v, int):
+        return str(v)
+    v = float(v)
+    if math.isnan(v):
+        return "nan"
+    return repr(v)
+
+
+def _coord_to_file(v, frame: int) -> str:
+    if frame in GLOBAL_FRAMES:
+        return f"{int(v) / 1e7:.7f}"   # degE7 ints print exactly with 7 decimals
+    return _fmt(v)
+
+
+def format_wpl(items: Sequence[MissionItem]) -> str:
+    out = [WPL_HEADER]
+    for it in items:
+        cols = [str(it.seq), str(it.current), str(it.frame), str(it.command),
+                *(_fmt(p) for p in it.params), _coord_to_file(it.x, it.frame), _coord_to_file(it.y, it.frame),
+                _fmt(it.z), str(it.autocontinue)]
+        out.append("\t".join(cols))
+    return "\n".join(out) + "\n"
+
+
+# QGC .plan -----------------------------------------------------------------------------------
+
+def _plan_error(source: str, where: str, what: str) -> MissionFileError:
+    return MissionFileError(f"{source}: {where}: {what}")
+
+
+def _plan_float(v, source: str, where: str) -> float:
+    if v is None:
+        return math.nan    # QGC writes unset params as null
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise _plan_error(source, where, f"{v!r} is not a number")
+    return float(v)
+
+
+def parse_plan(text: str, source: str = "<text>") -> dict[int, list[MissionItem]]:
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise MissionFileError(f"{source}:{e.lineno}:{e.colno}: not valid JSON: {e.msg}") from None
+    if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
+        raise _plan_error(source, "top level", 'not a QGC plan (expected an object with "fileType": "Plan")')
+    if doc.get("version") != 1:
+        raise _plan_error(source, "version", f"plan version {doc.get('version')!r} unsupported (expected 1)")
+    mission = doc.get("mission")
+    if not isinstance(mission, dict):
+        raise _plan_error(source, "mission", 'missing the "mission" object')
+    if mission.get("version") != 2:
+        raise _plan_error(source, "mission.version", f"{mission.get('version')!r} unsupported (expected 2)")
+    out = {int(MissionType.MISSION): _plan_mission_items(mission.get("items"), source)}
+    if doc.get("geoFence") is not None:
+        out[int(MissionType.FENCE)] = _plan_fence_items(doc["geoFence"], source)
+    if doc.get("rallyPoints") is not None:
+        out[int(MissionType.RALLY)] = _plan_rally_items(doc["rallyPoints"], source)
+    return out
+
+
+def _plan_mission_items(raw, source: str) -> list[MissionItem]:
+    if not isinstance(raw, list):
+        raise _plan_error(source, "mission.items", "must be a list")
+    items = []
+    for i, obj in enumerate(raw):
+        where = f"mission.items[{i}]"
+        if not isinstance(obj, dict):
+            raise _plan_error(source, where, "must be an object")
+        if obj.get("type") != "SimpleItem":
+            raise _plan_error(source, where, f"type {obj.get('type')!r} not supported: only SimpleItem "
+                              "(in QGC, convert surveys/patterns to waypoints before saving)")
+        for key in ("command", "frame", "params", "autoContinue"):
+            if key not in obj:
+                raise _plan_error(source, where, f'missing "{key}"')
+        cmd, frame, params = obj["command"], obj["frame"], obj["params"]
+        for key, v in (("command", cmd), ("frame", frame)):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise _plan_error(source, f"{where}.{key}", f"{v!r} is not an integer")
+        if not isinstance(params, list) or len(params) != 7:
+            raise _plan_error(source, f"{where}.params", "must be a list of 7 numbers (null for unset)")
+        p = [_plan_float(v, source, f"{where}.params[{k}]") for k, v in enumerate(params)]
+        x = _coord_from_file(p[4], frame, f"{source}: {where}", "params[4]")
+        y = _coord_from_file(p[5], frame, f"{source}: {where}", "params[5]")
+        items.append(MissionItem(len(items), frame, cmd, int(len(items) == 0), int(bool(obj["autoContinue"])),
+                                 *(_f32(v) for v in p[:4]), x=x, y=y, z=_f32(p[6]), mission_type=0))
+    return items
+
+
+def _latlon(v, source: str, where: str) -> tuple[int, int]:
+    if not isinstance(v, list) or len(v) < 2:
+        raise _plan_error(source, where, "must be [lat, lon]")
+    lat, lon = (_plan_float(c, source, where) for c in v[:2])
+    if not (math.isfinite(lat) and math.isfinite(lon)):
+        raise _plan_error(source, where, "lat/lon must be numbers")
+    return int(round(lat * 1e7)), int(round(lon * 1e7))
+
+
+def _plan_fence_items(fence, source: str) -> list[MissionItem]:
+    if not isinstance(fence, dict):
+        raise _plan_error(source, "geoFence", "must be an object")
+    items: list[MissionItem] = []
+
+    def add(cmd, p1, x, y):
+        items.append(MissionItem(len(items), int(Frame.GLOBAL), int(cmd), 0, 1, float(p1), 0.0, 0.0, 0.0,
+                                 x=x, y=y, z=0.0, mission_type=int(MissionType.FENCE)))
+    for i, poly in enumerate(fence.get("polygons") or []):
+        where = f"geoFence.polygons[{i}]"
+        if not isinstance(poly, dict) or not isinstance(poly.get("polygon"), list):
+            raise _plan_error(source, where, 'must be an object with "polygon": [[lat, lon], ...]')
+        verts = poly["polygon"]
+        if len(verts) < 3:
+            raise _plan_error(source, where, f"a polygon needs at least 3 vertices, has {len(verts)}")
+        cmd = Cmd.NAV_FENCE_POLYGON_VERTEX_INCLUSION if poly.get("inclusion", True) else Cmd.NAV_FENCE_POLYGON_VERTEX_EXCLUSION
+        for k, v in enumerate(verts):
+            add(cmd, len(verts), *_latlon(v, source, f"{where}.polygon[{k}]"))
+    for i, circ in enumerate(fence.get("circles") or []):
+        where = f"geoFence.circles[{i}]"
+        c = circ.get("circle") if isinstance(circ, dict) else None
+        if not isinstance(c, dict):
+            raise _plan_error(source, where, 'must be an object with "circle": {"center": [lat, lon], "radius": r}')
+        radius = _plan_float(c.get("radius"), source, f"{where}.circle.radius")
+        if not radius > 0:
+            raise _plan_error(source, f"{where}.circle.radius", f"{radius} must be > 0")
+        cmd = Cmd.NAV_FENCE_CIRCLE_INCLUSION if circ.get("inclusion", True) else Cmd.NAV_FENCE_CIRCLE_EXCLUSION
+        add(cmd, _f32(radius), *_latlon(c.get("center"), source, f"{where}.circle.center"))
+    return items
+
+
+def _plan_rally_items(rally, source: str) -> list[MissionItem]:
+    if not isinstance(rally, dict):
+        raise _plan_error(source, "rallyPoints", "must be an object")
+    items = []
+    for i, pt in enumerate(rally.get("points") or []):
+        where = f"rallyPoints.points[{i}]"
+        if not isinstance(pt, list) or len(pt) != 3:
+            raise _plan_error(source, where, "must be [lat, lon, alt]")
+        x, y = _latlon(pt, source, where)
+        alt = _plan_float(pt[2], source, where)
+        items.append(MissionItem(len(items), int(Frame.GLOBAL_RELATIVE_ALT), int(Cmd.NAV_RALLY_POINT), 0, 1,
+                                 0.0, 0.0, 0.0, 0.0, x=x, y=y, z=_f32(alt), mission_type=int(MissionType.RALLY)))
+    return items
+
+
+def _json_num(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _plan_params(it: MissionItem) -> list:
+    if it.frame in GLOBAL_FRAMES:
+        x, y = int(it.x) / 1e7, int(it.y) / 1e7
+    else:
+        x, y = it.x, it.y
+    return [_json_num(float(v)) for v in it.params] + [_json_num(x), _json_num(y), _json_num(float(it.z))]
+
+
+def _fence_to_plan(items: Sequence[MissionItem]) -> dict:
+    polygons, circles, i = [], [], 0
+    while i < len(items):
+        it = items[i]
+        if it.frame not in GLOBAL_FRAMES:
+            raise MissionFileError(f"fence item {it.seq}: a .plan geoFence needs a global frame, got {it.frame}")
+        if it.command in (Cmd.NAV_FENCE_POLYGON_VERTEX_INCLUSION, Cmd.NAV_FENCE_POLYGON_VERTEX_EXCLUSION):
+            n = max(1, int(it.param1))
+            polygons.append({"inclusion": it.command == Cmd.NAV_FENCE_POLYGON_VERTEX_INCLUSION, "version": 1,
+                             "polygon": [[v.x / 1e7, v.y / 1e7] for v in items[i:i + n]]})
+            i += n
+            continue
+        if it.command in (Cmd.NAV_FENCE_CIRCLE_INCLUSION, Cmd.NAV_FENCE_CIRCLE_EXCLUSION):
+            circles.append({"inclusion": it.command == Cmd.NAV_FENCE_CIRCLE_INCLUSION, "version": 1,
+                            "circle": {"center": [it.x / 1e7, it.y / 1e7], "radius": float(it.param1)}})
+        else:
+            raise MissionFileError(f"fence item {it.seq}: command {it.command} cannot be written to a .plan geoFence")
+        i += 1
+    return {"version": 2, "polygons": polygons, "circles": circles}
+
+
+def _default_home(mission: Sequence[MissionItem]) -> list[float]:
+    for it in mission:
+        if it.frame in GLOBAL_FRAMES and it.command in POSITIONAL_MISSION_CMDS and (it.x or it.y):
+            return [it.x / 1e7, it.y / 1e7, 0.0]
+    return [0.0, 0.0, 0.0]
+
+
+def format_plan(by_type: dict[int, list[MissionItem]], home: Home | None = None) -> str:
+    mission = by_type.get(int(MissionType.MISSION), [])
+    for t in by_type:
+        if t not in (0, 1, 2):
+            raise MissionFileError(f"mission type {t} cannot be written to a .plan file")
+    items = []
+    for it in mission:
+        items.append({"type": "SimpleItem", "autoContinue": bool(it.autocontinue), "command": int(it.command),
+                      "doJumpId": it.seq + 1, "frame": int(it.frame), "params": _plan_params(it),
+                      "Altitude": _json_num(float(it.z)), "AltitudeMode": 1, "AMSLAltAboveTerrain": None})
+    planned_home = [home.lat, home.lon, home.alt] if home else _default_home(mission)
+    for it in by_type.get(int(MissionType.RALLY), []):
+        if it.frame not in GLOBAL_FRAMES:
+            raise MissionFileError(f"rally item {it.seq}: a .plan rally point needs a global frame, got {it.frame}")
+    doc = {
+        "fileType": "Plan", "version": 1, "groundStation": "quadgp",
+        "mission": {"version": 2, "firmwareType": 12, "vehicleType": 2, "cruiseSpeed": 15, "hoverSpeed": 5,
+                    "globalPlanAltitudeMode": 1, "plannedHomePosition": planned_home, "items": items},
+        "geoFence": _fence_to_plan(by_type.get(int(MissionType.FENCE), [])),
+        "rallyPoints": {"version": 2, "points": [[it.x / 1e7, it.y / 1e7, float(it.z)]
+                                                 for it in by_type.get(int(MissionType.RALLY), [])]},
+    }
+    return json.dumps(doc, indent=4, allow_nan=False) + "\n"
