@@ -1,0 +1,169 @@
+"""The native flight-dynamics backend: a 6-DoF rigid body with ground contact, on Python floats.
+
+State (as everywhere in quadgp): x13 = [p, q, v_world, w_body], world ENU, body FLU, q (w,x,y,z)
+body-to-world. Per step the backend receives the four rotor thrusts plus an extra body wrench
+(the drag of sitl.aero) and holds them over the step (zero-order hold, as the motors and the
+drag change little within 1 ms); the rigid body itself is integrated with classic RK4 and the
+quaternion renormalised.
+
+The rotation and quaternion-rate lines below are the scalar expansion of
+models.quaternion.rot_matrix / q_dot: numpy calls on 3-vectors cost microseconds each, and the
+physics must run 20x faster than real time at 1 kHz. tests/test_physics.py checks them against
+models.quaternion so the two cannot drift.
+
+Ground: the plane z = 0 (world up) is a unilateral constraint on the body origin. While resting,
+the vehicle stays put (no sinking, bouncing or sliding: static friction) until the net vertical
+force is upward; at touchdown the downward velocity is removed (inelastic), and once the net force
+presses the vehicle down it settles level (yaw kept) with zero velocity and rates.
+"""
+from __future__ import annotations
+
+import math
+
+from models.params import VehicleParams
+
+GROUND_Z = 0.0
+
+
+def rotate_body_to_world(q, v):
+    """R(q) v on floats (q unit)."""
+    qw, qx, qy, qz = q
+    x, y, z = v
+    return (
+        (1 - 2 * (qy * qy + qz * qz)) * x + 2 * (qx * qy - qw * qz) * y + 2 * (qx * qz + qw * qy) * z,
+        2 * (qx * qy + qw * qz) * x + (1 - 2 * (qx * qx + qz * qz)) * y + 2 * (qy * qz - qw * qx) * z,
+        2 * (qx * qz - qw * qy) * x + 2 * (qy * qz + qw * qx) * y + (1 - 2 * (qx * qx + qy * qy)) * z,
+    )
+
+
+def rotate_world_to_body(q, v):
+    """R(q)^T v on floats (q unit)."""
+    qw, qx, qy, qz = q
+    x, y, z = v
+    return (
+        (1 - 2 * (qy * qy + qz * qz)) * x + 2 * (qx * qy + qw * qz) * y + 2 * (qx * qz - qw * qy) * z,
+        2 * (qx * qy - qw * qz) * x + (1 - 2 * (qx * qx + qz * qz)) * y + 2 * (qy * qz + qw * qx) * z,
+        2 * (qx * qz + qw * qy) * x + 2 * (qy * qz - qw * qx) * y + (1 - 2 * (qx * qx + qy * qy)) * z,
+    )
+
+
+def level_quaternion(q) -> tuple[float, float, float, float]:
+    """The level attitude with the same heading (yaw) as q."""
+    qw, qx, qy, qz = q
+    yaw = math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+
+class NativeFDM:
+    """Rigid body + ground, stepped at a fixed dt. ``state`` is the x13 as a list of floats."""
+
+    name = "native"
+
+    def __init__(self, params: VehicleParams, dt: float):
+        if dt <= 0.0:
+            raise ValueError(f"physics step dt must be positive, got {dt}")
+        self.params = params
+        self.dt = dt
+        self._m = params.mass
+        self._g = params.gravity
+        self._J = tuple(params.inertia)
+        A = params.allocation
+        # torque rows of the allocation (tau = A[1:] @ T), as float tuples
+        self._tau_rows = tuple(tuple(float(c) for c in A[r]) for r in (1, 2, 3))
+        self.state: list[float] = []
+        self.on_ground = True
+        self.reset(None)
+
+    # -- state -----------------------------------------------------------------------------
+    def reset(self, x13=None) -> None:
+        """x13 None: resting on the ground at the origin, level. A state at or below the ground
+        with no upward velocity also starts resting (clamped to the ground)."""
+        if x13 is None:
+            s = [0.0, 0.0, GROUND_Z, 1.0, 0.0, 0.0, 0.0] + [0.0] * 6
+        else:
+            s = [float(c) for c in x13]
+            if len(s) != 13 or not all(math.isfinite(c) for c in s):
+                raise ValueError("reset needs a finite 13-element state [p, q, v, w]")
+            n = math.sqrt(s[3] ** 2 + s[4] ** 2 + s[5] ** 2 + s[6] ** 2)
+            if n < 1e-9:
+                raise ValueError("reset: the quaternion q = x[3:7] is zero")
+            s[3:7] = [c / n for c in s[3:7]]
+        self.state = s
+        self.on_ground = s[2] <= GROUND_Z and s[9] <= 0.0
+        if self.on_ground:
+            self._settle()
+
+    def _settle(self) -> None:
+        s = self.state
+        s[2] = GROUND_Z
+        s[3:7] = level_quaternion(s[3:7])
+        s[7:13] = [0.0] * 6
+
+    # -- dynamics --------------------------------------------------------------------------
+    def _body_wrench(self, thrusts, force_b, torque_b):
+        (r1, r2, r3) = self._tau_rows
+        t0, t1, t2, t3 = thrusts
+        fx, fy, fz = force_b
+        fz += t0 + t1 + t2 + t3
+        tx = r1[0] * t0 + r1[1] * t1 + r1[2] * t2 + r1[3] * t3 + torque_b[0]
+        ty = r2[0] * t0 + r2[1] * t1 + r2[2] * t2 + r2[3] * t3 + torque_b[1]
+        tz = r3[0] * t0 + r3[1] * t1 + r3[2] * t2 + r3[3] * t3 + torque_b[2]
+        return fx, fy, fz, tx, ty, tz
+
+    def _deriv(self, s, fx, fy, fz, tx, ty, tz):
+        _, _, _, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = s
+        m, (Jx, Jy, Jz) = self._m, self._J
+        ax, ay, az = rotate_body_to_world((qw, qx, qy, qz), (fx / m, fy / m, fz / m))
+        return (
+            vx, vy, vz,
+            0.5 * (-qx * wx - qy * wy - qz * wz),
+            0.5 * (qw * wx + qy * wz - qz * wy),
+            0.5 * (qw * wy - qx * wz + qz * wx),
+            0.5 * (qw * wz + qx * wy - qy * wx),
+            ax, ay, az - self._g,
+            (tx - (Jz - Jy) * wy * wz) / Jx,
+            (ty - (Jx - Jz) * wz * wx) / Jy,
+            (tz - (Jy - Jx) * wx * wy) / Jz,
+        )
+
+    def _vertical_force(self, fx, fy, fz) -> float:
+        """Net world-z force (N) on the vehicle at its current attitude."""
+        qw, qx, qy, qz = self.state[3:7]
+        up = 2 * (qx * qz - qw * qy) * fx + 2 * (qy * qz + qw * qx) * fy + (1 - 2 * (qx * qx + qy * qy)) * fz
+        return up - self._m * self._g
+
+    def step(self, thrusts, force_b=(0.0, 0.0, 0.0), torque_b=(0.0, 0.0, 0.0)) -> None:
+        """Advance dt with rotor thrusts (N) and an extra body wrench held over the step."""
+        fx, fy, fz, tx, ty, tz = self._body_wrench(thrusts, force_b, torque_b)
+        if self.on_ground:
+            if self._vertical_force(fx, fy, fz) <= 0.0:
+                return  # resting: the ground carries the weight, friction the rest
+            self.on_ground = False
+        s = self.state
+        h = self.dt
+        k1 = self._deriv(s, fx, fy, fz, tx, ty, tz)
+        s2 = [a + 0.5 * h * b for a, b in zip(s, k1)]
+        k2 = self._deriv(s2, fx, fy, fz, tx, ty, tz)
+        s3 = [a + 0.5 * h * b for a, b in zip(s, k2)]
+        k3 = self._deriv(s3, fx, fy, fz, tx, ty, tz)
+        s4 = [a + h * b for a, b in zip(s, k3)]
+        k4 = self._deriv(s4, fx, fy, fz, tx, ty, tz)
+        h6 = h / 6.0
+        s = [a + h6 * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(s, k1, k2, k3, k4)]
+        n = math.sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5] + s[6] * s[6])
+        s[3] /= n
+        s[4] /= n
+        s[5] /= n
+        s[6] /= n
+        self.state = s
+        if s[2] < GROUND_Z:
+            self._touch_down(fx, fy, fz)
+
+    def _touch_down(self, fx, fy, fz) -> None:
+        s = self.state
+        s[2] = GROUND_Z
+        if s[9] < 0.0:
+            s[9] = 0.0  # inelastic: no bounce
+        if self._vertical_force(fx, fy, fz) <= 0.0:
+            self.on_ground = True
+            self._settle()

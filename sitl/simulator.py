@@ -1,0 +1,213 @@
+"""The truth simulator of the vehicle: physics + motors + rate controller + sensors (+ wind).
+
+    sim = Simulator(load_params("hummingbird"), fdm="native", noise=NoiseConfig.off(), seed=0)
+    sim.reset(hover_state([0, 0, 1]))              # or reset(): resting on the ground
+    sim.set_rate_command(thrust_collective_n, body_rates_flu)
+    measurements = sim.advance(0.5)                # fixed physics steps, 100 Hz measurements
+
+One physics step (default 1 ms): the rate controller runs when due (default every 2 ms) on the
+true body rates and sets the rotor thrust commands; the motors lag towards them; the drag of
+sitl.aero is computed from the air-relative velocity; the backend (native rigid body or JSBSim)
+integrates; a measurement is taken when due. Time is an integer step count, so long runs do not
+drift and the same seed gives the same run.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from models.params import VehicleParams, load_params
+
+from .aero import AeroModel
+from .motors import MotorModel
+from .physics import NativeFDM, rotate_world_to_body
+from .rate_controller import RateController, RateGains
+from .sensors import Measurement, NoiseConfig, StateSensor
+from .wind import Wind, WindConfig
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+SETTINGS_PATH = Path(__file__).with_name("simulator.toml")
+FDMS = ("native", "jsbsim")
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    physics_rate: int
+    rate_ctrl_rate: int
+    sensor_rate: int
+    gains: RateGains
+    jsbsim: dict = field(default_factory=dict)
+
+
+def load_settings(path: str | Path | None = None) -> SimSettings:
+    path = Path(path) if path is not None else SETTINGS_PATH
+    try:
+        d = tomllib.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ValueError(f"simulator settings file {path} not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
+    try:
+        r = d["rates"]
+        return SimSettings(physics_rate=int(r["physics"]), rate_ctrl_rate=int(r["rate_controller"]),
+                           sensor_rate=int(r["sensors"]), gains=RateGains.from_dict(d["rate_controller"]),
+                           jsbsim=dict(d.get("jsbsim", {})))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc!r}; see sitl/simulator.toml for the expected sections") from exc
+
+
+@dataclass(frozen=True)
+class TrueState:
+    t: float
+    x: np.ndarray             # (13,) [p, q, v_world, w_body]
+    rotor_speed: np.ndarray   # (4,) rad/s (NaN without a rotor-speed model)
+    rotor_thrust: np.ndarray  # (4,) N, actual (lagged)
+    on_ground: bool
+    wind: np.ndarray          # (3,) m/s world
+
+
+def _divisor(rate: int, physics_rate: int, what: str, minimum: int) -> int:
+    if rate < minimum or physics_rate % rate:
+        raise ValueError(f"{what} {rate} Hz must be >= {minimum} Hz and divide the physics rate "
+                         f"{physics_rate} Hz exactly")
+    return physics_rate // rate
+
+
+class Simulator:
+    """The vehicle's truth. See the module docstring and docs/interfaces.md."""
+
+    def __init__(self, params: VehicleParams | str = "hummingbird", fdm: str = "native",
+                 physics_rate: int | None = None, rate_ctrl_rate: int | None = None,
+                 sensor_rate: int | None = None, noise: NoiseConfig | str | None = None,
+                 drag: bool = True, wind: WindConfig | None = None, seed: int = 0,
+                 settings: SimSettings | str | Path | None = None):
+        self.params = load_params(params) if isinstance(params, (str, Path)) else params
+        st = settings if isinstance(settings, SimSettings) else load_settings(settings)
+        self.settings = st
+        self.physics_rate = int(physics_rate or st.physics_rate)
+        if self.physics_rate < 500:
+            raise ValueError(f"physics_rate {self.physics_rate} Hz: use >= 500 Hz (1000 is the default)")
+        self.dt = 1.0 / self.physics_rate
+        self._rc_every = _divisor(int(rate_ctrl_rate or st.rate_ctrl_rate), self.physics_rate,
+                                  "rate_ctrl_rate", 200)
+        self._sensor_every = _divisor(int(sensor_rate or st.sensor_rate), self.physics_rate, "sensor_rate", 1)
+        self.noise = NoiseConfig.preset(noise) if isinstance(noise, str) else (noise or NoiseConfig())
+        self.drag = bool(drag)
+        self.wind_config = wind
+        self.seed = int(seed)
+        if fdm not in FDMS:
+            raise ValueError(f"unknown fdm {fdm!r}: use one of {', '.join(FDMS)}")
+        self.fdm_name = fdm
+        self.aero = AeroModel(self.params)
+        self._use_aero = self.drag and (self.aero.has_rotor_drag or self.aero.has_body_drag)
+        self.motors = MotorModel(self.params, self.dt)
+        self.rate_controller = RateController(self.params, st.gains)
+        self.fdm = self._make_fdm(fdm)
+        self.reset()
+
+    def _make_fdm(self, fdm: str):
+        if fdm == "native":
+            return NativeFDM(self.params, self.dt)
+        from .jsbsim_fdm import JSBSimFDM  # imported only when asked for: loads the engine
+        return JSBSimFDM(self.params, self.dt, self.settings.jsbsim)
+
+    # -- commands ----------------------------------------------------------------------------
+    def reset(self, x13=None) -> None:
+        """x13 None: resting on the ground at the origin. In the air the rate command starts at
+        hover thrust and zero rates, the rotors spinning at hover."""
+        self.fdm.reset(x13)
+        self._k = 0
+        seq = np.random.SeedSequence(self.seed)
+        s_sensor, s_wind = seq.spawn(2)
+        self.sensor = StateSensor(self.noise, seed=s_sensor)
+        self.wind = (Wind(self.wind_config, self.dt, seed=int(s_wind.generate_state(1)[0]))
+                     if self.wind_config is not None else None)
+        self._wind_v = self.wind.velocity if self.wind else (0.0, 0.0, 0.0)
+        airborne = not self.fdm.on_ground
+        hover = self.params.hover_thrust if airborne else 0.0
+        self.motors.reset([hover] * 4)
+        self._mode = "rates"
+        self._thrust_cmd = 4 * hover
+        self._rates_cmd = (0.0, 0.0, 0.0)
+
+    def set_rate_command(self, thrust_collective_n: float, body_rates_flu) -> None:
+        """Collective thrust (N) and body rates (FLU, rad/s) for the rate controller."""
+        rates = tuple(float(r) for r in body_rates_flu)
+        t = float(thrust_collective_n)
+        if len(rates) != 3 or not all(math.isfinite(v) for v in (t, *rates)):
+            raise ValueError(f"rate command needs a finite thrust and 3 finite rates, got "
+                             f"{thrust_collective_n!r}, {body_rates_flu!r}")
+        self._mode, self._thrust_cmd, self._rates_cmd = "rates", t, rates
+
+    def set_rotor_command(self, thrusts) -> None:
+        """Rotor thrusts (N) straight to the motors, bypassing the rate controller."""
+        thrusts = [float(v) for v in thrusts]
+        if len(thrusts) != 4 or not all(math.isfinite(v) for v in thrusts):
+            raise ValueError(f"rotor command needs 4 finite thrusts, got {thrusts!r}")
+        self._mode = "rotors"
+        self.motors.set_thrust_command(thrusts)
+
+    # -- time --------------------------------------------------------------------------------
+    def step(self) -> Measurement | None:
+        """One physics step; returns the measurement if one fell due at the new time."""
+        fdm, motors = self.fdm, self.motors
+        s = fdm.state
+        if self._mode == "rates" and self._k % self._rc_every == 0:
+            motors.set_thrust_command(self.rate_controller.update(self._thrust_cmd, self._rates_cmd, s[10:13]))
+        motors.step()
+        if self.wind is not None:
+            self._wind_v = self.wind.step()
+        if self._use_aero:
+            wv = self._wind_v
+            v_air = (s[7] - wv[0], s[8] - wv[1], s[9] - wv[2])
+            force, torque = self.aero.wrench(rotate_world_to_body(s[3:7], v_air), s[10:13], motors.state)
+            fdm.step(motors.thrusts(), force, torque)
+        else:
+            fdm.step(motors.thrusts())
+        self._k += 1
+        if self._k % self._sensor_every == 0:
+            return self.sensor.measure(self._k * self.dt, fdm.state)
+        return None
+
+    def advance(self, duration: float) -> list[Measurement]:
+        """Run round(duration / dt) physics steps; the measurements that fell due, in order."""
+        if not (math.isfinite(duration) and duration >= 0):
+            raise ValueError(f"advance needs a finite duration >= 0 s, got {duration!r}")
+        out = []
+        for _ in range(int(round(duration * self.physics_rate))):
+            m = self.step()
+            if m is not None:
+                out.append(m)
+        return out
+
+    # -- readouts ----------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return self._k * self.dt
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.array(self.fdm.state, dtype=float)
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self.fdm.on_ground)
+
+    @property
+    def truth(self) -> TrueState:
+        return TrueState(t=self.t, x=self.x, rotor_speed=np.array(self.motors.rotor_speeds()),
+                         rotor_thrust=np.array(self.motors.thrusts()), on_ground=self.on_ground,
+                         wind=np.array(self._wind_v, dtype=float))
+
+    @property
+    def command(self) -> tuple[str, float, tuple[float, float, float]]:
+        """(mode 'rates'|'rotors', collective thrust N, body rates rad/s) last commanded."""
+        return self._mode, self._thrust_cmd, self._rates_cmd

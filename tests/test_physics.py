@@ -1,0 +1,180 @@
+"""The native truth physics: rigid body, motors, rotor drag, ground contact (sitl/)."""
+import math
+
+import numpy as np
+import pytest
+
+from models import quaternion as quat
+from models.dynamics import NominalModel, hover_state
+from models.params import load_params
+from sitl.aero import AeroModel
+from sitl.motors import MotorModel
+from sitl.physics import NativeFDM, rotate_body_to_world, rotate_world_to_body
+from sitl.simulator import Simulator
+
+HB = load_params("hummingbird")
+
+
+def test_float_rotations_match_models_quaternion():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        q = quat.normalize(rng.standard_normal(4))
+        v = rng.standard_normal(3)
+        np.testing.assert_allclose(rotate_body_to_world(q, v), quat.rotate(q, v), atol=1e-12)
+        np.testing.assert_allclose(rotate_world_to_body(q, v), quat.rotate_inv(q, v), atol=1e-12)
+
+
+def test_rigid_body_matches_nominal_model_without_drag():
+    """Same thrusts, no drag, in the air: the truth rigid body integrates eq. (2) like the nominal RK4."""
+    rng = np.random.default_rng(2)
+    x0 = hover_state([0, 0, 5])
+    x0[7:10] = rng.normal(0, 1, 3)
+    x0[10:13] = rng.normal(0, 0.5, 3)
+    u = HB.hover_thrust + rng.normal(0, 0.2, 4)
+    fdm, model = NativeFDM(HB, 1e-3), NominalModel(HB)
+    fdm.reset(x0)
+    x = x0.copy()
+    for _ in range(500):
+        fdm.step(list(u))
+        x = model.rk4(x, u, 1e-3)
+        x[3:7] = quat.normalize(x[3:7])
+    np.testing.assert_allclose(fdm.state, x, atol=1e-9)
+
+
+def test_hover_equilibrium_drift_below_1cm_over_10s():
+    sim = Simulator(HB, noise="off", drag=True)
+    sim.reset(hover_state([0, 0, 1]))
+    sim.set_rate_command(HB.mass * HB.gravity, (0, 0, 0))
+    sim.advance(10.0)
+    assert np.linalg.norm(sim.x[:3] - [0, 0, 1]) < 0.01
+    assert not sim.on_ground
+
+
+def test_free_fall():
+    fdm = NativeFDM(HB, 1e-3)
+    fdm.reset(hover_state([0, 0, 10]))
+    for _ in range(1000):
+        fdm.step([0.0] * 4)
+    assert fdm.state[2] == pytest.approx(10 - 0.5 * HB.gravity, abs=1e-9)
+    assert fdm.state[9] == pytest.approx(-HB.gravity, abs=1e-9)
+    assert fdm.state[0:2] == [0.0, 0.0]
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_torque_step_gives_inverse_inertia_times_torque(axis):
+    fdm = NativeFDM(HB, 1e-3)
+    fdm.reset(hover_state([0, 0, 10]))
+    tau = [0.0, 0.0, 0.0]
+    tau[axis] = 0.01
+    for _ in range(100):
+        fdm.step([HB.hover_thrust] * 4, torque_b=tau)
+    w_dot = np.array(fdm.state[10:13]) / 0.1
+    np.testing.assert_allclose(w_dot, np.array(tau) / np.array(HB.inertia), rtol=1e-9, atol=1e-9)
+
+
+def test_rotor_thrust_differential_gives_allocation_torque():
+    fdm = NativeFDM(HB, 1e-3)
+    fdm.reset(hover_state([0, 0, 10]))
+    u = np.full(4, HB.hover_thrust)
+    u[1] += 0.1   # left rotor up: positive roll (x) torque, plus its yaw reaction
+    fdm.step(list(u))
+    tau = HB.allocation[1:] @ u
+    np.testing.assert_allclose(np.array(fdm.state[10:13]) / 1e-3, tau / np.array(HB.inertia), rtol=1e-6, atol=1e-6)
+
+
+def test_rotor_drag_against_hand_computation():
+    aero = AeroModel(HB)
+    w_h = math.sqrt(HB.hover_thrust / HB.motor_constant)
+    assert w_h == pytest.approx(453.0, abs=0.5)
+    (fx, fy, fz), (mx, my, mz) = aero.wrench((1.0, 0.0, 0.0), (0, 0, 0), [w_h] * 4)
+    # F = -sum|w_i| c_d v_perp: 4 * 453 * 8.06428e-5 = 0.146 N, i.e. 0.204 m/s^2 on 0.716 kg
+    assert fx == pytest.approx(-4 * w_h * HB.rotor_drag_coefficient, rel=1e-12)
+    assert -fx / HB.mass == pytest.approx(0.204, abs=0.002)
+    assert (fy, fz) == (0.0, 0.0)
+    # rolling moment -|w| c_r v_perp about x; no pitch, no yaw from symmetric hubs
+    assert mx == pytest.approx(-4 * w_h * HB.rolling_moment_coefficient, rel=1e-12)
+    assert (my, mz) == pytest.approx((0.0, 0.0), abs=1e-15)
+    # the component along the rotor axis is removed: vertical speed gives no drag
+    (fx, fy, fz), _ = aero.wrench((0.3, -0.4, 5.0), (0, 0, 0), [w_h] * 4)
+    k = -4 * w_h * HB.rotor_drag_coefficient
+    assert (fx, fy, fz) == pytest.approx((0.3 * k, -0.4 * k, 0.0), rel=1e-12)
+
+
+def test_rotor_drag_of_yaw_rotation_is_a_yaw_moment():
+    """w x r_i: spinning about z moves each hub tangentially; the forces cancel, the moment is
+    -4 |w| c_d L^2 r."""
+    aero = AeroModel(HB)
+    (fx, fy, fz), (mx, my, mz) = aero.wrench((0, 0, 0), (0, 0, 2.0), [400.0] * 4)
+    assert (fx, fy, fz) == pytest.approx((0, 0, 0), abs=1e-15)
+    assert mz == pytest.approx(-4 * 400.0 * HB.rotor_drag_coefficient * HB.arm_length ** 2 * 2.0, rel=1e-12)
+
+
+def test_simulated_drag_deceleration_near_hover():
+    sim = Simulator(HB, noise="off", drag=True)
+    x0 = hover_state([0, 0, 5])
+    x0[7] = 1.0
+    sim.reset(x0)
+    sim.set_rate_command(HB.mass * HB.gravity, (0, 0, 0))
+    sim.advance(0.05)
+    a = (sim.x[7] - 1.0) / 0.05
+    assert a == pytest.approx(-0.204, rel=0.05)
+
+
+def test_body_drag_quadratic_and_linear():
+    tor = load_params("torrente")
+    (fx, fy, fz), _ = AeroModel(tor).wrench((2.0, -1.0, 3.0), (0, 0, 0), [math.nan] * 4)
+    assert fx == pytest.approx(-0.3 * 2 - 0.08 * 4)
+    assert fy == pytest.approx(0.3 + 0.08)
+    assert fz == pytest.approx(-0.08 * 9)
+
+
+def test_motor_lag_is_asymmetric_first_order():
+    m = MotorModel(HB, 1e-3)
+    w_lo, w_hi = 300.0, 600.0
+    m.reset([HB.motor_constant * w_lo ** 2] * 4)
+    m.set_thrust_command([HB.motor_constant * w_hi ** 2] * 4)
+    for _ in range(20):
+        m.step()
+    # x(t) = x_cmd + (x0 - x_cmd) exp(-t / tau_up)
+    assert m.state[0] == pytest.approx(w_hi + (w_lo - w_hi) * math.exp(-0.02 / HB.time_constant_up), rel=1e-9)
+    m.reset([HB.motor_constant * w_hi ** 2] * 4)
+    m.set_thrust_command([HB.motor_constant * w_lo ** 2] * 4)
+    for _ in range(20):
+        m.step()
+    assert m.state[0] == pytest.approx(w_lo + (w_hi - w_lo) * math.exp(-0.02 / HB.time_constant_down), rel=1e-9)
+    m.set_thrust_command([100.0] * 4)  # beyond the motor: clamped to max rotor speed
+    assert m.command[0] == HB.max_rotor_speed
+
+
+def test_rests_on_ground_then_takes_off_and_lands_without_bounce_or_slide():
+    sim = Simulator(HB, noise="off")
+    assert sim.on_ground and sim.x[2] == 0.0
+    sim.set_rate_command(0.5 * HB.mass * HB.gravity, (0, 0, 0))  # not enough to lift
+    sim.advance(1.0)
+    assert sim.on_ground and sim.x[2] == 0.0 and np.all(sim.x[7:13] == 0)
+    sim.set_rate_command(1.3 * HB.mass * HB.gravity, (0.0, 0.2, 0.0))  # tilt a little: drift sideways
+    sim.advance(0.8)
+    assert not sim.on_ground and sim.x[2] > 0.3
+    sim.set_rate_command(0.7 * HB.mass * HB.gravity, (0.0, -0.2, 0.0))
+    zs, xs = [], []
+    for _ in range(4000):
+        sim.step()
+        zs.append(sim.x[2])
+        xs.append(sim.x[0])
+    landed = int(np.argmax(np.array(zs) <= 0.0))
+    assert 0 < landed < 3000 and sim.on_ground
+    after = np.array(zs[landed:])
+    assert np.all(after == 0.0)                       # no sinking, no bounce
+    assert np.ptp(xs[landed:]) == 0.0                 # no sliding
+    q = sim.x[3:7]
+    assert abs(q[1]) < 1e-12 and abs(q[2]) < 1e-12    # resting level
+
+
+def test_reset_rejects_bad_state():
+    fdm = NativeFDM(HB, 1e-3)
+    with pytest.raises(ValueError, match="13"):
+        fdm.reset([0.0] * 12)
+    with pytest.raises(ValueError, match="finite"):
+        fdm.reset([math.nan] * 13)
+    with pytest.raises(ValueError, match="quaternion"):
+        fdm.reset([0.0] * 13)
