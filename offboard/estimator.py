@@ -1,0 +1,269 @@
+"""The state estimator of the offboard process: Kalman filters over the ODOMETRY stream.
+
+Three small filters, each matched to what is known about its part of the state:
+
+* position / velocity: a linear Kalman filter (filterpy) per axis on [p, v, b], where b is a
+  slowly varying world-frame acceleration disturbance (rotor drag, motor lag, thrust-map error,
+  ground contact). The prediction is driven by the *commanded* collective thrust along the
+  estimated attitude, minus gravity, so the filter knows how the vehicle was pushed between two
+  measurements and can smooth the noise without lagging behind manoeuvres. b soaks up what the
+  nominal model leaves out, so the filter does not keep a bias when the drag is large.
+* body rates: a Kalman filter per axis driven by the commanded rates through a first-order lag
+  (the vehicle's rate loop).
+* attitude: propagated with the estimated rates and pulled towards the measured attitude with a
+  fixed gain (a complementary filter), renormalised.
+
+Packets are ordered by their own timestamps (ODOMETRY.time_usec, simulated time): a packet not
+newer than the last one used is stale (duplicate or out of order) and is dropped; a gap simply
+means a longer prediction; a gap longer than ``max_gap`` restarts the filter from the next packet.
+Measurements whose innovation fails a chi-square (Mahalanobis) gate are rejected; after
+``max_rejections`` rejections in a row the filter restarts, so a real jump is followed rather
+than ignored forever.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from models import quaternion as quat
+from models.params import VehicleParams
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """One state measurement in internal frames (ENU world, FLU body), as the link decodes it."""
+
+    t: float            # s, simulated time of the sample (ODOMETRY.time_usec)
+    p: np.ndarray       # (3,) m, world
+    q: np.ndarray       # (4,) body-to-world
+    v: np.ndarray       # (3,) m/s, world
+    w: np.ndarray       # (3,) rad/s, body
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Noise model and robustness limits ([estimator] in the settings file)."""
+
+    sigma_p: float = 0.007                 # m, position measurement noise (paper: 7 mm)
+    sigma_v: float = 0.007                 # m/s, velocity measurement noise (paper: 7 mm/s)
+    sigma_att: float = math.radians(0.4)   # rad, attitude measurement noise (paper: 0.4 deg)
+    sigma_w: float = math.radians(0.4)     # rad/s, rate measurement noise (paper: 0.4 deg/s)
+    accel_noise: float = 0.05              # m/s^2/sqrt(Hz): white acceleration the model misses
+    disturbance_noise: float = 1.0         # m/s^3/sqrt(Hz): how fast the disturbance b may change
+    disturbance_init: float = 2.0          # m/s^2, initial standard deviation of b
+    rate_tau: float = 0.03                 # s, time constant of the vehicle's rate loop
+    rate_noise: float = 2.0                # rad/s^2/sqrt(Hz): rate changes the lag model misses
+    attitude_gain: float = 0.2             # 0..1, share of the measured attitude taken per sample
+    gate_chi2: float = 22.46               # chi-square gate, 6 dof, 99.9 %
+    attitude_gate: float = math.radians(10.0)  # rad, largest accepted attitude innovation
+    max_rejections: int = 10               # rejections in a row before the filter restarts
+    max_gap: float = 0.5                   # s, a gap longer than this restarts the filter
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EstimatorSettings":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"[estimator]: unknown keys {sorted(unknown)}; known: {sorted(names)}")
+        values = {k: (int(v) if k == "max_rejections" else float(v)) for k, v in d.items()}
+        s = cls(**values)
+        for f in fields(cls):
+            val = getattr(s, f.name)
+            if not math.isfinite(val) or val < 0:
+                raise ValueError(f"[estimator] {f.name} must be a finite non-negative number, got {val}")
+        if not 0.0 < s.attitude_gain <= 1.0 or s.rate_tau <= 0 or min(s.sigma_p, s.sigma_v, s.sigma_w) <= 0:
+            raise ValueError("[estimator]: need 0 < attitude_gain <= 1, rate_tau > 0 and positive sigmas")
+        return s
+
+
+class Outcome(str, enum.Enum):
+    INITIALISED = "initialised"
+    ACCEPTED = "accepted"
+    STALE = "stale"              # duplicate or out of order: not newer than the last used packet
+    NONFINITE = "nonfinite"
+    OUTLIER = "outlier"          # failed the gate; the filter only predicted
+    RESTARTED = "restarted"      # re-initialised from this packet (long gap or a run of outliers)
+
+
+@dataclass
+class EstimatorStats:
+    accepted: int = 0
+    stale: int = 0
+    nonfinite: int = 0
+    outliers: int = 0
+    restarts: int = 0
+
+
+def _axis_matrices(dt: float, qa: float, qb: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-axis F, B, Q of [p, v, b] with white acceleration (density qa) and a random-walk b (qb)."""
+    F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    B = np.array([[0.5 * dt * dt], [dt], [0.0]])
+    Qa = qa * np.array([[dt**3 / 3, dt**2 / 2, 0.0], [dt**2 / 2, dt, 0.0], [0.0, 0.0, 0.0]])
+    Qb = qb * np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6],
+                        [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+                        [dt**3 / 6, dt**2 / 2, dt]])
+    return F, B, Qa + Qb
+
+
+class StateEstimator:
+    """Kalman filter giving the MPC its 13-state estimate from ODOMETRY packets.
+
+    Call ``set_input(t, thrust, rates)`` whenever a command is sent, ``update(odometry)`` for every
+    packet, and ``estimate(t)`` when the controller needs the state.
+    """
+
+    def __init__(self, params: VehicleParams, settings: EstimatorSettings | None = None):
+        self.params = params
+        self.s = settings or EstimatorSettings()
+        self.stats = EstimatorStats()
+        self._thrust = params.mass * params.gravity   # until the first command: hover
+        self._rates_cmd = np.zeros(3)
+        self._t: float | None = None
+        self._rejections = 0
+        self._kf_pv: KalmanFilter | None = None
+        self._kf_w: KalmanFilter | None = None
+        self._q = np.array([1.0, 0.0, 0.0, 0.0])
+
+    # ---------------------------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        return self._t is not None
+
+    @property
+    def t(self) -> float | None:
+        """Simulated time of the last packet used."""
+        return self._t
+
+    def set_input(self, thrust_collective: float, body_rates) -> None:
+        """The command in force from now on (N, rad/s FLU): drives the predictions."""
+        rates = np.asarray(body_rates, dtype=float)
+        if math.isfinite(thrust_collective) and np.all(np.isfinite(rates)):
+            self._thrust = float(thrust_collective)
+            self._rates_cmd = rates.copy()
+
+    def update(self, m: Odometry) -> Outcome:
+        z = np.concatenate([m.p, m.v])
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(m.q)) and np.all(np.isfinite(m.w))
+                and math.isfinite(m.t)) or np.linalg.norm(m.q) < 0.5:
+            self.stats.nonfinite += 1
+            return Outcome.NONFINITE
+        if self._t is None:
+            self._init(m)
+            return Outcome.INITIALISED
+        dt = m.t - self._t
+        if dt <= 0.0:
+            self.stats.stale += 1
+            return Outcome.STALE
+        if dt > self.s.max_gap:
+            return self._restart(m)
+        self._predict(dt)
+        self._t = m.t
+        if not self._gate(z, m.q):
+            self.stats.outliers += 1
+            self._rejections += 1
+            if self._rejections >= self.s.max_rejections:
+                return self._restart(m)
+            return Outcome.OUTLIER
+        self._rejections = 0
+        self._correct(z, m)
+        self.stats.accepted += 1
+        return Outcome.ACCEPTED
+
+    def estimate(self, t: float | None = None) -> np.ndarray:
+        """x13 at time t (default: the last packet's time), predicted forward without updating."""
+        if self._t is None:
+            raise RuntimeError("estimator has no measurement yet: wait for telemetry before asking")
+        dt = 0.0 if t is None else max(0.0, t - self._t)
+        x_pv, q, w = self._kf_pv.x[:, 0], self._q, self._kf_w.x[:, 0]
+        if dt > 0.0:
+            F, B, _ = self._matrices(dt)
+            x_pv = F @ x_pv + B @ self._accel_cmd(q)
+            q = quat.normalize(q + dt * quat.q_dot(q, w))
+        out = np.empty(13)
+        out[0:3], out[3:7], out[7:10], out[10:13] = x_pv[0:3], q, x_pv[3:6], w
+        return out
+
+    @property
+    def disturbance(self) -> np.ndarray:
+        """The estimated world-frame acceleration disturbance b (m/s^2)."""
+        return self._kf_pv.x[6:9, 0].copy()
+
+    @property
+    def covariance_pv(self) -> np.ndarray:
+        return self._kf_pv.P[:6, :6].copy()
+
+    # ---------------------------------------------------------------------------------------
+    def _init(self, m: Odometry) -> None:
+        s = self.s
+        kf = KalmanFilter(dim_x=9, dim_z=6, dim_u=3)
+        kf.x = np.concatenate([m.p, m.v, np.zeros(3)]).reshape(9, 1)
+        kf.P = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3 + [s.disturbance_init**2] * 3)
+        kf.H = np.hstack([np.eye(6), np.zeros((6, 3))])
+        kf.R = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3)
+        self._kf_pv = kf
+        kw = KalmanFilter(dim_x=3, dim_z=3, dim_u=3)
+        kw.x = np.asarray(m.w, dtype=float).reshape(3, 1).copy()
+        kw.P = np.eye(3) * s.sigma_w**2
+        kw.H = np.eye(3)
+        kw.R = np.eye(3) * s.sigma_w**2
+        self._kf_w = kw
+        self._q = quat.normalize(np.asarray(m.q, dtype=float))
+        self._t = float(m.t)
+        self._rejections = 0
+
+    def _restart(self, m: Odometry) -> Outcome:
+        self.stats.restarts += 1
+        self._init(m)
+        return Outcome.RESTARTED
+
+    def _matrices(self, dt: float):
+        """F (9,9), B (9,3), Q (9,9) for [p(3), v(3), b(3)] from the per-axis matrices."""
+        Fa, Ba, Qa = _axis_matrices(dt, self.s.accel_noise**2, self.s.disturbance_noise**2)
+        # state order p0 p1 p2 v0 v1 v2 b0 b1 b2: axis matrix entry (i, j) -> block (i, j) * I3
+        F, B, Q = np.kron(Fa, np.eye(3)), np.kron(Ba, np.eye(3)), np.kron(Qa, np.eye(3))
+        return F, B, Q
+
+    def _accel_cmd(self, q: np.ndarray) -> np.ndarray:
+        """Acceleration the command asks for: thrust along the body z axis, minus gravity."""
+        a = quat.rotate(q, np.array([0.0, 0.0, self._thrust / self.params.mass]))
+        a[2] -= self.params.gravity
+        # the disturbance b enters through F (v gets b dt); the commanded part through B
+        return a
+
+    def _predict(self, dt: float) -> None:
+        F, B, Q = self._matrices(dt)
+        self._kf_pv.predict(u=self._accel_cmd(self._q).reshape(3, 1), B=B, F=F, Q=Q)
+        a = math.exp(-dt / self.s.rate_tau)
+        self._kf_w.predict(u=self._rates_cmd.reshape(3, 1), B=np.eye(3) * (1 - a), F=np.eye(3) * a,
+                           Q=np.eye(3) * self.s.rate_noise**2 * dt)
+        w = self._kf_w.x[:, 0]
+        self._q = quat.normalize(self._q + dt * quat.q_dot(self._q, w))
+
+    def _gate(self, z: np.ndarray, q_meas: np.ndarray) -> bool:
+        kf = self._kf_pv
+        y = z - (kf.H @ kf.x)[:, 0]
+        S = kf.H @ kf.P @ kf.H.T + kf.R
+        d2 = float(y @ np.linalg.solve(S, y))
+        return d2 <= self.s.gate_chi2 and _angle(self._q, q_meas) <= self.s.attitude_gate
+
+    def _correct(self, z: np.ndarray, m: Odometry) -> None:
+        self._kf_pv.update(z.reshape(6, 1))
+        self._kf_w.update(np.asarray(m.w, dtype=float).reshape(3, 1))
+        self._q = _blend(self._q, quat.normalize(np.asarray(m.q, dtype=float)), self.s.attitude_gain)
+
+
+def _angle(q1: np.ndarray, q2: np.ndarray) -> float:
+    """Rotation angle between two unit quaternions (sign-insensitive)."""
+    return 2.0 * math.acos(min(1.0, abs(float(np.dot(q1, q2)))))
+
+
+def _blend(q_pred: np.ndarray, q_meas: np.ndarray, k: float) -> np.ndarray:
+    """Move q_pred a share k of the way to q_meas (normalised linear blend on the same hemisphere)."""
+    if np.dot(q_pred, q_meas) < 0:
+        q_meas = -q_meas
+    q = quat.normalize((1 - k) * q_pred + k * q_meas)
+    return q if q[0] >= 0 else -q

@@ -1,0 +1,187 @@
+"""The offboard Kalman filter, offline: noise reduction, packet order, gating, restarts, settings.
+
+The flight here is synthetic but physical: a fast figure of eight whose true acceleration includes
+a velocity-proportional drag and a 5 % thrust-map error the filter does not know about, measured at
+100 Hz with the paper's noise (7 mm, 0.4 deg, 7 mm/s, 0.4 deg/s), seeded.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from models import quaternion as quat
+from models.params import load_params
+from offboard.estimator import EstimatorSettings, Odometry, Outcome, StateEstimator
+
+PARAMS = load_params("hummingbird")
+SIG_P, SIG_V, SIG_A, SIG_W = 0.007, 0.007, math.radians(0.4), math.radians(0.4)
+
+
+def _truth(t: np.ndarray, speed: float = 6.0):
+    """Positions, velocities, accelerations of a figure of eight reaching about ``speed`` m/s."""
+    A, om = 4.0, speed / 4.0 * 0.7
+    p = np.stack([A * np.sin(om * t), A * np.sin(om * t) * np.cos(om * t), 2.0 + 0.5 * np.sin(0.5 * om * t)], 1)
+    v = np.gradient(p, t, axis=0)
+    a = np.gradient(v, t, axis=0)
+    return p, v, a
+
+
+def _attitude(f: np.ndarray) -> np.ndarray:
+    """Body z along the specific force f, zero yaw."""
+    z = f / np.linalg.norm(f)
+    x_c = np.array([1.0, 0.0, 0.0])
+    y = np.cross(z, x_c)
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    return quat.from_rot_matrix(np.column_stack([x, y, z]))
+
+
+def _small_rotation(rng, sigma):
+    axis_angle = rng.normal(0.0, sigma, 3)
+    ang = np.linalg.norm(axis_angle)
+    return quat.from_axis_angle(axis_angle / ang, ang) if ang > 0 else np.array([1.0, 0, 0, 0])
+
+
+def synthetic_flight(duration=12.0, rate=100.0, seed=0, drag=0.25, thrust_error=0.05):
+    """Truth and noisy measurements; also the commands a controller would have sent."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration, 1.0 / rate)
+    p, v, a = _truth(t)
+    g = np.array([0.0, 0.0, PARAMS.gravity])
+    # the vehicle's true specific force from thrust = a + g + drag (drag opposes v)
+    f = a + g + drag * v
+    q = np.array([_attitude(fi) for fi in f])
+    thrust = PARAMS.mass * np.linalg.norm(f, axis=1)
+    dq = np.gradient(q, t, axis=0)
+    w = np.array([2.0 * quat.q_mul(quat.q_conj(qi), dqi)[1:] for qi, dqi in zip(q, dq)])
+    meas = []
+    for k in range(len(t)):
+        qn = quat.q_mul(q[k], _small_rotation(rng, SIG_A))
+        meas.append(Odometry(t=float(t[k]), p=p[k] + rng.normal(0, SIG_P, 3), q=qn,
+                             v=v[k] + rng.normal(0, SIG_V, 3), w=w[k] + rng.normal(0, SIG_W, 3)))
+    # the controller believes its thrust map: what it commands is off by thrust_error
+    cmd_thrust = thrust * (1.0 + thrust_error)
+    return t, p, v, q, w, cmd_thrust, meas
+
+
+def _run(meas, cmd_thrust, w_cmd, settings=None):
+    est = StateEstimator(PARAMS, settings)
+    out = []
+    for k, m in enumerate(meas):
+        est.update(m)
+        est.set_input(cmd_thrust[k], w_cmd[k])
+        out.append(est.estimate())
+    return est, np.array(out)
+
+
+def _rms(e):
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+
+
+def test_filter_reduces_noise_by_30_percent():
+    t, p, v, q, w, thrust, meas = synthetic_flight()
+    est, x = _run(meas, thrust, w)
+    skip = 100  # the first second: the disturbance estimate converges
+    zp = np.array([m.p for m in meas])
+    zv = np.array([m.v for m in meas])
+    raw_p, raw_v = _rms((zp - p)[skip:]), _rms((zv - v)[skip:])
+    f_p, f_v = _rms((x[:, 0:3] - p)[skip:]), _rms((x[:, 7:10] - v)[skip:])
+    print(f"position raw {raw_p*1e3:.2f} mm filtered {f_p*1e3:.2f} mm; velocity raw {raw_v*1e3:.2f} filtered {f_v*1e3:.2f} mm/s")
+    assert f_p < 0.7 * raw_p
+    assert f_v < 0.7 * raw_v
+    assert est.stats.outliers == 0 and est.stats.restarts == 0
+    # attitude and rates are not made worse than the measurement
+    att_err = [2 * math.acos(min(1, abs(np.dot(x[k, 3:7], q[k])))) for k in range(skip, len(t))]
+    raw_att = [2 * math.acos(min(1, abs(np.dot(meas[k].q, q[k])))) for k in range(skip, len(t))]
+    assert np.sqrt(np.mean(np.square(att_err))) < np.sqrt(np.mean(np.square(raw_att)))
+
+
+def test_dropped_packets_still_track():
+    """20 % of the packets lost at random: a longer prediction, not a failure."""
+    t, p, v, q, w, thrust, meas = synthetic_flight(seed=1)
+    rng = np.random.default_rng(5)
+    keep = rng.random(len(meas)) > 0.2
+    est = StateEstimator(PARAMS)
+    errs = []
+    for k, m in enumerate(meas):
+        if keep[k]:
+            est.update(m)
+        est.set_input(thrust[k], w[k])
+        if k > 100:
+            errs.append(est.estimate(t[k])[0:3] - p[k])
+    assert est.stats.restarts == 0
+    assert _rms(np.array(errs)) < SIG_P * math.sqrt(3)
+
+
+def test_duplicates_and_out_of_order_are_rejected_by_time():
+    t, p, v, q, w, thrust, meas = synthetic_flight(duration=2.0)
+    est = StateEstimator(PARAMS)
+    assert est.update(meas[0]) is Outcome.INITIALISED
+    assert est.update(meas[2]) is Outcome.ACCEPTED
+    assert est.update(meas[2]) is Outcome.STALE       # duplicate
+    assert est.update(meas[1]) is Outcome.STALE       # late, older than the last used
+    assert est.t == meas[2].t
+    assert est.update(meas[3]) is Outcome.ACCEPTED
+    assert est.stats.stale == 2
+
+
+def test_outlier_is_gated_and_a_run_of_them_restarts():
+    t, p, v, q, w, thrust, meas = synthetic_flight(duration=3.0)
+    s = EstimatorSettings(max_rejections=5)
+    est = StateEstimator(PARAMS, s)
+    for k in range(100):
+        est.update(meas[k])
+        est.set_input(thrust[k], w[k])
+    m = meas[100]
+    jump = Odometry(t=m.t, p=m.p + np.array([0.5, 0.0, 0.0]), q=m.q, v=m.v, w=m.w)
+    assert est.update(jump) is Outcome.OUTLIER
+    assert abs(est.estimate()[0] - p[100, 0]) < 0.05        # the glitch did not move the estimate
+    # the vehicle really is elsewhere (e.g. a position reset): after max_rejections it follows
+    outcomes = []
+    for k in range(101, 105):  # rejections 2..5 in a row
+        mk = meas[k]
+        outcomes.append(est.update(Odometry(t=mk.t, p=mk.p + [0.5, 0, 0], q=mk.q, v=mk.v, w=mk.w)))
+    assert outcomes[-1] is Outcome.RESTARTED
+    assert abs(est.estimate()[0] - (p[104, 0] + 0.5)) < 0.05
+    assert est.stats.restarts == 1
+
+
+def test_attitude_glitch_is_gated():
+    t, p, v, q, w, thrust, meas = synthetic_flight(duration=2.0)
+    est = StateEstimator(PARAMS)
+    for k in range(50):
+        est.update(meas[k])
+    m = meas[50]
+    flipped = quat.q_mul(m.q, quat.from_axis_angle([1, 0, 0], math.radians(40)))
+    assert est.update(Odometry(t=m.t, p=m.p, q=flipped, v=m.v, w=m.w)) is Outcome.OUTLIER
+
+
+def test_nonfinite_is_rejected_and_long_gap_restarts():
+    t, p, v, q, w, thrust, meas = synthetic_flight(duration=3.0)
+    est = StateEstimator(PARAMS)
+    with pytest.raises(RuntimeError, match="no measurement"):
+        est.estimate()
+    est.update(meas[0])
+    m = meas[1]
+    bad = Odometry(t=m.t, p=np.array([np.nan, 0, 0]), q=m.q, v=m.v, w=m.w)
+    assert est.update(bad) is Outcome.NONFINITE
+    assert np.all(np.isfinite(est.estimate()))
+    assert est.update(meas[200]) is Outcome.RESTARTED   # 2 s gap > max_gap
+    est.set_input(float("nan"), [0, 0, 0])               # a bad command does not poison the model
+    assert np.all(np.isfinite(est.estimate(meas[200].t + 0.02)))
+
+
+def test_estimate_predicts_forward():
+    t, p, v, q, w, thrust, meas = synthetic_flight(duration=3.0)
+    est, _ = _run(meas[:150], thrust, w)
+    ahead = est.estimate(t[149] + 0.02)
+    assert np.linalg.norm(ahead[0:3] - p[151]) < np.linalg.norm(meas[149].p - p[151])
+
+
+def test_settings_validation():
+    s = EstimatorSettings.from_dict({"sigma_p": 0.01, "max_rejections": 3})
+    assert s.sigma_p == 0.01 and s.max_rejections == 3
+    with pytest.raises(ValueError, match="unknown keys"):
+        EstimatorSettings.from_dict({"sigma_pos": 0.01})
+    with pytest.raises(ValueError, match="finite"):
+        EstimatorSettings.from_dict({"sigma_p": float("nan")})
