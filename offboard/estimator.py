@@ -52,10 +52,11 @@ class EstimatorSettings:
     sigma_v: float = 0.007                 # m/s, velocity measurement noise (paper: 7 mm/s)
     sigma_att: float = math.radians(0.4)   # rad, attitude measurement noise (paper: 0.4 deg)
     sigma_w: float = math.radians(0.4)     # rad/s, rate measurement noise (paper: 0.4 deg/s)
-    accel_noise: float = 0.05              # m/s^2/sqrt(Hz): white acceleration the model misses
+    accel_noise: float = 0.02              # m/s^2/sqrt(Hz): white acceleration the model misses
     disturbance_noise: float = 1.0         # m/s^3/sqrt(Hz): how fast the disturbance b may change
     disturbance_init: float = 2.0          # m/s^2, initial standard deviation of b
     rate_tau: float = 0.03                 # s, time constant of the vehicle's rate loop
+    thrust_tau: float = 0.01               # s, lag of the produced thrust behind the command (motors)
     rate_noise: float = 2.0                # rad/s^2/sqrt(Hz): rate changes the lag model misses
     attitude_gain: float = 0.2             # 0..1, share of the measured attitude taken per sample
     gate_chi2: float = 22.46               # chi-square gate, 6 dof, 99.9 %
@@ -121,6 +122,7 @@ class StateEstimator:
         self.s = settings or EstimatorSettings()
         self.stats = EstimatorStats()
         self._thrust = params.mass * params.gravity   # until the first command: hover
+        self._thrust_eff = self._thrust                # the thrust the motors have reached
         self._rates_cmd = np.zeros(3)
         self._t: float | None = None
         self._rejections = 0
@@ -229,7 +231,7 @@ class StateEstimator:
 
     def _accel_cmd(self, q: np.ndarray) -> np.ndarray:
         """Acceleration the command asks for: thrust along the body z axis, minus gravity."""
-        a = quat.rotate(q, np.array([0.0, 0.0, self._thrust / self.params.mass]))
+        a = quat.rotate(q, np.array([0.0, 0.0, self._thrust_eff / self.params.mass]))
         a[2] -= self.params.gravity
         # the disturbance b enters through F (v gets b dt); the commanded part through B
         return a
@@ -237,6 +239,10 @@ class StateEstimator:
     def _predict(self, dt: float) -> None:
         F, B, Q = self._matrices(dt)
         self._kf_pv.predict(u=self._accel_cmd(self._q).reshape(3, 1), B=B, F=F, Q=Q)
+        if self.s.thrust_tau > 0:
+            self._thrust_eff += (1.0 - math.exp(-dt / self.s.thrust_tau)) * (self._thrust - self._thrust_eff)
+        else:
+            self._thrust_eff = self._thrust
         a = math.exp(-dt / self.s.rate_tau)
         self._kf_w.predict(u=self._rates_cmd.reshape(3, 1), B=np.eye(3) * (1 - a), F=np.eye(3) * a,
                            Q=np.eye(3) * self.s.rate_noise**2 * dt)

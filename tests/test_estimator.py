@@ -185,3 +185,55 @@ def test_settings_validation():
         EstimatorSettings.from_dict({"sigma_pos": 0.01})
     with pytest.raises(ValueError, match="finite"):
         EstimatorSettings.from_dict({"sigma_p": float("nan")})
+
+
+# --- on the vehicle's truth simulator (sitl.simulator), closed loop at 50 Hz ---------------------
+
+def _geometric_command(x, p_ref, v_ref, a_ref, params):
+    """A plain position controller (PD on the estimate, attitude by the thrust direction, zero yaw):
+    enough to fly the simulator fast so the filter sees drag, motor lag and rate-loop lag."""
+    g = np.array([0.0, 0.0, params.gravity])
+    a_des = a_ref + 6.0 * (p_ref - x[0:3]) + 4.0 * (v_ref - x[7:10]) + g
+    thrust = params.mass * float(np.linalg.norm(a_des))
+    q_des = _attitude(a_des)
+    q_err = quat.q_mul(quat.q_conj(x[3:7]), q_des)
+    rates = 2.0 * 8.0 * np.sign(q_err[0] or 1.0) * q_err[1:]
+    return thrust, np.clip(rates, -6.0, 6.0)
+
+
+def test_filter_on_the_truth_simulator_with_paper_noise():
+    """The acceptance number: filtered RMS error at least 30 % below the raw measurement noise,
+    for position and velocity, in a 5 m/s circle flown on sitl.simulator with the paper's noise."""
+    from sitl.simulator import Simulator
+    from models.dynamics import hover_state
+
+    sim = Simulator(PARAMS, noise="paper", seed=3)
+    r, om = 3.0, 5.0 / 3.0
+    x0 = hover_state((r, 0.0, 2.0))
+    x0[7:10] = [0.0, r * om, 0.0]
+    sim.reset(x0)
+    est = StateEstimator(PARAMS)
+    raw_p, raw_v, f_p, f_v = [], [], [], []
+    cmd = (PARAMS.mass * PARAMS.gravity, np.zeros(3))
+    for k in range(int(8.0 / 0.02)):
+        for m in sim.advance(0.02):
+            est.update(Odometry(m.t, m.p, m.q, m.v, m.w))
+            truth = sim.x if abs(sim.t - m.t) < 1e-9 else None
+            if truth is not None and k > 50:   # compare at the sync instant, after 1 s
+                xe = est.estimate()
+                raw_p.append(m.p - truth[0:3]); raw_v.append(m.v - truth[7:10])
+                f_p.append(xe[0:3] - truth[0:3]); f_v.append(xe[7:10] - truth[7:10])
+        t = sim.t
+        p_ref = np.array([r * np.cos(om * t), r * np.sin(om * t), 2.0])
+        v_ref = r * om * np.array([-np.sin(om * t), np.cos(om * t), 0.0])
+        a_ref = -r * om**2 * np.array([np.cos(om * t), np.sin(om * t), 0.0])
+        cmd = _geometric_command(est.estimate(), p_ref, v_ref, a_ref, PARAMS)
+        sim.set_rate_command(*cmd)
+        est.set_input(*cmd)
+    rp, rv = _rms(np.array(raw_p)), _rms(np.array(raw_v))
+    fp, fv = _rms(np.array(f_p)), _rms(np.array(f_v))
+    print(f"sim: position raw {rp*1e3:.2f} filtered {fp*1e3:.2f} mm; velocity raw {rv*1e3:.2f} filtered {fv*1e3:.2f} mm/s;"
+          f" {est.stats}")
+    assert est.stats.restarts == 0
+    assert fp < 0.7 * rp
+    assert fv < 0.7 * rv
