@@ -15,6 +15,10 @@ os.environ.setdefault("MAVLINK20", "1")  # before anything imports pymavlink's m
 
 # name -> (module, one-line help). Add a subcommand by adding a line here and a module.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "table": ("tools.table_cmd", "reproduce the paper's Table I (errors and optimisation times, ours beside the paper's)"),
+    "sweep": ("tools.sweep_cmd", "reproduce the paper's Fig. 5 (error vs peak speed; local pool or Ray)"),
+    "train": ("tools.train_cmd", "train the GP residual model (dense -> sparse GP per axis) from a dataset"),
+    "plot": ("tools.plot_cmd", "make a figure: `plot gp` (the paper's Fig. 4), ..."),
 }
 
 

@@ -1,0 +1,104 @@
+"""The experiment layer: specs, metrics, executors (local pool and Ray), aggregation, commands."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tools import experiments as ex
+from tools.cli import main
+
+
+# ----------------------------------------------------------------------------- metrics
+def test_tracking_errors_true_rms_and_mean_euclidean():
+    p_ref = np.zeros((4, 3))
+    p = np.array([[0.3, 0.4, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+    e = ex.tracking_errors(p, p_ref)
+    # |e| = 0.5, 0, 1, 0
+    assert e["mean"] == pytest.approx(1.5 / 4)
+    assert e["rms"] == pytest.approx(math.sqrt((0.25 + 1.0) / 4))
+    assert e["rms"] >= e["mean"]
+    assert e["max"] == pytest.approx(1.0)
+    assert e["mean_xy"] == pytest.approx(0.5 / 4)
+
+
+def test_tracking_errors_rejects_bad_shapes():
+    with pytest.raises(ex.ExperimentError, match=r"\(n,3\)"):
+        ex.tracking_errors(np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+def test_spec_validates_with_a_clear_message():
+    with pytest.raises(ex.ExperimentError, match="gp-ref"):
+        ex.FlightSpec(controller="gp", max_speed=5.0)
+    with pytest.raises(ex.ExperimentError, match="noise"):
+        ex.FlightSpec(controller="nominal", max_speed=5.0, noise="loud")
+
+
+def test_failed_flight_is_reported_not_raised(monkeypatch):
+    monkeypatch.setitem(ex.BACKENDS, "harness", "tools.experiments:no_such_function")
+    res = ex.run_flight(ex.FlightSpec(controller="nominal", max_speed=3.0, backend="harness"))
+    assert not res.ok and "no_such_function" in res.error
+    assert math.isnan(res.rms_error)
+
+
+# ----------------------------------------------------------------------------- aggregation
+def _synthetic_grid(seeds=(0, 1, 2), speeds=(2.0, 8.0)):
+    return ex.specs_grid(ex.CONTROLLERS, speeds, ["paper"], seeds, backend="synthetic")
+
+
+def test_aggregate_spread_over_seeds():
+    results = ex.run_flights(_synthetic_grid(), progress=False)
+    groups = ex.aggregate(results)
+    assert len(groups) == 3 * 2
+    g = groups[("gp-ref", 8.0, "paper")]
+    assert g.seeds == [0, 1, 2] and g.n_failed == 0
+    vals = [r.rms_error for r in results if ex.group_key(r.spec) == ("gp-ref", 8.0, "paper")]
+    assert g.stats["rms_error"].mean == pytest.approx(np.mean(vals))
+    assert g.stats["rms_error"].std == pytest.approx(np.std(vals, ddof=1))
+    assert g.pooled_solve_time["median"] > 0
+    red = ex.paired_reduction(results, "gp-ref", "paper", 8.0)
+    assert red.n == 3
+
+
+# ----------------------------------------------------------------------------- executors
+def test_local_pool_matches_serial_in_order():
+    specs = _synthetic_grid(seeds=(0, 1), speeds=(3.0,))
+    serial = ex.run_flights(specs, workers=1, progress=False)
+    pooled = ex.run_flights(specs, workers=2, progress=False)
+    assert [r.spec for r in pooled] == specs
+    assert [r.numbers() for r in pooled] == [r.numbers() for r in serial]
+
+
+def test_ray_executor_matches_local_synthetic():
+    pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.[ray]'")
+    specs = _synthetic_grid(seeds=(0, 1), speeds=(3.0,))
+    local = ex.run_flights(specs, executor="local", workers=2, progress=False)
+    on_ray = ex.run_flights(specs, executor="ray", workers=2, progress=False)
+    assert [r.numbers() for r in on_ray] == [r.numbers() for r in local]
+    assert len({r.worker for r in on_ray}) >= 1
+
+
+# ----------------------------------------------------------------------------- commands
+def test_table_command_synthetic_markdown_and_json(capsys):
+    assert main(["table", "--backend", "synthetic", "--seeds", "2", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "SYNTHETIC" in out and "127.7" in out and "GPy-MPC" in out and "mean Eucl." in out
+    assert main(["table", "--backend", "synthetic", "--seeds", "2", "--no-progress", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["seeds"] == [0, 1] and len(data["flights"]) == 2 * 3 * 2
+    assert {c["name"] for c in data["checks"]} and "gp-ref" in data["timing_s"]
+
+
+def test_sweep_command_writes_png(tmp_path, capsys):
+    png = tmp_path / "fig5.png"
+    assert main(["sweep", "--backend", "synthetic", "--speeds", "2,6", "--workers", "1",
+                 "--no-progress", "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "peak reached" in capsys.readouterr().out
+
+
+def test_sweep_rejects_bad_speeds(capsys):
+    assert main(["sweep", "--backend", "synthetic", "--speeds", "0,3", "--no-progress"]) == 2
+    assert "positive" in capsys.readouterr().err

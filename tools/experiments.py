@@ -1,0 +1,467 @@
+"""The experiment layer: many flights, described as data, run in parallel, aggregated over seeds.
+
+One flight is a :class:`FlightSpec` (controller, peak reference speed, noise, seed, GP model,
+vehicle parameters, backend) and gives a :class:`FlightResult` (tracking errors, the peak speed
+reached, optimisation-time statistics). :func:`run_flights` maps specs to results with an
+executor: a local process pool (default) or a Ray cluster (``executor="ray"``). A flight's
+tracking numbers depend only on its spec (lockstep flights are deterministic for a seed), so the
+executors give the same numbers for the same specs; the optimisation times are wall-clock
+measurements and differ from run to run.
+
+Backends (how one flight is flown):
+
+- ``processes``: the real SITL and offboard processes, through ``tools.fly_cmd`` (what
+  ``quadgp table`` and ``quadgp sweep`` use by default);
+- ``harness``: the same sitl and offboard pieces in one process, through ``tools.harness``
+  (fast; for development and tests);
+- ``synthetic``: **no physics**: seeded random numbers shaped like a result, for checking the
+  executors and a Ray cluster quickly. Its numbers are not flight results and are labelled so.
+
+Metrics (see docs/results.md): ``rms_error`` is the true root mean square of the Euclidean
+position error, sqrt(mean_t |p_ref - p|^2); ``mean_error`` is mean_t |p_ref - p|, the quantity
+uzh-rpg/data_driven_mpc prints as "RMSE".
+"""
+from __future__ import annotations
+
+import importlib
+import math
+import os
+import socket
+import time
+import traceback
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+CONTROLLERS = ("nominal", "gp-full", "gp-ref")
+NOISE_LEVELS = ("off", "paper")
+BACKENDS: dict[str, str] = {
+    "processes": "tools.experiments:fly_processes",
+    "harness": "tools.experiments:fly_harness",
+    "synthetic": "tools.experiments:fly_synthetic",
+}
+EXECUTORS = ("local", "ray")
+
+# The paper's Table I (Choo & Kayacan), printed beside ours, never substituted.
+PAPER_MAX_SPEED = 11.24  # m/s
+PAPER_RMSE_MM = {
+    "off": {"nominal": 127.7, "gp-full": 44.1, "gp-ref": 63.9},
+    "paper": {"nominal": 129.1, "gp-full": 64.5, "gp-ref": 63.7},
+}
+PAPER_REDUCTION_PCT = {
+    "off": {"gp-full": 65.0, "gp-ref": 50.0},
+    "paper": {"gp-full": 50.0, "gp-ref": 50.0},
+}
+PAPER_OPT_TIME_MS = {"nominal": 1.489, "gp-full": 4.527, "gp-ref": 3.452}
+PAPER_NAMES = {"nominal": "Nominal", "gp-full": "GP-MPC", "gp-ref": "GPy-MPC"}
+
+
+class ExperimentError(RuntimeError):
+    """An experiment cannot run as asked; the message says what to do."""
+
+
+# --------------------------------------------------------------------------------------------
+# Specs and results
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FlightSpec:
+    """One flight, as data. Hashable and picklable, so it travels to any worker."""
+
+    controller: str                 # "nominal" | "gp-full" | "gp-ref"
+    max_speed: float                # m/s, peak speed of the lemniscate reference
+    noise: str = "off"              # "off" | "paper" (7 mm, 0.4 deg, 7 mm/s, 0.4 deg/s)
+    seed: int = 0
+    model: str | None = None        # GP model file; None: the backend's default model
+    params: str = "hummingbird"     # vehicle parameter set (name or TOML path)
+    backend: str = "harness"
+    keep_trace: bool = False        # return the time series (t, p, p_ref, v) in the result
+    options: tuple[tuple[str, Any], ...] = ()   # extra backend keywords, as sorted pairs
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ExperimentError(f"unknown controller {self.controller!r}: use one of {CONTROLLERS}")
+        if self.noise not in NOISE_LEVELS:
+            raise ExperimentError(f"unknown noise level {self.noise!r}: use one of {NOISE_LEVELS}")
+        if self.backend not in BACKENDS:
+            raise ExperimentError(f"unknown backend {self.backend!r}: use one of {tuple(BACKENDS)}")
+        if not self.max_speed > 0:
+            raise ExperimentError(f"max_speed must be > 0 m/s, got {self.max_speed}")
+
+    @property
+    def option_dict(self) -> dict[str, Any]:
+        return dict(self.options)
+
+    def label(self) -> str:
+        return f"{self.controller} v={self.max_speed:g} noise={self.noise} seed={self.seed}"
+
+
+def make_options(**kwargs: Any) -> tuple[tuple[str, Any], ...]:
+    """Backend keywords as the hashable, ordered form FlightSpec keeps."""
+    return tuple(sorted((k, v) for k, v in kwargs.items() if v is not None))
+
+
+NAN = float("nan")
+
+
+@dataclass
+class FlightResult:
+    """What one flight measured. Lengths in m, speeds in m/s, times in s."""
+
+    spec: FlightSpec
+    rms_error: float = NAN          # sqrt(mean |e|^2), the true RMS of the position error
+    mean_error: float = NAN         # mean |e| (data_driven_mpc's "RMSE")
+    max_error: float = NAN
+    rms_error_xy: float = NAN       # the same on the horizontal plane only
+    mean_error_xy: float = NAN
+    peak_speed: float = NAN         # the vehicle's peak speed reached (truth)
+    solve_time_median: float = NAN
+    solve_time_mean: float = NAN
+    solve_time_p95: float = NAN
+    solve_time_max: float = NAN
+    n_steps: int = 0                # controller steps (optimisations) measured
+    solver_failures: int = 0
+    duration: float = NAN           # simulated seconds of tracking
+    wall_time: float = NAN          # wall seconds the flight took, including set-up
+    error: str = ""                 # non-empty: the flight failed, metrics are NaN
+    worker: str = ""                # host:pid that flew it
+    solve_times: list[float] = field(default_factory=list, repr=False)
+    trace: dict[str, Any] | None = field(default=None, repr=False)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.error
+
+    def to_dict(self, with_arrays: bool = False) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("spec", "solve_times", "trace")}
+        d["spec"] = asdict(self.spec)
+        d["spec"]["options"] = dict(self.spec.options)
+        if with_arrays:
+            d["solve_times"] = list(self.solve_times)
+            if self.trace is not None:
+                d["trace"] = {k: np.asarray(v).tolist() for k, v in self.trace.items()}
+        return d
+
+    def numbers(self) -> tuple[float, ...]:
+        """The deterministic numbers of the flight (no wall-clock times), for comparisons."""
+        return (self.rms_error, self.mean_error, self.max_error, self.rms_error_xy,
+                self.mean_error_xy, self.peak_speed, float(self.n_steps), float(self.solver_failures))
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------
+def tracking_errors(p: np.ndarray, p_ref: np.ndarray) -> dict[str, float]:
+    """Position-error metrics from matched samples p, p_ref (n,3) in m.
+
+    ``rms`` = sqrt(mean |e|^2) (true root mean square), ``mean`` = mean |e| (the "RMSE" of
+    data_driven_mpc), ``max``, and the same two on x, y only.
+    """
+    p, p_ref = np.asarray(p, float), np.asarray(p_ref, float)
+    if p.shape != p_ref.shape or p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+        raise ExperimentError(f"tracking_errors needs two (n,3) arrays, got {p.shape} and {p_ref.shape}")
+    e = p_ref - p
+    norm = np.linalg.norm(e, axis=1)
+    norm_xy = np.linalg.norm(e[:, :2], axis=1)
+    return {
+        "rms": float(np.sqrt(np.mean(norm**2))),
+        "mean": float(np.mean(norm)),
+        "max": float(np.max(norm)),
+        "rms_xy": float(np.sqrt(np.mean(norm_xy**2))),
+        "mean_xy": float(np.mean(norm_xy)),
+    }
+
+
+def solve_time_stats(times: Sequence[float]) -> dict[str, float]:
+    t = np.asarray(times, float)
+    t = t[np.isfinite(t)]
+    if len(t) == 0:
+        return {"median": NAN, "mean": NAN, "p95": NAN, "max": NAN}
+    return {"median": float(np.median(t)), "mean": float(np.mean(t)),
+            "p95": float(np.percentile(t, 95)), "max": float(np.max(t))}
+
+
+def result_from_arrays(spec: FlightSpec, t: np.ndarray, p: np.ndarray, p_ref: np.ndarray,
+                       v: np.ndarray, solve_times: Sequence[float], solver_failures: int = 0,
+                       **extra: Any) -> FlightResult:
+    """A FlightResult from a flight's time series (used by every physical backend)."""
+    err = tracking_errors(p, p_ref)
+    st = solve_time_stats(solve_times)
+    t = np.asarray(t, float)
+    res = FlightResult(
+        spec=spec, rms_error=err["rms"], mean_error=err["mean"], max_error=err["max"],
+        rms_error_xy=err["rms_xy"], mean_error_xy=err["mean_xy"],
+        peak_speed=float(np.max(np.linalg.norm(np.asarray(v, float), axis=1))),
+        solve_time_median=st["median"], solve_time_mean=st["mean"], solve_time_p95=st["p95"],
+        solve_time_max=st["max"], n_steps=len(solve_times), solver_failures=int(solver_failures),
+        duration=float(t[-1] - t[0]) if len(t) > 1 else 0.0,
+        solve_times=[float(s) for s in solve_times], extra=dict(extra),
+    )
+    if spec.keep_trace:
+        res.trace = {"t": t, "p": np.asarray(p, float), "p_ref": np.asarray(p_ref, float),
+                     "v": np.asarray(v, float)}
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# Backends: FlightSpec -> FlightResult
+# --------------------------------------------------------------------------------------------
+def _import(dotted: str) -> Callable[..., Any]:
+    module, _, name = dotted.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def fly_synthetic(spec: FlightSpec) -> FlightResult:
+    """NO PHYSICS. Seeded random numbers shaped like a result, to check executors and clusters."""
+    seed = [spec.seed, CONTROLLERS.index(spec.controller), NOISE_LEVELS.index(spec.noise),
+            int(round(spec.max_speed * 1000))]
+    rng = np.random.default_rng(seed)
+    n = 200
+    t = np.arange(n) * 0.02
+    p_ref = np.zeros((n, 3))
+    p = rng.normal(0.0, 0.01 * spec.max_speed, (n, 3))
+    v = np.full((n, 3), spec.max_speed / math.sqrt(3.0))
+    times = list(rng.uniform(1e-3, 2e-3, n))
+    return result_from_arrays(spec, t, p, p_ref, v, times, synthetic=True)
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def fly_harness(spec: FlightSpec) -> FlightResult:
+    """One flight through the in-process harness (tools.harness)."""
+    try:
+        harness = importlib.import_module("tools.harness")
+    except ImportError as exc:
+        raise ExperimentError("the harness backend needs tools/harness.py (the in-process flight); "
+                              f"it is not importable here ({exc}). Use --backend processes.") from exc
+    return _adapt(spec, harness.fly_spec(spec))
+
+
+def fly_processes(spec: FlightSpec) -> FlightResult:
+    """One flight through real SITL and offboard processes (tools.fly_cmd), on free UDP ports."""
+    try:
+        fly_cmd = importlib.import_module("tools.fly_cmd")
+    except ImportError as exc:
+        raise ExperimentError("the processes backend needs tools/fly_cmd.py (`quadgp fly`); "
+                              f"it is not importable here ({exc}). Use --backend harness.") from exc
+    ports = {"offboard_port": _free_udp_port(), "gcs_port": _free_udp_port()}
+    return _adapt(spec, fly_cmd.fly_spec(spec, **ports))
+
+
+def _adapt(spec: FlightSpec, out: Any) -> FlightResult:
+    """Accept a FlightResult, or a mapping with the time series, from a flight function."""
+    if isinstance(out, FlightResult):
+        return out
+    if isinstance(out, dict) and {"t", "p", "p_ref", "v", "solve_times"} <= set(out):
+        rest = {k: v for k, v in out.items() if k not in ("t", "p", "p_ref", "v", "solve_times")}
+        return result_from_arrays(spec, out["t"], out["p"], out["p_ref"], out["v"], out["solve_times"], **rest)
+    raise ExperimentError(f"flight function returned {type(out).__name__}; expected a FlightResult "
+                          "or a dict with t, p, p_ref, v, solve_times")
+
+
+def _limit_threads() -> None:
+    """One thread per flight: parallel flights must not fight over cores, and reductions in
+    torch / BLAS must not depend on the thread count (same numbers in every executor)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    try:
+        import torch  # noqa: PLC0415
+        torch.set_num_threads(1)
+    except Exception:  # torch absent or already configured: nothing to do
+        pass
+
+
+def run_flight(spec: FlightSpec) -> FlightResult:
+    """Fly one spec with its backend. Never raises: a failed flight comes back with ``error``."""
+    _limit_threads()
+    t0 = time.perf_counter()
+    try:
+        res = _import(BACKENDS[spec.backend])(spec)
+    except Exception as exc:  # a crashed flight must not end a sweep; it is reported instead
+        res = FlightResult(spec=spec, error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}")
+    res.wall_time = time.perf_counter() - t0
+    res.worker = f"{socket.gethostname()}:{os.getpid()}"
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# Executors
+# --------------------------------------------------------------------------------------------
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm  # noqa: PLC0415
+    return tqdm(total=total, desc=desc, unit="flight", disable=not enabled, dynamic_ncols=True)
+
+
+def _worker_init() -> None:
+    _limit_threads()
+
+
+def run_local(specs: Sequence[FlightSpec], workers: int = 1, progress: bool = True,
+              desc: str = "flights") -> list[FlightResult]:
+    """Run specs on a local process pool (``workers`` processes; 1: serially in this process)."""
+    results: list[FlightResult | None] = [None] * len(specs)
+    with _progress(len(specs), desc, progress) as bar:
+        if workers <= 1:
+            for i, spec in enumerate(specs):
+                results[i] = run_flight(spec)
+                bar.update(1)
+            return list(results)  # type: ignore[arg-type]
+        import multiprocessing as mp  # noqa: PLC0415
+        from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: PLC0415
+        ctx = mp.get_context("spawn")  # fresh interpreters, as Ray workers are
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+            futures = {pool.submit(run_flight, spec): i for i, spec in enumerate(specs)}
+            for fut in as_completed(futures):
+                results[futures[fut]] = fut.result()
+                bar.update(1)
+    return list(results)  # type: ignore[arg-type]
+
+
+def run_ray(specs: Sequence[FlightSpec], workers: int | None = None, address: str | None = None,
+            progress: bool = True, desc: str = "flights") -> list[FlightResult]:
+    """Run specs as Ray tasks (one CPU each) on the cluster at ``address``.
+
+    With no address and no running Ray, starts a local instance with ``workers`` CPUs and shuts
+    it down afterwards. Every node must have quadgp installed (``pip install -e '.[ray]'``).
+    """
+    try:
+        import ray  # noqa: PLC0415
+    except ImportError as exc:
+        raise ExperimentError("the Ray executor needs Ray: pip install -e '.[ray]' "
+                              "(or use --executor local)") from exc
+    started = False
+    if not ray.is_initialized():
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        if address:
+            kwargs["address"] = address
+        elif workers:
+            kwargs["num_cpus"] = int(workers)
+        ray.init(**kwargs)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_flight)
+        refs = [remote.remote(spec) for spec in specs]
+        index = {ref: i for i, ref in enumerate(refs)}
+        results: list[FlightResult | None] = [None] * len(specs)
+        pending = list(refs)
+        with _progress(len(specs), desc, progress) as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    results[index[ref]] = ray.get(ref)
+                    bar.update(1)
+        return list(results)  # type: ignore[arg-type]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_flights(specs: Sequence[FlightSpec], executor: str = "local", workers: int = 1,
+                address: str | None = None, progress: bool = True, desc: str = "flights") -> list[FlightResult]:
+    """Run specs with the named executor; results come back in the order of ``specs``."""
+    specs = list(specs)
+    if executor == "local":
+        return run_local(specs, workers=workers, progress=progress, desc=desc)
+    if executor == "ray":
+        return run_ray(specs, workers=workers, address=address, progress=progress, desc=desc)
+    raise ExperimentError(f"unknown executor {executor!r}: use one of {EXECUTORS}")
+
+
+# --------------------------------------------------------------------------------------------
+# Aggregation over seeds
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Stat:
+    """A metric over seeds: mean, sample standard deviation, range, count."""
+
+    mean: float
+    std: float
+    min: float
+    max: float
+    n: int
+
+    @staticmethod
+    def of(values: Iterable[float]) -> "Stat":
+        a = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
+        if len(a) == 0:
+            return Stat(NAN, NAN, NAN, NAN, 0)
+        std = float(np.std(a, ddof=1)) if len(a) > 1 else 0.0
+        return Stat(float(np.mean(a)), std, float(np.min(a)), float(np.max(a)), int(len(a)))
+
+    def fmt(self, scale: float = 1.0, digits: int = 1) -> str:
+        if self.n == 0:
+            return "n/a"
+        if self.n == 1:
+            return f"{self.mean * scale:.{digits}f}"
+        return f"{self.mean * scale:.{digits}f} ± {self.std * scale:.{digits}f}"
+
+
+METRICS = ("rms_error", "mean_error", "max_error", "rms_error_xy", "mean_error_xy", "peak_speed",
+           "solve_time_median", "solve_time_mean", "solve_time_p95", "solve_time_max")
+
+
+@dataclass
+class Group:
+    """The flights that differ only by seed, with their metrics over seeds."""
+
+    controller: str
+    max_speed: float
+    noise: str
+    seeds: list[int]
+    n_failed: int
+    stats: dict[str, Stat]
+    pooled_solve_time: dict[str, float]   # median/mean/p95/max over every step of every seed
+    errors: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["stats"] = {k: asdict(v) for k, v in self.stats.items()}
+        return d
+
+
+def group_key(spec: FlightSpec) -> tuple[str, float, str]:
+    return (spec.controller, float(spec.max_speed), spec.noise)
+
+
+def aggregate(results: Sequence[FlightResult]) -> dict[tuple[str, float, str], Group]:
+    """Group results by (controller, max_speed, noise) and summarise each metric over seeds."""
+    buckets: dict[tuple[str, float, str], list[FlightResult]] = {}
+    for r in results:
+        buckets.setdefault(group_key(r.spec), []).append(r)
+    groups = {}
+    for key, rs in buckets.items():
+        ok = [r for r in rs if r.ok]
+        pooled = [t for r in ok for t in r.solve_times]
+        groups[key] = Group(
+            controller=key[0], max_speed=key[1], noise=key[2], seeds=sorted(r.spec.seed for r in ok),
+            n_failed=len(rs) - len(ok), stats={m: Stat.of(getattr(r, m) for r in ok) for m in METRICS},
+            pooled_solve_time=solve_time_stats(pooled), errors=[r.error.splitlines()[0] for r in rs if not r.ok],
+        )
+    return groups
+
+
+def paired_reduction(results: Sequence[FlightResult], controller: str, noise: str, max_speed: float,
+                     metric: str = "rms_error", baseline: str = "nominal") -> Stat:
+    """Per-seed reduction in % of ``metric`` against ``baseline`` (same seed, noise, speed)."""
+    by = {(r.spec.controller, r.spec.seed): getattr(r, metric) for r in results
+          if r.ok and r.spec.noise == noise and float(r.spec.max_speed) == float(max_speed)}
+    red = [100.0 * (1.0 - by[(controller, s)] / by[(baseline, s)])
+           for (c, s) in by if c == controller and (baseline, s) in by and by[(baseline, s)] > 0]
+    return Stat.of(red)
+
+
+def specs_grid(controllers: Sequence[str], speeds: Sequence[float], noises: Sequence[str],
+               seeds: Sequence[int], **common: Any) -> list[FlightSpec]:
+    """Every combination, ordered noise > speed > seed > controller (so one seed's controllers
+    fly side by side in time, and share whatever load the machine had then)."""
+    return [FlightSpec(controller=c, max_speed=float(v), noise=n, seed=int(s), **common)
+            for n in noises for v in speeds for s in seeds for c in controllers]
+
+
+def with_backend(specs: Sequence[FlightSpec], backend: str) -> list[FlightSpec]:
+    return [replace(s, backend=backend) for s in specs]

@@ -1,0 +1,288 @@
+"""`quadgp table`: the paper's Table I, measured, with the paper's values beside ours.
+
+The lemniscate ramped to 11.24 m/s; controllers nominal, gp-full and gp-ref with the same GP
+model; noise off and the paper's noise; several seeds. Prints Markdown (or JSON with --json).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from tools import experiments as ex
+
+DESCRIPTION = ("Reproduce Table I of Choo & Kayacan: fly the lemniscate to --max-speed with the "
+               "nominal, gp-full and gp-ref MPC, noise off and on, over several seeds, and print "
+               "RMS and mean Euclidean tracking errors, reductions against nominal and optimisation "
+               "times, ours beside the paper's.")
+
+NOISE_TITLES = {"off": "0 (noise-free)", "paper": "0.007 (paper's noise)"}
+
+
+def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) -> None:
+    """Options shared by `table` and `sweep` (and `results`)."""
+    g = parser.add_argument_group("flights")
+    g.add_argument("--backend", choices=list(ex.BACKENDS), default="processes",
+                   help="processes: real SITL + offboard processes; harness: the same code in one "
+                        "process (faster); synthetic: NO physics, for checking executors only")
+    g.add_argument("--model", default=None,
+                   help="GP model file used by gp-full and gp-ref (default: the bundled model)")
+    g.add_argument("--model-noisy", default=None,
+                   help="GP model for the noisy flights (default: --model)")
+    g.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML)")
+    g.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1)")
+    g.add_argument("--seed-base", type=int, default=0, help="first seed")
+    g.add_argument("--controllers", default=",".join(ex.CONTROLLERS),
+                   help="comma-separated controllers")
+    e = parser.add_argument_group("execution")
+    e.add_argument("--executor", choices=list(ex.EXECUTORS), default="local",
+                   help="local: a process pool on this machine; ray: a Ray cluster")
+    e.add_argument("--workers", type=int, default=workers_default,
+                   help="parallel flights (local pool size; CPUs of a local Ray instance)")
+    e.add_argument("--ray-address", default=None,
+                   help="address of a running Ray cluster (e.g. auto or ray://host:10001); "
+                        "default: start a local instance")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.add_argument("--save", type=Path, default=None,
+                   help="also write every flight's result (with solve times) to this JSON file")
+
+
+def parse_list(text: str, allowed: Sequence[str] | None = None) -> list[str]:
+    items = [s.strip() for s in text.split(",") if s.strip()]
+    if allowed is not None:
+        bad = [s for s in items if s not in allowed]
+        if bad:
+            raise ex.ExperimentError(f"unknown {bad}; choose from {list(allowed)}")
+    return items
+
+
+def model_for(args: argparse.Namespace, noise: str) -> str | None:
+    return (args.model_noisy or args.model) if noise == "paper" else args.model
+
+
+def build_specs(args: argparse.Namespace, speeds: Sequence[float], noises: Sequence[str]) -> list[ex.FlightSpec]:
+    controllers = parse_list(args.controllers, ex.CONTROLLERS)
+    seeds = range(args.seed_base, args.seed_base + args.seeds)
+    specs: list[ex.FlightSpec] = []
+    for noise in noises:
+        specs += ex.specs_grid(controllers, speeds, [noise], seeds, model=model_for(args, noise),
+                               params=args.params, backend=args.backend)
+    return specs
+
+
+def execute(args: argparse.Namespace, specs: Sequence[ex.FlightSpec], desc: str) -> list[ex.FlightResult]:
+    results = ex.run_flights(specs, executor=args.executor, workers=args.workers,
+                             address=args.ray_address, progress=not args.no_progress, desc=desc)
+    if args.save:
+        args.save.parent.mkdir(parents=True, exist_ok=True)
+        args.save.write_text(json.dumps([r.to_dict(with_arrays=True) for r in results], indent=1))
+    for r in results:
+        if not r.ok:
+            print(f"flight failed: {r.spec.label()}: {r.error.splitlines()[0]}", file=sys.stderr)
+    return results
+
+
+# --------------------------------------------------------------------------------------------
+# The table
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Check:
+    name: str
+    passed: bool
+    detail: str
+
+
+@dataclass
+class TableReport:
+    max_speed: float
+    backend: str
+    results: list[ex.FlightResult]
+    groups: dict[tuple[str, float, str], ex.Group] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.groups = ex.aggregate(self.results)
+
+    # -- numbers ----------------------------------------------------------------------------
+    def group(self, controller: str, noise: str) -> ex.Group | None:
+        return self.groups.get((controller, float(self.max_speed), noise))
+
+    def error_mm(self, controller: str, noise: str, metric: str = "rms_error") -> float:
+        g = self.group(controller, noise)
+        return g.stats[metric].mean * 1e3 if g else float("nan")
+
+    def reduction(self, controller: str, noise: str, metric: str = "rms_error") -> float:
+        """Reduction in % of the seed-mean error against nominal's seed-mean error."""
+        base = self.error_mm("nominal", noise, metric)
+        return 100.0 * (1.0 - self.error_mm(controller, noise, metric) / base)
+
+    def paired(self, controller: str, noise: str, metric: str = "rms_error") -> ex.Stat:
+        return ex.paired_reduction(self.results, controller, noise, self.max_speed, metric)
+
+    def timing(self, controller: str) -> dict[str, float]:
+        """Optimisation-time statistics over every step of every flight of this controller."""
+        times = [t for r in self.results if r.ok and r.spec.controller == controller for t in r.solve_times]
+        return ex.solve_time_stats(times)
+
+    @property
+    def controllers(self) -> list[str]:
+        return [c for c in ex.CONTROLLERS if any(r.spec.controller == c for r in self.results)]
+
+    @property
+    def noises(self) -> list[str]:
+        return [n for n in ex.NOISE_LEVELS if any(r.spec.noise == n for r in self.results)]
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted({r.spec.seed for r in self.results})
+
+    # -- the issue's claims -----------------------------------------------------------------
+    def checks(self) -> list[Check]:
+        out: list[Check] = []
+        have = set(self.controllers)
+        for noise in self.noises:
+            if {"nominal", "gp-ref"} <= have:
+                red = self.reduction("gp-ref", noise)
+                out.append(Check(f"noise {noise}: gp-ref reduces nominal's RMS error by >= 50%",
+                                 bool(red >= 50.0), f"{red:.1f}% (paired per seed: {self.paired('gp-ref', noise).fmt()}%)"))
+        if {"gp-ref", "gp-full"} <= have and "paper" in self.noises:
+            diff = self.error_mm("gp-ref", "paper") - self.error_mm("gp-full", "paper")
+            out.append(Check("paper's noise: gp-ref within 20 mm of gp-full (RMS)", bool(abs(diff) <= 20.0),
+                             f"gp-ref - gp-full = {diff:+.1f} mm"))
+        t = {c: self.timing(c)["median"] for c in have}
+        if {"nominal", "gp-ref"} <= have:
+            ratio = t["gp-ref"] / t["nominal"]
+            out.append(Check("gp-ref median optimisation time <= 1.10 x nominal's", bool(ratio <= 1.10),
+                             f"{t['gp-ref'] * 1e3:.3f} / {t['nominal'] * 1e3:.3f} ms = {ratio:.2f} x"))
+        if {"gp-ref", "gp-full"} <= have:
+            ratio = t["gp-full"] / t["gp-ref"]
+            out.append(Check("gp-full median optimisation time > gp-ref's", bool(ratio > 1.0),
+                             f"{t['gp-full'] * 1e3:.3f} / {t['gp-ref'] * 1e3:.3f} ms = {ratio:.2f} x "
+                             f"(paper: {ex.PAPER_OPT_TIME_MS['gp-full'] / ex.PAPER_OPT_TIME_MS['gp-ref']:.2f} x of means)"))
+        return out
+
+    # -- output -----------------------------------------------------------------------------
+    def markdown(self) -> str:
+        banner = ["**SYNTHETIC BACKEND: these numbers are random, not flight results.**", ""] \
+            if self.backend == "synthetic" else []
+        return "\n".join(banner + self._error_table() + [""] + self._timing_table() + [""] + self._check_lines()
+                         + [""] + self._notes())
+
+    def _error_table(self) -> list[str]:
+        n = len(self.seeds)
+        spread = f"mean ± sd over {n} seeds" if n > 1 else "1 seed"
+        lines = [
+            f"Tracking error on the lemniscate to {self.max_speed:g} m/s ({spread}; backend `{self.backend}`).",
+            "",
+            "| noise σ | controller | RMS [mm] (ours) | mean Eucl. [mm] (ours) | paper \"RMSE\" [mm] "
+            "| %↓ RMS (ours) | %↓ mean Eucl. (ours) | %↓ (paper) | RMS xy [mm] | peak speed [m/s] | failed |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for noise in self.noises:
+            for c in self.controllers:
+                g = self.group(c, noise)
+                if g is None:
+                    continue
+                red = red_m = paper_red = "–"
+                if c != "nominal" and "nominal" in self.controllers:
+                    red = f"{self.reduction(c, noise):.0f} ({self.paired(c, noise).fmt(digits=0)})"
+                    red_m = f"{self.reduction(c, noise, 'mean_error'):.0f}"
+                    paper_red = f"{ex.PAPER_REDUCTION_PCT[noise][c]:.0f}"
+                lines.append(
+                    f"| {NOISE_TITLES[noise]} | {c} ({ex.PAPER_NAMES[c]}) | {g.stats['rms_error'].fmt(1e3)} "
+                    f"| {g.stats['mean_error'].fmt(1e3)} | {ex.PAPER_RMSE_MM[noise][c]:.1f} | {red} | {red_m} "
+                    f"| {paper_red} | {g.stats['rms_error_xy'].fmt(1e3)} | {g.stats['peak_speed'].fmt(digits=2)} "
+                    f"| {g.n_failed} |")
+        return lines
+
+    def _timing_table(self) -> list[str]:
+        lines = [
+            "Optimisation time per MPC step, over every step of every flight above (one run):",
+            "",
+            "| controller | median [ms] | mean [ms] | p95 [ms] | max [ms] | median / nominal | paper mean [ms] | paper / nominal |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        base = self.timing("nominal")["median"] if "nominal" in self.controllers else float("nan")
+        for c in self.controllers:
+            t = self.timing(c)
+            lines.append(
+                f"| {c} ({ex.PAPER_NAMES[c]}) | {t['median'] * 1e3:.3f} | {t['mean'] * 1e3:.3f} | {t['p95'] * 1e3:.3f} "
+                f"| {t['max'] * 1e3:.3f} | {t['median'] / base:.2f} | {ex.PAPER_OPT_TIME_MS[c]:.3f} "
+                f"| {ex.PAPER_OPT_TIME_MS[c] / ex.PAPER_OPT_TIME_MS['nominal']:.2f} |")
+        return lines
+
+    def _check_lines(self) -> list[str]:
+        lines = ["Claims of the issue, checked on these numbers:", ""]
+        for chk in self.checks():
+            lines.append(f"- [{'x' if chk.passed else ' '}] {chk.name}: {'PASS' if chk.passed else 'FAIL'}, {chk.detail}")
+        return lines
+
+    def _notes(self) -> list[str]:
+        notes = [
+            "Notes: RMS = sqrt(mean |p_ref - p|^2) over the whole flight (true root mean square); "
+            "mean Eucl. = mean |p_ref - p|, what uzh-rpg/data_driven_mpc prints as \"RMSE\". The paper's "
+            "numbers are most likely the mean Euclidean error: its nominal optimisation time (1.489 ms) "
+            "matches data_driven_mpc's README (1.488 ms), which suggests its evaluation code was reused. "
+            "%↓ in brackets: the reduction paired per seed, mean ± sd. Optimisation times are wall-clock on "
+            "this machine, with the flights run one after another unless --workers > 1.",
+        ]
+        return notes
+
+    def to_dict(self) -> dict[str, Any]:
+        rows = []
+        for (c, v, noise), g in sorted(self.groups.items()):
+            row = g.to_dict()
+            row["paper_rmse_mm"] = ex.PAPER_RMSE_MM[noise][c]
+            if c != "nominal" and "nominal" in self.controllers:
+                row["reduction_pct"] = {"rms_error": self.reduction(c, noise),
+                                        "mean_error": self.reduction(c, noise, "mean_error"),
+                                        "rms_error_paired": self.paired(c, noise).__dict__,
+                                        "paper": ex.PAPER_REDUCTION_PCT[noise][c]}
+            rows.append(row)
+        return {
+            "max_speed": self.max_speed, "backend": self.backend, "seeds": self.seeds, "rows": rows,
+            "timing_s": {c: self.timing(c) for c in self.controllers},
+            "paper_opt_time_ms": ex.PAPER_OPT_TIME_MS,
+            "checks": [chk.__dict__ for chk in self.checks()],
+            "flights": [r.to_dict() for r in self.results],
+        }
+
+
+def run_table(args: argparse.Namespace) -> TableReport:
+    noises = parse_list(args.noise, ex.NOISE_LEVELS)
+    specs = build_specs(args, [args.max_speed], noises)
+    return TableReport(max_speed=args.max_speed, backend=args.backend, results=execute(args, specs, "table"))
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--max-speed", type=float, default=ex.PAPER_MAX_SPEED,
+                        help="peak speed of the lemniscate reference, m/s")
+    parser.add_argument("--noise", default="off,paper", help="comma-separated noise levels: off, paper")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of Markdown")
+    # one flight at a time by default: the optimisation times are compared within one run
+    add_flight_options(parser, workers_default=1)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        report = run_table(args)
+    except ex.ExperimentError as exc:
+        print(f"quadgp table: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=1, default=_json_default))
+    else:
+        print(report.markdown())
+    return 0 if all(r.ok for r in report.results) else 1
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
