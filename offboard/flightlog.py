@@ -1,0 +1,131 @@
+"""The flight log of the offboard process: plain arrays in one .npz, by simulated time.
+
+Schema in docs/logs.md (section "Flight log"). Written once at the end of a flight (also after
+Ctrl-C or a failure, with whatever was recorded); recording during flight only appends to Python
+lists, so the control step stays lean. No pickles: object arrays are never written, events and
+metadata are JSON strings.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+# phase codes of the control steps (array `phase`)
+PHASES = {"ground": 0, "takeoff": 1, "track": 2, "hold": 3, "land": 4, "fallback_hold": 5}
+# measurement outcomes (array `meas_outcome`), from offboard.estimator.Outcome
+OUTCOMES = {"initialised": 0, "accepted": 1, "stale": 2, "nonfinite": 3, "outlier": 4, "restarted": 5, "dropped": 6}
+
+REQUIRED = ("t", "phase", "x_ref", "x_est", "cmd_thrust", "cmd_rates", "cmd_ok", "fallback", "d",
+            "solve_time", "step_time", "meas_t", "meas", "meas_outcome", "events", "meta")
+
+
+class FlightLogError(ValueError):
+    """A flight log file is missing, unreadable or not of this schema."""
+
+
+@dataclass
+class FlightLog:
+    """Accumulates one flight; ``save(path)`` writes the npz."""
+
+    meta: dict = field(default_factory=dict)
+    horizon: int = 0                       # N: corrections per step (d has shape (n, N, 3))
+
+    def __post_init__(self) -> None:
+        self._steps: dict[str, list] = {k: [] for k in ("t", "phase", "x_ref", "x_est", "cmd_thrust", "cmd_rates",
+                                                         "cmd_ok", "fallback", "d", "solve_time", "step_time")}
+        self._meas_t: list[float] = []
+        self._meas: list[np.ndarray] = []
+        self._meas_outcome: list[int] = []
+        self.events: list[dict] = []
+
+    # -- recording (cheap: list appends) -------------------------------------------------------
+    def step(self, t: float, phase: str, x_ref, x_est, thrust: float, rates, ok: bool, fallback: int,
+             d, solve_time: float, step_time: float) -> None:
+        s = self._steps
+        s["t"].append(t)
+        s["phase"].append(PHASES[phase])
+        s["x_ref"].append(np.asarray(x_ref, dtype=float))
+        s["x_est"].append(np.asarray(x_est, dtype=float))
+        s["cmd_thrust"].append(thrust)
+        s["cmd_rates"].append(np.asarray(rates, dtype=float))
+        s["cmd_ok"].append(bool(ok))
+        s["fallback"].append(int(fallback))
+        s["d"].append(self._corrections(d))
+        s["solve_time"].append(solve_time)
+        s["step_time"].append(step_time)
+
+    def _corrections(self, d) -> np.ndarray:
+        out = np.full((self.horizon, 3), np.nan)
+        if d is not None and self.horizon:
+            a = np.asarray(d, dtype=float).reshape(-1, 3)[: self.horizon]
+            out[: len(a)] = a
+        return out
+
+    def measurement(self, t: float, x13, outcome: str) -> None:
+        self._meas_t.append(t)
+        self._meas.append(np.asarray(x13, dtype=float))
+        self._meas_outcome.append(OUTCOMES[outcome])
+
+    def event(self, t: float | None, text: str) -> None:
+        self.events.append({"t": None if t is None or not math.isfinite(t) else float(t), "text": str(text)})
+
+    @property
+    def n_steps(self) -> int:
+        return len(self._steps["t"])
+
+    # -- writing ---------------------------------------------------------------------------
+    def arrays(self) -> dict[str, np.ndarray]:
+        s, n = self._steps, self.n_steps
+        out = {
+            "t": np.asarray(s["t"], dtype=float),
+            "phase": np.asarray(s["phase"], dtype=np.int8),
+            "x_ref": np.asarray(s["x_ref"], dtype=float).reshape(n, 13),
+            "x_est": np.asarray(s["x_est"], dtype=float).reshape(n, 13),
+            "cmd_thrust": np.asarray(s["cmd_thrust"], dtype=float),
+            "cmd_rates": np.asarray(s["cmd_rates"], dtype=float).reshape(n, 3),
+            "cmd_ok": np.asarray(s["cmd_ok"], dtype=bool),
+            "fallback": np.asarray(s["fallback"], dtype=np.int32),
+            "d": np.asarray(s["d"], dtype=float).reshape(n, self.horizon, 3),
+            "solve_time": np.asarray(s["solve_time"], dtype=float),
+            "step_time": np.asarray(s["step_time"], dtype=float),
+            "meas_t": np.asarray(self._meas_t, dtype=float),
+            "meas": np.asarray(self._meas, dtype=float).reshape(len(self._meas_t), 13),
+            "meas_outcome": np.asarray(self._meas_outcome, dtype=np.int8),
+            "events": np.asarray(json.dumps(self.events)),
+            "meta": np.asarray(json.dumps({"schema": SCHEMA_VERSION, "phases": PHASES, "outcomes": OUTCOMES,
+                                           **self.meta}, default=str)),
+        }
+        return out
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, **self.arrays())
+        return path
+
+
+def load_flight_log(path: str | Path) -> dict:
+    """Arrays of a flight log; ``events`` and ``meta`` decoded from JSON. Clear errors on bad files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FlightLogError(f"no flight log at {path}: pass the --log file written by `quadgp offboard` or `quadgp fly`")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise FlightLogError(f"{path}: not a readable .npz flight log ({exc})") from exc
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise FlightLogError(f"{path}: not a quadgp flight log, missing arrays {missing}")
+    try:
+        data["events"] = json.loads(str(data["events"]))
+        data["meta"] = json.loads(str(data["meta"]))
+    except json.JSONDecodeError as exc:
+        raise FlightLogError(f"{path}: events/meta are not JSON ({exc})") from exc
+    return data
