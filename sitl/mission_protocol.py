@@ -1,0 +1,379 @@
+"""The vehicle side of the MAVLink mission protocol, as a socket-free state machine.
+
+`MissionServer.handle(msg, reply)` consumes the mission messages (MISSION_COUNT, MISSION_ITEM_INT,
+MISSION_ITEM, MISSION_REQUEST_LIST, MISSION_REQUEST_INT, MISSION_REQUEST, MISSION_CLEAR_ALL,
+MISSION_ACK, MISSION_SET_CURRENT) and answers through `reply(message_object)`; the link that
+received the message sends the answer back to its sender. `tick()` re-requests lost items and
+abandons stalled transfers. Nothing here touches a socket, so every path is unit-testable.
+
+Rules (mavlink.io mission protocol, with PX4's choices where it leaves room):
+- An upload is staged and committed only when the last item has arrived and the whole list is
+  valid: a failed, rejected, cancelled or abandoned upload leaves the stored mission as it was.
+- A count of 0 clears; MISSION_CLEAR_ALL clears one type or all (255).
+- Items out of sequence: a duplicate of an already received item is ignored (the request for
+  the expected one is still pending); a jump ahead or past the count is INVALID_SEQUENCE.
+- One transfer partner at a time; others get MAV_MISSION_DENIED until it finishes.
+- Re-request an item after `item_timeout` (spec: 250 ms), give up after `max_retries` (5) with
+  MISSION_ACK(OPERATION_CANCELLED).
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mav
+
+from models.mission import (MissionItem, MissionResult, MissionType, check_item, check_items,
+                            item_from_message, item_to_message)
+
+Reply = Callable[[object], None]
+
+MISSION_PLANNER_COMPID = 190    # MAV_COMP_ID_MISSIONPLANNER: PX4 accepts it as a target too
+STORED_TYPES = (int(MissionType.MISSION), int(MissionType.FENCE), int(MissionType.RALLY))
+
+
+@dataclass
+class _Upload:
+    partner: tuple[int, int]
+    mission_type: int
+    count: int
+    reply: Reply
+    int_mode: bool = True          # request with MISSION_REQUEST_INT (else the float MISSION_REQUEST)
+    items: list[MissionItem] = field(default_factory=list)
+    last_request: float = 0.0
+    retries: int = 0
+    flipped: bool = False          # switched request variant once after a NACK
+
+    @property
+    def next_seq(self) -> int:
+        return len(self.items)
+
+
+@dataclass
+class _Download:
+    partner: tuple[int, int]
+    mission_type: int
+    items: tuple[MissionItem, ...]  # a snapshot: a commit during the download cannot garble it
+    last_activity: float
+
+
+@dataclass(frozen=True)
+class _Completed:
+    """The last successful upload, to re-ACK a duplicate last item whose ACK was lost."""
+    partner: tuple[int, int]
+    mission_type: int
+    last: MissionItem
+
+
+class MissionServer:
+    def __init__(self, sysid: int = 1, compid: int = 1, clock: Callable[[], float] = time.monotonic,
+                 max_items: int = 500, on_change: Callable[[int], None] | None = None,
+                 on_set_current: Callable[[int], None] | None = None, item_timeout: float = 0.25,
+                 max_retries: int = 5, download_timeout: float = 5.0, statustext: bool = True):
+        self.sysid, self.compid = int(sysid), int(compid)
+        self.clock = clock
+        self.max_items = int(max_items)
+        self.on_change = on_change
+        self.on_set_current = on_set_current
+        self.item_timeout = float(item_timeout)
+        self.max_retries = int(max_retries)
+        self.download_timeout = float(download_timeout)
+        self.statustext = statustext
+        self._stores: dict[int, tuple[MissionItem, ...]] = {t: () for t in STORED_TYPES}
+        self._current = 0
+        self._upload: _Upload | None = None
+        self._download: _Download | None = None
+        self._completed: _Completed | None = None
+        self._lock = threading.RLock()   # the vehicle may read items() from another thread
+        self._outbox: list[tuple[Reply, object]] = []
+        self._changed: list[int] = []
+        self._current_set: list[int] = []
+        self._handlers = {
+            "MISSION_COUNT": self._on_count,
+            "MISSION_ITEM_INT": self._on_item,
+            "MISSION_ITEM": self._on_item,
+            "MISSION_REQUEST_LIST": self._on_request_list,
+            "MISSION_REQUEST_INT": self._on_request,
+            "MISSION_REQUEST": self._on_request,
+            "MISSION_CLEAR_ALL": self._on_clear_all,
+            "MISSION_ACK": self._on_ack,
+            "MISSION_SET_CURRENT": self._on_set_current,
+        }
+
+    # --- public state -------------------------------------------------------------------------
+
+    def items(self, mission_type: int = 0) -> list[MissionItem]:
+        with self._lock:
+            return list(self._stores.get(int(mission_type), ()))
+
+    @property
+    def current_seq(self) -> int:
+        return self._current
+
+    @property
+    def busy(self) -> bool:
+        """An upload or download is in progress."""
+        return self._upload is not None or self._download is not None
+
+    def set_current(self, seq: int) -> bool:
+        """Make `seq` the current mission item (False if out of range: nothing changes)."""
+        with self._lock:
+            if not 0 <= int(seq) < len(self._stores[0]):
+                return False
+            self._current = int(seq)
+        return True
+
+    def mission_current_message(self, mission_state: int | None = None, mission_mode: int = 0):
+        """MISSION_CURRENT for the vehicle's 1 Hz stream (total = UINT16_MAX when empty, as PX4)."""
+        n = len(self._stores[0])
+        if mission_state is None:
+            mission_state = mav.MISSION_STATE_NO_MISSION if n == 0 else mav.MISSION_STATE_NOT_STARTED
+        return mav.MAVLink_mission_current_message(self._current, n if n else 65535, mission_state, mission_mode)
+
+    # --- input --------------------------------------------------------------------------------
+
+    def handle(self, msg, reply: Reply) -> bool:
+        """Consume a mission message addressed to this vehicle; True if it was one."""
+        handler = self._handlers.get(msg.get_type())
+        if handler is None or not self._addressed_to_me(msg):
+            return False
+        with self._lock:
+            handler(msg, reply)
+        self._flush()
+        return True
+
+    def tick(self) -> None:
+        """Call often (>= 20 Hz): re-requests lost items, abandons dead transfers."""
+        with self._lock:
+            self._tick_upload()
+            self._tick_download()
+        self._flush()
+
+    # --- plumbing -----------------------------------------------------------------------------
+
+    def _addressed_to_me(self, msg) -> bool:
+        ts = getattr(msg, "target_system", self.sysid)
+        tc = getattr(msg, "target_component", self.compid)
+        return ts in (self.sysid, 0) and tc in (self.compid, 0, MISSION_PLANNER_COMPID)
+
+    def _flush(self) -> None:
+        """Send replies and fire callbacks outside the lock (they may call back into us)."""
+        with self._lock:
+            out, self._outbox = self._outbox, []
+            changed, self._changed = self._changed, []
+            current_set, self._current_set = self._current_set, []
+        for reply, m in out:
+            reply(m)
+        if self.on_change:
+            for t in changed:
+                self.on_change(t)
+        if self.on_set_current:
+            for seq in current_set:
+                self.on_set_current(seq)
+
+    def _send(self, reply: Reply, m) -> None:
+        self._outbox.append((reply, m))
+
+    def _ack(self, reply: Reply, partner: tuple[int, int], result: int, mission_type: int, reason: str = "") -> None:
+        if reason and result != MissionResult.ACCEPTED:
+            self._text(reply, reason)
+        self._send(reply, mav.MAVLink_mission_ack_message(partner[0], partner[1], int(result), int(mission_type)))
+
+    def _text(self, reply: Reply, text: str) -> None:
+        if self.statustext:
+            data = ("Mission: " + text)[:50].encode("ascii", "replace")
+            self._send(reply, mav.MAVLink_statustext_message(mav.MAV_SEVERITY_WARNING, data))
+
+    @staticmethod
+    def _partner(msg) -> tuple[int, int]:
+        return (msg.get_srcSystem(), msg.get_srcComponent())
+
+    @staticmethod
+    def _mtype(msg) -> int:
+        return int(getattr(msg, "mission_type", 0) or 0)
+
+    def _busy_with_other(self, partner: tuple[int, int]) -> bool:
+        t = self._upload or self._download
+        return t is not None and t.partner != partner
+
+    def _deny(self, msg, reply: Reply) -> None:
+        busy = self._upload or self._download
+        self._ack(reply, self._partner(msg), MissionResult.DENIED, self._mtype(msg),
+                  f"busy with a transfer for {busy.partner[0]}/{busy.partner[1]}")
+
+    def _commit(self, mission_type: int, items: tuple[MissionItem, ...]) -> None:
+        self._stores[mission_type] = items
+        if mission_type == MissionType.MISSION:
+            marked = [it.seq for it in items if it.current]
+            self._current = marked[0] if marked else 0
+        self._changed.append(mission_type)
+
+    # --- upload -------------------------------------------------------------------------------
+
+    def _on_count(self, msg, reply: Reply) -> None:
+        partner, mtype, count = self._partner(msg), self._mtype(msg), int(msg.count)
+        if self._busy_with_other(partner):
+            return self._deny(msg, reply)
+        self._upload = self._download = None   # a new count from the partner restarts its transfer
+        if mtype not in STORED_TYPES:
+            return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
+        if count > self.max_items:
+            return self._ack(reply, partner, MissionResult.NO_SPACE, mtype,
+                             f"{count} items, max {self.max_items}")
+        if count == 0:
+            self._clear(mtype)
+            return self._ack(reply, partner, MissionResult.ACCEPTED, mtype)
+        self._completed = None
+        self._upload = _Upload(partner, mtype, count, reply)
+        self._request_next()
+
+    def _request_next(self) -> None:
+        up = self._upload
+        cls = mav.MAVLink_mission_request_int_message if up.int_mode else mav.MAVLink_mission_request_message
+        self._send(up.reply, cls(up.partner[0], up.partner[1], up.next_seq, up.mission_type))
+        up.last_request = self.clock()
+
+    def _abort_upload(self, result: int, reason: str) -> None:
+        up, self._upload = self._upload, None
+        self._ack(up.reply, up.partner, result, up.mission_type, reason)
+
+    def _on_item(self, msg, reply: Reply) -> None:
+        partner, up = self._partner(msg), self._upload
+        if up is None:
+            return self._item_outside_upload(msg, reply)
+        if up.partner != partner:
+            return self._deny(msg, reply)
+        up.reply = reply
+        seq = int(msg.seq)
+        if self._mtype(msg) != up.mission_type:
+            return self._abort_upload(MissionResult.ERROR, f"item type {self._mtype(msg)}, upload type {up.mission_type}")
+        if seq < up.next_seq:
+            return   # a duplicate (answer to a re-request that crossed the item): the request stands
+        if seq != up.next_seq:
+            return self._abort_upload(MissionResult.INVALID_SEQUENCE, f"got item {seq}, expected {up.next_seq}")
+        up.int_mode = msg.get_type() == "MISSION_ITEM_INT"   # answer in the variant the partner speaks
+        try:
+            item = item_from_message(msg)
+        except ValueError as e:
+            return self._abort_upload(e.args[1], e.args[0])
+        bad = check_item(item, up.mission_type)
+        if bad:
+            return self._abort_upload(bad.result, bad.reason)
+        up.items.append(item)
+        up.retries = 0
+        if up.next_seq < up.count:
+            return self._request_next()
+        bad = check_items(up.items, up.mission_type)
+        if bad:
+            return self._abort_upload(bad.result, bad.reason)
+        self._upload = None
+        self._commit(up.mission_type, tuple(up.items))
+        self._completed = _Completed(partner, up.mission_type, item)
+        self._ack(reply, partner, MissionResult.ACCEPTED, up.mission_type)
+
+    def _item_outside_upload(self, msg, reply: Reply) -> None:
+        partner, done = self._partner(msg), self._completed
+        if done and done.partner == partner and done.mission_type == self._mtype(msg) and int(msg.seq) == done.last.seq:
+            # Our ACK was lost and the partner re-sent the last item: ACK again, change nothing.
+            return self._ack(reply, partner, MissionResult.ACCEPTED, done.mission_type)
+        self._ack(reply, partner, MissionResult.ERROR, self._mtype(msg), "item without an upload (send MISSION_COUNT)")
+
+    def _tick_upload(self) -> None:
+        up = self._upload
+        if up is None or self.clock() - up.last_request < self.item_timeout:
+            return
+        if up.retries >= self.max_retries:
+            return self._abort_upload(MissionResult.OPERATION_CANCELLED,
+                                      f"upload abandoned waiting for item {up.next_seq}")
+        up.retries += 1
+        self._request_next()
+
+    # --- download -----------------------------------------------------------------------------
+
+    def _on_request_list(self, msg, reply: Reply) -> None:
+        partner, mtype = self._partner(msg), self._mtype(msg)
+        if self._busy_with_other(partner):
+            return self._deny(msg, reply)
+        if mtype not in STORED_TYPES:
+            return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
+        if self._upload is not None:   # the partner gave up its own upload: old mission stays
+            self._upload = None
+        items = self._stores[mtype]
+        self._download = _Download(partner, mtype, items, self.clock()) if items else None
+        self._send(reply, mav.MAVLink_mission_count_message(partner[0], partner[1], len(items), mtype))
+
+    def _on_request(self, msg, reply: Reply) -> None:
+        partner, mtype, seq = self._partner(msg), self._mtype(msg), int(msg.seq)
+        if self._busy_with_other(partner):
+            return self._deny(msg, reply)
+        if self._upload is not None:
+            return self._ack(reply, partner, MissionResult.ERROR, mtype, "item request during an upload")
+        if mtype not in STORED_TYPES:
+            return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
+        down = self._download
+        if down is not None and down.mission_type != mtype:
+            return self._ack(reply, partner, MissionResult.ERROR, mtype,
+                             f"request for type {mtype} in a type-{down.mission_type} download")
+        # Without a download (a GCS reading one item directly) serve from the store.
+        items = down.items if down is not None else self._stores[mtype]
+        if not 0 <= seq < len(items):
+            return self._ack(reply, partner, MissionResult.INVALID_SEQUENCE, mtype,
+                             f"request for item {seq} of {len(items)}")
+        if down is not None:
+            down.last_activity = self.clock()
+        item = items[seq]
+        if mtype == MissionType.MISSION:
+            item = item.with_seq(seq, current=int(seq == self._current))
+        self._send(reply, item_to_message(item, partner[0], partner[1],
+                                          int_variant=msg.get_type() == "MISSION_REQUEST_INT"))
+
+    def _tick_download(self) -> None:
+        down = self._download
+        if down is not None and self.clock() - down.last_activity > self.download_timeout:
+            self._download = None   # the GCS went away: nothing to undo
+
+    # --- clear, ack, set current --------------------------------------------------------------
+
+    def _clear(self, mission_type: int) -> None:
+        types = STORED_TYPES if mission_type == MissionType.ALL else (mission_type,)
+        for t in types:
+            if self._stores[t]:
+                self._commit(t, ())
+            if t == MissionType.MISSION:
+                self._current = 0
+
+    def _on_clear_all(self, msg, reply: Reply) -> None:
+        partner, mtype = self._partner(msg), self._mtype(msg)
+        if self._busy_with_other(partner):
+            return self._deny(msg, reply)
+        if mtype not in STORED_TYPES and mtype != MissionType.ALL:
+            return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
+        self._upload = self._download = None
+        self._clear(mtype)
+        self._ack(reply, partner, MissionResult.ACCEPTED, mtype)
+
+    def _on_ack(self, msg, reply: Reply) -> None:
+        partner = self._partner(msg)
+        if self._download is not None and self._download.partner == partner:
+            self._download = None      # end of a download (ACCEPTED) or the GCS cancelled it
+        elif self._upload is not None and self._upload.partner == partner:
+            up = self._upload
+            if int(msg.type) == MissionResult.UNSUPPORTED and not up.flipped:
+                # The partner does not speak this request variant (MAVSDK NACKs the float
+                # MISSION_REQUEST): ask again in the other one, as PX4 does.
+                up.int_mode, up.flipped = not up.int_mode, True
+                up.reply = reply
+                return self._request_next()
+            self._upload = None        # the GCS cancelled its upload: the stored mission stays
+            self._text(reply, f"upload cancelled by the ground station ({int(msg.type)})")
+
+    def _on_set_current(self, msg, reply: Reply) -> None:
+        seq = int(msg.seq)
+        if not self.set_current(seq):
+            self._text(reply, f"set current {seq} out of range (0..{len(self._stores[0]) - 1})")
+        else:
+            self._current_set.append(seq)
+        self._send(reply, self.mission_current_message())
