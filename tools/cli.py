@@ -17,8 +17,10 @@ os.environ.setdefault("MAVLINK20", "1")  # before anything imports pymavlink's m
 COMMANDS: dict[str, tuple[str, str]] = {
     "table": ("tools.table_cmd", "reproduce the paper's Table I (errors and optimisation times, ours beside the paper's)"),
     "sweep": ("tools.sweep_cmd", "reproduce the paper's Fig. 5 (error vs peak speed; local pool or Ray)"),
+    "results": ("tools.results_cmd", "regenerate docs/results.md and its figures (table, Fig. 4, Fig. 5, a flight)"),
     "train": ("tools.train_cmd", "train the GP residual model (dense -> sparse GP per axis) from a dataset"),
     "plot": ("tools.plot_cmd", "make a figure: `plot gp` (the paper's Fig. 4), ..."),
+    "bench-gp": ("tools.bench_gp", "speed and agreement of the GP evaluators (single point, batched, CasADi)"),
 }
 
 

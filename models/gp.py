@@ -1,0 +1,563 @@
+"""GP residual models (paper Sections II-D, III-A, IV-B): dense exact GP -> sparse GP -> evaluators.
+
+One 1-D GP per body axis: v_x -> a_x, v_y -> a_y, v_z -> a_z (eq. 9), RBF kernel
+k(a, b) = sf2 * exp(-(a - b)^2 / (2 l^2)) and a constant prior mean m.
+
+Training (`train_gp_residual`), as the paper's Section IV-B:
+1. Dense GP per axis on the medians of (up to) 400 equal-width velocity bins (empty bins are
+   skipped). The hyperparameters (l, sf2, sn2, m) maximise the exact log marginal likelihood,
+   computed in torch float64 and optimised by L-BFGS from a few starts.
+2. Sparse GP per axis with (up to) 20 inducing inputs Z = the mean velocity of each of 20
+   equal-width bins of the whole data set. Its targets are the dense GP's posterior at Z
+   (mean mu_Z, variance s2_Z): the paper's "effective prior". What is implemented exactly:
+   the sparse GP is the GP with the dense kernel (l, sf2, m) conditioned on the pseudo-data
+   (Z, mu_Z) with heteroscedastic pseudo-noise D = diag(s2_Z) + jitter:
+       A      = K_ZZ + D,      alpha = A^-1 (mu_Z - m)
+       mean(v) = m + k(v, Z) alpha
+       var(v)  = sf2 - k(v, Z) A^-1 k(Z, v)            (latent variance, no sn2)
+   Mean and variance come from the same posterior, so they are consistent: near the data the
+   pseudo-noise is small and the sparse mean reproduces the dense one; away from the data the
+   variance grows to sf2 and the mean returns to m, as the dense GP does.
+
+Evaluation (`GPResidual`, the ResidualModel protocol of docs/interfaces.md): numpy single point
+(node 0, all three axes in one vectorised expression), numpy batched (the gp-ref precompute)
+and a CasADi expression (gp-full), all the same arithmetic on the same stored arrays.
+
+Model files are plain npz (no pickles): see `save_model` / `load_model` for the schema.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import zipfile
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+DATA_DIR = Path(__file__).parent / "data"
+DEFAULT_MODEL = "hummingbird_gp.npz"  # the shipped default (docs/gp.md says how it is made)
+MODEL_FORMAT = "quadgp-gp-residual"
+MODEL_VERSION = 1
+AXES = ("x", "y", "z")
+
+
+class GPModelError(ValueError):
+    """A GP model file is missing, corrupted, of another version, or of the wrong shape."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernel and exact 1-D GP (numpy; the training objective is in torch below)
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RBFHyper:
+    """Hyperparameters of one 1-D GP. Variances, not standard deviations."""
+    lengthscale: float
+    signal_var: float   # sf2
+    noise_var: float    # sn2, the label noise the dense GP was fitted with
+    mean: float         # constant prior mean m
+
+
+def rbf(a: np.ndarray, b: np.ndarray, h: RBFHyper) -> np.ndarray:
+    d = np.asarray(a, float)[:, None] - np.asarray(b, float)[None, :]
+    return h.signal_var * np.exp(-0.5 * (d / h.lengthscale) ** 2)
+
+
+@dataclass
+class ExactGP1D:
+    """An exact GP on (x, y) with noise `noise` (scalar or per point) added to the Gram matrix."""
+    x: np.ndarray
+    y: np.ndarray
+    hyper: RBFHyper
+    noise: np.ndarray  # (n,) noise variance per training point
+    alpha: np.ndarray = field(init=False)
+    _chol: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.x = np.asarray(self.x, float)
+        self.y = np.asarray(self.y, float)
+        self.noise = np.broadcast_to(np.asarray(self.noise, float), self.x.shape).copy()
+        A = rbf(self.x, self.x, self.hyper) + np.diag(self.noise)
+        self._chol = np.linalg.cholesky(A)
+        self.alpha = _chol_solve(self._chol, self.y - self.hyper.mean)
+
+    def mean(self, xs: np.ndarray) -> np.ndarray:
+        return self.hyper.mean + rbf(xs, self.x, self.hyper) @ self.alpha
+
+    def var(self, xs: np.ndarray) -> np.ndarray:
+        """Latent (noise-free) posterior variance."""
+        k = rbf(self.x, xs, self.hyper)
+        v = np.linalg.solve(self._chol, k)
+        return np.maximum(self.hyper.signal_var - np.sum(v * v, axis=0), 0.0)
+
+
+def _chol_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.linalg.solve(L.T, np.linalg.solve(L, b))
+
+
+# ----------------------------------------------------------------------------------------------
+# Hyperparameters by maximum marginal likelihood (torch, float64)
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FitSettings:
+    n_dense: int = 400          # velocity bins for the dense GP's training points (medians)
+    n_inducing: int = 20        # bins for the sparse GP's inducing inputs (means)
+    restarts: int = 4           # L-BFGS starts per axis (different initial length scales)
+    max_iter: int = 200         # L-BFGS iterations per start
+    min_noise_ratio: float = 1e-6   # noise variance floor, relative to var(y): keeps K invertible
+    # length-scale bounds in units of std(v): an upper bound keeps a (near-)linear trend such as
+    # rotor drag from driving l and sf2 to infinity (the RBF's linear limit), which would make
+    # the Gram matrices singular and the extrapolation beyond the data grow without bound.
+    min_lengthscale: float = 0.02
+    max_lengthscale: float = 2.0
+    jitter_ratio: float = 1e-8      # jitter on the sparse Gram matrix, relative to sf2
+    seed: int = 0
+
+
+def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings()) -> tuple[RBFHyper, float]:
+    """Maximise the exact log marginal likelihood of a 1-D RBF GP with constant mean.
+
+    Returns the hyperparameters and the negative log marginal likelihood per point. The data are
+    standardised first (so the starts and the noise floor are scale free) and the result mapped
+    back to the original units.
+    """
+    import torch
+
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if x.ndim != 1 or x.shape != y.shape or len(x) < 3:
+        raise ValueError(f"fit_hyper needs two equal 1-D arrays of >= 3 points, got {x.shape}, {y.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("fit_hyper: the training data contain NaN or inf")
+    xs, ys = max(float(np.std(x)), 1e-9), max(float(np.std(y)), 1e-12)
+    xm, ym = float(np.mean(x)), float(np.mean(y))
+    torch.manual_seed(settings.seed)
+    X = torch.tensor((x - xm) / xs, dtype=torch.float64)
+    Y = torch.tensor((y - ym) / ys, dtype=torch.float64)
+    floor = settings.min_noise_ratio
+    best = None
+    starts = np.geomspace(0.1, 2.0, max(1, settings.restarts))
+    lb, ub = settings.min_lengthscale, settings.max_lengthscale
+    for l0 in starts:
+        l0 = min(max(l0, 1.01 * lb), 0.99 * ub)
+        raw = torch.tensor([math.log((l0 - lb) / (ub - l0)), 0.0, math.log(0.1), 0.0], dtype=torch.float64,
+                           requires_grad=True)
+        opt = torch.optim.LBFGS([raw], lr=1.0, max_iter=settings.max_iter, line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            loss = _nlml(raw, X, Y, floor, lb, ub)
+            loss.backward()
+            return loss
+
+        try:
+            opt.step(closure)
+            with torch.no_grad():
+                loss = float(_nlml(raw, X, Y, floor, lb, ub))
+        except RuntimeError:  # a Cholesky failure in a bad start: try the next start
+            continue
+        if math.isfinite(loss) and (best is None or loss < best[0]):
+            best = (loss, raw.detach().numpy().copy())
+    if best is None:
+        raise RuntimeError("marginal-likelihood fit failed from every start (data degenerate?)")
+    loss, r = best
+    h = RBFHyper(
+        lengthscale=float(_bounded(r[0], lb, ub) * xs),
+        signal_var=float(math.exp(r[1]) * ys**2),
+        noise_var=float((math.exp(r[2]) + floor) * ys**2),
+        mean=float(r[3] * ys + ym),
+    )
+    # per-point NLML in original units: add the Jacobian of the y standardisation
+    return h, loss / len(x) + math.log(ys)
+
+
+def _bounded(raw, lb, ub):
+    """lb + (ub - lb) * sigmoid(raw): a length scale inside (lb, ub), for floats and tensors."""
+    import torch
+
+    if isinstance(raw, torch.Tensor):
+        return lb + (ub - lb) * torch.sigmoid(raw)
+    return lb + (ub - lb) / (1.0 + math.exp(-raw))
+
+
+def _nlml(raw, X, Y, floor, lb, ub):
+    import torch
+
+    l = _bounded(raw[0], lb, ub)
+    sf2, sn2, m = torch.exp(raw[1]), torch.exp(raw[2]) + floor, raw[3]
+    d = X[:, None] - X[None, :]
+    K = sf2 * torch.exp(-0.5 * (d / l) ** 2) + sn2 * torch.eye(len(X), dtype=X.dtype)
+    L = torch.linalg.cholesky(K)
+    r = (Y - m)[:, None]
+    a = torch.cholesky_solve(r, L)
+    n = len(X)
+    return 0.5 * (r * a).sum() + torch.log(torch.diagonal(L)).sum() + 0.5 * n * math.log(2 * math.pi)
+
+
+# ----------------------------------------------------------------------------------------------
+# Binning (the paper: medians of 400 bins for the dense GP, means of 20 bins for Z)
+# ----------------------------------------------------------------------------------------------
+def _bin_index(x: np.ndarray, n_bins: int) -> np.ndarray:
+    lo, hi = float(np.min(x)), float(np.max(x))
+    if hi <= lo:
+        return np.zeros(len(x), dtype=int)
+    return np.minimum(((x - lo) / (hi - lo) * n_bins).astype(int), n_bins - 1)
+
+
+def bin_medians(x: np.ndarray, y: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Median (x, y) of each non-empty equal-width bin of x. Medians resist label outliers."""
+    idx = _bin_index(x, n_bins)
+    xs, ys = [], []
+    for b in np.unique(idx):
+        sel = idx == b
+        xs.append(np.median(x[sel]))
+        ys.append(np.median(y[sel]))
+    return np.array(xs), np.array(ys)
+
+
+def bin_means(x: np.ndarray, n_bins: int) -> np.ndarray:
+    idx = _bin_index(x, n_bins)
+    return np.array([np.mean(x[idx == b]) for b in np.unique(idx)])
+
+
+# ----------------------------------------------------------------------------------------------
+# The trained model: per axis a dense GP (kept for plots and checks) and the sparse GP (flown)
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class AxisModel:
+    hyper: RBFHyper
+    dense: ExactGP1D
+    sparse: ExactGP1D          # conditioned on (Z, mu_Z) with pseudo-noise D
+    nlml: float                # dense NLML per point at the optimum
+
+    @property
+    def Z(self) -> np.ndarray:
+        return self.sparse.x
+
+
+def fit_axis(v: np.ndarray, a: np.ndarray, settings: FitSettings = FitSettings()) -> AxisModel:
+    """Dense GP on bin medians, then the sparse GP from the dense posterior at the bin means."""
+    xd, yd = bin_medians(v, a, settings.n_dense)
+    if len(xd) < 3:
+        raise ValueError(f"only {len(xd)} distinct velocity bins: the data do not vary along this axis")
+    hyper, nlml = fit_hyper(xd, yd, settings)
+    dense = ExactGP1D(xd, yd, hyper, np.full(len(xd), hyper.noise_var))
+    Z = bin_means(v, settings.n_inducing)
+    mu_z, s2_z = dense.mean(Z), dense.var(Z)
+    jitter = settings.jitter_ratio * hyper.signal_var
+    sparse = ExactGP1D(Z, mu_z, hyper, s2_z + jitter)
+    return AxisModel(hyper, dense, sparse, nlml)
+
+
+@dataclass
+class TrainInfo:
+    """What goes into the model file's metadata besides the arrays."""
+    params: str = "unknown"
+    noise: str = "unknown"            # the measurement-noise level of the data (e.g. "paper", "none")
+    dataset_sha256: str = ""
+    dataset_path: str = ""
+    n_samples: int = 0
+    created: str = ""
+    settings: dict = field(default_factory=dict)
+    summary: list = field(default_factory=list)  # per axis: fit numbers
+    notes: str = ""
+
+
+def train_gp_residual(v_body: np.ndarray, label: np.ndarray, settings: FitSettings = FitSettings(),
+                      info: TrainInfo | None = None, progress: bool = False) -> "GPResidual":
+    """Train the three axis GPs on body velocities (n,3) and body acceleration errors (n,3)."""
+    v_body = np.asarray(v_body, float)
+    label = np.asarray(label, float)
+    if v_body.ndim != 2 or v_body.shape[1] != 3 or label.shape != v_body.shape:
+        raise ValueError(f"train needs v_body and label of shape (n,3), got {v_body.shape}, {label.shape}")
+    ok = np.all(np.isfinite(v_body), axis=1) & np.all(np.isfinite(label), axis=1)
+    if ok.sum() < 3 * settings.n_inducing:
+        raise ValueError(f"only {int(ok.sum())} finite samples: too few to train")
+    v_body, label = v_body[ok], label[ok]
+    axes = []
+    it = range(3)
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc="GP axes", unit="axis")
+    for i in it:
+        axes.append(fit_axis(v_body[:, i], label[:, i], settings))
+    info = info or TrainInfo()
+    info.settings = asdict(settings)
+    info.n_samples = int(len(v_body))
+    info.created = info.created or datetime.now(timezone.utc).isoformat(timespec="seconds")
+    model = GPResidual.from_axes(axes, info)
+    info.summary = [fit_summary(ax, v_body[:, i], label[:, i]) | {"axis": AXES[i]} for i, ax in enumerate(axes)]
+    model.info = info
+    return model
+
+
+def explained_variance(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """1 - Var(target - pred) / Var(target), per column (the R^2 of the regression)."""
+    pred, target = np.atleast_2d(pred), np.atleast_2d(target)
+    return 1.0 - np.var(target - pred, axis=0) / np.maximum(np.var(target, axis=0), 1e-300)
+
+
+def fit_summary(ax: AxisModel, v: np.ndarray, a: np.ndarray) -> dict:
+    lo, hi = float(np.min(v)), float(np.max(v))
+    grid = np.linspace(lo, hi, 200)
+    return {
+        "n_dense": int(len(ax.dense.x)),
+        "n_inducing": int(len(ax.Z)),
+        "lengthscale": ax.hyper.lengthscale,
+        "signal_std": math.sqrt(ax.hyper.signal_var),
+        "noise_std": math.sqrt(ax.hyper.noise_var),
+        "prior_mean": ax.hyper.mean,
+        "nlml_per_point": ax.nlml,
+        "v_range": [lo, hi],
+        "r2_dense_train": float(explained_variance(ax.dense.mean(v)[:, None], a[:, None])[0]),
+        "r2_sparse_train": float(explained_variance(ax.sparse.mean(v)[:, None], a[:, None])[0]),
+        "max_sparse_dense_gap": float(np.max(np.abs(ax.sparse.mean(grid) - ax.dense.mean(grid)))),
+    }
+
+
+class GPResidual:
+    """The flown model: three sparse GPs. Implements models.residual.ResidualModel.
+
+    Arrays are padded to a common number M of inducing points; padded entries have alpha = 0
+    and Z = 0, so they add exactly zero to the mean (variance uses the per-axis count).
+    """
+
+    def __init__(self, Z: np.ndarray, alpha: np.ndarray, count: np.ndarray, A_chol: np.ndarray,
+                 lengthscale: np.ndarray, signal_var: np.ndarray, noise_var: np.ndarray, mean: np.ndarray,
+                 dense_x: np.ndarray, dense_alpha: np.ndarray, dense_count: np.ndarray,
+                 dense_chol: np.ndarray, pseudo_targets: np.ndarray, pseudo_noise: np.ndarray,
+                 info: TrainInfo | None = None):
+        self.Z, self.alpha, self.count, self.A_chol = Z, alpha, count.astype(int), A_chol
+        self.lengthscale, self.signal_var, self.noise_var, self.mean = lengthscale, signal_var, noise_var, mean
+        self.dense_x, self.dense_alpha, self.dense_count, self.dense_chol = dense_x, dense_alpha, dense_count.astype(int), dense_chol
+        self.pseudo_targets, self.pseudo_noise = pseudo_targets, pseudo_noise
+        self.info = info or TrainInfo()
+        # precomputed for the single-point evaluator: one vectorised expression for 3 axes
+        self._nhl2 = (-0.5 / lengthscale**2)[:, None]        # (3,1)
+        self._w = signal_var[:, None] * alpha                # (3,M): sf2 folded into alpha
+
+    @classmethod
+    def from_axes(cls, axes: list[AxisModel], info: TrainInfo | None = None) -> "GPResidual":
+        M = max(len(a.Z) for a in axes)
+        Nd = max(len(a.dense.x) for a in axes)
+        Z, alpha, A_chol = np.zeros((3, M)), np.zeros((3, M)), np.zeros((3, M, M))
+        tz, nz = np.zeros((3, M)), np.zeros((3, M))
+        dx, da, dL = np.zeros((3, Nd)), np.zeros((3, Nd)), np.zeros((3, Nd, Nd))
+        for i, a in enumerate(axes):
+            m, n = len(a.Z), len(a.dense.x)
+            Z[i, :m], alpha[i, :m], A_chol[i, :m, :m] = a.Z, a.sparse.alpha, a.sparse._chol
+            tz[i, :m], nz[i, :m] = a.sparse.y, a.sparse.noise
+            dx[i, :n], da[i, :n], dL[i, :n, :n] = a.dense.x, a.dense.alpha, a.dense._chol
+        hs = [a.hyper for a in axes]
+        return cls(Z, alpha, np.array([len(a.Z) for a in axes]), A_chol,
+                   np.array([h.lengthscale for h in hs]), np.array([h.signal_var for h in hs]),
+                   np.array([h.noise_var for h in hs]), np.array([h.mean for h in hs]),
+                   dx, da, np.array([len(a.dense.x) for a in axes]), dL, tz, nz, info)
+
+    # ---- the three evaluators (ResidualModel) ---------------------------------------------
+    def predict(self, v_body: np.ndarray) -> np.ndarray:
+        """Node 0: (3,) body velocity -> (3,) body acceleration error. ~ a few microseconds."""
+        d = np.asarray(v_body, float).reshape(3, 1) - self.Z      # (3,M)
+        return (np.exp(d * d * self._nhl2) * self._w).sum(axis=1) + self.mean
+
+    def predict_batch(self, v_body: np.ndarray) -> np.ndarray:
+        """(n,3) -> (n,3), same arithmetic as `predict`, vectorised over points."""
+        v = np.asarray(v_body, float)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"predict_batch needs shape (n,3), got {v.shape}")
+        d = v[:, :, None] - self.Z[None]                        # (n,3,M)
+        k = np.exp(d * d * self._nhl2[None])
+        return np.einsum("nam,am->na", k, self._w) + self.mean
+
+    def casadi(self, v_body):
+        """Symbolic (3,1) -> (3,1) for the gp-full MPC (SX or MX)."""
+        import casadi as ca
+
+        out = []
+        for i in range(3):
+            m = int(self.count[i])
+            d = v_body[i] - ca.DM(self.Z[i, :m])
+            k = ca.exp(d * d * float(self._nhl2[i, 0]))
+            out.append(ca.dot(k, ca.DM(self._w[i, :m])) + float(self.mean[i]))
+        return ca.vertcat(*out)
+
+    def variance_batch(self, v_body: np.ndarray, include_noise: bool = False) -> np.ndarray:
+        """(n,3) latent predictive variance of the sparse GP (plus the label noise sn2 if asked)."""
+        v = np.asarray(v_body, float)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"variance_batch needs shape (n,3), got {v.shape}")
+        out = np.empty_like(v)
+        for i in range(3):
+            m = int(self.count[i])
+            d = v[:, i, None] - self.Z[i, None, :m]
+            k = self.signal_var[i] * np.exp(d * d * self._nhl2[i, 0])
+            w = np.linalg.solve(self.A_chol[i, :m, :m], k.T)     # L^-1 k: stable, unlike A^-1
+            out[:, i] = self.signal_var[i] - np.sum(w * w, axis=0)
+        out = np.maximum(out, 0.0)
+        return out + self.noise_var if include_noise else out
+
+    # ---- the dense GP, for plots and checks ------------------------------------------------
+    def dense_mean(self, axis: int, v: np.ndarray) -> np.ndarray:
+        n = int(self.dense_count[axis])
+        d = np.asarray(v, float)[:, None] - self.dense_x[axis, None, :n]
+        k = self.signal_var[axis] * np.exp(d * d * self._nhl2[axis, 0])
+        return k @ self.dense_alpha[axis, :n] + self.mean[axis]
+
+    def dense_var(self, axis: int, v: np.ndarray) -> np.ndarray:
+        n = int(self.dense_count[axis])
+        d = self.dense_x[axis, :n, None] - np.asarray(v, float)[None, :]
+        k = self.signal_var[axis] * np.exp(d * d * self._nhl2[axis, 0])
+        w = np.linalg.solve(self.dense_chol[axis, :n, :n], k)
+        return np.maximum(self.signal_var[axis] - np.sum(w * w, axis=0), 0.0)
+
+    def dense_training_points(self, axis: int) -> np.ndarray:
+        return self.dense_x[axis, : int(self.dense_count[axis])]
+
+    def hyper(self, axis: int) -> RBFHyper:
+        return RBFHyper(float(self.lengthscale[axis]), float(self.signal_var[axis]),
+                        float(self.noise_var[axis]), float(self.mean[axis]))
+
+    # ---- files -----------------------------------------------------------------------------
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "Z": self.Z, "alpha": self.alpha, "count": self.count, "A_chol": self.A_chol,
+            "lengthscale": self.lengthscale, "signal_var": self.signal_var,
+            "noise_var": self.noise_var, "prior_mean": self.mean,
+            "pseudo_targets": self.pseudo_targets, "pseudo_noise": self.pseudo_noise,
+            "dense_x": self.dense_x, "dense_alpha": self.dense_alpha,
+            "dense_count": self.dense_count, "dense_chol": self.dense_chol,
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# Model file: npz, plain arrays + a JSON metadata string; verified on load
+# ----------------------------------------------------------------------------------------------
+# Schema (version 1). M = inducing points (padded), Nd = dense points (padded), per axis x, y, z:
+#   format (str), version (int), metadata (str, JSON: TrainInfo + content_sha256)
+#   Z (3,M), alpha (3,M), count (3,) int, A_chol (3,M,M)       sparse GP: mean; Cholesky of A for var
+#   lengthscale, signal_var, noise_var, prior_mean (3,)         shared hyperparameters
+#   pseudo_targets, pseudo_noise (3,M)                          dense posterior at Z
+#   dense_x, dense_alpha (3,Nd), dense_count (3,), dense_chol (3,Nd,Nd)   the dense GP
+#   check_v (K,3), check_mean (K,3), check_var (K,3)            reference predictions
+_SHAPES = {  # name -> shape pattern; "M", "N", "K" are consistent symbols
+    "Z": (3, "M"), "alpha": (3, "M"), "count": (3,), "A_chol": (3, "M", "M"),
+    "lengthscale": (3,), "signal_var": (3,), "noise_var": (3,), "prior_mean": (3,),
+    "pseudo_targets": (3, "M"), "pseudo_noise": (3, "M"),
+    "dense_x": (3, "N"), "dense_alpha": (3, "N"), "dense_count": (3,), "dense_chol": (3, "N", "N"),
+    "check_v": ("K", 3), "check_mean": ("K", 3), "check_var": ("K", 3),
+}
+CHECK_TOL = 1e-9
+
+
+def _content_hash(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def check_points(model: GPResidual, n: int = 16) -> np.ndarray:
+    """Deterministic check inputs spanning the inducing range of each axis (and a bit beyond)."""
+    lo = np.array([model.Z[i, : model.count[i]].min() for i in range(3)])
+    hi = np.array([model.Z[i, : model.count[i]].max() for i in range(3)])
+    s = np.linspace(-0.1, 1.1, n)[:, None]
+    return lo + s * (hi - lo)
+
+
+def save_model(model: GPResidual, path: str | Path) -> Path:
+    path = Path(path)
+    arrays = dict(model.arrays())
+    cv = check_points(model)
+    arrays.update(check_v=cv, check_mean=model.predict_batch(cv), check_var=model.variance_batch(cv))
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    meta = asdict(model.info) | {"content_sha256": _content_hash(arrays)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        np.savez(f, format=np.array(MODEL_FORMAT), version=np.array(MODEL_VERSION),
+                 metadata=np.array(json.dumps(meta)), **arrays)
+    return path
+
+
+def load_model(path: str | Path) -> GPResidual:
+    """Load and verify a model file. Any problem raises GPModelError saying what to do."""
+    path = Path(path)
+    redo = "retrain it with `quadgp train DATASET -o MODEL`"
+    if not path.is_file():
+        raise GPModelError(f"GP model file {str(path)!r} does not exist; {redo}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
+        raise GPModelError(f"{path}: not a readable npz GP model file ({exc}); {redo}") from exc
+    fmt = str(data.pop("format", ""))
+    if fmt != MODEL_FORMAT:
+        raise GPModelError(f"{path}: not a quadgp GP model (format {fmt!r}, expected {MODEL_FORMAT!r})")
+    version = int(data.pop("version", -1))
+    if version != MODEL_VERSION:
+        raise GPModelError(f"{path}: GP model file version {version}, this quadgp reads version "
+                           f"{MODEL_VERSION}; {redo}")
+    try:
+        meta = json.loads(str(data.pop("metadata")))
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise GPModelError(f"{path}: metadata missing or not JSON ({exc}); {redo}") from exc
+    _check_shapes(path, data)
+    if _content_hash(data) != meta.get("content_sha256"):
+        raise GPModelError(f"{path}: arrays do not match the file's content hash (corrupted or edited); {redo}")
+    stored_hash = meta.pop("content_sha256")
+    known = {f for f in TrainInfo.__dataclass_fields__}
+    info = TrainInfo(**{k: v for k, v in meta.items() if k in known})
+    model = GPResidual(data["Z"], data["alpha"], data["count"], data["A_chol"], data["lengthscale"],
+                       data["signal_var"], data["noise_var"], data["prior_mean"], data["dense_x"],
+                       data["dense_alpha"], data["dense_count"], data["dense_chol"],
+                       data["pseudo_targets"], data["pseudo_noise"], info)
+    model.content_sha256 = stored_hash
+    err_m = np.max(np.abs(model.predict_batch(data["check_v"]) - data["check_mean"]))
+    err_v = np.max(np.abs(model.variance_batch(data["check_v"]) - data["check_var"]))
+    if not (err_m <= CHECK_TOL and err_v <= CHECK_TOL):
+        raise GPModelError(f"{path}: predictions differ from the stored checks by {max(err_m, err_v):.3g} "
+                           f"(> {CHECK_TOL}); the file or this code is inconsistent; {redo}")
+    return model
+
+
+def _check_shapes(path: Path, data: dict[str, np.ndarray]) -> None:
+    missing = sorted(set(_SHAPES) - set(data))
+    if missing:
+        raise GPModelError(f"{path}: missing arrays {missing}: not a complete version-{MODEL_VERSION} GP model")
+    sym: dict[str, int] = {}
+    for name, pattern in _SHAPES.items():
+        a = data[name]
+        ok = a.ndim == len(pattern) and a.dtype.kind in "fi"
+        for dim, p in zip(a.shape, pattern) if ok else ():
+            if isinstance(p, int):
+                ok &= dim == p
+            else:
+                ok &= sym.setdefault(p, dim) == dim
+        if not ok:
+            raise GPModelError(f"{path}: array {name!r} has shape {a.shape} dtype {a.dtype}, "
+                               f"expected {pattern} numeric (inconsistent or foreign model file)")
+        if not np.all(np.isfinite(a)):
+            raise GPModelError(f"{path}: array {name!r} contains NaN or inf")
+    M, N = sym["M"], sym["N"]
+    if np.any(data["count"] < 1) or np.any(data["count"] > M) or np.any(data["dense_count"] > N):
+        raise GPModelError(f"{path}: point counts out of range")
+    if np.any(data["lengthscale"] <= 0) or np.any(data["signal_var"] <= 0) or np.any(data["noise_var"] < 0):
+        raise GPModelError(f"{path}: non-positive hyperparameters")
+
+
+def default_model_path() -> Path:
+    return DATA_DIR / DEFAULT_MODEL
+
+
+def describe(model: GPResidual) -> str:
+    """A short human-readable summary (for `quadgp train` and logs)."""
+    lines = []
+    for i, ax in enumerate(AXES):
+        lines.append(f"  {ax}: l={model.lengthscale[i]:.3g} m/s  sf={math.sqrt(model.signal_var[i]):.3g}  "
+                     f"sn={math.sqrt(model.noise_var[i]):.3g} m/s^2  m={model.mean[i]:+.3g}  "
+                     f"inducing={model.count[i]}  dense={model.dense_count[i]}")
+    return "\n".join(lines)

@@ -1,0 +1,130 @@
+"""Eq. (8) labels from consecutive states, the dataset file, and train/plot commands on it."""
+import numpy as np
+import pytest
+
+from models import quaternion as quat
+from models.dataset import (DatasetError, compute_labels, load_dataset, samples_from_log, save_dataset,
+                            to_body)
+from models.dynamics import Q, V, W, NominalModel, hover_state
+from models.params import load_params
+
+PARAMS = load_params("hummingbird")
+NOM = NominalModel(PARAMS)
+DRAG = np.array([-0.35, -0.25, -0.05])  # a known body-frame residual: linear drag, per axis
+
+
+def residual(x):
+    return DRAG * quat.rotate_inv(x[Q], x[V])
+
+
+def fly(n=300, dt=0.02, seed=0, spin=True):
+    """A wandering flight of the nominal model plus the known residual (the 'true' vehicle)."""
+    rng = np.random.default_rng(seed)
+    x = hover_state((0, 0, 2))
+    x[V] = [3.0, -1.0, 0.5]
+    x[Q] = quat.from_euler(0.15, -0.2, 0.4)
+    xs, us = [], []
+    for k in range(n):
+        u = NOM.u_hover * (1 + 0.1 * rng.standard_normal(4)) if spin else NOM.u_hover * 1.02
+        xs.append(x.copy())
+        us.append(u)
+        x = NOM.rk4(x, u, dt, residual(x))
+        x[Q] = quat.normalize(x[Q])
+    return np.arange(n) * dt, np.array(xs), np.array(us)
+
+
+def test_to_body_matches_quaternion_module():
+    rng = np.random.default_rng(0)
+    q = np.array([quat.normalize(rng.standard_normal(4)) for _ in range(20)])
+    v = rng.standard_normal((20, 3))
+    expect = np.array([quat.rotate_inv(qi, vi) for qi, vi in zip(q, v)])
+    assert np.allclose(to_body(q, v), expect, atol=1e-12)
+
+
+def test_labels_recover_the_known_residual_exactly_without_rotation():
+    t, x, u = fly(100, spin=False)
+    assert np.allclose(x[:, W], 0)  # equal thrusts: the body rates stay zero
+    lab = compute_labels(NOM, x[:-1], x[1:], u[:-1], np.diff(t))
+    assert np.allclose(lab.label, residual_batch(x[:-1]), atol=1e-9)
+
+
+def test_labels_recover_the_known_residual_while_rotating():
+    t, x, u = fly(300)
+    lab = compute_labels(NOM, x[:-1], x[1:], u[:-1], np.diff(t))
+    truth = residual_batch(x[:-1])
+    # d is applied as R(q(t)) d over the step, the label rotates with q_k: they differ by about
+    # |d| * (rotation angle over the step) / 2; allow twice that
+    angle = 0.02 * np.maximum(np.linalg.norm(x[:-1, W], axis=1), np.linalg.norm(x[1:, W], axis=1))
+    assert angle.max() > 0.01  # the test flight really rotates
+    err = np.linalg.norm(lab.label - truth, axis=1)
+    assert np.all(err <= np.linalg.norm(truth, axis=1) * angle + 1e-9)
+    assert np.allclose(lab.v_body, to_body(x[:-1, Q], x[:-1, V]))
+
+
+def residual_batch(x):
+    return np.array([residual(xi) for xi in x])
+
+
+def test_samples_from_log_drops_gaps_and_invalid_steps():
+    t, x, u = fly(60)
+    t = t.copy()
+    t[30:] += 0.5  # a gap between steps 29 and 30
+    valid = np.ones(60, bool)
+    valid[10] = False  # samples 9->10 and 10->11 must go
+    ds = samples_from_log(NOM, t, x, u, x_true=x, valid=valid, flight=3)
+    kept = {int(np.flatnonzero(t == tk)[0]) for tk in ds.t}
+    assert 9 not in kept and 10 not in kept and 29 not in kept and 59 not in kept
+    assert len(ds) == 59 - 3
+    assert np.all(ds.flight == 3)
+    assert np.allclose(ds.est.label, ds.truth.label)
+    with pytest.raises(ValueError, match="shapes"):
+        samples_from_log(NOM, t, x[:, :12], u)
+
+
+def test_file_roundtrip_and_errors(tmp_path):
+    t, x, u = fly(50)
+    rng = np.random.default_rng(5)
+    noisy = x + 1e-3 * rng.standard_normal(x.shape)
+    ds = samples_from_log(NOM, t, noisy, u, x_true=x)
+    ds.metadata = {"params": "hummingbird", "noise": "test"}
+    path = save_dataset(ds, tmp_path / "d.npz")
+    back = load_dataset(path)
+    assert len(back) == len(ds) and back.metadata["params"] == "hummingbird"
+    assert "convention" in back.metadata
+    assert np.array_equal(back.label, ds.label) and np.array_equal(back.truth.label, ds.truth.label)
+    with pytest.raises(DatasetError, match="does not exist"):
+        load_dataset(tmp_path / "none.npz")
+    (tmp_path / "bad.npz").write_bytes(path.read_bytes()[:100])
+    with pytest.raises(DatasetError, match="not a readable npz"):
+        load_dataset(tmp_path / "bad.npz")
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    data["label"] = data["label"][:, :2]
+    np.savez(tmp_path / "shape.npz", **data)
+    with pytest.raises(DatasetError, match="'label' has shape"):
+        load_dataset(tmp_path / "shape.npz")
+
+
+def test_train_and_plot_commands_recover_the_drag(tmp_path):
+    """End to end: flights of a vehicle with known drag -> file -> `quadgp train` -> `plot gp`."""
+    from models.dataset import concatenate
+    from models.gp import load_model
+    from tools.cli import main
+
+    parts = []
+    for s in range(4):
+        t, x, u = fly(400, seed=s)
+        parts.append(samples_from_log(NOM, t, x, u, x_true=x, flight=s))
+    ds = concatenate(parts, {"params": "hummingbird", "noise": "none"})
+    path = save_dataset(ds, tmp_path / "d.npz")
+    out = tmp_path / "m.npz"
+    rc = main(["train", str(path), "-o", str(out), "--n-dense", "100", "--restarts", "1", "--holdout", "3"])
+    assert rc == 0
+    model = load_model(out)
+    assert model.info.params == "hummingbird" and len(model.info.dataset_sha256) == 64
+    held = ds.select(ds.flight == 3)
+    pred = model.predict_batch(held.v_body)
+    assert np.abs(pred - held.label).max() < 0.05 * np.abs(held.label).max() + 0.02
+    png = tmp_path / "fig4.png"
+    assert main(["plot", "gp", str(out), str(path), "-o", str(png)]) == 0
+    assert png.stat().st_size > 10_000

@@ -1,0 +1,213 @@
+"""GP residual models: recovery of a known function, evaluator agreement, model files."""
+import json
+import zipfile
+
+import casadi as ca
+import numpy as np
+import pytest
+import torch
+
+from models.gp import (CHECK_TOL, FitSettings, GPModelError, TrainInfo, bin_medians, explained_variance,
+                       load_model, save_model, train_gp_residual)
+
+torch.set_num_threads(1)
+
+# three different shapes, so a mixed-up axis cannot pass
+TRUE = (lambda v: -0.4 * v, lambda v: 0.6 * np.sin(0.8 * v), lambda v: 0.05 * v**2 - 0.3)
+NOISE = 0.15
+FAST = FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100)
+
+
+def truth(v):
+    return np.stack([TRUE[i](v[:, i]) for i in range(3)], axis=1)
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(1)
+    v = rng.uniform(-6, 6, (4000, 3))
+    return v, truth(v) + NOISE * rng.standard_normal(v.shape)
+
+
+@pytest.fixture(scope="module")
+def model(data):
+    return train_gp_residual(*data, FAST, TrainInfo(params="test", noise=f"{NOISE}"))
+
+
+def interior_grid(n=200):
+    g = np.linspace(-5.5, 5.5, n)
+    return np.stack([g, g[::-1], np.roll(g, 7)], axis=1)
+
+
+def test_recovers_known_function(model):
+    G = interior_grid()
+    err = model.predict_batch(G) - truth(G)
+    # medians of ~27 samples have noise ~0.15*1.25/sqrt(27) = 0.036; the GP averages further
+    assert np.sqrt(np.mean(err**2, axis=0)).max() < 0.04
+    assert np.abs(err).max() < 0.12
+    for i in range(3):  # the dense GP, too, and the sparse one imitates it
+        dense = model.dense_mean(i, G[:, i])
+        assert np.abs(dense - truth(G)[:, i]).max() < 0.12
+        assert np.abs(dense - model.predict_batch(G)[:, i]).max() < 0.05
+
+
+def test_learned_noise_is_the_noise_of_the_bin_medians(model):
+    # the dense GP's training points are medians of ~27 samples: noise std ~ 1.25*0.15/sqrt(27)
+    sn = np.sqrt(model.noise_var)
+    assert np.all((sn > 0.015) & (sn < 0.08)), sn
+
+
+def test_explains_label_variance_on_fresh_data(model):
+    rng = np.random.default_rng(99)
+    v = rng.uniform(-6, 6, (3000, 3))
+    a = truth(v) + NOISE * rng.standard_normal(v.shape)
+    r2 = explained_variance(model.predict_batch(v), a)
+    best = explained_variance(truth(v), a)  # the noise caps what any model can explain
+    assert np.all(r2 > best - 0.01), (r2, best)
+
+
+def test_each_axis_depends_only_on_its_own_velocity(model):
+    v = np.array([1.0, -2.0, 0.5])
+    base = model.predict(v)
+    for i in range(3):
+        w = v.copy()
+        w[i] += 1.0
+        changed = model.predict(w) != base
+        assert changed[i] and changed.sum() == 1
+
+
+def test_evaluators_agree(model):
+    rng = np.random.default_rng(3)
+    V = np.concatenate([rng.uniform(-12, 12, (300, 3)), interior_grid(50)])
+    batch = model.predict_batch(V)
+    single = np.array([model.predict(v) for v in V])
+    sx = ca.SX.sym("v", 3)
+    mx = ca.MX.sym("v", 3)
+    f_sx = ca.Function("f", [sx], [model.casadi(sx)]).map(len(V))
+    f_mx = ca.Function("f", [mx], [model.casadi(mx)])
+    cas_sx = np.array(f_sx(V.T)).T
+    cas_mx = np.array([np.array(f_mx(v)).ravel() for v in V[:30]])
+    assert np.abs(single - batch).max() <= 1e-9
+    assert np.abs(cas_sx - batch).max() <= 1e-9
+    assert np.abs(cas_mx - batch[:30]).max() <= 1e-9
+    assert model.predict(V[0]).shape == (3,)
+    with pytest.raises(ValueError):
+        model.predict_batch(V[:, :2])
+
+
+def test_variance_small_near_data_and_prior_far_away(model):
+    near = model.variance_batch(interior_grid(20))
+    far = model.variance_batch(100 * model.lengthscale[None, :])
+    assert np.all(near >= 0) and np.all(far >= 0)
+    assert np.all(near.max(axis=0) < 0.05 * model.signal_var)
+    assert np.allclose(far[0], model.signal_var, rtol=1e-6)
+    noisy = model.variance_batch(interior_grid(20), include_noise=True)
+    assert np.allclose(noisy - near, model.noise_var)
+
+
+def test_bin_medians_reject_label_outliers():
+    x = np.repeat(np.arange(10.0), 11)
+    y = np.zeros_like(x)
+    y[::11] = 1e3  # one wild label per bin
+    xm, ym = bin_medians(x, y, 10)
+    assert np.allclose(xm, np.arange(10.0)) and np.allclose(ym, 0.0)
+
+
+# ---- model files -------------------------------------------------------------------------------
+def test_roundtrip(model, tmp_path):
+    path = save_model(model, tmp_path / "m.npz")
+    back = load_model(path)
+    V = interior_grid(30)
+    assert np.array_equal(back.predict_batch(V), model.predict_batch(V))
+    assert np.array_equal(back.variance_batch(V), model.variance_batch(V))
+    assert back.info.params == "test" and back.info.settings["n_dense"] == 150
+    assert len(back.info.summary) == 3
+    with np.load(path, allow_pickle=False) as z:  # plain data: loads without pickles
+        assert set(z.files) >= {"format", "version", "metadata", "Z", "alpha"}
+
+
+def _rewrite(src, dst, **changes):
+    with np.load(src, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    data.update(changes)
+    np.savez(dst, **data)
+    return dst
+
+
+def test_rejects_missing_and_garbage_files(tmp_path):
+    with pytest.raises(GPModelError, match="does not exist.*quadgp train"):
+        load_model(tmp_path / "nope.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip at all")
+    with pytest.raises(GPModelError, match="not a readable npz"):
+        load_model(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", a=np.zeros(3))
+    with pytest.raises(GPModelError, match="not a quadgp GP model"):
+        load_model(tmp_path / "other.npz")
+
+
+def test_rejects_truncated_and_bitflipped_files(model, tmp_path):
+    path = save_model(model, tmp_path / "m.npz")
+    raw = path.read_bytes()
+    (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(GPModelError):
+        load_model(tmp_path / "cut.npz")
+    # flip a byte inside the stored alpha array (npz is an uncompressed zip: CRC catches it)
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("alpha.npy")
+    flipped = bytearray(raw)
+    flipped[info.header_offset + 30 + len(info.filename) + info.extra.__len__() + 200] ^= 0xFF
+    (tmp_path / "flip.npz").write_bytes(bytes(flipped))
+    with pytest.raises(GPModelError):
+        load_model(tmp_path / "flip.npz")
+
+
+def test_rejects_edited_wrong_version_and_wrong_shape(model, tmp_path):
+    path = save_model(model, tmp_path / "m.npz")
+    with np.load(path, allow_pickle=False) as z:
+        alpha = z["alpha"].copy()
+        Z = z["Z"]
+    alpha[0, 3] += 1e-3  # a plausible, silent edit: only the content hash can see it
+    with pytest.raises(GPModelError, match="content hash"):
+        load_model(_rewrite(path, tmp_path / "edit.npz", alpha=alpha))
+    with pytest.raises(GPModelError, match="version 7.*reads version 1"):
+        load_model(_rewrite(path, tmp_path / "v7.npz", version=np.array(7)))
+    with pytest.raises(GPModelError, match="'Z' has shape"):
+        load_model(_rewrite(path, tmp_path / "shape.npz", Z=Z[:2]))
+    with pytest.raises(GPModelError, match="missing arrays"):
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files if k != "A_chol"}
+        np.savez(tmp_path / "miss.npz", **data)
+        load_model(tmp_path / "miss.npz")
+
+
+def test_rejects_consistent_file_whose_predictions_disagree(model, tmp_path):
+    """A file that is internally consistent (hash recomputed) but whose checks disagree."""
+    from models.gp import _content_hash
+
+    path = save_model(model, tmp_path / "m.npz")
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    data["check_mean"] = data["check_mean"] + 10 * CHECK_TOL
+    arrays = {k: v for k, v in data.items() if k not in ("format", "version", "metadata")}
+    meta = json.loads(str(data["metadata"]))
+    meta["content_sha256"] = _content_hash(arrays)
+    data["metadata"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "bad.npz", **data)
+    with pytest.raises(GPModelError, match="differ from the stored checks"):
+        load_model(tmp_path / "bad.npz")
+
+
+def test_implements_the_residual_model_protocol(model):
+    from models.residual import ResidualModel
+
+    assert isinstance(model, ResidualModel)
+    assert model.variance_batch(np.zeros((4, 3))).shape == (4, 3)
+
+
+def test_bench_command_reports_agreement(model, tmp_path, capsys):
+    from tools.cli import main
+
+    path = save_model(model, tmp_path / "m.npz")
+    assert main(["bench-gp", str(path), "-n", "500", "--repeat", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "max |casadi - batch|" in out and "DISAGREE" not in out

@@ -1,0 +1,112 @@
+"""`quadgp bench-gp [MODEL]`: speed and agreement of the three GP evaluators of one loaded model.
+
+Budgets (issue 6): single point (node 0, all three axes) <= 20 us, batched 10,000 points
+<= 50 ms, the three evaluators agree to 1e-9. Times are measured here, never asserted in tests.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+DESCRIPTION = __doc__.splitlines()[0].split(": ", 1)[1]
+BUDGET_SINGLE_US, BUDGET_BATCH_MS, BUDGET_AGREE = 20.0, 50.0, 1e-9
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", nargs="?", default=None, metavar="MODEL",
+                   help="GP model file (default: the shipped default model)")
+    p.add_argument("--synthetic", action="store_true",
+                   help="bench a model trained here on synthetic drag-like data instead of a file")
+    p.add_argument("-n", "--points", type=int, default=10_000, help="points for the batched evaluator")
+    p.add_argument("--repeat", type=int, default=7, help="timing repeats (the best is reported)")
+    p.add_argument("--strict", action="store_true", help="exit 1 when a time budget is missed too")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def load(args):
+    from models.gp import FitSettings, load_model, train_gp_residual
+
+    if args.synthetic:
+        import numpy as np
+        import torch
+
+        torch.set_num_threads(1)
+        rng = np.random.default_rng(args.seed)
+        v = rng.uniform(-10, 10, (4000, 3))
+        a = -0.3 * v + 0.02 * v * np.abs(v) + 0.2 * rng.standard_normal(v.shape)
+        return train_gp_residual(v, a, FitSettings(restarts=2)), "synthetic"
+    if args.model is None:
+        from models.gp import default_model_path
+
+        return load_model(default_model_path()), str(default_model_path())
+    return load_model(args.model), args.model
+
+
+def measure(model, n: int, repeat: int, seed: int = 0) -> dict:
+    import casadi as ca
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    lo = np.array([model.Z[i, : model.count[i]].min() for i in range(3)])
+    hi = np.array([model.Z[i, : model.count[i]].max() for i in range(3)])
+    span = hi - lo
+    V = lo - 0.2 * span + rng.random((n, 3)) * 1.4 * span  # the data range and some way beyond
+    v0 = V[0].copy()
+    calls = 20_000
+    single = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            model.predict(v0)
+        single.append((time.perf_counter() - t0) / calls)
+    batch = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        model.predict_batch(V)
+        batch.append(time.perf_counter() - t0)
+    sym = ca.SX.sym("v", 3)
+    f = ca.Function("gp", [sym], [model.casadi(sym)])
+    t0 = time.perf_counter()
+    for _ in range(2000):
+        f(v0)
+    cas_call = (time.perf_counter() - t0) / 2000
+    ref = model.predict_batch(V)
+    one = np.array([model.predict(v) for v in V])
+    cas = np.array(f.map(n)(V.T)).T
+    return {
+        "single_us": 1e6 * min(single),
+        "batch_ms": 1e3 * min(batch),
+        "casadi_call_us": 1e6 * cas_call,
+        "agree_single_batch": float(np.abs(one - ref).max()),
+        "agree_casadi_batch": float(np.abs(cas - ref).max()),
+        "n": n,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from models.gp import GPModelError
+
+    try:
+        model, name = load(args)
+    except GPModelError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    r = measure(model, args.points, args.repeat, args.seed)
+    ok = lambda good: "ok" if good else "OVER BUDGET"
+    agree = max(r["agree_single_batch"], r["agree_casadi_batch"])
+    print(f"GP evaluators of {name} (inducing points per axis: {model.count.tolist()})")
+    print(f"  numpy single point, 3 axes : {r['single_us']:8.2f} us   (budget {BUDGET_SINGLE_US:g} us)  "
+          f"{ok(r['single_us'] <= BUDGET_SINGLE_US)}")
+    print(f"  numpy batched, {r['n']} pts  : {r['batch_ms']:8.2f} ms   (budget {BUDGET_BATCH_MS:g} ms)  "
+          f"{ok(r['batch_ms'] <= BUDGET_BATCH_MS)}")
+    print(f"  CasADi Function call       : {r['casadi_call_us']:8.2f} us   (for reference; in the MPC it is "
+          f"part of the solver's expression graph)")
+    print(f"  max |single - batch|       : {r['agree_single_batch']:.2e}")
+    print(f"  max |casadi - batch|       : {r['agree_casadi_batch']:.2e}   (budget {BUDGET_AGREE:g})  "
+          f"{'ok' if agree <= BUDGET_AGREE else 'DISAGREE'}")
+    if agree > BUDGET_AGREE:
+        return 1
+    if args.strict and (r["single_us"] > BUDGET_SINGLE_US or r["batch_ms"] > BUDGET_BATCH_MS):
+        return 1
+    return 0
