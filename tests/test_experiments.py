@@ -102,3 +102,16 @@ def test_sweep_command_writes_png(tmp_path, capsys):
 def test_sweep_rejects_bad_speeds(capsys):
     assert main(["sweep", "--backend", "synthetic", "--speeds", "0,3", "--no-progress"]) == 2
     assert "positive" in capsys.readouterr().err
+
+
+def test_results_command_writes_page_and_figures(tmp_path):
+    out = tmp_path / "docs"
+    assert main(["results", "--backend", "synthetic", "--out-dir", str(out), "--seeds", "2", "--sweep-seeds", "1",
+                 "--speeds", "2,8", "--workers", "1", "--no-progress"]) == 0
+    text = (out / "results.md").read_text()
+    for needle in ("quadgp results", "## Table I", "Fig. 5", "cores", "python", "SYNTHETIC"):
+        assert needle in text
+    for png in ("fig5_sweep.png", "flight.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    flights = json.loads((out / "results_table.json").read_text())
+    assert len(flights) == 2 * 3 * 2 and flights[0]["solve_times"]

@@ -133,12 +133,13 @@ class FlightResult:
     def ok(self) -> bool:
         return not self.error
 
-    def to_dict(self, with_arrays: bool = False) -> dict[str, Any]:
+    def to_dict(self, with_arrays: bool = False, with_trace: bool = False) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("spec", "solve_times", "trace")}
         d["spec"] = asdict(self.spec)
         d["spec"]["options"] = dict(self.spec.options)
         if with_arrays:
             d["solve_times"] = list(self.solve_times)
+        if with_trace:
             if self.trace is not None:
                 d["trace"] = {k: np.asarray(v).tolist() for k, v in self.trace.items()}
         return d

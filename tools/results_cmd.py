@@ -1,0 +1,245 @@
+"""`quadgp results`: regenerate docs/results.md and its figures in one command.
+
+Runs `quadgp table` (Table I) and `quadgp sweep` (Fig. 5), draws a flight plot from the table's
+flights and the GP figure (Fig. 4, `quadgp plot gp`), and writes the page with the machine it
+ran on, the date, the versions and the exact command.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+from dataclasses import replace
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tools import experiments as ex
+from tools import sweep_cmd, table_cmd
+
+DESCRIPTION = ("Regenerate the results page (docs/results.md) and its figures: Table I, Fig. 4, "
+               "Fig. 5 and a flight plot, all measured in this run.")
+
+REPO = Path(__file__).resolve().parent.parent
+PACKAGES = ("numpy", "casadi", "torch", "pymavlink", "jsbsim", "filterpy", "matplotlib", "ray", "quadgp")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out-dir", type=Path, default=REPO / "docs", help="where results.md and the PNGs go")
+    parser.add_argument("--backend", choices=list(ex.BACKENDS), default="processes",
+                        help="flight backend (see `quadgp table --help`)")
+    parser.add_argument("--model", default=None, help="GP model for gp-full and gp-ref (default: bundled)")
+    parser.add_argument("--model-noisy", default=None, help="GP model for the noisy flights (default: --model)")
+    parser.add_argument("--dataset", nargs="*", default=None,
+                        help="data set file(s) shown in Fig. 4 (default: the bundled one, if any)")
+    parser.add_argument("--params", default="hummingbird", help="vehicle parameter set")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds of the table")
+    parser.add_argument("--sweep-seeds", type=int, default=2, help="seeds per point of the sweep")
+    parser.add_argument("--speeds", default="2,4,6,8,10,12", help="sweep peak reference speeds, m/s")
+    parser.add_argument("--max-speed", type=float, default=ex.PAPER_MAX_SPEED, help="table speed, m/s")
+    parser.add_argument("--executor", choices=list(ex.EXECUTORS), default="local", help="for the sweep")
+    parser.add_argument("--workers", type=int, default=2, help="parallel flights of the sweep "
+                        "(the table always flies one at a time, so its timings compare)")
+    parser.add_argument("--ray-address", default=None, help="Ray cluster address for the sweep")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _sub_args(module: Any, argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    module.configure(p)
+    return p.parse_args(argv)
+
+
+def _common(args: argparse.Namespace) -> list[str]:
+    argv = ["--backend", args.backend, "--params", args.params]
+    for flag, value in (("--model", args.model), ("--model-noisy", args.model_noisy)):
+        if value:
+            argv += [flag, value]
+    if args.no_progress:
+        argv.append("--no-progress")
+    return argv
+
+
+def table_args(args: argparse.Namespace) -> argparse.Namespace:
+    return _sub_args(table_cmd, _common(args) + ["--seeds", str(args.seeds), "--max-speed", str(args.max_speed),
+                                                 "--workers", "1", "--save", str(args.out_dir / "results_table.json")])
+
+
+def sweep_args(args: argparse.Namespace) -> argparse.Namespace:
+    argv = _common(args) + ["--seeds", str(args.sweep_seeds), "--speeds", args.speeds, "--executor", args.executor,
+                            "--workers", str(args.workers), "--plot", str(args.out_dir / "fig5_sweep.png")]
+    if args.ray_address:
+        argv += ["--ray-address", args.ray_address]
+    return _sub_args(sweep_cmd, argv)
+
+
+# --------------------------------------------------------------------------------------------
+# The machine
+# --------------------------------------------------------------------------------------------
+def machine_info() -> dict[str, Any]:
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
+        "python": platform.python_version(), "packages": versions,
+        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+        "git_commit": _git("rev-parse", "HEAD"), "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+    }
+
+
+def _git(*argv: str) -> str:
+    try:
+        return subprocess.run(["git", *argv], cwd=REPO, capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------
+def flight_plot(results: list[ex.FlightResult], noise: str, seed: int, path: Path) -> Path | None:
+    """xy path against the reference and |error| over time, one flight per controller."""
+    flights = [r for r in results if r.ok and r.trace is not None and r.spec.noise == noise and r.spec.seed == seed]
+    if not flights:
+        return None
+    import matplotlib  # noqa: PLC0415
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+    fig, (ax_xy, ax_e) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [1.2, 1]})
+    ref = flights[0].trace
+    ax_xy.plot(ref["p_ref"][:, 0], ref["p_ref"][:, 1], color="tab:blue", lw=2.5, alpha=0.4, label="reference")
+    for r in flights:
+        tr, c = r.trace, r.spec.controller
+        color = sweep_cmd.COLORS.get(c)
+        ax_xy.plot(tr["p"][:, 0], tr["p"][:, 1], color=color, lw=1, label=c)
+        err = np.linalg.norm(tr["p_ref"] - tr["p"], axis=1)
+        ax_e.plot(tr["t"], err * 1e3, color=color, lw=1, label=f"{c}: RMS {r.rms_error * 1e3:.1f} mm")
+    speed = ax_e.twinx()
+    speed.plot(ref["t"], np.linalg.norm(ref["v"], axis=1), color="tab:blue", lw=0.8, ls=":")
+    speed.set_ylabel("speed of the first flight [m/s] (dotted)")
+    ax_xy.set_xlabel("x [m]"), ax_xy.set_ylabel("y [m]"), ax_xy.set_aspect("equal", adjustable="datalim")
+    ax_xy.legend(fontsize=8), ax_xy.grid(alpha=0.3)
+    ax_e.set_xlabel("t [s]"), ax_e.set_ylabel("|p_ref - p| [mm]"), ax_e.legend(fontsize=8), ax_e.grid(alpha=0.3)
+    fig.suptitle(f"Lemniscate to {flights[0].spec.max_speed:g} m/s, noise {noise}, seed {seed}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def default_gp_files() -> tuple[str | None, list[str]]:
+    """The bundled GP model and data set in models/data/, if there are any."""
+    data = REPO / "models" / "data"
+    models = sorted(str(p) for p in data.glob("*.npz") if "model" in p.name or "gp" in p.name) if data.exists() else []
+    sets = sorted(str(p) for p in data.glob("*.npz") if "data" in p.name and str(p) not in models) if data.exists() else []
+    return (models[0] if models else None), sets[:1]
+
+
+def gp_figure(args: argparse.Namespace, path: Path) -> tuple[Path | None, str]:
+    model, sets = default_gp_files()
+    model = args.model or model
+    sets = args.dataset or sets
+    if not model or not sets:
+        return None, "no GP model and data set given or bundled in models/data/: pass --model and --dataset"
+    from tools.cli import main  # noqa: PLC0415
+    rc = main(["plot", "gp", model, *sets, "-o", str(path)])
+    return (path if rc == 0 else None), f"`quadgp plot gp {model} {' '.join(sets)}` (exit {rc})"
+
+
+# --------------------------------------------------------------------------------------------
+# The page
+# --------------------------------------------------------------------------------------------
+def _rel(path: Path | None, out_dir: Path) -> str | None:
+    return os.path.relpath(path, out_dir) if path else None
+
+
+def page(command: str, machine: dict[str, Any], table: table_cmd.TableReport, sweep: sweep_cmd.SweepReport,
+         figs: dict[str, Path | None], gp_note: str, out_dir: Path, started: str, minutes: float) -> str:
+    pk = ", ".join(f"{k} {v}" for k, v in machine["packages"].items())
+    lines = [
+        "# quadgp results: reproducing Choo & Kayacan, Table I and Fig. 5",
+        "",
+        "Generated by one command, from the repository root (all numbers on this page were measured by it):",
+        "",
+        f"    {command}",
+        "",
+        f"- date: {started} UTC, {minutes:.1f} min wall time",
+        f"- machine: {machine['cpu']}, {machine['cores']} cores, {machine['platform']}; "
+        f"load average at start {tuple(round(x, 2) for x in machine['load_average'] or ())}",
+        f"- python {machine['python']}; {pk}",
+        f"- git commit {machine['git_commit'] or 'unknown'}{' (with uncommitted changes)' if machine['git_dirty'] else ''}",
+        f"- flight backend `{table.backend}`; vehicle `{table.results[0].spec.params if table.results else '?'}`; "
+        f"GP model `{table.results[0].spec.model if table.results and table.results[0].spec.model else 'bundled default'}`",
+        "",
+        "## Table I",
+        "",
+        table.markdown(),
+        "",
+        "## Fig. 4: the GP residual model",
+        "",
+        f"![Fig. 4]({_rel(figs.get('fig4'), out_dir)})" if figs.get("fig4") else f"Not drawn: {gp_note}.",
+        "",
+        "## Fig. 5: tracking error against peak speed",
+        "",
+        f"![Fig. 5]({_rel(figs.get('fig5'), out_dir)})",
+        "",
+        sweep.markdown(),
+        "",
+        "## A flight",
+        "",
+        f"![flight]({_rel(figs.get('flight'), out_dir)})" if figs.get("flight") else "No flight trace was recorded.",
+        "",
+        "## Raw data",
+        "",
+        "Every flight's numbers (and solve times) are in `results_table.json` and `results_sweep.json` beside "
+        "this page.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    started = dt.datetime.now(dt.timezone.utc)
+    command = "quadgp results " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["results"] \
+        else "quadgp results"
+    machine = machine_info()
+    try:
+        targs = table_args(args)
+        specs = [replace(s, keep_trace=True) for s in table_cmd.build_specs(targs, [targs.max_speed], list(ex.NOISE_LEVELS))]
+        table = table_cmd.TableReport(args.max_speed, args.backend, table_cmd.execute(targs, specs, "table"))
+        sweep = sweep_cmd.run_sweep(sweep_args(args))
+    except ex.ExperimentError as exc:
+        print(f"quadgp results: {exc}", file=sys.stderr)
+        return 2
+    (args.out_dir / "results_sweep.json").write_text(json.dumps(sweep.to_dict(), indent=1, default=table_cmd._json_default))
+    figs = {"fig5": sweep.plot(args.out_dir / "fig5_sweep.png"),
+            "flight": flight_plot(table.results, "paper", 0, args.out_dir / "flight.png")}
+    figs["fig4"], gp_note = gp_figure(args, args.out_dir / "fig4_gp.png")
+    minutes = (dt.datetime.now(dt.timezone.utc) - started).total_seconds() / 60.0
+    text = page(command, machine, table, sweep, figs, gp_note, args.out_dir,
+                started.strftime("%Y-%m-%d %H:%M"), minutes)
+    (args.out_dir / "results.md").write_text(text)
+    print(f"wrote {args.out_dir / 'results.md'} and its figures")
+    failed = [r for r in table.results + sweep.results if not r.ok]
+    if failed:
+        print(f"{len(failed)} flight(s) failed; see the page", file=sys.stderr)
+    return 1 if failed else 0
