@@ -47,6 +47,11 @@ def rotate_world_to_body(q, v):
     )
 
 
+def is_resting(x13) -> bool:
+    """A state at or below the ground that is not moving up starts resting on it."""
+    return x13[2] <= GROUND_Z and x13[9] <= 0.0
+
+
 def level_quaternion(q) -> tuple[float, float, float, float]:
     """The level attitude with the same heading (yaw) as q."""
     qw, qx, qy, qz = q
@@ -75,9 +80,10 @@ class NativeFDM:
         self.reset(None)
 
     # -- state -----------------------------------------------------------------------------
-    def reset(self, x13=None) -> None:
+    def reset(self, x13=None, thrusts=None) -> None:
         """x13 None: resting on the ground at the origin, level. A state at or below the ground
-        with no upward velocity also starts resting (clamped to the ground)."""
+        with no upward velocity also starts resting (clamped to the ground). ``thrusts`` is for
+        interface parity with JSBSimFDM (a one-step integrator needs no start-up history)."""
         if x13 is None:
             s = [0.0, 0.0, GROUND_Z, 1.0, 0.0, 0.0, 0.0] + [0.0] * 6
         else:
@@ -89,7 +95,7 @@ class NativeFDM:
                 raise ValueError("reset: the quaternion q = x[3:7] is zero")
             s[3:7] = [c / n for c in s[3:7]]
         self.state = s
-        self.on_ground = s[2] <= GROUND_Z and s[9] <= 0.0
+        self.on_ground = is_resting(s)
         if self.on_ground:
             self._settle()
 
@@ -98,6 +104,18 @@ class NativeFDM:
         s[2] = GROUND_Z
         s[3:7] = level_quaternion(s[3:7])
         s[7:13] = [0.0] * 6
+
+    def rates(self) -> tuple[float, float, float]:
+        """Body rates FLU, rad/s."""
+        s = self.state
+        return (s[10], s[11], s[12])
+
+    def air_velocity_body(self, wind_world=None) -> tuple[float, float, float]:
+        """Velocity relative to the air, body frame (wind None: still air)."""
+        s = self.state
+        v = (s[7], s[8], s[9]) if wind_world is None else (
+            s[7] - wind_world[0], s[8] - wind_world[1], s[9] - wind_world[2])
+        return rotate_world_to_body((s[3], s[4], s[5], s[6]), v)
 
     # -- dynamics --------------------------------------------------------------------------
     def _body_wrench(self, thrusts, force_b, torque_b):

@@ -24,7 +24,7 @@ from models.params import VehicleParams, load_params
 
 from .aero import AeroModel
 from .motors import MotorModel
-from .physics import NativeFDM, rotate_world_to_body
+from .physics import NativeFDM, is_resting
 from .rate_controller import RateController, RateGains
 from .sensors import Measurement, NoiseConfig, StateSensor
 from .wind import Wind, WindConfig
@@ -123,7 +123,9 @@ class Simulator:
     def reset(self, x13=None) -> None:
         """x13 None: resting on the ground at the origin. In the air the rate command starts at
         hover thrust and zero rates, the rotors spinning at hover."""
-        self.fdm.reset(x13)
+        airborne = x13 is not None and not is_resting(x13)
+        hover = self.params.hover_thrust if airborne else 0.0
+        self.fdm.reset(x13, thrusts=[hover] * 4)
         self._k = 0
         seq = np.random.SeedSequence(self.seed)
         s_sensor, s_wind = seq.spawn(2)
@@ -131,8 +133,6 @@ class Simulator:
         self.wind = (Wind(self.wind_config, self.dt, seed=int(s_wind.generate_state(1)[0]))
                      if self.wind_config is not None else None)
         self._wind_v = self.wind.velocity if self.wind else (0.0, 0.0, 0.0)
-        airborne = not self.fdm.on_ground
-        hover = self.params.hover_thrust if airborne else 0.0
         self.motors.reset([hover] * 4)
         self._mode = "rates"
         self._thrust_cmd = 4 * hover
@@ -159,16 +159,14 @@ class Simulator:
     def step(self) -> Measurement | None:
         """One physics step; returns the measurement if one fell due at the new time."""
         fdm, motors = self.fdm, self.motors
-        s = fdm.state
         if self._mode == "rates" and self._k % self._rc_every == 0:
-            motors.set_thrust_command(self.rate_controller.update(self._thrust_cmd, self._rates_cmd, s[10:13]))
+            motors.set_thrust_command(self.rate_controller.update(self._thrust_cmd, self._rates_cmd, fdm.rates()))
         motors.step()
+        wind = None
         if self.wind is not None:
-            self._wind_v = self.wind.step()
+            wind = self._wind_v = self.wind.step()
         if self._use_aero:
-            wv = self._wind_v
-            v_air = (s[7] - wv[0], s[8] - wv[1], s[9] - wv[2])
-            force, torque = self.aero.wrench(rotate_world_to_body(s[3:7], v_air), s[10:13], motors.state)
+            force, torque = self.aero.wrench(fdm.air_velocity_body(wind), fdm.rates(), motors.state)
             fdm.step(motors.thrusts(), force, torque)
         else:
             fdm.step(motors.thrusts())
