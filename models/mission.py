@@ -442,7 +442,7 @@ WPL_SUFFIXES = (".waypoints", ".txt")
 PLAN_SUFFIXES = (".plan",)
 
 
-def _format_of(path: Path) -> str:
+def file_format(path: Path) -> str:
     suffix = path.suffix.lower()
     if suffix in WPL_SUFFIXES:
         return "wpl"
@@ -463,7 +463,7 @@ def read_mission(path, mission_type: int = MissionType.MISSION) -> list[MissionI
 def read_mission_file(path, default_type: int = MissionType.MISSION) -> dict[int, list[MissionItem]]:
     """All item lists in a file, by mission type."""
     path = Path(path)
-    fmt = _format_of(path)
+    fmt = file_format(path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
@@ -476,7 +476,7 @@ def read_mission_file(path, default_type: int = MissionType.MISSION) -> dict[int
 def write_mission(path, items: Sequence[MissionItem], home: Home | None = None) -> None:
     """Write items (for .plan any mix of mission types; for WPL a single type) to path."""
     path = Path(path)
-    fmt = _format_of(path)
+    fmt = file_format(path)
     by_type = split_by_type(items)
     if fmt == "wpl":
         if len(by_type) > 1:

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "results": ("tools.results_cmd", "regenerate docs/results.md and its figures (table, Fig. 4, Fig. 5, a flight)"),
     "train": ("tools.train_cmd", "train the GP residual model (dense -> sparse GP per axis) from a dataset"),
     "plot": ("tools.plot_cmd", "make a figure: `plot gp` (the paper's Fig. 4), ..."),
+    "mission": ("tools.mission_cmd", "missions over the GCS link: upload FILE, download -o FILE, clear, check FILE"),
     "bench-gp": ("tools.bench_gp", "speed and agreement of the GP evaluators (single point, batched, CasADi)"),
 }
 
