@@ -1,0 +1,326 @@
+"""The offboard process's MAVLink link to the vehicle: the only offboard module that sees NED/FRD.
+
+What it does:
+- listens (default ``udpin:0.0.0.0:14540``, PX4's offboard API convention) and answers the peer
+  that talks to it; system 1, component 191 (onboard computer), MAVLink 2;
+- decodes ODOMETRY into :class:`offboard.estimator.Odometry` (ENU/FLU; velocity from a BODY_FRD
+  or LOCAL_NED child frame), tracks the vehicle's HEARTBEAT (armed, mode), EXTENDED_SYS_STATE
+  (landed state), STATUSTEXT and COMMAND_ACK;
+- sends SET_ATTITUDE_TARGET (body rates + thrust, type_mask 128), COMMAND_LONG, HEARTBEAT and
+  TIMESYNC acks;
+- paces the process on simulated time: :meth:`VehicleLink.wait_tick` returns when the telemetry
+  has reached the next tick (``t_last + period``), which in the SITL's lockstep mode is the sync
+  instant (docs/interfaces.md "Lockstep") and in real time simply the next control period;
+- writes every message received and sent to a ``.tlog`` (pymavlink's format: mavlogdump, MAVProxy);
+- can drop a share of the ODOMETRY packets at random, seeded (``drop_telemetry``), to test the
+  estimator under loss. It is test-only: the packet's time still paces the lockstep (the SITL
+  blocks at sync instants, so hiding the time would only stall it), only its content is lost.
+"""
+from __future__ import annotations
+
+import math
+import os
+import struct
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil is imported: MAVLink 2 framing
+from pymavlink import mavutil  # noqa: E402
+
+from models import frames  # noqa: E402
+from models import quaternion as quat  # noqa: E402
+
+from .estimator import Odometry  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+VEHICLE_SYSID, VEHICLE_COMPID = 1, 1
+OWN_SYSID, OWN_COMPID = 1, 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
+MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD = 1, 12
+
+# PX4 custom modes (main << 16 | sub << 24)
+MODE_OFFBOARD = 6 << 16
+MODE_HOLD = (4 << 16) | (3 << 24)
+MODE_LAND = (4 << 16) | (6 << 24)
+MODE_MISSION = (4 << 16) | (4 << 24)
+MODE_NAMES = {MODE_OFFBOARD: "OFFBOARD", MODE_HOLD: "HOLD", MODE_LAND: "LAND", MODE_MISSION: "MISSION",
+              (4 << 16) | (2 << 24): "TAKEOFF", (4 << 16) | (5 << 24): "RTL", 3 << 16: "POSCTL",
+              2 << 16: "ALTCTL", 7 << 16: "STABILIZED", 1 << 16: "MANUAL", 5 << 16: "ACRO"}
+LANDED_ON_GROUND = 1
+
+
+def mode_name(custom_mode: int | None) -> str:
+    if custom_mode is None:
+        return "unknown"
+    return MODE_NAMES.get(int(custom_mode), f"custom_mode {int(custom_mode):#010x}")
+
+
+class LinkError(RuntimeError):
+    """The vehicle cannot be reached or stopped talking."""
+
+
+@dataclass
+class VehicleStatus:
+    """What the vehicle last told us about itself."""
+
+    heartbeat_wall: float | None = None     # wall time of the last vehicle HEARTBEAT
+    armed: bool = False
+    custom_mode: int | None = None
+    landed_state: int | None = None
+    t: float | None = None                  # simulated time of the newest telemetry (s)
+    t_us: int | None = None
+    telemetry_wall: float | None = None     # wall time of the newest telemetry
+    sim_now_us: int | None = None           # the vehicle's clock from a TIMESYNC reply
+    bad_packets: int = 0
+    dropped: int = 0
+    odometry: int = 0
+    acks: dict = field(default_factory=dict)   # command id -> (result, wall time)
+
+    @property
+    def mode(self) -> str:
+        return mode_name(self.custom_mode)
+
+
+def decode_odometry(msg) -> Odometry | None:
+    """ODOMETRY (NED/FRD) -> Odometry (ENU/FLU). None for a child frame we do not understand."""
+    q_wire = np.asarray(msg.q, dtype=float)
+    q = frames.q_ned_frd_to_enu_flu(q_wire) if np.all(np.isfinite(q_wire)) else np.full(4, np.nan)
+    p = frames.ned_to_enu([msg.x, msg.y, msg.z])
+    vel = [msg.vx, msg.vy, msg.vz]
+    if msg.child_frame_id == MAV_FRAME_BODY_FRD:
+        v = quat.rotate(q, frames.frd_to_flu(vel)) if np.all(np.isfinite(q)) else np.full(3, np.nan)
+    elif msg.child_frame_id == MAV_FRAME_LOCAL_NED:
+        v = frames.ned_to_enu(vel)
+    else:
+        return None
+    w = frames.frd_to_flu([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
+    return Odometry(t=msg.time_usec * 1e-6, p=p, q=q, v=np.asarray(v, dtype=float), w=w)
+
+
+class VehicleLink:
+    """One MAVLink connection to the vehicle. See the module docstring."""
+
+    def __init__(self, url: str = "udpin:0.0.0.0:14540", *, max_collective_thrust: float,
+                 period: float = 0.02, tlog: str | None = None, drop_telemetry: float = 0.0,
+                 seed: int = 0, on_text=None):
+        if not 0.0 <= drop_telemetry < 1.0:
+            raise ValueError(f"drop_telemetry must be in [0, 1), got {drop_telemetry}")
+        try:
+            self.conn = mavutil.mavlink_connection(url, source_system=OWN_SYSID, source_component=OWN_COMPID,
+                                                   robust_parsing=True, autoreconnect=False)
+        except OSError as exc:
+            raise LinkError(f"cannot open {url!r}: {exc}; is another offboard process using that port?") from exc
+        self.url = url
+        self.max_collective_thrust = float(max_collective_thrust)
+        self.period_us = int(round(period * 1e6))
+        self.status = VehicleStatus()
+        self._drop = float(drop_telemetry)
+        self._rng = np.random.default_rng(seed)
+        self._tick_us: int | None = None       # the last tick acted on
+        self._pending: list[Odometry] = []
+        self._heartbeat_due_us = 0
+        self._on_text = on_text                 # callback(t, text) for STATUSTEXT and link notes
+        self._tlog = None
+        if tlog:
+            self._tlog = open(tlog, "wb")
+            self.conn.mav.set_send_callback(self._log_sent)
+
+    # -- output ------------------------------------------------------------------------------
+    def _log(self, msg, sent: bool) -> None:
+        # tlog record: 8-byte big-endian wall-clock microseconds, then the packet (pymavlink's
+        # format); the two low bits tell directions apart as MAVProxy does (0 in, 3 out)
+        usec = (int(time.time() * 1e6) & ~3) | (3 if sent else 0)
+        self._tlog.write(struct.pack(">Q", usec) + msg.get_msgbuf())
+
+    def _log_sent(self, msg) -> None:
+        self._log(msg, sent=True)
+
+    def _t_ms(self, t: float) -> int:
+        return max(0, int(round(t * 1000)))
+
+    def send_rates(self, t: float, thrust_n: float, rates_flu) -> None:
+        """SET_ATTITUDE_TARGET at simulated time t (its time_boot_ms is the lockstep ack)."""
+        r = frames.flu_to_frd(rates_flu)
+        thrust = min(1.0, max(0.0, frames.thrust_to_normalized(thrust_n, self.max_collective_thrust)))
+        self.conn.mav.set_attitude_target_send(
+            self._t_ms(t), VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0],
+            float(r[0]), float(r[1]), float(r[2]), thrust)
+
+    def send_timesync_ack(self, t_us: int) -> None:
+        """TIMESYNC with tc1 = 0: acknowledges simulated time t_us (docs/interfaces.md)."""
+        self.conn.mav.timesync_send(0, int(t_us) * 1000)
+
+    def send_command(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.status.acks.pop(command, None)
+        self.conn.mav.command_long_send(VEHICLE_SYSID, VEHICLE_COMPID, command, 0, *p[:7])
+
+    def send_heartbeat(self) -> None:
+        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                     mavlink.MAV_STATE_ACTIVE)
+
+    def heartbeat_if_due(self, t_us: int) -> None:
+        """Our HEARTBEAT at 1 Hz simulated time (a companion's proof of life to the vehicle)."""
+        if t_us >= self._heartbeat_due_us:
+            self.send_heartbeat()
+            self._heartbeat_due_us = t_us + 1_000_000
+
+    # -- input -------------------------------------------------------------------------------
+    def poll(self) -> None:
+        """Read everything waiting; decoded ODOMETRY packets (dropped ones left out) queue up until
+        :meth:`take_odometry` or :meth:`wait_tick` hands them out."""
+        errors = 0
+        while True:
+            try:
+                msgs = self._recv_datagram()
+            except (OSError, struct.error, ValueError, TypeError, IndexError) as exc:
+                # a malformed datagram must not take the process down: count it and go on
+                self.status.bad_packets += 1
+                self._reset_parser()
+                errors += 1
+                if errors == 1:
+                    self._note(self.status.t, f"bad MAVLink data ignored: {exc}")
+                if errors > 100:
+                    return
+                continue
+            if msgs is None:
+                return
+            for msg in msgs:
+                odo = self._handle(msg)
+                if odo is not None:
+                    self._pending.append(odo)
+
+    def _recv_datagram(self) -> list | None:
+        """All messages of one datagram (None when nothing is waiting). A UDP datagram carries
+        whole packets, so a partial packet left at its end is garbage: it is dropped instead of
+        being glued to the next datagram (which would corrupt a good packet)."""
+        data = self.conn.recv()
+        if not data:
+            return None
+        msgs = self.conn.mav.parse_buffer(data) or []
+        for m in msgs:
+            self.conn.post_message(m)
+            if self._tlog is not None and m.get_type() != "BAD_DATA":
+                self._log(m, sent=False)
+        if self.conn.mav.buf_len() > 0:
+            self.status.bad_packets += 1
+            self._reset_parser()
+        return msgs
+
+    def _reset_parser(self) -> None:
+        mav = self.conn.mav
+        mav.buf, mav.buf_index = bytearray(), 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+
+    def _handle(self, msg) -> Odometry | None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.status.bad_packets += 1
+            return None
+        if msg.get_srcSystem() != VEHICLE_SYSID or msg.get_srcComponent() != VEHICLE_COMPID:
+            return None
+        st = self.status
+        if mtype == "ODOMETRY":
+            t_us = int(msg.time_usec)
+            if st.t_us is None or t_us > st.t_us:
+                st.t_us, st.t = t_us, t_us * 1e-6
+            st.telemetry_wall = time.monotonic()
+            if self._drop and self._rng.random() < self._drop:
+                st.dropped += 1
+                return None
+            try:
+                odo = decode_odometry(msg)
+            except (TypeError, ValueError):
+                odo = None
+            if odo is None:
+                st.bad_packets += 1
+                return None
+            st.odometry += 1
+            return odo
+        if mtype == "HEARTBEAT":
+            st.heartbeat_wall = time.monotonic()
+            st.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                if st.custom_mode != msg.custom_mode and st.custom_mode is not None:
+                    self._note(st.t, f"vehicle mode {mode_name(msg.custom_mode)}")
+                st.custom_mode = int(msg.custom_mode)
+        elif mtype == "EXTENDED_SYS_STATE":
+            st.landed_state = int(msg.landed_state)
+        elif mtype == "COMMAND_ACK":
+            st.acks[int(msg.command)] = (int(msg.result), time.monotonic())
+        elif mtype == "STATUSTEXT":
+            self._note(st.t, f"vehicle: {msg.text}")
+        elif mtype == "TIMESYNC" and msg.tc1 > 0:
+            st.sim_now_us = int(msg.tc1 // 1000)
+        return None
+
+    def _note(self, t, text: str) -> None:
+        if self._on_text is not None:
+            self._on_text(t, text)
+
+    # -- waiting -----------------------------------------------------------------------------
+    def wait_heartbeat(self, timeout: float) -> None:
+        """Block until the vehicle's HEARTBEAT (wall timeout); LinkError with advice otherwise."""
+        end = time.monotonic() + timeout
+        while self.status.heartbeat_wall is None:
+            self.poll()
+            if time.monotonic() > end:
+                raise LinkError(f"no HEARTBEAT from the vehicle (system 1, component 1) on {self.url} within "
+                                f"{timeout:.0f} s: is the SITL running and sending to this port?")
+            self.conn.select(0.05)
+
+    def wait_tick(self, timeout: float) -> tuple[int, list[Odometry]]:
+        """Wait until the telemetry reaches the next tick (last tick + period); return (tick_us,
+        the odometry received meanwhile). Raises LinkError after ``timeout`` wall seconds of silence.
+
+        If the vehicle is blocked waiting for us but its sync telemetry went missing, a TIMESYNC
+        keep-alive makes it tell us its clock (its TIMESYNC reply), and we acknowledge that.
+        """
+        start = time.monotonic()
+        nudged = False
+        while True:
+            self.poll()
+            st = self.status
+            if st.t_us is not None and (self._tick_us is None or st.t_us >= self._tick_us + self.period_us):
+                self._tick_us = self._aligned(st.t_us)
+                return self._tick_us, self.take_odometry()
+            now = time.monotonic()
+            if now - start > timeout:
+                raise LinkError(f"no telemetry from the vehicle for {timeout:.1f} s")
+            if not nudged and now - start > 0.3 * timeout:
+                nudged = True
+                ack = self._tick_us if self._tick_us is not None else 0
+                self.send_timesync_ack(ack)          # a keep-alive: does not advance time
+            if st.sim_now_us is not None and self._tick_us is not None and st.sim_now_us > self._tick_us:
+                # the vehicle's clock is ahead of what we acknowledged: let it run to there
+                self.send_timesync_ack(st.sim_now_us)
+                st.sim_now_us = None
+            self.conn.select(0.02)
+
+    def take_odometry(self) -> list[Odometry]:
+        got, self._pending = self._pending, []
+        return got
+
+    def _aligned(self, t_us: int) -> int:
+        """The tick at telemetry time t_us: that time itself (the SITL syncs on telemetry instants)."""
+        return int(t_us)
+
+    @property
+    def tick_us(self) -> int | None:
+        return self._tick_us
+
+    def telemetry_age(self) -> float:
+        """Wall seconds since the last telemetry packet (inf before the first)."""
+        w = self.status.telemetry_wall
+        return math.inf if w is None else time.monotonic() - w
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        finally:
+            if self._tlog is not None:
+                self._tlog.close()
+                self._tlog = None

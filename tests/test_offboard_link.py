@@ -1,0 +1,173 @@
+"""offboard.link against a scripted fake vehicle on 127.0.0.1: frames, pacing, commands, bad input, tlog."""
+import os
+import socket
+import time
+
+os.environ["MAVLINK20"] = "1"
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from models import frames
+from models import quaternion as quat
+from models.params import load_params
+from offboard.link import MODE_OFFBOARD, VehicleLink, decode_odometry
+
+PARAMS = load_params("hummingbird")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class FakeVehicle:
+    """Sends as system 1 component 1 to the link's port, reads what comes back."""
+
+    def __init__(self, port: int):
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+
+    def heartbeat(self, armed=False, mode=0):
+        base = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (128 if armed else 0)
+        self.conn.mav.heartbeat_send(2, 12, base, mode, 4)
+
+    def odometry(self, t_us, p=(1.0, 2.0, 3.0), q=None, v=(0.5, -0.2, 0.1), w=(0.1, 0.2, 0.3), child=12):
+        q = quat.from_euler(0.1, -0.2, 0.7) if q is None else np.asarray(q)
+        qn = frames.q_enu_flu_to_ned_frd(q)
+        vel = frames.flu_to_frd(quat.rotate_inv(q, v)) if child == 12 else frames.enu_to_ned(v)
+        pn, wn = frames.enu_to_ned(p), frames.flu_to_frd(w)
+        self.conn.mav.odometry_send(t_us, 1, child, *pn, list(qn), *vel, *wn, [float("nan")] * 21,
+                                    [float("nan")] * 21, 0, 0, 0)
+        return q
+
+    def received(self, mtype, timeout=1.0):
+        end = time.monotonic() + timeout
+        out = []
+        while time.monotonic() < end:
+            m = self.conn.recv_match(type=mtype, blocking=True, timeout=0.05)
+            if m is not None:
+                out.append(m)
+            elif out:
+                break
+        return out
+
+    def close(self):
+        self.conn.close()
+
+
+@pytest.fixture
+def pair(tmp_path):
+    port = _free_port()
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", max_collective_thrust=PARAMS.max_collective_thrust,
+                       tlog=str(tmp_path / "f.tlog"))
+    veh = FakeVehicle(port)
+    yield link, veh, tmp_path / "f.tlog"
+    veh.close()
+    link.close()
+
+
+@pytest.mark.parametrize("child", [12, 1])
+def test_odometry_frames_round_trip(pair, child):
+    link, veh, _ = pair
+    veh.heartbeat()
+    q = veh.odometry(20_000, child=child)
+    link.wait_heartbeat(2.0)
+    tick, odos = link.wait_tick(1.0)
+    assert tick == 20_000 and len(odos) == 1
+    o = odos[0]
+    assert o.t == pytest.approx(0.02)
+    assert np.allclose(o.p, [1.0, 2.0, 3.0]) and np.allclose(o.v, [0.5, -0.2, 0.1], atol=1e-6)
+    assert np.allclose(o.w, [0.1, 0.2, 0.3]) and abs(abs(np.dot(o.q, q)) - 1) < 1e-6
+
+
+def test_pacing_waits_for_the_next_tick_and_setpoint_reaches_vehicle(pair):
+    link, veh, _ = pair
+    veh.heartbeat(armed=True, mode=MODE_OFFBOARD)
+    veh.odometry(20_000)
+    link.wait_heartbeat(2.0)
+    assert link.wait_tick(1.0)[0] == 20_000
+    assert link.status.armed and link.status.mode == "OFFBOARD"
+    # a sample between ticks (30 ms) is delivered but does not end the wait; 40 ms does
+    veh.odometry(30_000)
+    veh.odometry(40_000)
+    tick, odos = link.wait_tick(1.0)
+    assert tick == 40_000 and [o.t for o in odos] == pytest.approx([0.03, 0.04])
+    link.send_rates(0.04, PARAMS.mass * PARAMS.gravity, [0.1, -0.2, 0.3])
+    (sp,) = veh.received("SET_ATTITUDE_TARGET")[:1]
+    assert sp.time_boot_ms == 40 and sp.type_mask == 128
+    assert sp.thrust == pytest.approx(PARAMS.mass * PARAMS.gravity / PARAMS.max_collective_thrust, rel=1e-5)
+    assert [sp.body_roll_rate, sp.body_pitch_rate, sp.body_yaw_rate] == pytest.approx([0.1, 0.2, -0.3])
+
+
+def test_silence_is_a_link_error_and_timesync_keepalive_is_sent(pair):
+    from offboard.link import LinkError
+    link, veh, _ = pair
+    veh.heartbeat()
+    veh.odometry(20_000)
+    link.wait_heartbeat(2.0)
+    link.wait_tick(1.0)
+    t0 = time.monotonic()
+    with pytest.raises(LinkError, match="no telemetry"):
+        link.wait_tick(0.5)
+    assert 0.45 < time.monotonic() - t0 < 2.0
+    ts = veh.received("TIMESYNC")
+    assert ts and ts[0].tc1 == 0 and ts[0].ts1 == 20_000 * 1000   # keep-alive repeats the last tick
+
+
+def test_malformed_packets_and_bad_values_do_not_crash(pair):
+    link, veh, _ = pair
+    veh.heartbeat()
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    port = int(link.url.rsplit(":", 1)[1])
+    raw.sendto(b"\xfd\x09garbage-not-mavlink\x00\xff" * 3, ("127.0.0.1", port))
+    raw.sendto(b"", ("127.0.0.1", port))
+    raw.close()
+    veh.odometry(20_000, p=(float("nan"), 0.0, 0.0))
+    link.wait_heartbeat(2.0)
+    tick, odos = link.wait_tick(1.0)
+    assert tick == 20_000
+    assert link.status.bad_packets >= 1
+    assert np.isnan(odos[0].p[0])           # delivered as NaN: the estimator rejects it by value
+    assert decode_odometry(type("M", (), dict(q=[1, 0, 0, 0], x=0, y=0, z=0, vx=0, vy=0, vz=0,
+                                              child_frame_id=99, rollspeed=0, pitchspeed=0, yawspeed=0,
+                                              time_usec=0))()) is None
+
+
+def test_drop_is_seeded_and_keeps_pacing(tmp_path):
+    port = _free_port()
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", max_collective_thrust=PARAMS.max_collective_thrust,
+                       drop_telemetry=0.5, seed=3)
+    veh = FakeVehicle(port)
+    try:
+        veh.heartbeat()
+        link.wait_heartbeat(2.0)
+        n = 0
+        for k in range(1, 41):
+            veh.odometry(k * 20_000)
+            tick, odos = link.wait_tick(1.0)
+            assert tick == k * 20_000               # the tick advances even when the content is lost
+            n += len(odos)
+        assert 8 < n < 32 and link.status.dropped == 40 - n
+    finally:
+        veh.close()
+        link.close()
+
+
+def test_tlog_holds_both_directions(pair):
+    link, veh, path = pair
+    veh.heartbeat()
+    veh.odometry(20_000)
+    link.wait_heartbeat(2.0)
+    link.wait_tick(1.0)
+    link.send_rates(0.02, 5.0, [0, 0, 0])
+    link.send_command(400, 1.0)
+    link.close()
+    types = []
+    mlog = mavutil.mavlink_connection(str(path))
+    while True:
+        m = mlog.recv_match()
+        if m is None:
+            break
+        types.append(m.get_type())
+    assert {"HEARTBEAT", "ODOMETRY", "SET_ATTITUDE_TARGET", "COMMAND_LONG"} <= set(types)
