@@ -71,13 +71,28 @@ def test_local_pool_matches_serial_in_order():
     assert [r.numbers() for r in pooled] == [r.numbers() for r in serial]
 
 
-def test_ray_executor_matches_local_synthetic():
-    pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.[ray]'")
-    specs = _synthetic_grid(seeds=(0, 1), speeds=(3.0,))
-    local = ex.run_flights(specs, executor="local", workers=2, progress=False)
-    on_ray = ex.run_flights(specs, executor="ray", workers=2, progress=False)
-    assert [r.numbers() for r in on_ray] == [r.numbers() for r in local]
-    assert len({r.worker for r in on_ray}) >= 1
+NUMBER_FIELDS = ("rms_error", "mean_error", "max_error", "rms_error_xy", "mean_error_xy", "peak_speed",
+                 "n_steps", "solver_failures")
+
+
+def _sweep_json(capsys, executor: str, backend: str, extra: list[str]) -> list[dict]:
+    rc = main(["sweep", "--backend", backend, "--executor", executor, "--workers", "2", "--no-progress",
+               "--json", "--plot", "", *extra])
+    flights = json.loads(capsys.readouterr().out)["flights"]
+    assert rc == 0, [f["error"] for f in flights if f["error"]]
+    return flights
+
+
+def test_sweep_ray_executor_equals_local_synthetic(capsys):
+    """`quadgp sweep --executor ray` on a local 2-CPU Ray instance = the local pool, same seeds."""
+    pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.[ray]' (it is in the dev extra)")
+    extra = ["--speeds", "2,5", "--seeds", "2"]
+    local = _sweep_json(capsys, "local", "synthetic", extra)
+    on_ray = _sweep_json(capsys, "ray", "synthetic", extra)
+    assert len(local) == len(on_ray) == 2 * 2 * 3
+    assert [f["spec"] for f in on_ray] == [f["spec"] for f in local]
+    assert [[f[k] for k in NUMBER_FIELDS] for f in on_ray] == [[f[k] for k in NUMBER_FIELDS] for f in local]
+    assert all(f["worker"] and f["worker"] != local[0]["worker"] for f in on_ray)
 
 
 # ----------------------------------------------------------------------------- commands

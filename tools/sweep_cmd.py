@@ -109,7 +109,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speeds", default="2,4,6,8,10,12",
                         help="comma-separated peak reference speeds, m/s")
     parser.add_argument("--noise", default="paper", choices=list(ex.NOISE_LEVELS), help="noise level")
-    parser.add_argument("--plot", type=Path, default=Path("sweep.png"), help="PNG to write")
+    parser.add_argument("--plot", default="sweep.png", help="PNG to write ('' for none)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of Markdown")
     add_flight_options(parser, workers_default=2)
     parser.set_defaults(seeds=1)
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"quadgp sweep: {exc}", file=sys.stderr)
         return 2
     if args.plot:
-        report.plot(args.plot)
+        report.plot(Path(args.plot))
     if args.json:
         print(json.dumps(report.to_dict(), indent=1, default=_json_default))
     else:
