@@ -74,7 +74,7 @@ class FlightSpec:
     seed: int = 0
     model: str | None = None        # GP model file; None: the backend's default model
     params: str = "hummingbird"     # vehicle parameter set (name or TOML path)
-    backend: str = "harness"
+    backend: str = "processes"
     keep_trace: bool = False        # return the time series (t, p, p_ref, v) in the result
     options: tuple[tuple[str, Any], ...] = ()   # extra backend keywords, as sorted pairs
 
