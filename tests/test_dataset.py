@@ -128,3 +128,26 @@ def test_train_and_plot_commands_recover_the_drag(tmp_path):
     png = tmp_path / "fig4.png"
     assert main(["plot", "gp", str(out), str(path), "-o", str(png)]) == 0
     assert png.stat().st_size > 10_000
+
+
+def test_flight_log_adapter_selects_tracking_steps_and_matches_truth():
+    from tools.gp_data import dataset_from_logs
+
+    t, x, u = fly(40, spin=False)  # equal thrusts: the equal split of the collective is exact
+    n = len(t)
+    flog = {"t": t, "x_est": x, "cmd_thrust": u.sum(axis=1), "cmd_rates": np.zeros((n, 3)),
+            "phase": np.full(n, 2, np.int8), "cmd_ok": np.ones(n, bool), "fallback": np.zeros(n, np.int32),
+            "meta": {"phases": {"ground": 0, "takeoff": 1, "track": 2, "hold": 3, "land": 4}}}
+    flog["phase"][:5] = 1          # take-off: not used
+    flog["cmd_ok"][20] = False     # a failed solve
+    flog["fallback"][30] = 1       # a step on the shifted old solution
+    fine = np.arange(0, t[-1] + 0.02, 0.001)  # a 1 kHz truth log, states held between steps
+    truth = {"t": fine, "x": x[np.minimum(np.round(fine / 0.02).astype(int), n - 1)]}
+    ds = dataset_from_logs(NOM, flog, truth, flight=2)
+    steps = {int(np.flatnonzero(t == tk)[0]) for tk in ds.t}
+    assert not steps & {0, 1, 2, 3, 4, 19, 20, 29, 30, n - 1}
+    assert len(steps) == n - 1 - 5 - 4
+    assert np.allclose(ds.truth.label, ds.est.label, atol=1e-9)
+    assert np.allclose(ds.est.label, residual_batch(ds.est.x), atol=1e-9)
+    with pytest.raises(ValueError, match="does not cover"):
+        dataset_from_logs(NOM, flog, {"t": fine[:500], "x": truth["x"][:500]})
