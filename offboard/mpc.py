@@ -1,0 +1,308 @@
+"""The MPC of the paper: one formulation, three controllers (nominal, gp-full, gp-ref).
+
+SQP real-time iteration: each control step solves one QP (HPIPM) around the previous solution
+shifted by the elapsed time, then takes the full step. The QP data (gradient, constraint
+Jacobian, gaps, bounds) come from one compiled CasADi function (``offboard.ocp``); both calls go
+through ``Function.buffer()`` on preallocated numpy arrays, so a step costs no conversions.
+
+The three controllers differ only in the per-node corrections d_k (body-frame accelerations):
+- ``nominal``: d = 0;
+- ``gp-ref`` (paper eq. 10): d_0 = mu(measured v_body), d_1..d_{N-1} from a table computed
+  before flight by one batched prediction along the whole reference. Extension the paper
+  proposed but never tested: when the position is further than ``gp_ref_deviation`` from the
+  reference, d_1..d_{N-1} come from the previous solution's predicted trajectory instead
+  (counted in ``MPC.deviation_steps``);
+- ``gp-full`` (Torrente et al.): the residual's symbolic mean inside the dynamics at nodes
+  1..N-1 (its own compiled QP data), node 0 at the measured state as a parameter.
+
+A failed QP, or a non-finite result, gives ``Command.ok = False`` with the reason in
+``Command.status``; the caller decides the fallback. Nothing is hidden.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from models.dynamics import NU, NX, NominalModel
+from models.residual import ResidualModel
+
+from .ocp import ND, OCPLayout, build_qp_data, compile_function, hpipm_solver
+from .trajectory import Reference
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+log = logging.getLogger(__name__)
+SETTINGS_DIR = Path(__file__).parent / "settings"
+CONTROLLERS = ("nominal", "gp-full", "gp-ref")
+
+
+class MPCError(RuntimeError):
+    """The MPC cannot be set up (bad settings, missing residual model, no reference)."""
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    nodes: int = 10
+    horizon: float = 1.0
+    rate: float = 50.0
+    Q: tuple = (10.0,) * 3 + (0.1,) * 4 + (0.05,) * 6
+    Q_T: tuple = (10.0,) * 3 + (0.1,) * 4 + (0.05,) * 6
+    R: tuple = (0.01,) * 4
+    gp_ref_deviation: float = 0.5
+    compile: str = "gcc"
+    gcc_flags: tuple = ("-O2",)
+    hpipm: dict = field(default_factory=dict)
+
+    @property
+    def dt(self) -> float:
+        return self.horizon / self.nodes
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, **overrides) -> "MPCSettings":
+        """Read the [mpc] section of a settings TOML (default: offboard/settings/default.toml)."""
+        path = Path(path) if path else SETTINGS_DIR / "default.toml"
+        if not path.is_file():
+            raise MPCError(f"no settings file {path}; the bundled one is {SETTINGS_DIR / 'default.toml'}")
+        try:
+            data = tomllib.loads(path.read_text()).get("mpc")
+        except tomllib.TOMLDecodeError as exc:
+            raise MPCError(f"{path}: not valid TOML: {exc}") from exc
+        if data is None:
+            raise MPCError(f"{path}: no [mpc] section")
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(data) - known
+        if unknown:
+            raise MPCError(f"{path}: unknown [mpc] keys {sorted(unknown)}; known: {sorted(known)}")
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+        s = cls(**kw)
+        s = replace(s, **overrides) if overrides else s
+        s.validate(str(path))
+        return s
+
+    def validate(self, where: str = "settings") -> None:
+        if self.nodes < 2 or self.horizon <= 0 or self.rate <= 0:
+            raise MPCError(f"{where}: nodes >= 2, horizon > 0 and rate > 0 needed")
+        if len(self.Q) != NX or len(self.Q_T) != NX or len(self.R) != NU:
+            raise MPCError(f"{where}: Q and Q_T need {NX} weights, R needs {NU}")
+        if min(self.Q) < 0 or min(self.Q_T) < 0 or min(self.R) <= 0:
+            raise MPCError(f"{where}: weights must be >= 0 (R > 0)")
+        if self.compile not in ("gcc", "vm"):
+            raise MPCError(f"{where}: compile must be 'gcc' or 'vm', got {self.compile!r}")
+
+
+@dataclass
+class Command:
+    """One control step's output, for the rate controller (thrust + body rates) or the rotors."""
+    t: float
+    thrust_collective: float         # N
+    body_rates: np.ndarray           # FLU rad/s: the predicted rates at node 1
+    rotor_thrusts: np.ndarray        # (4,) N, node 0
+    ok: bool
+    status: str                      # "ok" or what failed
+    solve_time: float                # s, the whole step: parameters, QP data, QP, unpacking
+    d: np.ndarray                    # (N,3) the corrections used (body frame, m/s^2)
+    d_source: str = "none"           # "none" | "reference" | "prediction" | "symbolic"
+
+
+def _rotate_inv_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R(q)^T v for rows of q (n,4) and v (n,3): v - 2w (r x v) + 2 r x (r x v)."""
+    w, r = q[:, :1], q[:, 1:]
+    c = np.cross(r, v)
+    return v - 2.0 * w * c + 2.0 * np.cross(r, c)
+
+
+class MPC:
+    def __init__(self, model: NominalModel, settings: MPCSettings | str | Path | None = None,
+                 controller: str = "nominal", residual: ResidualModel | None = None):
+        if controller not in CONTROLLERS:
+            raise MPCError(f"unknown controller {controller!r}: use one of {', '.join(CONTROLLERS)}")
+        if controller != "nominal" and residual is None:
+            raise MPCError(f"controller {controller!r} needs a residual model: pass residual=GPResidual "
+                           f"(models.gp) or AnalyticDragResidual(params) (models.residual)")
+        if not isinstance(settings, MPCSettings):
+            settings = MPCSettings.load(settings)
+        self.model, self.settings, self.controller, self.residual = model, settings, controller, residual
+        s = settings
+        self.N, self.dt = s.nodes, s.dt
+        self.layout = OCPLayout(self.N)
+        t0 = time.perf_counter()
+        f, H = build_qp_data(model, self.N, self.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
+                             residual if controller == "gp-full" else None)
+        if controller == "gp-full":     # its own name: its own compiled library in the cache
+            f = _renamed(f, "qp_data_gpfull")
+        self.compiled = compile_function(f, s.compile, tuple(s.gcc_flags))
+        self.route = self.compiled.route
+        self.solver = hpipm_solver(H, f.sparsity_out("a"), self.N, s.hpipm)
+        self.build_time = time.perf_counter() - t0
+        self._bind(H)
+        self.reference: Reference | None = None
+        self.d_table: np.ndarray | None = None
+        self.precompute_time = 0.0
+        self.deviation_steps = 0
+        self.steps = 0
+        self.failures = 0
+        self._t_last: float | None = None
+
+    # Buffers ------------------------------------------------------------------------------
+    def _bind(self, H) -> None:
+        """Bind numpy arrays to the QP-data function and the conic once (Function.buffer()).
+
+        The QP data are written straight into the arrays the conic reads. casadi 3.8.2's HPIPM
+        conic drops its result pointers after a buffered call (later calls return the first
+        solution again), so they are re-bound before every solve (_solve). Fusing both into one
+        MX function, the other fast route, segfaults with this build.
+        """
+        L = self.layout
+        self.w = np.zeros(L.nw)
+        self.p = np.zeros(L.np_)
+        f = self.compiled.function
+        self.g = np.zeros(L.nw)
+        self.a = np.zeros(f.nnz_out(1))
+        self.b = np.zeros(L.nc)
+        self.lbx = np.zeros(L.nw)
+        self.ubx = np.zeros(L.nw)
+        self._qp_buf, self._qp_run = f.buffer()
+        for i, arr in enumerate((self.w, self.p)):
+            self._qp_buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate((self.g, self.a, self.b, self.lbx, self.ubx)):
+            self._qp_buf.set_res(i, memoryview(arr))
+        self.h = np.asarray(H.nonzeros(), float)
+        self.dw = np.zeros(L.nw)
+        bind_in = {"h": self.h, "g": self.g, "a": self.a, "lba": self.b, "uba": self.b,
+                   "lbx": self.lbx, "ubx": self.ubx}
+        names_in, names_out = self.solver.name_in(), self.solver.name_out()
+        self._sv_in = [bind_in.get(n, np.zeros(self.solver.nnz_in(n))) for n in names_in]
+        self._sv_out = [memoryview(self.dw if n == "x" else np.zeros(self.solver.nnz_out(n))) for n in names_out]
+        self._sv_buf, self._sv_run = self.solver.buffer()
+        for i, arr in enumerate(self._sv_in):
+            self._sv_buf.set_arg(i, memoryview(arr))
+        self._xi, self._ui = L.x_idx(), L.u_idx()
+        o_u = NX * (self.N + 1)
+        self._p_x = slice(0, o_u)
+        self._p_u = slice(o_u, o_u + NU * self.N)
+        self._p_d = slice(o_u + NU * self.N, o_u + NU * self.N + ND * self.N)
+
+    def _solve(self) -> None:
+        self._qp_run()
+        set_res = self._sv_buf.set_res
+        for i, mv in enumerate(self._sv_out):
+            set_res(i, mv)
+        self._sv_run()
+
+
+    # Before flight ------------------------------------------------------------------------
+    def prepare(self, reference: Reference) -> None:
+        """Take the reference; for gp-ref precompute the correction table along all of it."""
+        self.reference = reference
+        if self.controller == "gp-ref":
+            t0 = time.perf_counter()
+            self.d_table = self.residual.predict_batch(
+                _rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10]))
+            self.precompute_time = time.perf_counter() - t0
+            if not np.all(np.isfinite(self.d_table)):
+                raise MPCError("the residual model gave non-finite corrections along the reference")
+        self.reset()
+
+    def reset(self) -> None:
+        self._t_last = None
+        self.deviation_steps = self.steps = self.failures = 0
+
+    # The control step -----------------------------------------------------------------------
+    def step(self, x_est: np.ndarray, t: float) -> Command:
+        if self.reference is None:
+            raise MPCError("call MPC.prepare(reference) before step()")
+        t_start = time.perf_counter()
+        N, dt = self.N, self.dt
+        x0 = np.array(x_est, dtype=float)
+        xr, ur = self.reference.sample(t, N, dt)
+        if np.dot(x0[3:7], xr[0, 3:7]) < 0:      # q and -q are one attitude: pick the reference's sign
+            x0[3:7] = -x0[3:7]
+        self._warm_start(t, xr, ur)
+        X = self.w[self._xi]
+        X[0] = x0
+        self.w[self._xi[0]] = x0
+        d, source = self._corrections(x0, X, t)
+        self.p[self._p_x] = xr.ravel()
+        self.p[self._p_u] = ur.ravel()
+        self.p[self._p_d] = d.ravel()
+        status = "ok"
+        try:
+            self._solve()
+        except RuntimeError as exc:
+            status = f"QP failed: {str(exc).splitlines()[-1][:120]}"
+        if status == "ok" and not np.all(np.isfinite(self.dw)):
+            status = "QP returned non-finite values"
+        ok = status == "ok"
+        if ok:
+            self.w += self.dw
+        else:
+            self.failures += 1
+            self._t_last = None                    # next step restarts from the reference
+        u0 = self.w[self._ui[0]].copy()
+        rates = self.w[self._xi[1]][10:13].copy()
+        if not (np.all(np.isfinite(u0)) and np.all(np.isfinite(rates))):
+            ok, status = False, status if status != "ok" else "non-finite command"
+        self.steps += 1
+        cmd = Command(t=t, thrust_collective=float(u0.sum()), body_rates=rates, rotor_thrusts=u0, ok=ok,
+                      status=status, solve_time=time.perf_counter() - t_start, d=d, d_source=source)
+        if self.controller == "gp-full" and ok:       # report the symbolic corrections (not timed)
+            Xn = self.w[self._xi[1:N]]
+            cmd.d = np.vstack([d[:1], self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10]))])
+        return cmd
+
+    def _warm_start(self, t: float, xr: np.ndarray, ur: np.ndarray) -> None:
+        """Shift the previous solution by the elapsed time; start from the reference if there is none."""
+        N = self.N
+        if self._t_last is None or not (0.0 <= t - self._t_last < self.settings.horizon):
+            self.w[self._xi] = xr
+            self.w[self._ui] = ur
+        else:
+            s = (t - self._t_last) / self.dt
+            X, U = self.w[self._xi], self.w[self._ui]
+            f = np.arange(N + 1) + s
+            i = np.minimum(f.astype(int), N - 1)
+            a = np.clip(f - i, 0.0, 1.0)[:, None]
+            Xs = X[i] * (1 - a) + X[i + 1] * a
+            Xs[:, 3:7] /= np.linalg.norm(Xs[:, 3:7], axis=1, keepdims=True)
+            fu = f[:N]
+            iu = np.minimum(fu.astype(int), N - 2)
+            au = np.clip(fu - iu, 0.0, 1.0)[:, None]
+            self.w[self._xi] = Xs
+            self.w[self._ui] = U[iu] * (1 - au) + U[iu + 1] * au
+        self._t_last = t
+
+    def _corrections(self, x0: np.ndarray, X: np.ndarray, t: float) -> tuple[np.ndarray, str]:
+        N = self.N
+        d = np.zeros((N, ND))
+        if self.controller == "nominal":
+            return d, "none"
+        d[0] = self.residual.predict(_rotate_inv_batch(x0[None, 3:7], x0[None, 7:10])[0])
+        if self.controller == "gp-full":
+            return d, "symbolic"
+        ref = self.reference
+        if np.linalg.norm(x0[0:3] - ref.states_at(t)[0, 0:3]) > self.settings.gp_ref_deviation:
+            # off the reference: the table no longer describes where the vehicle will be
+            self.deviation_steps += 1
+            Xn = X[1:N]
+            d[1:] = self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10]))
+            return d, "prediction"
+        d[1:] = ref._interp(t + self.dt * np.arange(1, N), self.d_table)
+        return d, "reference"
+
+    # Introspection --------------------------------------------------------------------------
+    def predicted(self) -> tuple[np.ndarray, np.ndarray]:
+        """The current solution: states (N+1,13) and rotor thrusts (N,4)."""
+        return self.w[self._xi].copy(), self.w[self._ui].copy()
+
+
+def _renamed(f, name: str):
+    import casadi as ca
+    return ca.Function(name, f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out())

@@ -1,0 +1,164 @@
+"""The MPC's optimal control problem (paper eq. 4 / 10) as an SQP-RTI QP, and its compiled form.
+
+Multiple shooting over N nodes, w = [x_0, u_0, x_1, u_1, ..., u_{N-1}, x_N]. The dynamics are
+the RK4 step of ``models.dynamics.NominalModel`` with the correction d_k held over the interval:
+x_{k+1} = f_RK4(x_k, u_k, dt) with R(q) d_k added to v_dot. d_k is a parameter per node (nominal
+and gp-ref fill it; nominal with zeros) or, for gp-full, the residual model's symbolic expression
+at the predicted node state for k >= 1 (node 0 stays a parameter: the measured-state trigger of
+Torrente et al.).
+
+The cost is exactly quadratic, so the Gauss-Newton Hessian is the constant weight matrix and one
+RTI step is the QP in dw:  min 1/2 dw'H dw + g'dw  s.t.  A dw = -G(w),  lbx <= dw <= ubx,
+with g = H (w - w_ref), A = dG/dw, x_0 fixed (dw_x0 = 0, the iterate's x_0 is the measurement)
+and the rotor-thrust bounds shifted by the iterate. ``qp_data(w, p)`` returns exactly the
+arrays the HPIPM conic takes, so one call builds the QP and one call solves it.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from models import quaternion as quat
+from models.dynamics import NU, NX, NominalModel
+
+log = logging.getLogger(__name__)
+ND = 3
+
+
+@dataclass
+class OCPLayout:
+    """Index arithmetic of w and p."""
+    N: int
+
+    @property
+    def nw(self) -> int:
+        return (NX + NU) * self.N + NX
+
+    @property
+    def nc(self) -> int:
+        return NX * self.N
+
+    @property
+    def np_(self) -> int:
+        # x_ref nodes 0..N, u_ref nodes 0..N-1, d nodes 0..N-1
+        return NX * (self.N + 1) + NU * self.N + ND * self.N
+
+    def x_idx(self) -> np.ndarray:
+        """(N+1, 13) indices of the states in w."""
+        return np.array([[k * (NX + NU) + i for i in range(NX)] for k in range(self.N + 1)])
+
+    def u_idx(self) -> np.ndarray:
+        return np.array([[k * (NX + NU) + NX + i for i in range(NU)] for k in range(self.N)])
+
+
+def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None) -> tuple[ca.Function, ca.DM]:
+    """SX function qp_data(w, p) -> (g, A, b, lbx, ubx) and the constant Hessian H.
+
+    ``residual`` given: gp-full, d_k = residual.casadi(R(q_k)^T v_k) for k >= 1.
+    """
+    L = OCPLayout(N)
+    w = ca.SX.sym("w", L.nw)
+    p = ca.SX.sym("p", L.np_)
+    xs = [w[k * (NX + NU): k * (NX + NU) + NX] for k in range(N + 1)]
+    us = [w[k * (NX + NU) + NX: (k + 1) * (NX + NU)] for k in range(N)]
+    o_u, o_d = NX * (N + 1), NX * (N + 1) + NU * N
+    xr = [p[k * NX:(k + 1) * NX] for k in range(N + 1)]
+    ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
+    ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
+    F = model.casadi_rk4(dt)
+    gaps = []
+    for k in range(N):
+        d = ds[k]
+        if residual is not None and k >= 1:
+            v_body = quat.rotate_inv(xs[k][3:7], xs[k][7:10])
+            d = residual.casadi(v_body)
+        gaps.append(F(xs[k], us[k], d) - xs[k + 1])
+    G = ca.vertcat(*gaps)
+    wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
+    hdiag = np.concatenate([np.concatenate([Q, R])] * N + [Q_T]).astype(float)
+    H = ca.DM(ca.Sparsity.diag(L.nw), hdiag)
+    g = ca.DM(hdiag) * (w - wref)
+    A = ca.jacobian(G, w)
+    inf = np.inf
+    lo, hi = [], []
+    for k in range(N):
+        lo += [ca.DM.zeros(NX) if k == 0 else -inf * ca.DM.ones(NX), model.u_min - us[k]]
+        hi += [ca.DM.zeros(NX) if k == 0 else inf * ca.DM.ones(NX), model.u_max - us[k]]
+    lo.append(-inf * ca.DM.ones(NX))
+    hi.append(inf * ca.DM.ones(NX))
+    f = ca.Function("qp_data", [w, p], [g, A, -G, ca.vertcat(*lo), ca.vertcat(*hi)],
+                    ["w", "p"], ["g", "a", "b", "lbx", "ubx"])
+    return f, H
+
+
+def hpipm_solver(H: ca.DM, A_sp: ca.Sparsity, N: int, hpipm_opts: dict) -> ca.Function:
+    opts = {
+        "N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1),
+        # a failed QP raises; the MPC catches it and reports Command.ok = False
+        "error_on_fail": True,
+        "hpipm": dict(hpipm_opts),
+    }
+    return ca.conic("rti_qp", "hpipm", {"h": H.sparsity(), "a": A_sp}, opts)
+
+
+# Compilation with a disk cache -----------------------------------------------------------------
+def cache_dir() -> Path:
+    root = os.environ.get("QUADGP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "quadgp")
+    return Path(root)
+
+
+@dataclass
+class Compiled:
+    function: ca.Function
+    route: str           # "gcc" (compiled shared library) or "vm" (CasADi's SX virtual machine)
+    path: Path | None
+    compile_time: float  # s spent in gcc now (0 on a cache hit)
+
+
+def compile_function(f: ca.Function, mode: str = "gcc", flags: tuple[str, ...] = ("-O2",)) -> Compiled:
+    """Compile f to C with gcc, cached under cache_dir() by a hash of the generated source.
+
+    mode "vm" uses CasADi's virtual machine. If gcc is absent or fails, fall back to the VM and
+    say so (a logged warning; the route is reported in ``Compiled.route`` and by the bench).
+    """
+    import time
+    if mode == "vm":
+        return Compiled(f, "vm", None, 0.0)
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        log.warning("gcc not found: the MPC's QP data run in CasADi's VM (slower). Install gcc for the compiled route.")
+        return Compiled(f, "vm", None, 0.0)
+    name = f.name()
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    cg.add(f)
+    src = cg.dump()
+    key = hashlib.sha256((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
+    d = cache_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    so = d / f"{name}_{key}.so"
+    t0 = time.perf_counter()
+    compiled_now = 0.0
+    if not so.exists():
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            c_file = Path(tmp) / f"{name}.c"
+            c_file.write_text(src)
+            tmp_so = Path(tmp) / so.name
+            cmd = [gcc, *flags, "-fPIC", "-shared", str(c_file), "-o", str(tmp_so), "-lm"]
+            res = subprocess.run(cmd, capture_output=True, text=True)
+            if res.returncode != 0:
+                log.warning("gcc failed (%s): the MPC's QP data run in CasADi's VM. stderr: %s",
+                            " ".join(cmd), res.stderr[-500:])
+                return Compiled(f, "vm", None, 0.0)
+            os.replace(tmp_so, so)   # atomic: concurrent processes never load a half-written file
+        compiled_now = time.perf_counter() - t0
+        log.info("compiled %s in %.1f s -> %s", name, compiled_now, so)
+    return Compiled(ca.external(name, str(so)), "gcc", so, compiled_now)

@@ -1,0 +1,56 @@
+"""Closed loop on the truth simulator: lemniscate tracking, and the GP corrections' benefit.
+
+Bounds (noise-free, Hummingbird with RotorS rotor drag, N=10, T=1 s, default weights): the
+nominal MPC at 5 m/s measured 70 mm RMS / 120 mm max when this was written; the test allows
+0.12 m RMS and 0.25 m max. At 8 m/s the analytic drag residual (the same interface the GP uses)
+must cut the nominal's RMS error by at least 40 % for both gp-ref and gp-full (measured ~69 %).
+"""
+import numpy as np
+import pytest
+
+from models.dynamics import NominalModel
+from models.params import load_params
+from models.residual import AnalyticDragResidual
+from offboard.mpc import MPC
+from offboard.trajectory import lemniscate
+from sitl.simulator import Simulator
+from tools.harness import fly
+
+P = load_params("hummingbird")
+MODEL = NominalModel(P)
+RES = AnalyticDragResidual(P)
+
+
+def _fly(controller, speed):
+    mpc = MPC(MODEL, controller=controller, residual=None if controller == "nominal" else RES)
+    return fly(mpc, lemniscate(P, speed), Simulator(P, noise="off"))
+
+
+def test_nominal_tracks_lemniscate_at_5():
+    r = _fly("nominal", 5.0)
+    assert r.failures == 0 and r.finite
+    assert r.rms_error < 0.12
+    assert r.max_error < 0.25
+    assert r.mean_error <= r.rms_error
+    speed = np.linalg.norm(r.x_true[:, 7:10], axis=1)
+    assert speed.max() > 4.8                       # it really flew the 5 m/s lemniscate
+
+
+@pytest.fixture(scope="module")
+def at_8():
+    return {c: _fly(c, 8.0) for c in ("nominal", "gp-ref", "gp-full")}
+
+
+@pytest.mark.parametrize("controller", ["gp-ref", "gp-full"])
+def test_drag_residual_cuts_error_at_8(at_8, controller):
+    nom, r = at_8["nominal"], at_8[controller]
+    for x in (nom, r):
+        assert x.failures == 0 and x.finite
+    assert r.rms_error <= 0.6 * nom.rms_error, (r.summary(), nom.summary())
+
+
+def test_gp_ref_uses_the_reference_table_on_track(at_8):
+    r = at_8["gp-ref"]
+    assert r.deviation_steps == 0                  # never 0.5 m off the reference
+    assert set(r.d_source) == {"reference"}
+    assert np.abs(r.d[:, 1:]).max() > 1.0          # drag of m/s^2 order at 8 m/s was applied

@@ -1,0 +1,124 @@
+"""The MPC: settings, hover, a position step, failures reported, the three controllers' corrections."""
+import numpy as np
+import pytest
+
+from models.dynamics import NominalModel
+from models.params import load_params
+from models.residual import AnalyticDragResidual
+from offboard.mpc import MPC, MPCError, MPCSettings
+from offboard.trajectory import hover
+from sitl.simulator import Simulator
+from tools.harness import fly
+
+P = load_params("hummingbird")
+MODEL = NominalModel(P)
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return MPC(MODEL, controller="nominal")
+
+
+def test_settings_file_is_read_and_checked(tmp_path):
+    s = MPCSettings.load()
+    assert s.nodes == 10 and s.horizon == 1.0 and s.rate == 50.0
+    assert len(s.Q) == 13 and len(s.R) == 4
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mpc]\nnodes = 10\nQ = [1.0, 2.0]\n")
+    with pytest.raises(MPCError, match="Q and Q_T need 13"):
+        MPCSettings.load(bad)
+    bad.write_text("[mpc]\nnode = 10\n")
+    with pytest.raises(MPCError, match="unknown"):
+        MPCSettings.load(bad)
+
+
+def test_gp_controllers_need_a_residual():
+    with pytest.raises(MPCError, match="residual"):
+        MPC(MODEL, controller="gp-ref")
+    with pytest.raises(MPCError, match="unknown controller"):
+        MPC(MODEL, controller="gp")
+
+
+def test_at_the_reference_the_command_is_the_reference(nominal):
+    ref = hover(P, (1.0, -2.0, 3.0), 3.0)
+    nominal.prepare(ref)
+    cmd = nominal.step(ref.x_ref[0], 0.0)
+    assert cmd.ok and cmd.status == "ok"
+    assert cmd.rotor_thrusts == pytest.approx(np.full(4, P.hover_thrust), abs=1e-6)
+    assert cmd.thrust_collective == pytest.approx(P.mass * P.gravity, abs=1e-5)
+    assert np.abs(cmd.body_rates).max() < 1e-6
+
+
+def test_mpc_holds_hover_on_the_truth_simulator(nominal):
+    ref = hover(P, (0.0, 0.0, 2.0), 4.0)
+    r = fly(nominal, ref, Simulator(P, noise="off"))
+    assert r.failures == 0 and r.finite
+    # rotor drag is unmodelled but zero at rest: the vehicle must stay put
+    assert r.max_error < 0.01
+
+
+def test_position_step_settles(nominal):
+    ref = hover(P, (0.0, 0.0, 2.0), 4.0)
+    x0 = ref.x_ref[0].copy()
+    x0[0:3] += [1.0, -0.5, 0.3]                    # a 1.2 m step
+    r = fly(nominal, ref, Simulator(P, noise="off"), x0=x0)
+    assert r.failures == 0 and r.finite
+    err = r.position_error
+    assert err[0] == pytest.approx(np.linalg.norm([1.0, -0.5, 0.3]), rel=1e-6)
+    settled = r.t >= 2.5
+    assert err[settled].max() < 0.03               # within 3 cm after 2.5 s
+    assert np.abs(r.x_true[settled, 7:10]).max() < 0.05
+    assert r.rotors.min() >= -1e-9 and r.rotors.max() <= P.max_thrust + 1e-9   # input bounds held
+
+
+def test_noisy_hover_stays_close(nominal):
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    r = fly(nominal, ref, Simulator(P, noise="paper", seed=3))
+    assert r.failures == 0 and r.finite
+    assert r.rms_error < 0.05
+
+
+def test_failed_qp_is_reported_not_hidden(nominal):
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    nominal.prepare(ref)
+    x = ref.x_ref[0].copy()
+    x[7] = np.nan                                  # a broken estimate
+    cmd = nominal.step(x, 0.0)
+    assert not cmd.ok
+    assert cmd.status != "ok"
+    assert nominal.failures == 1
+    # and it recovers on the next good estimate
+    cmd = nominal.step(ref.x_ref[0], 0.02)
+    assert cmd.ok and np.all(np.isfinite(cmd.rotor_thrusts))
+
+
+def test_gp_ref_corrections_come_from_the_table_and_fall_back_off_reference():
+    res = AnalyticDragResidual(P)
+    mpc = MPC(MODEL, controller="gp-ref", residual=res)
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    mpc.prepare(ref)
+    x = ref.x_ref[0].copy()
+    x[7:10] = [2.0, 0.0, 0.0]                      # moving at 2 m/s through the hover point
+    cmd = mpc.step(x, 0.0)
+    assert cmd.ok and cmd.d_source == "reference"
+    assert cmd.d[0] == pytest.approx(res.predict(np.array([2.0, 0.0, 0.0])))
+    assert np.allclose(cmd.d[1:], 0.0)            # the reference is at rest: no drag along it
+    assert mpc.deviation_steps == 0
+    x[0] += 2 * mpc.settings.gp_ref_deviation      # far off the reference
+    cmd = mpc.step(x, 0.02)
+    assert cmd.ok and cmd.d_source == "prediction"
+    assert mpc.deviation_steps == 1
+    assert np.abs(cmd.d[1:]).max() > 0             # the predicted trajectory still moves
+
+
+def test_vm_route_gives_the_same_command():
+    s = MPCSettings.load(compile="vm")
+    vm, gcc = MPC(MODEL, s), MPC(MODEL)
+    assert vm.route == "vm"
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    x = ref.x_ref[0].copy()
+    x[0:3] += [0.3, 0.2, -0.1]
+    for m in (vm, gcc):
+        m.prepare(ref)
+    a, b = vm.step(x, 0.0), gcc.step(x, 0.0)
+    assert a.rotor_thrusts == pytest.approx(b.rotor_thrusts, abs=1e-9)
