@@ -1,0 +1,6 @@
+"""`python -m sitl`: see sitl/app.py."""
+import sys
+
+from .app import main
+
+sys.exit(main())

@@ -1,0 +1,470 @@
+"""`python -m sitl` / `quadgp sitl`: the simulated quadrotor as a PX4-like MAVLink vehicle.
+
+One thread, one loop, deterministic in lockstep: poll both links (non-blocking), let the clock
+say how far simulated time may run, advance the simulator one sensor tick at a time, let the
+vehicle decide the command, emit the telemetry that fell due, log the truth. When time may not
+run on, wait in select() on the sockets, so the links are served while the simulation is frozen.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import os
+import select
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from models.params import ParamsError, available_params, load_params
+
+from . import link as wire
+from .clock import LockstepClock, RealTimeClock
+from .commands import CommandHandler
+from .link import Endpoint, Home, LinkError, SetpointError, mavlink as mav
+from .mission_protocol import MissionServer
+from .parameters import ParameterError, ParameterProtocol, ParameterStore
+from .position_controller import PositionController
+from .sensors import NoiseConfig
+from .simulator import FDMS, Simulator
+from .telemetry import Snapshot, StreamError, Telemetry, VehicleStatus
+from .truth_log import TruthLog
+from .vehicle import LAND, OFFBOARD, RTL, TAKEOFF, Vehicle, custom_mode
+
+SETTINGS_FILE = Path(__file__).with_name("settings.toml")
+DESCRIPTION = ("Run the simulated quadrotor as a PX4-like MAVLink 2 vehicle on UDP (system 1, component 1): "
+               "point MAVProxy, MAVSDK or a pymavlink script at the ground-station or offboard link and fly.")
+MAX_ACK_LEAD_US = 10_000_000   # an ack further than this ahead of the simulation is garbage, not a peer
+KEEPALIVE_WALL_S = 1.0          # frozen in lockstep: repeat HEARTBEAT + ODOMETRY this often (late peers)
+
+
+class SitlError(Exception):
+    """A problem with the options or settings, explained so the user can fix it."""
+
+
+# -- options ----------------------------------------------------------------------------------
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--settings", default=str(SETTINGS_FILE), help="TOML file with the defaults below (links, home, clock, streams)")
+    g = p.add_argument_group("vehicle")
+    g.add_argument("--vehicle", default="hummingbird",
+                   help=f"vehicle parameter set: a bundled name ({', '.join(available_params())}) or a TOML path")
+    g.add_argument("--fdm", choices=FDMS, default="native", help="flight dynamics backend")
+    g.add_argument("--noise", choices=("paper", "off"), default="paper",
+                   help="measurement noise preset (the SIM_*_NOISE parameters change it at run time)")
+    g.add_argument("--no-drag", action="store_true", help="switch off rotor and body drag")
+    g.add_argument("--wind", metavar="E,N,U", default=None, help="constant wind, m/s, world ENU (default: none)")
+    g.add_argument("--physics-rate", type=int, default=None, help="physics steps per second (default sitl/simulator.toml)")
+    g.add_argument("--sensor-rate", type=int, default=None, help="measurements (and ODOMETRY) per second (default sitl/simulator.toml)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (and wind): same seed, same flight")
+    g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a vehicle parameter at start (repeatable), e.g. COM_OF_LOSS_T=0.5")
+    g = p.add_argument_group("home (GLOBAL_POSITION_INT, HOME_POSITION, global mission items)")
+    g.add_argument("--home", metavar="LAT,LON,ALT", default=None, help="home latitude, longitude (deg) and altitude (m AMSL)")
+    g = p.add_argument_group("links (pymavlink connection strings: udpout:HOST:PORT or udpin:HOST:PORT)")
+    g.add_argument("--offboard", default=None, help="offboard/API link (default udpout:127.0.0.1:14540)")
+    g.add_argument("--gcs", default=None, help="ground-station link (default udpout:127.0.0.1:14550)")
+    g.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="accept only MAVLink 2 messages signed with this key (HEARTBEAT excepted); "
+                        "FILE holds 64 hex digits, 32 raw bytes, or a passphrase (key = SHA-256 of it, as MAVProxy)")
+    g = p.add_argument_group("clock")
+    g.add_argument("--speed", type=float, default=None, help="real-time factor (default 1)")
+    g.add_argument("--lockstep", action="store_true",
+                   help="simulated time runs only as far as the offboard peer acknowledges (docs/interfaces.md)")
+    g.add_argument("--lockstep-period-ms", type=int, default=None, help="lockstep period P, ms (default 20)")
+    g.add_argument("--lockstep-timeout", type=float, default=None,
+                   help="wall seconds without an ack before running on in real time (default 2)")
+    g.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds (default: run until SIGINT/SIGTERM)")
+    g = p.add_argument_group("output")
+    g.add_argument("--truth-log", metavar="FILE.npz", default=None, help="write the ground-truth log here at shutdown (docs/logs.md)")
+    g.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m sitl", description=DESCRIPTION,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    configure(p)
+    return p
+
+
+@dataclass(frozen=True)
+class Config:
+    offboard: str
+    gcs: str
+    home: Home
+    speed: float
+    lockstep: bool
+    period_us: int
+    timeout_s: float
+    streams: dict
+    truth_rate: int
+
+
+def _floats(text: str, n: int, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise SitlError(f"{what} {text!r}: give {n} comma-separated numbers")
+    return vals
+
+
+def load_config(args) -> Config:
+    try:
+        s = tomllib.loads(Path(args.settings).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise SitlError(f"settings {args.settings}: {exc}") from exc
+    try:
+        h = s["home"]
+        home = Home(float(h["lat"]), float(h["lon"]), float(h["alt"]))
+        if args.home:
+            home = Home(*_floats(args.home, 3, "--home"))
+        if not (-90 <= home.lat <= 90 and -180 <= home.lon <= 180):
+            raise SitlError(f"home {home}: latitude must be in -90..90 and longitude in -180..180")
+        c = s["clock"]
+        return Config(
+            offboard=args.offboard or s["links"]["offboard"],
+            gcs=args.gcs or s["links"]["gcs"],
+            home=home,
+            speed=float(args.speed if args.speed is not None else c["speed"]),
+            lockstep=bool(args.lockstep),
+            period_us=1000 * int(args.lockstep_period_ms or c["lockstep_period_ms"]),
+            timeout_s=float(args.lockstep_timeout if args.lockstep_timeout is not None else c["lockstep_timeout_s"]),
+            streams=dict(s["streams"]),
+            truth_rate=int(s["truth_log"]["rate"]),
+        )
+    except KeyError as exc:
+        raise SitlError(f"settings {args.settings}: missing {exc}; see {SETTINGS_FILE}") from exc
+
+
+def read_signing_key(path: str) -> bytes:
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise SitlError(f"--signing-key {path}: {exc}") from exc
+    text = raw.strip()
+    try:
+        if len(text) == 64:
+            return bytes.fromhex(text.decode("ascii"))
+    except (ValueError, UnicodeDecodeError):
+        pass
+    if len(raw) == 32:
+        return raw
+    if not text:
+        raise SitlError(f"--signing-key {path}: the file is empty")
+    return hashlib.sha256(text).digest()
+
+
+# -- the process ------------------------------------------------------------------------------
+class Sitl:
+    def __init__(self, args, cfg: Config):
+        self.args, self.cfg = args, cfg
+        self.quiet = args.quiet
+        try:
+            params = load_params(args.vehicle)
+        except ParamsError as exc:
+            raise SitlError(str(exc)) from exc
+        wind = None
+        if args.wind:
+            from .wind import WindConfig
+            wind = WindConfig(mean=tuple(_floats(args.wind, 3, "--wind")))
+        try:
+            self.sim = Simulator(params, fdm=args.fdm, physics_rate=args.physics_rate, sensor_rate=args.sensor_rate,
+                                 noise=args.noise, drag=not args.no_drag, wind=wind, seed=args.seed)
+        except ValueError as exc:
+            raise SitlError(f"simulator: {exc}") from exc
+        self.params = params
+        self.sensor_rate = self.sim.physics_rate // self.sim._sensor_every
+        self.tick_us = 1_000_000 // self.sensor_rate
+        if 1_000_000 % self.sensor_rate:
+            raise SitlError(f"sensor rate {self.sensor_rate} Hz: use a rate whose period is a whole number of us")
+        if cfg.lockstep and cfg.period_us % self.tick_us:
+            raise SitlError(f"lockstep period {cfg.period_us // 1000} ms must be a multiple of the sensor period "
+                            f"{self.tick_us / 1000:g} ms")
+        if self.sensor_rate % cfg.truth_rate:
+            raise SitlError(f"truth_log rate {cfg.truth_rate} Hz must divide the sensor rate {self.sensor_rate} Hz")
+        self.store = ParameterStore()
+        self._init_parameters(args)
+        key = read_signing_key(args.signing_key) if args.signing_key else None
+        try:
+            self.offboard = Endpoint("offboard", cfg.offboard, key)
+            self.gcs = Endpoint("gcs", cfg.gcs, key)
+        except LinkError as exc:
+            raise SitlError(str(exc)) from exc
+        self.links = [self.offboard, self.gcs]
+        self.missions = MissionServer(sysid=wire.SYSID, compid=wire.COMPID, clock=time.monotonic)
+        self.vehicle = Vehicle(params, self.store, self.missions, cfg.home, PositionController(params))
+        self.missions.on_change = self.vehicle.on_mission_changed
+        self.missions.on_set_current = self.vehicle.on_mission_set_current
+        try:
+            self.telemetry = Telemetry(self.links, cfg.streams, self.sensor_rate, cfg.home)
+        except StreamError as exc:
+            raise SitlError(f"settings [streams]: {exc}") from exc
+        self.commands = CommandHandler(self.vehicle, self.telemetry, self.missions, self.snapshot)
+        self.param_protocol = ParameterProtocol(self.store)
+        self.clock = (LockstepClock(cfg.period_us, cfg.timeout_s, cfg.speed) if cfg.lockstep
+                      else RealTimeClock(cfg.speed))
+        self.truth = TruthLog(args.truth_log, self.sensor_rate // cfg.truth_rate) if args.truth_log else None
+        self.t_us = 0
+        self.meas = None
+        self.ws = None
+        self.stop = False
+        self._motors_on = None
+        self._last_emit_wall = time.monotonic()
+        self._bad_acks = 0
+
+    def _init_parameters(self, args) -> None:
+        n = self.sim.noise
+        for name, v in (("SIM_POS_NOISE", n.position), ("SIM_ATT_NOISE", n.attitude),
+                        ("SIM_VEL_NOISE", n.velocity), ("SIM_RATE_NOISE", n.rate)):
+            self.store.set(name, v)
+        for item in args.param:
+            name, _, value = item.partition("=")
+            try:
+                self.store.set(name.strip(), float(value))
+            except (ParameterError, ValueError) as exc:
+                known = ", ".join(p.name for p in self.store.all())
+                raise SitlError(f"--param {item!r}: {exc}; known parameters: {known}") from exc
+        self.store.on_change = self._param_changed
+
+    def _param_changed(self, name: str, value) -> None:
+        if name.startswith("SIM_") and name.endswith("_NOISE"):
+            s = self.store
+            noise = NoiseConfig(position=s["SIM_POS_NOISE"], attitude=s["SIM_ATT_NOISE"],
+                                velocity=s["SIM_VEL_NOISE"], rate=s["SIM_RATE_NOISE"])
+            self.sim.noise = noise
+            self.sim.sensor.noise = noise   # the live sensor; the seeded stream of draws continues
+
+    # -- status -------------------------------------------------------------------------------
+    def snapshot(self) -> Snapshot:
+        v = self.vehicle
+        state, mode = v.mission_state()
+        items = v.mission_items
+        out = v.output
+        status = VehicleStatus(
+            armed=v.armed, custom_mode=custom_mode(v.mode),
+            system_status=(mav.MAV_STATE_CRITICAL if v.failsafe is not None
+                           else mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY),
+            landed_state=self._landed_state(),
+            healthy=v.healthy,
+            mission_seq=self.missions.current_seq, mission_total=len(items) if items else 65535,
+            mission_state=state, mission_mode=mode,
+            target=wire.attitude_target_fields(self.t_us, out.thrust, out.rates, self.params.max_collective_thrust),
+        )
+        return Snapshot(self.t_us, self.ws, status)
+
+    def _landed_state(self) -> int:
+        v = self.vehicle
+        if v.landed:
+            return mav.MAV_LANDED_STATE_ON_GROUND
+        if v.mode == TAKEOFF:
+            return mav.MAV_LANDED_STATE_TAKEOFF
+        if v.mode == LAND or (v.mode == RTL and v.rtl_phase == "land"):
+            return mav.MAV_LANDED_STATE_LANDING
+        return mav.MAV_LANDED_STATE_IN_AIR
+
+    # -- messages -----------------------------------------------------------------------------
+    def serve(self) -> None:
+        for ep in self.links:
+            for msg in ep.poll():
+                try:
+                    self.dispatch(msg, ep)
+                except Exception as exc:  # noqa: BLE001  -- one bad message must not end the vehicle
+                    ep.stats.extra["handler_errors"] = ep.stats.extra.get("handler_errors", 0) + 1
+                    self._log(f"error handling {msg.get_type()}: {exc!r}")
+        self.missions.tick()
+        self.flush_events()
+
+    def dispatch(self, msg, ep: Endpoint) -> None:
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            return
+        if kind == "SET_ATTITUDE_TARGET":
+            self._setpoint(msg, ep)
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self.commands.handle(msg, ep)
+        elif kind == "SET_MODE":
+            if msg.target_system == wire.SYSID and msg.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                # PX4 turns SET_MODE into DO_SET_MODE with main/sub unpacked from custom_mode
+                self.vehicle.set_mode((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
+        elif kind == "TIMESYNC":
+            self._timesync(msg, ep)
+        elif kind == "PING":
+            if msg.target_system == 0 and msg.target_component == 0:
+                h = msg.get_header()
+                ep.send(ep.mav.ping_encode(msg.time_usec, msg.seq, h.srcSystem, h.srcComponent))
+        elif self.param_protocol.handle(msg, ep, self.telemetry.broadcast, self._notify):
+            pass
+        else:
+            self.missions.handle(msg, ep.send)
+
+    def _notify(self, text: str) -> None:
+        self.vehicle._event(mav.MAV_SEVERITY_WARNING, text)
+
+    def _setpoint(self, msg, ep: Endpoint) -> None:
+        if msg.target_system not in (wire.SYSID, 0) or msg.target_component not in (wire.COMPID, 0):
+            return
+        v = self.vehicle
+        try:
+            sp = wire.decode_attitude_target(msg, self.params.max_collective_thrust)
+        except SetpointError as exc:
+            v.setpoint_rejected(str(exc))
+        else:
+            v.offboard_setpoint(sp)
+            if v.mode == OFFBOARD and v.armed:
+                # applied at once: in lockstep it then acts from the sync instant on
+                self._apply(v.command_now())
+        if ep is self.offboard:
+            self._ack(int(msg.time_boot_ms) * 1000)
+
+    def _timesync(self, msg, ep: Endpoint) -> None:
+        if msg.tc1 != 0:
+            return   # an answer to a request we never make
+        ep.send(ep.mav.timesync_encode(self.t_us * 1000, msg.ts1))
+        if ep is self.offboard:
+            self._ack(int(msg.ts1) // 1000)
+
+    def _ack(self, t_us: int) -> None:
+        if not isinstance(self.clock, LockstepClock):
+            return
+        if t_us < 0 or t_us > self.t_us + MAX_ACK_LEAD_US:
+            self._bad_acks += 1
+            return
+        if self.clock.ack(t_us):
+            self._announce(mav.MAV_SEVERITY_INFO, "Lockstep: peer back, lockstep resumed")
+
+    def _announce(self, severity: int, text: str) -> None:
+        self.vehicle._event(severity, text)
+        self.flush_events()
+
+    def flush_events(self) -> None:
+        v = self.vehicle
+        for e in v.events:
+            self.telemetry.statustext(e.severity, e.text)
+            if self.truth is not None:
+                self.truth.event(e.t, e.text)
+            self._log(f"[{e.t:9.3f}] {e.text}")
+        v.events.clear()
+        for seq in v.reached:
+            self.telemetry.broadcast(lambda m, s=seq: m.mission_item_reached_encode(s))
+        if v.reached:
+            snap = self.snapshot()
+            for ep in self.links:
+                self.telemetry.send(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT, snap)
+        v.reached.clear()
+
+    def _log(self, text: str) -> None:
+        if not self.quiet:
+            print(f"sitl: {text}", file=sys.stderr, flush=True)
+
+    # -- time ---------------------------------------------------------------------------------
+    def _apply(self, out) -> None:
+        if out.motors_on:
+            self.sim.set_rate_command(out.thrust, out.rates)
+        elif self._motors_on is not False:
+            self.sim.set_rotor_command((0.0, 0.0, 0.0, 0.0))
+        self._motors_on = out.motors_on
+
+    def step_tick(self) -> None:
+        ms = self.sim.advance(self.tick_us / 1e6)
+        self.t_us += self.tick_us
+        if ms:
+            m = ms[-1]
+            self.meas = m
+            s = m.sigma
+            self.ws = wire.wire_state(self.t_us, m.p, m.q, m.v, m.w, (s.position, s.attitude, s.velocity, s.rate),
+                                      self.cfg.home)
+        out = self.vehicle.update(self.t_us, self.meas, self.sim.on_ground)
+        self._apply(out)
+        self.flush_events()
+        self.telemetry.tick(self.snapshot())
+        self._last_emit_wall = time.monotonic()
+        if self.truth is not None:
+            v = self.vehicle
+            self.truth.tick(self.t_us / 1e6, self.sim.truth, out.thrust, out.rates, custom_mode(v.mode), v.armed)
+
+    def run(self) -> int:
+        self._log(f"{self.params.name} ({self.args.fdm}), offboard {self.cfg.offboard}, gcs {self.cfg.gcs}, "
+                  f"{'lockstep' if self.cfg.lockstep else f'real time x{self.cfg.speed:g}'}, seed {self.args.seed}: ready")
+        if self.truth is not None:
+            self.truth.tick(0.0, self.sim.truth, 0.0, (0.0, 0.0, 0.0), custom_mode(self.vehicle.mode), False)
+        end_us = None if self.args.duration is None else int(self.args.duration * 1e6)
+        socks = [ep.sock for ep in self.links]
+        clock = self.clock
+        while not self.stop:
+            self.serve()
+            if end_us is not None and self.t_us >= end_us:
+                break
+            nxt = self.t_us + self.tick_us
+            if nxt <= clock.allowed_until(self.t_us):
+                self.step_tick()
+                continue
+            if isinstance(clock, LockstepClock):
+                if clock.timed_out(self.t_us):
+                    self._announce(mav.MAV_SEVERITY_WARNING,
+                                   f"Lockstep: no ack for {clock.timeout_s:g} s, running in real time")
+                    continue
+                if clock.in_lockstep and time.monotonic() - self._last_emit_wall >= KEEPALIVE_WALL_S:
+                    self._keepalive()
+            try:
+                select.select(socks, [], [], min(clock.wait_hint(nxt), 0.05))
+            except InterruptedError:
+                pass
+        return 0
+
+    def _keepalive(self) -> None:
+        """Frozen: repeat this instant's HEARTBEAT and ODOMETRY so a peer that starts late finds us."""
+        snap = self.snapshot()
+        for ep in self.links:
+            self.telemetry.send(ep, mav.MAVLINK_MSG_ID_HEARTBEAT, snap)
+            self.telemetry.send(ep, mav.MAVLINK_MSG_ID_ODOMETRY, snap)
+        self._last_emit_wall = time.monotonic()
+
+    def stats(self) -> str:
+        v = self.vehicle
+        parts = [f"t={self.t_us / 1e6:.3f}s", f"setpoints {v.setpoints_accepted} accepted / {v.setpoints_rejected} rejected"]
+        for ep in self.links:
+            s = ep.stats
+            parts.append(f"{ep.name}: {s.messages} msgs, {s.bad} bad, {s.unknown} unknown, "
+                         f"{s.rejected_unsigned} unsigned/badly signed dropped")
+        return "; ".join(parts)
+
+    def close(self) -> None:
+        if self.truth is not None:
+            meta = {"vehicle": self.params.name, "fdm": self.args.fdm, "seed": self.args.seed,
+                    "noise": self.args.noise, "sensor_rate": self.sensor_rate, "lockstep": self.cfg.lockstep}
+            path = self.truth.save(meta)
+            self._log(f"truth log {path} ({len(self.truth.t)} rows)")
+        self._log("stopped: " + self.stats())
+        for ep in self.links:
+            ep.close()
+
+
+def run(args) -> int:
+    try:
+        sitl = Sitl(args, load_config(args))
+    except SitlError as exc:
+        print(f"sitl: {exc}", file=sys.stderr)
+        return 2
+
+    def _stop(signum, frame):
+        sitl.stop = True
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    try:
+        return sitl.run()
+    finally:
+        sitl.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MAVLINK20", "1")
+    return run(build_parser().parse_args(argv))

@@ -1,0 +1,98 @@
+"""How far simulated time may run: real time (times a speed factor) or lockstep with the offboard peer.
+
+Simulated time is an integer number of microseconds, so comparisons are exact. The main loop
+asks `allowed_until(t)` and advances whole ticks while they fit; otherwise it waits (serving the
+links) for `wait_hint(t_next)` wall seconds at most. Lockstep follows docs/interfaces.md: the
+SITL may run to t_ack + P; without an ack for `timeout` wall seconds it falls back to real time,
+and a later ack puts it back into lockstep.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+# Real time never tries to catch up more than this much lag at once (a stalled machine would
+# otherwise make the SITL sprint through seconds of simulated time in a burst).
+MAX_LAG_US = 200_000
+
+
+class RealTimeClock:
+    def __init__(self, speed: float = 1.0, t0_us: int = 0, wall: Callable[[], float] = time.monotonic):
+        if not speed > 0:
+            raise ValueError(f"--speed must be > 0, got {speed}")
+        self.speed = float(speed)
+        self._wall = wall
+        self._rebase(t0_us)
+
+    def _rebase(self, t_us: int) -> None:
+        self._w0, self._t0 = self._wall(), t_us
+
+    def allowed_until(self, t_us: int) -> int:
+        target = self._t0 + int(round((self._wall() - self._w0) * self.speed * 1e6))
+        if target - t_us > MAX_LAG_US:
+            # behind by too much (slow machine, debugger): drop the lag instead of sprinting
+            self._rebase(t_us + MAX_LAG_US)
+            target = t_us + MAX_LAG_US
+        return target
+
+    def wait_hint(self, t_next_us: int) -> float:
+        """Wall seconds until simulated time t_next_us is allowed."""
+        due = self._w0 + (t_next_us - self._t0) / (self.speed * 1e6)
+        return max(0.0, due - self._wall())
+
+
+class LockstepClock:
+    """t may reach t_ack + period; see docs/interfaces.md "Lockstep"."""
+
+    def __init__(self, period_us: int, timeout_s: float, speed: float = 1.0,
+                 wall: Callable[[], float] = time.monotonic):
+        if period_us <= 0:
+            raise ValueError(f"lockstep period must be positive, got {period_us} us")
+        self.period_us = int(period_us)
+        self.timeout_s = float(timeout_s)
+        self.speed = speed
+        self._wall = wall
+        self.t_ack_us = 0
+        self.acks = 0
+        self._last_ack_wall: float | None = None   # None: no ack yet (wait for the peer indefinitely)
+        self.fallback: RealTimeClock | None = None   # set while running on in real time
+
+    @property
+    def in_lockstep(self) -> bool:
+        return self.fallback is None
+
+    def ack(self, t_us: int) -> bool:
+        """An acknowledgement of simulated time t_us from the peer. Returns True when it ended a
+        real-time fallback (the caller announces that)."""
+        self.acks += 1
+        self._last_ack_wall = self._wall()
+        if t_us > self.t_ack_us:
+            self.t_ack_us = int(t_us)
+        resumed = self.fallback is not None
+        self.fallback = None
+        return resumed
+
+    def allowed_until(self, t_us: int) -> int:
+        if self.fallback is not None:
+            return self.fallback.allowed_until(t_us)
+        return self.t_ack_us + self.period_us
+
+    def timed_out(self, t_us: int) -> bool:
+        """True once, when the peer has been silent for the timeout while we wait on it; from then on
+        the clock runs in real time. The timeout starts with the first ack, so a peer that takes a
+        while to start (compiling its solver) still gets a deterministic run."""
+        if self.fallback is not None or self._last_ack_wall is None or self.timeout_s <= 0:
+            return False
+        if t_us < self.t_ack_us + self.period_us:
+            return False
+        if self._wall() - self._last_ack_wall < self.timeout_s:
+            return False
+        self.fallback = RealTimeClock(self.speed, t_us, self._wall)
+        return True
+
+    def wait_hint(self, t_next_us: int) -> float:
+        if self.fallback is not None:
+            return self.fallback.wait_hint(t_next_us)
+        if self._last_ack_wall is None or self.timeout_s <= 0:
+            return 0.05
+        return max(0.0, min(0.05, self._last_ack_wall + self.timeout_s - self._wall()))

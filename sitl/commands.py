@@ -1,0 +1,135 @@
+"""COMMAND_LONG / COMMAND_INT handling: every command addressed to us gets exactly one COMMAND_ACK.
+
+Commands we do not implement get MAV_RESULT_UNSUPPORTED (never silence: MAVSDK and QGC retry
+and time out otherwise). NaN parameters mean "unset", as MAVSDK sends them. Messages a command
+asks for (AUTOPILOT_VERSION, HOME_POSITION, any stream) follow the ACK on the same link.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+from .link import Endpoint, mavlink as mav
+from .telemetry import Snapshot, Telemetry
+from .vehicle import ACCEPTED, DENIED, Vehicle
+
+FORCE_MAGIC = 21196             # MAV_CMD_COMPONENT_ARM_DISARM param2: skip the checks (PX4)
+UNSUPPORTED = mav.MAV_RESULT_UNSUPPORTED
+FAILED = mav.MAV_RESULT_FAILED
+
+
+@dataclass(frozen=True)
+class CommandArgs:
+    command: int
+    p: tuple[float, float, float, float, float, float, float]   # param1..param7 (x, y, z for INT)
+    sender: tuple[int, int]
+
+
+def args_of(msg) -> CommandArgs:
+    if msg.get_type() == "COMMAND_INT":
+        # x, y are int32 (deg*1e7 for global frames); none of the commands below use them as positions
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+    else:
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+    hdr = msg.get_header()
+    return CommandArgs(int(msg.command), tuple(float(v) for v in p), (hdr.srcSystem, hdr.srcComponent))
+
+
+class CommandHandler:
+    def __init__(self, vehicle: Vehicle, telemetry: Telemetry, missions, snapshot: Callable[[], Snapshot],
+                 sysid: int = 1, compid: int = 1):
+        self.v = vehicle
+        self.tel = telemetry
+        self.missions = missions
+        self.snapshot = snapshot
+        self.sysid, self.compid = sysid, compid
+        self._table = {
+            mav.MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,
+            mav.MAV_CMD_DO_SET_MODE: self._set_mode,
+            mav.MAV_CMD_NAV_TAKEOFF: lambda a, link: self.v.takeoff(a.p[6])[0],
+            mav.MAV_CMD_NAV_LAND: lambda a, link: self.v.land()[0],
+            mav.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda a, link: self.v.rtl()[0],
+            mav.MAV_CMD_MISSION_START: self._mission_start,
+            mav.MAV_CMD_DO_SET_MISSION_CURRENT: self._set_mission_current,
+            mav.MAV_CMD_REQUEST_MESSAGE: self._request_message,
+            mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._autopilot_capabilities,
+            mav.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_message_interval,
+            mav.MAV_CMD_GET_HOME_POSITION: self._get_home,
+        }
+        self.followups: list[Callable[[], None]] = []
+
+    def for_me(self, msg) -> bool:
+        return msg.target_system in (self.sysid, 0) and msg.target_component in (self.compid, 0)
+
+    def handle(self, msg, link: Endpoint) -> None:
+        """A COMMAND_LONG or COMMAND_INT: act, ACK, then send what it asked for."""
+        if not self.for_me(msg):
+            return   # someone else's command: not ours to answer
+        a = args_of(msg)
+        fn = self._table.get(a.command)
+        self.followups = []
+        if fn is None:
+            result = UNSUPPORTED
+        else:
+            try:
+                result = fn(a, link)
+            except (ValueError, TypeError, OverflowError):
+                # a parameter that cannot be interpreted (Inf where an int is due): refuse, keep going
+                result = DENIED
+        link.send(link.mav.command_ack_encode(a.command, int(result), 0, 0, a.sender[0], a.sender[1]))
+        for f in self.followups:
+            f()
+
+    # -- the commands --------------------------------------------------------------------------
+    def _arm_disarm(self, a: CommandArgs, link) -> int:
+        force = int(a.p[1]) == FORCE_MAGIC if math.isfinite(a.p[1]) else False
+        if a.p[0] == 1.0:
+            return self.v.arm(force)[0]
+        if a.p[0] == 0.0:
+            return self.v.disarm(force)[0]
+        return DENIED   # PX4: "Unsupported ARM_DISARM param"
+
+    def _set_mode(self, a: CommandArgs, link) -> int:
+        base = a.p[0]
+        # Only the custom-mode flag matters; the SAFETY_ARMED bit senders set is ignored (PX4).
+        if not math.isfinite(base) or not int(base) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return DENIED
+        return self.v.set_mode(int(a.p[1]), int(a.p[2]) if math.isfinite(a.p[2]) else 0)[0]
+
+    def _mission_start(self, a: CommandArgs, link) -> int:
+        first = int(a.p[0]) if math.isfinite(a.p[0]) and a.p[0] >= 0 else 0
+        return self.v.mission_start(first)[0]
+
+    def _set_mission_current(self, a: CommandArgs, link) -> int:
+        if not math.isfinite(a.p[0]) or a.p[0] < 0:
+            return ACCEPTED if a.p[0] == -1 else DENIED    # -1: keep the current item
+        if not self.missions.set_current(int(a.p[0])):
+            return DENIED
+        self.v.on_mission_set_current(int(a.p[0]))
+        return ACCEPTED
+
+    def _send_later(self, link: Endpoint, msg_id: int) -> None:
+        self.followups.append(lambda: self.tel.send(link, msg_id, self.snapshot()))
+
+    def _request_message(self, a: CommandArgs, link) -> int:
+        msg_id = int(a.p[0])
+        if not self.tel.knows(msg_id):
+            return DENIED
+        self._send_later(link, msg_id)
+        return ACCEPTED
+
+    def _autopilot_capabilities(self, a: CommandArgs, link) -> int:
+        self._send_later(link, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        return ACCEPTED
+
+    def _get_home(self, a: CommandArgs, link) -> int:
+        self._send_later(link, mav.MAVLINK_MSG_ID_HOME_POSITION)
+        return ACCEPTED
+
+    def _set_message_interval(self, a: CommandArgs, link) -> int:
+        msg_id, interval = int(a.p[0]), a.p[1]
+        if not self.tel.streamable(msg_id) or not math.isfinite(interval) or interval < -1:
+            return DENIED
+        self.tel.set_interval(link, msg_id, int(interval), self.snapshot().t_us)
+        return ACCEPTED

@@ -1,0 +1,309 @@
+"""The SITL's MAVLink endpoints, and the one place in sitl/ where frames convert (via models.frames).
+
+An endpoint is a UDP socket with its own MAVLink 2 encoder/parser (sequence numbers, signing):
+- ``udpout:HOST:PORT`` sends to HOST:PORT unsolicited and answers whoever talks back (the
+  destination follows the sender of the latest valid message), as PX4 SITL does;
+- ``udpin:HOST:PORT`` (or ``udp:``) binds HOST:PORT and replies to the latest sender.
+Sockets bind to loopback unless the connection string names another address.
+
+Every datagram is parsed on its own and every failure is caught and counted: a malformed packet
+can cost the SITL a few microseconds, never its loop. Inside sitl/ everything is ENU/FLU; the
+helpers at the bottom turn measurements into wire (NED/FRD) values and wire setpoints and mission
+positions back into internal ones.
+"""
+from __future__ import annotations
+
+import ipaddress
+import math
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (after MAVLINK20)
+
+from models import frames  # noqa: E402
+from models import quaternion as quat  # noqa: E402
+from models.mission import Home, item_position_enu  # noqa: E402  (Home re-exported for sitl)
+
+SYSID, COMPID = 1, 1
+MAX_DATAGRAMS_PER_POLL = 256   # bound the work per loop so a flood cannot starve the simulation
+
+
+class LinkError(ValueError):
+    """A connection string the SITL cannot use."""
+
+
+@dataclass(frozen=True)
+class Address:
+    mode: str          # "udpout" | "udpin"
+    host: str
+    port: int
+
+
+def parse_connection(text: str) -> Address:
+    """pymavlink-style ``udpout:HOST:PORT`` / ``udpin:HOST:PORT`` / ``udp:HOST:PORT``."""
+    parts = text.strip().split(":")
+    if len(parts) != 3 or parts[0] not in ("udpout", "udpin", "udp"):
+        raise LinkError(f"connection {text!r}: use udpout:HOST:PORT (send there, answer whoever "
+                        f"talks back) or udpin:HOST:PORT (listen there)")
+    mode, host, port_text = parts
+    try:
+        port = int(port_text)
+        mode = "udpin" if mode == "udp" else mode
+        # udpin:HOST:0 lets the OS pick the port (tests); a destination needs a real one
+        if not (0 if mode == "udpin" else 1) <= port < 65536:
+            raise ValueError
+    except ValueError:
+        raise LinkError(f"connection {text!r}: port {port_text!r} is not a number in 1..65535") from None
+    return Address(mode, host or "127.0.0.1", port)
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return False
+
+
+class _Writer:
+    """The file object pymavlink's encoder writes packed frames to."""
+
+    def __init__(self, endpoint: "Endpoint"):
+        self._ep = endpoint
+
+    def write(self, buf: bytes) -> None:
+        self._ep._sendto(buf)
+
+
+@dataclass
+class LinkStats:
+    datagrams: int = 0
+    messages: int = 0
+    bad: int = 0            # undecodable: bad prefix, CRC, length, truncated
+    unknown: int = 0        # valid framing, message id this dialect does not know
+    rejected_unsigned: int = 0
+    send_errors: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class Endpoint:
+    def __init__(self, name: str, connection: str, signing_key: bytes | None = None):
+        self.name = name
+        self.address = parse_connection(connection)
+        a = self.address
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        try:
+            if a.mode == "udpin":
+                self.sock.bind((a.host, a.port))
+                self.destination: tuple[str, int] | None = None
+            else:
+                # "bound to loopback unless the user asks otherwise": a non-loopback destination is
+                # the user asking for the network
+                self.sock.bind(("127.0.0.1" if _is_loopback(a.host) else "0.0.0.0", 0))
+                self.destination = (socket.gethostbyname(a.host), a.port)
+        except OSError as exc:
+            self.sock.close()
+            raise LinkError(f"{name} link {connection!r}: {exc}; pick another port or address") from exc
+        self.mav = mavlink.MAVLink(_Writer(self), srcSystem=SYSID, srcComponent=COMPID)
+        self.mav.robust_parsing = True
+        self.stats = LinkStats()
+        self.signed = signing_key is not None
+        if signing_key is not None:
+            self._setup_signing(signing_key)
+
+    # -- signing -----------------------------------------------------------------------------
+    def _setup_signing(self, key: bytes) -> None:
+        s = self.mav.signing
+        s.secret_key = key
+        s.sign_outgoing = True
+        s.link_id = 0 if self.name == "offboard" else 1
+        # MAVLink signing timestamps: 10 us units since 2015-01-01
+        s.timestamp = int((time.time() - 1420070400) * 100000)
+        # Only HEARTBEAT may come unsigned (it commands nothing); everything else is dropped.
+        s.allow_unsigned_callback = lambda _mav, msg_id: msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT
+
+    # -- I/O ---------------------------------------------------------------------------------
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def _sendto(self, buf: bytes) -> None:
+        if self.destination is None:
+            return  # udpin before anyone talked: nobody to send to
+        try:
+            self.sock.sendto(buf, self.destination)
+        except OSError:
+            # nobody listening (ICMP port unreachable) or a full buffer: telemetry is best effort
+            self.stats.send_errors += 1
+
+    def send(self, msg) -> None:
+        self.mav.send(msg)
+
+    def poll(self) -> list:
+        """Read the pending datagrams; return the valid, known messages in arrival order."""
+        out = []
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, sender = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                # e.g. ECONNREFUSED reported for an earlier send: not a received packet
+                self.stats.send_errors += 1
+                continue
+            self.stats.datagrams += 1
+            msgs = self._parse(data)
+            if msgs:
+                # answer whoever talks back (PX4 SITL behaviour)
+                self.destination = sender
+                out.extend(msgs)
+        return out
+
+    def _parse(self, data: bytes) -> list:
+        mav = self.mav
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001  -- any parser failure is one bad packet, never a crash
+            msgs = []
+            self.stats.bad += 1
+        finally:
+            # a datagram is a unit: leftovers of a truncated frame must not swallow the next one
+            if mav.buf_len():
+                mav.buf = bytearray()
+                mav.buf_index = 0
+                mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                self.stats.bad += 1
+        good = []
+        for m in msgs:
+            t = m.get_type()
+            if t == "BAD_DATA":
+                # pymavlink's verdict on an unsigned or wrongly signed frame reads "Invalid signature"
+                if "signature" in str(getattr(m, "reason", "")).lower():
+                    self.stats.rejected_unsigned += 1
+                else:
+                    self.stats.bad += 1
+            elif t == "UNKNOWN" or t.startswith("UNKNOWN_"):
+                self.stats.unknown += 1
+            else:
+                good.append(m)
+        self.stats.messages += len(good)
+        return good
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+# ------------------------------------------------------------------------------------------
+# Frame conversions: internal (ENU world, FLU body) <-> wire (NED world, FRD body).
+# ------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class WireState:
+    """One measurement in wire frames, ready for the telemetry encoders (no conversion there)."""
+    t_us: int
+    pos_ned: tuple[float, float, float]
+    vel_ned: tuple[float, float, float]
+    vel_frd: tuple[float, float, float]
+    q_ned_frd: tuple[float, float, float, float]
+    rates_frd: tuple[float, float, float]
+    euler: tuple[float, float, float]      # roll, pitch, yaw of FRD in NED, rad
+    lat_e7: int
+    lon_e7: int
+    alt_mm: int                             # AMSL
+    relative_alt_mm: int                    # above home
+    sigma: tuple[float, float, float, float]  # position, attitude, velocity, rate
+
+
+def wire_state(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
+    q_w = frames.q_enu_flu_to_ned_frd(q)
+    v_ned = frames.enu_to_ned(v)
+    # velocity in the body frame (ODOMETRY child frame BODY_FRD, as PX4 streams it)
+    v_frd = frames.flu_to_frd(quat.rotate_inv(q, v))
+    lat, lon, alt = frames.enu_to_geodetic(p, home.lat, home.lon, home.alt)
+    return WireState(
+        t_us=t_us,
+        pos_ned=tuple(frames.enu_to_ned(p).tolist()),
+        vel_ned=tuple(v_ned.tolist()),
+        vel_frd=tuple(v_frd.tolist()),
+        q_ned_frd=tuple(q_w.tolist()),
+        rates_frd=tuple(frames.flu_to_frd(w).tolist()),
+        euler=tuple(quat.to_euler(q_w).tolist()),
+        lat_e7=int(round(lat * 1e7)),
+        lon_e7=int(round(lon * 1e7)),
+        alt_mm=int(round(alt * 1000)),
+        relative_alt_mm=int(round((alt - home.alt) * 1000)),
+        sigma=sigma,
+    )
+
+
+@dataclass(frozen=True)
+class RateSetpoint:
+    """An accepted offboard setpoint in internal terms."""
+    thrust_n: float
+    rates_flu: tuple[float, float, float] | None      # None: attitude setpoint
+    q_enu_flu: tuple[float, float, float, float] | None
+    yaw_rate_flu: float = 0.0
+
+
+MAX_BODY_RATE = 35.0   # rad/s; beyond this a setpoint is garbage, not a manoeuvre
+
+
+class SetpointError(ValueError):
+    """A SET_ATTITUDE_TARGET that must not be applied (NaN, Inf, out of range, unsupported mask)."""
+
+
+def decode_attitude_target(msg, max_collective_thrust: float) -> RateSetpoint:
+    """SET_ATTITUDE_TARGET (wire) -> RateSetpoint (internal). Body rates + thrust (type_mask 128),
+    or attitude + thrust (rates ignored, bits 1|2 set)."""
+    mask = int(msg.type_mask)
+    thrust = float(msg.thrust)
+    if mask & 64:
+        raise SetpointError("THROTTLE_IGNORE set: a multicopter setpoint needs thrust")
+    if not math.isfinite(thrust) or not 0.0 <= thrust <= 1.0:
+        raise SetpointError(f"thrust {thrust!r} outside 0..1")
+    thrust_n = frames.normalized_to_thrust(thrust, max_collective_thrust)
+    if mask & 128:
+        if mask & 3:
+            raise SetpointError(f"type_mask {mask}: attitude and roll/pitch rate both ignored")
+        rates = [float(msg.body_roll_rate), float(msg.body_pitch_rate),
+                 0.0 if mask & 4 else float(msg.body_yaw_rate)]
+        if not all(math.isfinite(r) and abs(r) <= MAX_BODY_RATE for r in rates):
+            raise SetpointError(f"body rates {rates!r} not finite or beyond {MAX_BODY_RATE} rad/s")
+        return RateSetpoint(thrust_n, tuple(frames.frd_to_flu(rates).tolist()), None)
+    q = [float(c) for c in msg.q]
+    n = math.sqrt(sum(c * c for c in q)) if all(math.isfinite(c) for c in q) else math.nan
+    if not (abs(n - 1.0) < 0.05):
+        raise SetpointError(f"attitude quaternion {q!r} not a unit quaternion")
+    yaw_rate = 0.0 if mask & 4 else float(msg.body_yaw_rate)
+    if not (math.isfinite(yaw_rate) and abs(yaw_rate) <= MAX_BODY_RATE):
+        raise SetpointError(f"yaw rate {yaw_rate!r} not finite or out of range")
+    q_int = frames.q_ned_frd_to_enu_flu(np.asarray(q) / n)
+    return RateSetpoint(thrust_n, None, tuple(q_int.tolist()), -yaw_rate)
+
+
+def attitude_target_fields(t_us: int, thrust_n: float, rates_flu, max_collective_thrust: float) -> dict:
+    """The applied command as ATTITUDE_TARGET fields (wire frames)."""
+    r = frames.flu_to_frd(rates_flu)
+    return dict(time_boot_ms=t_us // 1000, type_mask=128, q=[1.0, 0.0, 0.0, 0.0],
+                body_roll_rate=float(r[0]), body_pitch_rate=float(r[1]), body_yaw_rate=float(r[2]),
+                thrust=frames.thrust_to_normalized(thrust_n, max_collective_thrust))
+
+
+# Mission positions --------------------------------------------------------------------------
+def mission_position_enu(item, home: Home) -> np.ndarray | None:
+    """Where a positional mission item is, internal ENU about home (models.mission does the
+    geodesy through models.frames). NaN east/north = "where the vehicle is"; None = no position."""
+    return item_position_enu(item, home)
+
+
+def yaw_ned_deg_to_enu(yaw_deg: float) -> float:
+    """A mission heading (deg, clockwise from north) as internal yaw (rad, anticlockwise from east)."""
+    return math.pi / 2 - math.radians(yaw_deg)
+
+
+def yaw_enu_to_ned_deg(yaw: float) -> float:
+    return (math.degrees(math.pi / 2 - yaw)) % 360.0

@@ -1,0 +1,112 @@
+"""The SITL's own simple position controller (HOLD, TAKEOFF, LAND, MISSION, RTL).
+
+A cascade as in PX4's multicopter position control, reduced to what a ground-station user needs:
+position error -> velocity setpoint (P, speed-limited) -> acceleration (P on velocity, tilt
+limited) -> thrust vector -> desired attitude -> body rates (P on the attitude error). The output,
+collective thrust (N) and body rates (FLU, rad/s), goes to the simulator's rate controller, the
+same input an offboard setpoint drives. Internal frames only (ENU, FLU).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models import quaternion as quat
+from models.params import VehicleParams
+
+
+@dataclass(frozen=True)
+class Gains:
+    pos_xy: float = 0.95       # 1/s, position error -> velocity
+    pos_z: float = 1.0
+    vel_xy: float = 1.8        # 1/s, velocity error -> acceleration
+    vel_z: float = 4.0
+    att: float = 6.0           # 1/s, roll/pitch error -> rate
+    yaw: float = 2.0
+    max_tilt: float = math.radians(35.0)
+    max_acc_xy: float = 5.0    # m/s^2
+    max_rate_xy: float = 4.0   # rad/s
+    max_rate_z: float = 1.5
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Speed limits from the parameters (MPC_XY_VEL_MAX etc.)."""
+    xy: float
+    up: float
+    down: float
+
+
+@dataclass(frozen=True)
+class Target:
+    """A position setpoint. A NaN component means "velocity only" on that axis, taken from v_ff."""
+    p: np.ndarray
+    yaw: float
+    v_ff: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class PositionController:
+    def __init__(self, params: VehicleParams, gains: Gains = Gains()):
+        self.params = params
+        self.g = gains
+        self._t_max = params.max_collective_thrust
+
+    def velocity_setpoint(self, p: np.ndarray, target: Target, limits: Limits) -> np.ndarray:
+        g = self.g
+        err = target.p - p
+        v = np.where(np.isnan(err), 0.0, err * np.array([g.pos_xy, g.pos_xy, g.pos_z])) + target.v_ff
+        n_xy = math.hypot(v[0], v[1])
+        if n_xy > limits.xy:
+            v[:2] *= limits.xy / n_xy
+        v[2] = min(max(v[2], -limits.down), limits.up)
+        return v
+
+    def update(self, p, v, q, target: Target, limits: Limits) -> tuple[float, tuple[float, float, float]]:
+        """Collective thrust (N) and body rates (FLU) steering towards target."""
+        g, m = self.g, self.params.mass
+        v_sp = self.velocity_setpoint(np.asarray(p, float), target, limits)
+        a = (v_sp - v) * np.array([g.vel_xy, g.vel_xy, g.vel_z])
+        n = math.hypot(a[0], a[1])
+        if n > g.max_acc_xy:
+            a[:2] *= g.max_acc_xy / n
+        a[2] = max(a[2] + self.params.gravity, 0.3 * self.params.gravity)
+        # tilt limit: keep the horizontal part inside the cone around vertical
+        n = math.hypot(a[0], a[1])
+        n_max = a[2] * math.tan(g.max_tilt)
+        if n > n_max:
+            a[:2] *= n_max / n
+        z_b = quat.rotate(q, [0.0, 0.0, 1.0])
+        thrust = float(np.clip(m * float(a @ z_b), 0.0, 0.9 * self._t_max))
+        q_d = attitude_from_thrust_dir(a, target.yaw)
+        return thrust, self.attitude_rates(q, q_d)
+
+    def attitude_rates(self, q, q_d, yaw_rate_ff: float = 0.0) -> tuple[float, float, float]:
+        """Body rates (FLU) that turn attitude q towards q_d: P on the quaternion error."""
+        g = self.g
+        q_e = quat.q_mul(quat.q_conj(q), q_d)
+        if q_e[0] < 0:
+            q_e = -q_e
+        wx = min(max(2.0 * g.att * q_e[1], -g.max_rate_xy), g.max_rate_xy)
+        wy = min(max(2.0 * g.att * q_e[2], -g.max_rate_xy), g.max_rate_xy)
+        wz = min(max(2.0 * g.yaw * q_e[3] + yaw_rate_ff, -g.max_rate_z), g.max_rate_z)
+        return float(wx), float(wy), float(wz)
+
+    def idle(self) -> tuple[float, tuple[float, float, float]]:
+        """Armed on the ground: spin at idle, no rates (PX4's landed idle)."""
+        return 0.05 * self._t_max, (0.0, 0.0, 0.0)
+
+
+def attitude_from_thrust_dir(a: np.ndarray, yaw: float) -> np.ndarray:
+    """The attitude whose body z is along a and whose heading is yaw (ENU, from east)."""
+    z_d = a / np.linalg.norm(a)
+    x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    y_d = np.cross(z_d, x_c)
+    y_d /= np.linalg.norm(y_d)
+    x_d = np.cross(y_d, z_d)
+    return quat.from_rot_matrix(np.column_stack([x_d, y_d, z_d]))
+
+
+def yaw_of(q) -> float:
+    return float(quat.to_euler(q)[2])

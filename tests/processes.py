@@ -1,0 +1,212 @@
+"""Helpers for tests that run real processes: free UDP ports and a `python -m sitl` that always dies.
+
+    with sitl_process(offboard_port=p1, gcs_port=p2, lockstep=True, seed=3) as proc:
+        ...
+
+Options become command-line flags (underscores -> dashes, True -> bare flag, lists -> repeated
+flag). `offboard_port` / `gcs_port` are shorthands for ``--offboard udpout:127.0.0.1:PORT``.
+The process is killed (SIGTERM, then SIGKILL) when the block ends, whatever happened; its stderr
+goes to a temporary file whose text is available as `proc.stderr_text()`.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def sitl_command(**options) -> list[str]:
+    cmd = [sys.executable, "-m", "sitl"]
+    for key in ("offboard_port", "gcs_port"):
+        port = options.pop(key, None)
+        if port is not None:
+            cmd += [f"--{key[:-5]}", f"udpout:127.0.0.1:{port}"]
+    for key, value in options.items():
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            cmd.append(flag)
+        elif value is False or value is None:
+            continue
+        elif isinstance(value, (list, tuple)):
+            for v in value:
+                cmd += [flag, str(v)]
+        else:
+            cmd += [flag, str(value)]
+    return cmd
+
+
+class SitlProcess:
+    def __init__(self, popen: subprocess.Popen, stderr_path: Path):
+        self.popen = popen
+        self.stderr_path = stderr_path
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def stderr_text(self) -> str:
+        try:
+            return self.stderr_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def terminate(self, timeout: float = 5.0) -> int | None:
+        """SIGTERM, wait up to timeout, then SIGKILL. Returns the exit code."""
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5)
+        return self.popen.returncode
+
+
+@contextlib.contextmanager
+def sitl_process(**options):
+    fd, path = tempfile.mkstemp(prefix="sitl-", suffix=".stderr")
+    env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
+    with os.fdopen(fd, "wb") as err:
+        popen = subprocess.Popen(sitl_command(**options), cwd=REPO, env=env,
+                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+    proc = SitlProcess(popen, Path(path))
+    try:
+        yield proc
+    finally:
+        proc.terminate()
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+
+
+# -- a pymavlink peer (ground station or offboard side) for tests ------------------------------
+
+class MavPeer:
+    """A pymavlink endpoint listening on 127.0.0.1:port (the SITL's udpout sends there)."""
+
+    def __init__(self, port: int, sysid: int = 255, compid: int = 190):
+        os.environ["MAVLINK20"] = "1"
+        from pymavlink import mavutil
+        self.mavutil = mavutil
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=sysid,
+                                               source_component=compid, dialect="common")
+        self.mav = self.conn.mav
+        self.seen: list = []          # observer hook: every message recv() returned, when record=True
+        self.record = False
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def recv(self, timeout: float = 0.0):
+        """One message, or None after timeout wall seconds (0: only what is already here)."""
+        import time as _time
+        end = _time.monotonic() + timeout
+        while True:
+            m = self.conn.recv_msg()
+            if m is not None and m.get_type() != "BAD_DATA":
+                if self.record:
+                    self.seen.append(m)
+                return m
+            left = end - _time.monotonic()
+            if left <= 0:
+                return None
+            self.conn.select(min(left, 0.05))
+
+    def wait(self, kind: str | tuple, timeout: float = 10.0, cond=None):
+        """The next message of that type (and satisfying cond); AssertionError after timeout."""
+        import time as _time
+        kinds = (kind,) if isinstance(kind, str) else tuple(kind)
+        end = _time.monotonic() + timeout
+        while _time.monotonic() < end:
+            m = self.recv(end - _time.monotonic())
+            if m is not None and m.get_type() in kinds and (cond is None or cond(m)):
+                return m
+        raise AssertionError(f"no {kinds} within {timeout} s")
+
+    def command(self, command: int, *params: float, timeout: float = 5.0, use_int: bool = False) -> int:
+        """Send COMMAND_LONG (or COMMAND_INT) to 1/1 and return the COMMAND_ACK result."""
+        p = list(params) + [0.0] * (7 - len(params))
+        if use_int:
+            self.mav.command_int_send(1, 1, 0, command, 0, 0, p[0], p[1], p[2], p[3], int(p[4]), int(p[5]), p[6])
+        else:
+            self.mav.command_long_send(1, 1, command, 0, *p)
+        ack = self.wait("COMMAND_ACK", timeout, cond=lambda m: m.command == command)
+        return int(ack.result)
+
+
+class LockstepDriver:
+    """Plays the offboard side of the lockstep protocol with TIMESYNC acks (docs/interfaces.md):
+    acknowledges each sync instant after seeing its ODOMETRY. Also drains a ground-station peer so
+    its socket never overflows, handing each of its messages to `on_gcs`."""
+
+    def __init__(self, offboard: MavPeer, gcs: MavPeer | None = None, period_us: int = 20_000):
+        self.off, self.gcs = offboard, gcs
+        self.period_us = period_us
+        self.t_us = 0          # latest ODOMETRY time seen on the offboard link
+        self.t_ack_us = 0
+        self.gcs_messages: list = []
+        self.offboard_messages: list = []
+        self.keep_offboard = False
+        self.before_ack = None   # callback(t_us) run at each sync instant before the ack (setpoints)
+
+    def _drain_gcs(self) -> None:
+        if self.gcs is None:
+            return
+        while True:
+            m = self.gcs.recv(0.0)
+            if m is None:
+                return
+            self.gcs_messages.append(m)
+
+    def step(self, wall_timeout: float = 1.0) -> bool:
+        """Process what arrived; ack when the sync instant's ODOMETRY is in. False on a stall."""
+        m = self.off.recv(wall_timeout)
+        if m is None:
+            return False
+        if self.keep_offboard:
+            self.offboard_messages.append(m)
+        if m.get_type() == "ODOMETRY":
+            self.t_us = max(self.t_us, int(m.time_usec))
+            if self.t_us >= self.t_ack_us + self.period_us:
+                self._drain_gcs()
+                self.t_ack_us = self.t_us
+                if self.before_ack is not None:
+                    self.before_ack(self.t_us)
+                else:
+                    self.off.mav.timesync_send(0, self.t_us * 1000)
+        return True
+
+    def run(self, sim_seconds: float | None = None, until=None, wall_timeout: float = 60.0) -> bool:
+        """Advance simulated time by sim_seconds, or until until(driver) is true. Returns whether the
+        condition was met (or the time ran out), False on a wall timeout."""
+        import time as _time
+        end_wall = _time.monotonic() + wall_timeout
+        end_t = None if sim_seconds is None else self.t_us + int(sim_seconds * 1e6)
+        while _time.monotonic() < end_wall:
+            self.step()
+            if until is not None and until(self):
+                self._drain_gcs()
+                return True
+            if end_t is not None and self.t_us >= end_t:
+                self._drain_gcs()
+                return until is None
+        return False
+
+    def gcs_of(self, kind: str) -> list:
+        return [m for m in self.gcs_messages if m.get_type() == kind]
