@@ -104,7 +104,12 @@ def aircraft_xml(params: VehicleParams, name: str, s: dict) -> str:
 {nl.join(forces)}
 {nl.join(moments)}
   </external_reactions>
-  <aerodynamics/>
+  <aerodynamics>
+    <!-- no aerodynamics (drag comes from sitl.aero); naming the body axes keeps JSBSim from
+         announcing its default axis systems on every load -->
+    <axis name="X"/> <axis name="Y"/> <axis name="Z"/>
+    <axis name="ROLL"/> <axis name="PITCH"/> <axis name="YAW"/>
+  </aerodynamics>
 </fdm_config>
 """
 

@@ -6,8 +6,8 @@ body-to-world. Per step the backend receives the four rotor thrusts plus an extr
 drag change little within 1 ms); the rigid body itself is integrated with classic RK4 and the
 quaternion renormalised.
 
-The rotation and quaternion-rate lines below are the scalar expansion of
-models.quaternion.rot_matrix / q_dot: numpy calls on 3-vectors cost microseconds each, and the
+The rotation and quaternion-rate lines below (and their inlined copies in ``_deriv``) are the
+scalar expansion of models.quaternion.rot_matrix / q_dot: numpy calls on 3-vectors cost microseconds each, and the
 physics must run 20x faster than real time at 1 kHz. tests/test_physics.py checks them against
 models.quaternion so the two cannot drift.
 
@@ -70,6 +70,7 @@ class NativeFDM:
         self.params = params
         self.dt = dt
         self._m = params.mass
+        self._inv_m = 1.0 / params.mass
         self._g = params.gravity
         self._J = tuple(params.inertia)
         A = params.allocation
@@ -128,17 +129,20 @@ class NativeFDM:
         tz = r3[0] * t0 + r3[1] * t1 + r3[2] * t2 + r3[3] * t3 + torque_b[2]
         return fx, fy, fz, tx, ty, tz
 
-    def _deriv(self, s, fx, fy, fz, tx, ty, tz):
-        _, _, _, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = s
-        m, (Jx, Jy, Jz) = self._m, self._J
-        ax, ay, az = rotate_body_to_world((qw, qx, qy, qz), (fx / m, fy / m, fz / m))
+    def _deriv(self, qw, qx, qy, qz, wx, wy, wz, fx, fy, fz, tx, ty, tz):
+        """(q_dot, v_dot, w_dot) of eq. (2) with a body wrench; p_dot = v is handled by step."""
+        Jx, Jy, Jz = self._J
+        im = self._inv_m
+        # rotate_body_to_world inlined (a call per RK4 stage is a fifth of the step's cost)
         return (
-            vx, vy, vz,
             0.5 * (-qx * wx - qy * wy - qz * wz),
             0.5 * (qw * wx + qy * wz - qz * wy),
             0.5 * (qw * wy - qx * wz + qz * wx),
             0.5 * (qw * wz + qx * wy - qy * wx),
-            ax, ay, az - self._g,
+            ((1 - 2 * (qy * qy + qz * qz)) * fx + 2 * (qx * qy - qw * qz) * fy + 2 * (qx * qz + qw * qy) * fz) * im,
+            (2 * (qx * qy + qw * qz) * fx + (1 - 2 * (qx * qx + qz * qz)) * fy + 2 * (qy * qz - qw * qx) * fz) * im,
+            (2 * (qx * qz - qw * qy) * fx + 2 * (qy * qz + qw * qx) * fy + (1 - 2 * (qx * qx + qy * qy)) * fz) * im
+            - self._g,
             (tx - (Jz - Jy) * wy * wz) / Jx,
             (ty - (Jx - Jz) * wz * wx) / Jy,
             (tz - (Jy - Jx) * wx * wy) / Jz,
@@ -159,15 +163,21 @@ class NativeFDM:
             self.on_ground = False
         s = self.state
         h = self.dt
-        k1 = self._deriv(s, fx, fy, fz, tx, ty, tz)
-        s2 = [a + 0.5 * h * b for a, b in zip(s, k1)]
-        k2 = self._deriv(s2, fx, fy, fz, tx, ty, tz)
-        s3 = [a + 0.5 * h * b for a, b in zip(s, k2)]
-        k3 = self._deriv(s3, fx, fy, fz, tx, ty, tz)
-        s4 = [a + h * b for a, b in zip(s, k3)]
-        k4 = self._deriv(s4, fx, fy, fz, tx, ty, tz)
+        hh = 0.5 * h
+        d = self._deriv
+        # classic RK4 on y = (q, v, w); the position integrates the stage velocities
+        y1 = s[3:13]
+        k1 = d(y1[0], y1[1], y1[2], y1[3], y1[7], y1[8], y1[9], fx, fy, fz, tx, ty, tz)
+        y2 = [a + hh * b for a, b in zip(y1, k1)]
+        k2 = d(y2[0], y2[1], y2[2], y2[3], y2[7], y2[8], y2[9], fx, fy, fz, tx, ty, tz)
+        y3 = [a + hh * b for a, b in zip(y1, k2)]
+        k3 = d(y3[0], y3[1], y3[2], y3[3], y3[7], y3[8], y3[9], fx, fy, fz, tx, ty, tz)
+        y4 = [a + h * b for a, b in zip(y1, k3)]
+        k4 = d(y4[0], y4[1], y4[2], y4[3], y4[7], y4[8], y4[9], fx, fy, fz, tx, ty, tz)
         h6 = h / 6.0
-        s = [a + h6 * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(s, k1, k2, k3, k4)]
+        p = [s[i] + h6 * (y1[4 + i] + 2.0 * (y2[4 + i] + y3[4 + i]) + y4[4 + i]) for i in range(3)]
+        y = [a + h6 * (b + 2.0 * (c + e) + f) for a, b, c, e, f in zip(y1, k1, k2, k3, k4)]
+        s = p + y
         n = math.sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5] + s[6] * s[6])
         s[3] /= n
         s[4] /= n

@@ -99,6 +99,8 @@ class Simulator:
         self._rc_every = _divisor(int(rate_ctrl_rate or st.rate_ctrl_rate), self.physics_rate,
                                   "rate_ctrl_rate", 200)
         self._sensor_every = _divisor(int(sensor_rate or st.sensor_rate), self.physics_rate, "sensor_rate", 1)
+        self.rate_ctrl_rate = self.physics_rate // self._rc_every
+        self.sensor_rate = self.physics_rate // self._sensor_every
         self.noise = NoiseConfig.preset(noise) if isinstance(noise, str) else (noise or NoiseConfig())
         self.drag = bool(drag)
         self.wind_config = wind

@@ -178,3 +178,45 @@ def test_reset_rejects_bad_state():
         fdm.reset([math.nan] * 13)
     with pytest.raises(ValueError, match="quaternion"):
         fdm.reset([0.0] * 13)
+
+
+# -- the commands -------------------------------------------------------------------------------
+def _cli_json(capsys, argv):
+    import json
+
+    from tools.cli import main
+    rc = main(argv)
+    out = capsys.readouterr().out
+    return rc, json.loads(out)
+
+
+@pytest.mark.parametrize("fdm", ["native", "jsbsim"])
+def test_quadgp_sim_flies_the_scripted_flight(capsys, fdm):
+    rc, s = _cli_json(capsys, ["sim", "--fdm", fdm, "--json"])
+    assert rc == 0 and s["landed"] and s["fdm"] == fdm
+    assert s["hover_error_m"] < 0.01 and s["final_position_error_m"] < 0.01
+    assert 0.0 < s["step_rise_time_s"] < 3.0 and abs(s["yaw_error_deg"]) < 1.0
+    assert 5.0 < s["max_tilt_deg"] < 40.0
+    assert s["final_position"][2] == pytest.approx(0.0, abs=2e-3)
+
+
+def test_quadgp_bench_physics_json(capsys):
+    rc, b = _cli_json(capsys, ["bench", "physics", "--steps", "300", "--repeats", "1", "--json"])
+    assert rc == 0 and [r["fdm"] for r in b["results"]] == ["native", "jsbsim"]
+    for r in b["results"]:
+        assert r["steps_per_s_cpu"] > 0 and r["physics_rate_hz"] == 1000 and r["rate_ctrl_rate_hz"] == 500
+
+
+@pytest.mark.parametrize("argv", [["sim", "--help"], ["bench", "--help"]])
+def test_commands_have_help(capsys, argv):
+    from tools.cli import main
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 0 and "usage" in capsys.readouterr().out
+
+
+def test_quadgp_sim_rejects_bad_input(capsys):
+    from tools.cli import main
+    assert main(["sim", "--altitude", "nan"]) == 2
+    assert main(["sim", "--params", "no-such-vehicle"]) == 2
+    assert "bundled sets" in capsys.readouterr().err

@@ -1,0 +1,118 @@
+"""`quadgp bench physics`: how fast the truth simulator steps, native against JSBSim.
+
+One step = rate controller (when due, default 500 Hz) + motors + drag + backend integration +
+sensor (when due), i.e. exactly what Simulator.step does at the physics rate. The vehicle flies
+in the air (hover with alternating small body-rate commands) so the ground shortcut is never
+taken. Both clocks are reported: CPU time of this process (what one core can do; robust on a
+shared machine) and wall time (what you see now, with whatever else is running).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+DESCRIPTION = (
+    "Benchmarks. `physics`: steps per second of the SITL physics + rate controller at the physics "
+    "rate (1 kHz default), native and JSBSim backends, in one run; real-time factor = steps/s "
+    "divided by the physics rate. A table by default, JSON with --json."
+)
+TARGETS = ("physics",)
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("target", choices=TARGETS, help="what to measure")
+    p.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML path)")
+    p.add_argument("--fdm", nargs="+", choices=("native", "jsbsim"), default=["native", "jsbsim"],
+                   help="backends to measure")
+    p.add_argument("--steps", type=int, default=20000, help="physics steps per repeat")
+    p.add_argument("--repeats", type=int, default=3, help="repeats per backend; the best is reported")
+    p.add_argument("--no-drag", action="store_true", help="measure without the drag model")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+@dataclass
+class PhysicsBench:
+    fdm: str
+    params: str
+    physics_rate_hz: int
+    rate_ctrl_rate_hz: int
+    drag: bool
+    steps: int
+    repeats: int
+    steps_per_s_cpu: float     # best repeat, process CPU time
+    steps_per_s_wall: float    # best repeat, wall clock
+    realtime_factor_cpu: float
+    realtime_factor_wall: float
+
+
+def bench_physics(params: str, fdm: str, steps: int, repeats: int, drag: bool, progress: bool) -> PhysicsBench:
+    from tqdm import tqdm
+
+    from models.dynamics import hover_state
+    from sitl.simulator import Simulator
+
+    sim = Simulator(params, fdm=fdm, noise="paper", drag=drag, seed=0)
+    hover = sim.params.mass * sim.params.gravity
+    chunk = 250                                    # steps between command changes (0.25 s)
+    best_cpu = best_wall = 0.0
+    bar = tqdm(total=repeats * steps, desc=f"bench {fdm}", unit="step", disable=not progress, leave=False)
+    for _ in range(repeats):
+        sim.reset(hover_state([0.0, 0.0, 50.0]))
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        done, sign = 0, 1.0
+        while done < steps:
+            n = min(chunk, steps - done)
+            sim.set_rate_command(hover, (0.3 * sign, -0.3 * sign, 0.2 * sign))
+            for _ in range(n):
+                sim.step()
+            done += n
+            sign = -sign
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+        bar.update(steps)
+        if sim.on_ground:
+            raise RuntimeError("benchmark flight reached the ground: the measurement would be wrong")
+        best_wall = max(best_wall, steps / wall)
+        best_cpu = max(best_cpu, steps / cpu) if cpu > 0 else best_cpu
+    bar.close()
+    rate = sim.physics_rate
+    return PhysicsBench(fdm=fdm, params=sim.params.name, physics_rate_hz=rate,
+                        rate_ctrl_rate_hz=sim.rate_ctrl_rate, drag=drag, steps=steps,
+                        repeats=repeats, steps_per_s_cpu=round(best_cpu, 1), steps_per_s_wall=round(best_wall, 1),
+                        realtime_factor_cpu=round(best_cpu / rate, 1), realtime_factor_wall=round(best_wall / rate, 1))
+
+
+def _machine() -> dict:
+    return {"python": platform.python_version(), "machine": platform.machine(),
+            "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "load_average_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.steps < 100 or args.repeats < 1:
+        print("error: --steps must be >= 100 and --repeats >= 1", file=sys.stderr)
+        return 2
+    try:
+        results = [bench_physics(args.params, fdm, args.steps, args.repeats, not args.no_drag, not args.json)
+                   for fdm in args.fdm]
+    except (ValueError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({"target": "physics", "results": [asdict(r) for r in results],
+                          "machine": _machine()}, indent=2))
+        return 0
+    print(f"physics + rate controller, {results[0].params}, {results[0].physics_rate_hz} Hz physics, "
+          f"{results[0].rate_ctrl_rate_hz} Hz rate loop, drag {'on' if results[0].drag else 'off'}, "
+          f"best of {args.repeats} x {args.steps} steps")
+    print(f"{'backend':<8} {'steps/s (cpu)':>14} {'x real time':>12} {'steps/s (wall)':>15} {'x real time':>12}")
+    for r in results:
+        print(f"{r.fdm:<8} {r.steps_per_s_cpu:>14,.0f} {r.realtime_factor_cpu:>12.1f} "
+              f"{r.steps_per_s_wall:>15,.0f} {r.realtime_factor_wall:>12.1f}")
+    m = _machine()
+    print(f"machine: {m['cpus']} cpus, load average {m['load_average_1min']} (wall numbers share the machine)")
+    return 0
