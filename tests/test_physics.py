@@ -220,3 +220,31 @@ def test_quadgp_sim_rejects_bad_input(capsys):
     assert main(["sim", "--altitude", "nan"]) == 2
     assert main(["sim", "--params", "no-such-vehicle"]) == 2
     assert "bundled sets" in capsys.readouterr().err
+
+
+# -- wind ---------------------------------------------------------------------------------------
+def test_constant_wind_pushes_a_hovering_vehicle_downwind():
+    from sitl.wind import WindConfig
+    sim = Simulator(HB, noise="off", wind=WindConfig(mean=(2.0, 0.0, 0.0)))
+    sim.reset(hover_state([0, 0, 5]))
+    sim.set_rate_command(HB.mass * HB.gravity, (0, 0, 0))
+    sim.advance(0.05)
+    # air-relative velocity -2 m/s: rotor drag accelerates it downwind at 0.204 per m/s
+    assert sim.x[7] / 0.05 == pytest.approx(0.204 * 2.0, rel=0.05)
+    assert sim.truth.wind.tolist() == [2.0, 0.0, 0.0]
+
+
+def test_gusts_have_the_configured_statistics_and_are_seeded():
+    from sitl.wind import Wind, WindConfig
+    cfg = WindConfig(mean=(1.0, 0.0, 0.0), gust_sigma=(0.5, 0.5, 0.2), gust_time_constant=0.05)
+    w = Wind(cfg, 1e-3, seed=4)
+    samples = np.array([w.step() for _ in range(100_000)])
+    np.testing.assert_allclose(samples.mean(axis=0), cfg.mean, atol=0.05)
+    np.testing.assert_allclose(samples.std(axis=0), cfg.gust_sigma, rtol=0.1)
+    lag = int(cfg.gust_time_constant / 1e-3)    # autocorrelation exp(-1) one time constant apart
+    g = samples[:, 0] - 1.0
+    assert np.corrcoef(g[:-lag], g[lag:])[0, 1] == pytest.approx(math.exp(-1), abs=0.05)
+    again = Wind(cfg, 1e-3, seed=4)
+    assert [again.step() for _ in range(5)] == [tuple(s) for s in samples[:5]]
+    with pytest.raises(ValueError, match="gust"):
+        WindConfig(gust_sigma=(-1.0, 0.0, 0.0))
