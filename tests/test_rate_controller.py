@@ -86,3 +86,21 @@ def test_rate_command_rejects_nan():
         sim.set_rate_command(5.0, (0, 0))
     with pytest.raises(ValueError, match="4 finite"):
         sim.set_rotor_command([1, 2, 3])
+
+
+def test_settings_file_errors_are_clear(tmp_path):
+    from sitl.simulator import load_settings
+    bad = tmp_path / "sim.toml"
+    bad.write_text("[rates]\nphysics = 1000\nrate_controller = 500\nsensors = 100\n"
+                   "[rate_controller]\ngains = [30.0, -1.0, 30.0]\n")
+    with pytest.raises(ValueError, match="positive"):
+        Simulator(HB, settings=bad)
+    bad.write_text("[rates\n")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_settings(bad)
+    with pytest.raises(ValueError, match="not found"):
+        load_settings(tmp_path / "missing.toml")
+    with pytest.raises(ValueError, match="divide the physics rate"):
+        Simulator(HB, rate_ctrl_rate=300)
+    with pytest.raises(ValueError, match=">= 500"):
+        Simulator(HB, physics_rate=250)
