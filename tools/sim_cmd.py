@@ -32,6 +32,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--altitude", type=float, default=1.0, help="hover altitude, m")
     p.add_argument("--step", type=float, default=1.0, help="position step along x, m")
     p.add_argument("--yaw-step", type=float, default=45.0, help="yaw step, deg")
+    p.add_argument("--wind", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("E", "N", "U"),
+                   help="mean wind, m/s, world ENU")
+    p.add_argument("--gust", type=float, default=0.0, help="gust standard deviation per axis, m/s")
+    p.add_argument("--gust-time", type=float, default=1.0, help="gust correlation time, s")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -52,6 +56,8 @@ class SimSummary:
     fdm: str
     noise: str
     drag: bool
+    wind: list                     # mean m/s ENU
+    gust_sigma_m_s: float
     sim_time_s: float
     wall_time_s: float
     realtime_factor: float
@@ -131,7 +137,12 @@ def fly(args: argparse.Namespace, progress: bool = True) -> SimSummary:
     from models import quaternion as quat
     from sitl.simulator import Simulator
 
-    sim = Simulator(args.params, fdm=args.fdm, noise=args.noise, drag=not args.no_drag, seed=args.seed)
+    from sitl.wind import WindConfig
+    wind = None
+    if any(args.wind) or args.gust:
+        wind = WindConfig(mean=tuple(args.wind), gust_sigma=(args.gust,) * 3, gust_time_constant=args.gust_time)
+    sim = Simulator(args.params, fdm=args.fdm, noise=args.noise, drag=not args.no_drag, wind=wind,
+                    seed=args.seed)
     pilot, ph = HoverStepPilot(sim.params), Phase()
     period = 1.0 / sim.sensor_rate
     n = int(round(ph.end / period))
@@ -172,6 +183,7 @@ def _summarise(args, sim, t, X, wall, ph, touchdown_speed, landed, quat) -> SimS
     yaw_err = math.degrees(math.remainder(yaw - math.radians(args.yaw_step), 2 * math.pi))
     return SimSummary(
         params=sim.params.name, fdm=args.fdm, noise=args.noise, drag=not args.no_drag,
+        wind=list(args.wind), gust_sigma_m_s=args.gust,
         sim_time_s=round(float(t[-1]), 6), wall_time_s=round(wall, 3),
         realtime_factor=round(float(t[-1]) / wall, 1) if wall > 0 else math.inf,
         hover_error_m=float(err[before_step].mean()), step_m=args.step,
@@ -195,7 +207,8 @@ def _step_metrics(t: np.ndarray, y: np.ndarray, step: float) -> tuple[float, flo
 
 def _print_table(s: SimSummary) -> None:
     rows = [
-        ("vehicle / backend", f"{s.params} / {s.fdm} (noise {s.noise}, drag {'on' if s.drag else 'off'})"),
+        ("vehicle / backend", f"{s.params} / {s.fdm} (noise {s.noise}, drag {'on' if s.drag else 'off'}, "
+                              f"wind {s.wind} m/s, gusts {s.gust_sigma_m_s:g} m/s)"),
         ("simulated / wall time", f"{s.sim_time_s:.2f} s / {s.wall_time_s:.2f} s ({s.realtime_factor:.1f}x real time)"),
         ("hover error", f"{1000 * s.hover_error_m:.1f} mm"),
         (f"x step {s.step_m:g} m", f"rise {s.step_rise_time_s:.2f} s, overshoot {s.step_overshoot_pct:.1f} %"),
@@ -211,12 +224,15 @@ def _print_table(s: SimSummary) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    for name in ("altitude", "step", "yaw_step"):
+    for name in ("altitude", "step", "yaw_step", "gust", "gust_time"):
         if not math.isfinite(getattr(args, name)):
             print(f"error: --{name.replace('_', '-')} must be finite", file=sys.stderr)
             return 2
     if not 0.2 <= args.altitude <= 20.0:
         print("error: --altitude must be within 0.2 .. 20 m (the scripted flight lasts 14.5 s)", file=sys.stderr)
+        return 2
+    if not all(math.isfinite(w) for w in args.wind):
+        print("error: --wind must be finite", file=sys.stderr)
         return 2
     if abs(args.step) > 5.0:
         print("error: --step must be within +-5 m", file=sys.stderr)
