@@ -53,6 +53,8 @@ class EstimatorSettings:
     sigma_att: float = math.radians(0.4)   # rad, attitude measurement noise (paper: 0.4 deg)
     sigma_w: float = math.radians(0.4)     # rad/s, rate measurement noise (paper: 0.4 deg/s)
     accel_noise: float = 0.02              # m/s^2/sqrt(Hz): white acceleration the model misses
+    accel_noise_unknown: float = 2.0       # the same while the input is only roughly known (the
+                                           # vehicle flies itself: take-off, hold, land)
     disturbance_noise: float = 1.0         # m/s^3/sqrt(Hz): how fast the disturbance b may change
     disturbance_init: float = 2.0          # m/s^2, initial standard deviation of b
     rate_tau: float = 0.03                 # s, time constant of the vehicle's rate loop
@@ -124,6 +126,8 @@ class StateEstimator:
         self._thrust = params.mass * params.gravity   # until the first command: hover
         self._thrust_eff = self._thrust                # the thrust the motors have reached
         self._rates_cmd = np.zeros(3)
+        self._known = True                  # the input is the command the vehicle flies
+        self._on_ground = False             # resting on the ground: no acceleration whatever the thrust
         self._t: float | None = None
         self._rejections = 0
         self._kf_pv: KalmanFilter | None = None
@@ -140,12 +144,25 @@ class StateEstimator:
         """Simulated time of the last packet used."""
         return self._t
 
-    def set_input(self, thrust_collective: float, body_rates) -> None:
-        """The command in force from now on (N, rad/s FLU): drives the predictions."""
+    def set_input(self, thrust_collective: float, body_rates, known: bool = True,
+                  on_ground: bool = False) -> None:
+        """The command in force from now on (N, rad/s FLU): drives the predictions.
+
+        ``known=False``: only a rough idea of the input (e.g. the vehicle's own controller, seen at
+        a low rate): the white acceleration noise becomes ``accel_noise_unknown``. ``on_ground``:
+        the ground holds the vehicle, so the thrust accelerates nothing (spin-up, touch-down).
+        """
         rates = np.asarray(body_rates, dtype=float)
         if math.isfinite(thrust_collective) and np.all(np.isfinite(rates)):
             self._thrust = float(thrust_collective)
             self._rates_cmd = rates.copy()
+        if bool(on_ground) != self._on_ground and self._kf_pv is not None:
+            # lift-off or touch-down: the ground force appears or vanishes; b starts afresh
+            self._kf_pv.x[6:9] = 0.0
+            self._kf_pv.P[6:9, :] = 0.0
+            self._kf_pv.P[:, 6:9] = 0.0
+            self._kf_pv.P[6:9, 6:9] = np.eye(3) * self.s.disturbance_init**2
+        self._known, self._on_ground = bool(known), bool(on_ground)
 
     def update(self, m: Odometry) -> Outcome:
         z = np.concatenate([m.p, m.v])
@@ -224,13 +241,16 @@ class StateEstimator:
 
     def _matrices(self, dt: float):
         """F (9,9), B (9,3), Q (9,9) for [p(3), v(3), b(3)] from the per-axis matrices."""
-        Fa, Ba, Qa = _axis_matrices(dt, self.s.accel_noise**2, self.s.disturbance_noise**2)
+        qa = self.s.accel_noise if self._known else self.s.accel_noise_unknown
+        Fa, Ba, Qa = _axis_matrices(dt, qa**2, self.s.disturbance_noise**2)
         # state order p0 p1 p2 v0 v1 v2 b0 b1 b2: axis matrix entry (i, j) -> block (i, j) * I3
         F, B, Q = np.kron(Fa, np.eye(3)), np.kron(Ba, np.eye(3)), np.kron(Qa, np.eye(3))
         return F, B, Q
 
     def _accel_cmd(self, q: np.ndarray) -> np.ndarray:
         """Acceleration the command asks for: thrust along the body z axis, minus gravity."""
+        if self._on_ground:
+            return np.zeros(3)
         a = quat.rotate(q, np.array([0.0, 0.0, self._thrust_eff / self.params.mass]))
         a[2] -= self.params.gravity
         # the disturbance b enters through F (v gets b dt); the commanded part through B

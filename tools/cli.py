@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sitl": ("tools.sitl_cmd", "run the simulated quadrotor as a PX4-like MAVLink vehicle (same as `python -m sitl`)"),
     "mission": ("tools.mission_cmd", "missions over the GCS link: upload FILE, download -o FILE, clear, check FILE"),
     "bench-gp": ("tools.bench_gp", "speed and agreement of the GP evaluators (single point, batched, CasADi)"),
+    "offboard": ("tools.offboard_cmd", "run the offboard GP-MPC process (same as `python -m offboard`): mission, take-off, OFFBOARD flight, land"),
 }
 
 
