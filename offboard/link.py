@@ -22,6 +22,7 @@ import math
 import os
 import struct
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,6 +50,8 @@ MODE_NAMES = {MODE_OFFBOARD: "OFFBOARD", MODE_HOLD: "HOLD", MODE_LAND: "LAND", M
               (4 << 16) | (2 << 24): "TAKEOFF", (4 << 16) | (5 << 24): "RTL", 3 << 16: "POSCTL",
               2 << 16: "ALTCTL", 7 << 16: "STABILIZED", 1 << 16: "MANUAL", 5 << 16: "ACRO"}
 LANDED_ON_GROUND = 1
+MISSION_TRANSFER = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUNT",
+                    "MISSION_ITEM_INT", "MISSION_ITEM")
 
 
 def mode_name(custom_mode: int | None) -> str:
@@ -77,6 +80,8 @@ class VehicleStatus:
     dropped: int = 0
     odometry: int = 0
     acks: dict = field(default_factory=dict)   # command id -> (result, wall time)
+    home: tuple[float, float, float] | None = None   # HOME_POSITION lat, lon (deg), alt (m AMSL)
+    applied: tuple | None = field(default=None, repr=False)   # ATTITUDE_TARGET: (thrust N, rates FLU)
 
     @property
     def mode(self) -> str:
@@ -120,6 +125,8 @@ class VehicleLink:
         self._rng = np.random.default_rng(seed)
         self._tick_us: int | None = None       # the last tick acted on
         self._pending: list[Odometry] = []
+        self._dropped: list[Odometry] = []           # lost on purpose (drop_telemetry), for the log
+        self._mission_queue: deque = deque()         # mission-protocol replies for MissionClient
         self._heartbeat_due_us = 0
         self._on_text = on_text                 # callback(t, text) for STATUSTEXT and link notes
         self._tlog = None
@@ -228,15 +235,17 @@ class VehicleLink:
             if st.t_us is None or t_us > st.t_us:
                 st.t_us, st.t = t_us, t_us * 1e-6
             st.telemetry_wall = time.monotonic()
-            if self._drop and self._rng.random() < self._drop:
-                st.dropped += 1
-                return None
+            dropped = bool(self._drop) and self._rng.random() < self._drop
             try:
                 odo = decode_odometry(msg)
             except (TypeError, ValueError):
                 odo = None
             if odo is None:
                 st.bad_packets += 1
+                return None
+            if dropped:
+                st.dropped += 1
+                self._dropped.append(odo)
                 return None
             st.odometry += 1
             return odo
@@ -247,6 +256,16 @@ class VehicleLink:
                 if st.custom_mode != msg.custom_mode and st.custom_mode is not None:
                     self._note(st.t, f"vehicle mode {mode_name(msg.custom_mode)}")
                 st.custom_mode = int(msg.custom_mode)
+        elif mtype in MISSION_TRANSFER:
+            self._mission_queue.append(msg)
+        elif mtype == "ATTITUDE_TARGET":
+            # the command the vehicle applies (its own controller when we do not stream)
+            thrust = frames.normalized_to_thrust(msg.thrust, self.max_collective_thrust)
+            rates = frames.frd_to_flu([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate])
+            if math.isfinite(thrust) and np.all(np.isfinite(rates)):
+                st.applied = (thrust, rates)
+        elif mtype == "HOME_POSITION":
+            st.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif mtype == "EXTENDED_SYS_STATE":
             st.landed_state = int(msg.landed_state)
         elif mtype == "COMMAND_ACK":
@@ -272,6 +291,17 @@ class VehicleLink:
                                 f"{timeout:.0f} s: is the SITL running and sending to this port?")
             self.conn.select(0.05)
 
+    def try_tick(self) -> int | None:
+        """Non-blocking: the new tick (us) if the telemetry has reached last tick + period, else None."""
+        self.poll()
+        t_us = self.status.t_us
+        if t_us is not None and (self._tick_us is None or t_us >= self._tick_us + self.period_us):
+            # ticks on the grid of the period: in lockstep the SITL syncs at t_ack + P, and acks on
+            # the grid keep it there whichever packet of a burst was read first (determinism)
+            self._tick_us = (int(t_us) // self.period_us) * self.period_us
+            return self._tick_us
+        return None
+
     def wait_tick(self, timeout: float) -> tuple[int, list[Odometry]]:
         """Wait until the telemetry reaches the next tick (last tick + period); return (tick_us,
         the odometry received meanwhile). Raises LinkError after ``timeout`` wall seconds of silence.
@@ -282,18 +312,16 @@ class VehicleLink:
         start = time.monotonic()
         nudged = False
         while True:
-            self.poll()
+            tick = self.try_tick()
+            if tick is not None:
+                return tick, self.take_odometry()
             st = self.status
-            if st.t_us is not None and (self._tick_us is None or st.t_us >= self._tick_us + self.period_us):
-                self._tick_us = self._aligned(st.t_us)
-                return self._tick_us, self.take_odometry()
             now = time.monotonic()
             if now - start > timeout:
                 raise LinkError(f"no telemetry from the vehicle for {timeout:.1f} s")
             if not nudged and now - start > 0.3 * timeout:
                 nudged = True
-                ack = self._tick_us if self._tick_us is not None else 0
-                self.send_timesync_ack(ack)          # a keep-alive: does not advance time
+                self.send_timesync_ack(self._tick_us if self._tick_us is not None else 0)   # keep-alive
             if st.sim_now_us is not None and self._tick_us is not None and st.sim_now_us > self._tick_us:
                 # the vehicle's clock is ahead of what we acknowledged: let it run to there
                 self.send_timesync_ack(st.sim_now_us)
@@ -304,9 +332,12 @@ class VehicleLink:
         got, self._pending = self._pending, []
         return got
 
-    def _aligned(self, t_us: int) -> int:
-        """The tick at telemetry time t_us: that time itself (the SITL syncs on telemetry instants)."""
-        return int(t_us)
+    def take_dropped(self) -> list[Odometry]:
+        got, self._dropped = self._dropped, []
+        return got
+
+    def mission_connection(self) -> "MissionConnection":
+        return MissionConnection(self)
 
     @property
     def tick_us(self) -> int | None:
@@ -324,3 +355,21 @@ class VehicleLink:
             if self._tlog is not None:
                 self._tlog.close()
                 self._tlog = None
+
+
+class MissionConnection:
+    """What offboard.mission_client.MissionClient needs of a pymavlink connection (``mav`` for
+    sending, ``recv_match`` for the replies), served from this link so that every packet still goes
+    through one parser, the tlog and the telemetry handling while a mission transfer runs."""
+
+    def __init__(self, link: VehicleLink):
+        self.link = link
+        self.mav = link.conn.mav
+
+    def recv_match(self, blocking: bool = False, timeout: float | None = None, **_):
+        q = self.link._mission_queue
+        self.link.poll()
+        if not q and blocking:
+            self.link.conn.select(timeout or 0.0)
+            self.link.poll()
+        return q.popleft() if q else None
