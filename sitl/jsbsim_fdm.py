@@ -168,7 +168,19 @@ class JSBSimFDM:
         fdm.set_dt(dt)
         self.fdm = fdm
         self._spin_km = [sp * params.moment_constant for sp in params.spin]
-        self._props_in = [f"external_reactions/r{i}/magnitude" for i in range(4)]
+        # property nodes, looked up once: a node access is ~10x cheaper than fdm["path"]
+        pm = fdm.get_property_manager()
+        def node(path):
+            n = pm.get_node(path)
+            if n is None:
+                raise RuntimeError(f"JSBSim property {path} missing from the generated model")
+            return n
+        self._thrust_nodes = [node(f"external_reactions/r{i}/magnitude") for i in range(4)]
+        self._wrench_nodes = [node(f"external_reactions/{n}/magnitude") for n in ("fx", "fy", "fz")] + \
+            [node(f"external_reactions/{n}/magnitude-lbsft") for n in ("mx", "my", "mz")]
+        self._rate_nodes = [node(f"velocities/{n}-rad_sec") for n in "pqr"]
+        self._uvw_nodes = [node(f"velocities/{n}-fps") for n in "uvw"]
+        self._wow_nodes = [node(f"contact/unit[{i}]/WOW") for i in range(4)]
         self.on_ground = True
         self._x: list[float] | None = None
         self.reset(None)
@@ -240,14 +252,14 @@ class JSBSimFDM:
 
     def rates(self) -> tuple[float, float, float]:
         """Body rates FLU, rad/s (cheap: no attitude conversion)."""
-        f = self.fdm
-        return (f["velocities/p-rad_sec"], -f["velocities/q-rad_sec"], -f["velocities/r-rad_sec"])
+        p, q, r = (n.get_double_value() for n in self._rate_nodes)
+        return (p, -q, -r)
 
     def air_velocity_body(self, wind_world=None) -> tuple[float, float, float]:
         """Velocity relative to the air, body FLU (JSBSim's u, v, w: the planet does not rotate,
         so they are relative to the ground)."""
-        f = self.fdm
-        u, v, w = f["velocities/u-fps"] * FT, -f["velocities/v-fps"] * FT, -f["velocities/w-fps"] * FT
+        u, v, w = (n.get_double_value() * FT for n in self._uvw_nodes)
+        v, w = -v, -w
         if wind_world is None:
             return (u, v, w)
         x = self.state
@@ -256,25 +268,24 @@ class JSBSimFDM:
 
     # -- dynamics --------------------------------------------------------------------------
     def _set_inputs(self, thrusts, force_b, torque_b) -> None:
-        f = self.fdm
-        for prop, t in zip(self._props_in, thrusts):
-            f[prop] = t / LBF
+        for n, t in zip(self._thrust_nodes, thrusts):
+            n.set_double_value(t / LBF)
         yaw = sum(k * t for k, t in zip(self._spin_km, thrusts)) + torque_b[2]
+        fx, fy, fz, mx, my, mz = self._wrench_nodes
         # FLU -> FRD: y and z flip sign
-        f["external_reactions/fx/magnitude"] = force_b[0] / LBF
-        f["external_reactions/fy/magnitude"] = -force_b[1] / LBF
-        f["external_reactions/fz/magnitude"] = -force_b[2] / LBF
-        f["external_reactions/mx/magnitude-lbsft"] = torque_b[0] / (LBF * FT)
-        f["external_reactions/my/magnitude-lbsft"] = -torque_b[1] / (LBF * FT)
-        f["external_reactions/mz/magnitude-lbsft"] = -yaw / (LBF * FT)
+        fx.set_double_value(force_b[0] / LBF)
+        fy.set_double_value(-force_b[1] / LBF)
+        fz.set_double_value(-force_b[2] / LBF)
+        mx.set_double_value(torque_b[0] / (LBF * FT))
+        my.set_double_value(-torque_b[1] / (LBF * FT))
+        mz.set_double_value(-yaw / (LBF * FT))
 
     def step(self, thrusts, force_b=(0.0, 0.0, 0.0), torque_b=(0.0, 0.0, 0.0)) -> None:
         self._set_inputs(thrusts, force_b, torque_b)
         if not self.fdm.run():
             raise RuntimeError("JSBSim stopped (run() returned False)")
         self._x = None
-        f = self.fdm
-        self.on_ground = any(f[f"contact/unit[{i}]/WOW"] for i in range(4))
+        self.on_ground = any(n.get_double_value() > 0.5 for n in self._wow_nodes)
 
     def close(self) -> None:
         self._tmp.cleanup()

@@ -204,7 +204,8 @@ def test_quadgp_bench_physics_json(capsys):
     rc, b = _cli_json(capsys, ["bench", "physics", "--steps", "300", "--repeats", "1", "--json"])
     assert rc == 0 and [r["fdm"] for r in b["results"]] == ["native", "jsbsim"]
     for r in b["results"]:
-        assert r["steps_per_s_cpu"] > 0 and r["physics_rate_hz"] == 1000 and r["rate_ctrl_rate_hz"] == 500
+        assert r["steps_per_s_cpu"] > 0 and r["backend_only_steps_per_s_cpu"] > 0
+        assert r["physics_rate_hz"] == 1000 and r["rate_ctrl_rate_hz"] == 500
 
 
 @pytest.mark.parametrize("argv", [["sim", "--help"], ["bench", "--help"]])

@@ -3,7 +3,8 @@
 One step = rate controller (when due, default 500 Hz) + motors + drag + backend integration +
 sensor (when due), i.e. exactly what Simulator.step does at the physics rate. The vehicle flies
 in the air (hover with alternating small body-rate commands) so the ground shortcut is never
-taken. Both clocks are reported: CPU time of this process (what one core can do; robust on a
+taken. The backend's step alone is timed too, to separate the engine from the shared Python.
+Both clocks are reported: CPU time of this process (what one core can do; robust on a
 shared machine) and wall time (what you see now, with whatever else is running).
 """
 from __future__ import annotations
@@ -48,6 +49,7 @@ class PhysicsBench:
     steps_per_s_wall: float    # best repeat, wall clock
     realtime_factor_cpu: float
     realtime_factor_wall: float
+    backend_only_steps_per_s_cpu: float   # the rigid body + ground alone (fdm.step), best repeat
 
 
 def bench_physics(params: str, fdm: str, steps: int, repeats: int, drag: bool, progress: bool) -> PhysicsBench:
@@ -79,11 +81,32 @@ def bench_physics(params: str, fdm: str, steps: int, repeats: int, drag: bool, p
         best_wall = max(best_wall, steps / wall)
         best_cpu = max(best_cpu, steps / cpu) if cpu > 0 else best_cpu
     bar.close()
+    backend_only = _backend_only(sim, steps, repeats)
     rate = sim.physics_rate
     return PhysicsBench(fdm=fdm, params=sim.params.name, physics_rate_hz=rate,
                         rate_ctrl_rate_hz=sim.rate_ctrl_rate, drag=drag, steps=steps,
                         repeats=repeats, steps_per_s_cpu=round(best_cpu, 1), steps_per_s_wall=round(best_wall, 1),
-                        realtime_factor_cpu=round(best_cpu / rate, 1), realtime_factor_wall=round(best_wall / rate, 1))
+                        realtime_factor_cpu=round(best_cpu / rate, 1), realtime_factor_wall=round(best_wall / rate, 1),
+                        backend_only_steps_per_s_cpu=round(backend_only, 1))
+
+
+def _backend_only(sim, steps: int, repeats: int) -> float:
+    """Steps/s of the backend's step alone (hover thrusts, no drag): the engine without the shared
+    Python of motors, drag, rate controller and sensors."""
+    from models.dynamics import hover_state
+    u = [sim.params.hover_thrust] * 4
+    zero = (0.0, 0.0, 0.0)
+    best = 0.0
+    for _ in range(repeats):
+        sim.fdm.reset(hover_state([0.0, 0.0, 50.0]), thrusts=u)
+        step = sim.fdm.step
+        cpu0 = time.process_time()
+        for _ in range(steps):
+            step(u, zero, zero)
+        cpu = time.process_time() - cpu0
+        best = max(best, steps / cpu) if cpu > 0 else best
+    sim.reset()
+    return best
 
 
 def _machine() -> dict:
@@ -109,10 +132,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"physics + rate controller, {results[0].params}, {results[0].physics_rate_hz} Hz physics, "
           f"{results[0].rate_ctrl_rate_hz} Hz rate loop, drag {'on' if results[0].drag else 'off'}, "
           f"best of {args.repeats} x {args.steps} steps")
-    print(f"{'backend':<8} {'steps/s (cpu)':>14} {'x real time':>12} {'steps/s (wall)':>15} {'x real time':>12}")
+    print(f"{'backend':<8} {'steps/s (cpu)':>14} {'x real time':>12} {'steps/s (wall)':>15} {'x real time':>12}"
+          f" {'engine alone/s':>15}")
     for r in results:
         print(f"{r.fdm:<8} {r.steps_per_s_cpu:>14,.0f} {r.realtime_factor_cpu:>12.1f} "
-              f"{r.steps_per_s_wall:>15,.0f} {r.realtime_factor_wall:>12.1f}")
+              f"{r.steps_per_s_wall:>15,.0f} {r.realtime_factor_wall:>12.1f} {r.backend_only_steps_per_s_cpu:>15,.0f}")
+    print("engine alone: the backend's step only (rigid body + ground), without the shared motors, drag, "
+          "rate controller and sensors")
     m = _machine()
     print(f"machine: {m['cpus']} cpus, load average {m['load_average_1min']} (wall numbers share the machine)")
     return 0
