@@ -18,7 +18,7 @@ Rules (mavlink.io mission protocol, with PX4's choices where it leaves room):
 """
 from __future__ import annotations
 
-import math
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
@@ -30,6 +30,7 @@ from models.mission import (MissionItem, MissionResult, MissionType, check_item,
                             item_from_message, item_to_message)
 
 Reply = Callable[[object], None]
+log = logging.getLogger(__name__)
 
 MISSION_PLANNER_COMPID = 190    # MAV_COMP_ID_MISSIONPLANNER: PX4 accepts it as a target too
 STORED_TYPES = (int(MissionType.MISSION), int(MissionType.FENCE), int(MissionType.RALLY))
@@ -141,7 +142,13 @@ class MissionServer:
         if handler is None or not self._addressed_to_me(msg):
             return False
         with self._lock:
-            handler(msg, reply)
+            try:
+                handler(msg, reply)
+            except Exception as e:   # a bug or a message no check foresaw: refuse it, keep flying
+                self._upload = self._download = None   # staged items dropped: stored mission intact
+                log.exception("mission protocol: %s failed", msg.get_type())
+                self._ack(reply, self._partner(msg), MissionResult.ERROR, self._mtype(msg),
+                          f"internal error: {type(e).__name__}")
         self._flush()
         return True
 

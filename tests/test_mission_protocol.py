@@ -475,3 +475,18 @@ def test_mission_current_message(rig):
     stored(rig, mission_global())
     m = server.mission_current_message(mission_state=mav.MISSION_STATE_ACTIVE, mission_mode=1)
     assert (m.seq, m.total, m.mission_state, m.mission_mode) == (0, 6, 3, 1)
+
+
+def test_unexpected_failure_is_refused_not_raised(rig, monkeypatch):
+    """Whatever goes wrong inside, the vehicle answers ERROR and keeps the stored mission."""
+    import sitl.mission_protocol as mp
+    server, gcs, _, changes = rig
+    stored(rig, mission_global())
+    gcs.count(1)
+    gcs.one()
+    monkeypatch.setattr(mp, "check_item", lambda *a: 1 / 0)
+    gcs.item(bad_item(0, current=1))
+    got = gcs.take("")
+    assert [g.get_type() for g in got] == ["STATUSTEXT", "MISSION_ACK"] and "ZeroDivisionError" in got[0].text
+    assert got[1].type == MissionResult.ERROR
+    assert server.items(0) == mission_global() and not server.busy and changes == []
