@@ -125,6 +125,10 @@ class Simulator:
     def reset(self, x13=None) -> None:
         """x13 None: resting on the ground at the origin. In the air the rate command starts at
         hover thrust and zero rates, the rotors spinning at hover."""
+        if x13 is not None:
+            x13 = np.asarray(x13, dtype=float)
+            if x13.shape != (13,) or not np.all(np.isfinite(x13)):
+                raise ValueError(f"reset needs a finite 13-element state [p, q, v, w], got shape {x13.shape}")
         airborne = x13 is not None and not is_resting(x13)
         hover = self.params.hover_thrust if airborne else 0.0
         self.fdm.reset(x13, thrusts=[hover] * 4)
@@ -142,8 +146,11 @@ class Simulator:
 
     def set_rate_command(self, thrust_collective_n: float, body_rates_flu) -> None:
         """Collective thrust (N) and body rates (FLU, rad/s) for the rate controller."""
-        rates = tuple(float(r) for r in body_rates_flu)
-        t = float(thrust_collective_n)
+        try:
+            rates = tuple(float(r) for r in body_rates_flu)
+            t = float(thrust_collective_n)
+        except (TypeError, ValueError):
+            rates, t = (), math.nan
         if len(rates) != 3 or not all(math.isfinite(v) for v in (t, *rates)):
             raise ValueError(f"rate command needs a finite thrust and 3 finite rates, got "
                              f"{thrust_collective_n!r}, {body_rates_flu!r}")
@@ -151,7 +158,10 @@ class Simulator:
 
     def set_rotor_command(self, thrusts) -> None:
         """Rotor thrusts (N) straight to the motors, bypassing the rate controller."""
-        thrusts = [float(v) for v in thrusts]
+        try:
+            thrusts = [float(v) for v in thrusts]
+        except (TypeError, ValueError):
+            raise ValueError(f"rotor command needs 4 finite thrusts (N), got {thrusts!r}") from None
         if len(thrusts) != 4 or not all(math.isfinite(v) for v in thrusts):
             raise ValueError(f"rotor command needs 4 finite thrusts, got {thrusts!r}")
         self._mode = "rotors"

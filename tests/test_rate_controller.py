@@ -86,6 +86,12 @@ def test_rate_command_rejects_nan():
         sim.set_rate_command(5.0, (0, 0))
     with pytest.raises(ValueError, match="4 finite"):
         sim.set_rotor_command([1, 2, 3])
+    with pytest.raises(ValueError, match="4 finite"):
+        sim.set_rotor_command(None)
+    with pytest.raises(ValueError, match="finite thrust"):
+        sim.set_rate_command("fast", 3.0)
+    with pytest.raises(ValueError, match="13-element"):
+        sim.reset([0.0] * 5)
 
 
 def test_settings_file_errors_are_clear(tmp_path):
