@@ -217,6 +217,12 @@ def lemniscate(params: VehicleParams, max_speed: float = 11.24, radius: float = 
     return reference_from_flat(params, FlatTrajectory(t, p, yaw), f"lemniscate {max_speed:g} m/s", segs)
 
 
+def from_mission(items, params: VehicleParams, home=None, start=None, options=None, **kw) -> Reference:
+    """A reference from mission items (see ``offboard.mission_ref`` for how)."""
+    from .mission_ref import from_mission as _from_mission
+    return _from_mission(items, params, home, start, options, **kw)
+
+
 def hover(params: VehicleParams, position=(0.0, 0.0, 2.5), duration: float = 5.0, yaw: float = 0.0,
           dt: float = 0.01) -> Reference:
     """A constant hover reference (for tests and as a holding pattern)."""

@@ -85,3 +85,69 @@ def test_analytic_residual_is_the_rotor_drag_law():
     assert np.array(ca.evalf(res.casadi(ca.DM(v[0])))).ravel() == pytest.approx(res.predict(v[0]))
     t = AnalyticDragResidual(load_params("torrente"))
     assert t.predict(np.array([2.0, 0.0, -1.0])) == pytest.approx([-0.3 * 2 - 0.08 * 4, 0.0, 0.08])
+
+
+# Missions -> reference ------------------------------------------------------------------------
+from models.mission import Cmd, Home, local_item, read_mission, write_mission  # noqa: E402
+from offboard.mission_ref import lemniscate_mission  # noqa: E402
+from offboard.trajectory import from_mission  # noqa: E402
+
+
+@pytest.mark.parametrize("suffix,frame", [(".waypoints", "local"), (".plan", "local"), (".waypoints", "global")])
+def test_lemniscate_mission_round_trip(tmp_path, suffix, frame):
+    """File -> reference within 5 cm of the parametric curve, peak speed within 3 %."""
+    from scipy.spatial import cKDTree
+    home = Home(47.397742, 8.545594, 488.0)
+    path = tmp_path / f"lem{suffix}"
+    write_mission(path, lemniscate_mission(P, 11.24, home, frame=frame), home)
+    items = read_mission(path)
+    assert items[0].command == Cmd.NAV_TAKEOFF
+    assert sum(it.command == Cmd.DO_CHANGE_SPEED for it in items) > 100
+    ref = from_mission(items, P, home)
+    run = [s for s in ref.segments if s.kind == "run"][-1]
+    sel = (ref.t >= run.t0) & (ref.t <= run.t1)
+    curve = lemniscate_path(np.linspace(0.0, 60.0, 300001), 5.0, 2.5)[0]
+    dist, _ = cKDTree(curve).query(ref.x_ref[sel, 0:3])
+    assert dist.max() < 0.05
+    assert ref.speed.max() == pytest.approx(11.24, rel=0.03)
+    assert np.linalg.norm(ref.x_ref[0, 7:10]) < 1e-6 and np.linalg.norm(ref.x_ref[-1, 7:10]) < 1e-6
+    assert ref.x_ref[0, 2] == pytest.approx(0.0, abs=1e-6)     # took off from the ground
+
+
+def test_mission_waypoints_speeds_and_holds():
+    items = [
+        local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -2.0),
+        local_item(1, Cmd.NAV_WAYPOINT, 10.0, 0.0, -2.0),            # 10 m north at cruise speed
+        local_item(2, Cmd.NAV_LOITER_TIME, 10.0, 10.0, -2.0, params=(2.0, 0, 0, float("nan"))),
+        __import__("models.mission", fromlist=["MissionItem"]).MissionItem(
+            3, 2, int(Cmd.DO_CHANGE_SPEED), param1=1.0, param2=2.0, param3=-1.0),
+        local_item(4, Cmd.NAV_WAYPOINT, 0.0, 10.0, -2.0),
+        local_item(5, Cmd.NAV_LAND, 0.0, 10.0, 0.0),
+    ]
+    ref = from_mission(items, P, Home(0.0, 0.0, 0.0), options=None)
+    kinds = [s.kind for s in ref.segments]
+    assert kinds == ["run", "run", "hold", "run", "run"]
+    hold = ref.segments[2]
+    assert hold.t1 - hold.t0 == pytest.approx(2.0, abs=0.02)
+    mid = ref.states_at(0.5 * (hold.t0 + hold.t1))[0]
+    assert mid[0:3] == pytest.approx([10.0, 10.0, 2.0], abs=1e-6)    # ENU: east 10, north 10
+    # the leg after DO_CHANGE_SPEED 2 m/s never exceeds it (smoothing averages, never overshoots)
+    leg = ref.segments[3]
+    sel = (ref.t >= leg.t0) & (ref.t <= leg.t1)
+    assert ref.speed[sel].max() <= 2.0 + 1e-6
+    assert ref.speed[sel].max() > 1.9
+    # cruise speed default; the time smoothing acts on the path parameter's rate, and at the sharp
+    # corner (|P'| != 1 there) that lets the true speed exceed the command by a fraction of a percent
+    assert ref.speed.max() <= 5.0 * 1.01
+    assert ref.x_ref[-1, 0:3] == pytest.approx([10.0, 0.0, 0.0], abs=1e-6)   # landed
+    with pytest.raises(TrajectoryError, match="no positional"):
+        from_mission([items[3]], P)
+
+
+def test_mission_lemniscate_command(tmp_path, capsys):
+    from tools.cli import main
+    out = tmp_path / "lem.waypoints"
+    assert main(["mission", "lemniscate", "--max-speed", "8", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "round trip" in text and out.read_text().startswith("QGC WPL 110")
+    assert main(["mission", "lemniscate", "--max-speed", "8", "-o", str(tmp_path / "lem.kml")]) == 2

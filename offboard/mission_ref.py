@@ -1,0 +1,351 @@
+"""Mission items -> a smooth, time-parametrised reference (``offboard.trajectory.from_mission``).
+
+1. The items become *runs*: stretches of waypoints flown without stopping, the vehicle at rest
+   at both ends (start, TAKEOFF, LAND, LOITER_TIME, a waypoint with a hold time, the end), and
+   *holds* (hovering for a time). DO_CHANGE_SPEED sets the speed of the legs after it.
+2. Each run's path is a quintic interpolating spline through its waypoints (C4: continuous up to
+   snap), parametrised by arc length (re-fitted on its own arc length twice, so |P'| = 1 to
+   ~1e-4), with the end tangents along the first and last legs and zero curvature at the ends.
+3. Speed along the path: the commanded leg speeds, capped by the curvature (lateral
+   acceleration) and by forward/backward acceleration passes (a friction circle: tangential
+   and normal acceleration share what the thrust allows), from rest to rest.
+4. That profile, v(t), is smoothed in time with a C-infinity bump kernel (zero-padded: the
+   vehicle is at rest before and after), so s(t) and its derivatives up to the 4th are smooth;
+   the average never exceeds the largest commanded speed in the window.
+5. p(t) = P(s(t)) by the chain rule (``offboard.flatness.compose``), then differential flatness.
+
+Yaw: "hold" keeps the start yaw (or the waypoints' param4 heading where given, NED degrees),
+"travel" faces the direction of travel (held when slower than 0.3 m/s); smoothed with a wider
+kernel so the yaw rate stays small.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import make_interp_spline, make_lsq_spline
+
+from models.mission import Cmd, Home, MissionItem, item_position_enu
+from models.params import VehicleParams
+
+from .flatness import FlatTrajectory, compose
+from .trajectory import Reference, Segment, TrajectoryError, reference_from_flat
+
+
+@dataclass(frozen=True)
+class MissionRefOptions:
+    cruise_speed: float = 5.0        # m/s until the first DO_CHANGE_SPEED
+    vertical_speed: float = 1.5      # m/s for TAKEOFF and LAND
+    thrust_fraction: float = 0.9     # share of the max collective thrust the reference may use
+    max_accel: float | None = None   # m/s^2 cap on the acceleration (None: from the thrust)
+    smoothing: float = 0.15          # s, half-width of the speed smoothing kernel
+    yaw_mode: str = "hold"           # "hold" | "travel"
+    yaw_smoothing: float = 1.0       # s, half-width of the yaw smoothing kernel
+    dt: float = 0.01                 # s, reference grid
+    ds: float = 0.01                 # m, speed-profile grid along the path
+    path_resolution: float = 0.5     # m, knot spacing of the least-squares path through dense waypoints
+
+
+@dataclass
+class _Run:
+    points: list[np.ndarray]
+    speeds: list[float]              # one per leg
+    yaw_at: list[float]              # target yaw from each waypoint on (NaN: unchanged)
+
+
+def accel_limit(params: VehicleParams, opt: MissionRefOptions) -> float:
+    c = opt.thrust_fraction * params.max_collective_thrust / params.mass
+    if c <= params.gravity:
+        raise TrajectoryError(f"thrust_fraction {opt.thrust_fraction} leaves no thrust beyond hover")
+    a = math.sqrt(c * c - params.gravity**2)
+    return a if opt.max_accel is None else min(a, opt.max_accel)
+
+
+def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: MissionRefOptions):
+    """Items -> list of ('run', _Run) and ('hold', seconds, position)."""
+    speed = opt.cruise_speed
+    pos = None if start is None else np.asarray(start, float)
+    plan: list[tuple] = []
+    run: _Run | None = None
+
+    def close_run():
+        nonlocal run
+        if run is not None and len(run.points) > 1:
+            plan.append(("run", run))
+        run = None
+
+    def go(p, v, yaw=math.nan):
+        nonlocal run, pos
+        if pos is None:
+            pos = p
+            return
+        if run is None:
+            run = _Run([pos], [], [math.nan])
+        if np.linalg.norm(p - run.points[-1]) < 1e-3:   # duplicate point: nothing to fly
+            if not math.isnan(yaw):
+                run.yaw_at[-1] = yaw
+            return
+        run.points.append(p)
+        run.speeds.append(v)
+        run.yaw_at.append(yaw)
+        pos = p
+
+    for it in items:
+        c = it.command
+        if c == Cmd.DO_CHANGE_SPEED:
+            if it.param2 > 0:
+                speed = float(it.param2)
+            continue
+        if c not in (Cmd.NAV_WAYPOINT, Cmd.NAV_TAKEOFF, Cmd.NAV_LAND, Cmd.NAV_LOITER_TIME):
+            raise TrajectoryError(f"item {it.seq}: command {c} is not supported in a reference; "
+                                  f"use NAV_WAYPOINT, NAV_TAKEOFF, NAV_LAND, NAV_LOITER_TIME, DO_CHANGE_SPEED")
+        p = item_position_enu(it, home)
+        yaw = math.nan if not np.isfinite(it.param4) else math.pi / 2 - math.radians(it.param4)
+        if c == Cmd.NAV_TAKEOFF:
+            base = np.zeros(3) if pos is None else pos
+            target = np.array([base[0], base[1], p[2]]) if np.isnan(p[0]) else p
+            if pos is None:
+                pos = np.array([target[0], target[1], 0.0])
+            close_run()
+            go(np.array([pos[0], pos[1], target[2]]), opt.vertical_speed)
+            close_run()
+            go(target, speed)
+            close_run()
+        elif c == Cmd.NAV_LAND:
+            if not np.isnan(p[0]) and pos is not None:
+                go(np.array([p[0], p[1], pos[2]]), speed)
+            close_run()
+            if pos is not None:
+                go(np.array([pos[0], pos[1], 0.0]), opt.vertical_speed)
+            close_run()
+        else:
+            go(p, speed, yaw)
+            hold = float(it.param1) if c == Cmd.NAV_LOITER_TIME or it.param1 > 0 else 0.0
+            if hold > 0:
+                close_run()
+                plan.append(("hold", hold, pos.copy()))
+    close_run()
+    if pos is None:
+        raise TrajectoryError("the mission has no positional item (NAV_WAYPOINT, NAV_TAKEOFF, ...)")
+    return plan, pos
+
+
+def _path_spline(points: np.ndarray, resolution: float):
+    """Quintic spline (C4) along the points, by arc length; returns (spline, knots s_i).
+
+    Sparse waypoints (further apart than ``resolution``) are interpolated. Dense ones (a sampled
+    curve, e.g. the lemniscate file, whose global positions are quantised to 1e-7 deg, ~1 cm)
+    are fitted by least squares on knots ``resolution`` apart, ends weighted to be met: an
+    interpolating quintic through centimetre noise would have wild third and fourth derivatives,
+    which the flatness turns into body rates and rotor thrusts.
+    """
+    chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    n_knots = int(math.ceil(chord[-1] / resolution))
+    dense = len(points) >= 2 * n_knots + 6        # at least two waypoints per knot span
+
+    def fit(u):
+        if not dense:
+            t0 = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
+            t1 = (points[-1] - points[-2]) / np.linalg.norm(points[-1] - points[-2])
+            bc = ([(1, t0), (2, np.zeros(3))], [(1, t1), (2, np.zeros(3))])
+            return make_interp_spline(u, points, k=5, bc_type=bc)
+        inner = np.linspace(u[0], u[-1], max(n_knots, 1) + 1)[1:-1]
+        t = np.concatenate([[u[0]] * 6, inner, [u[-1]] * 6])
+        wts = np.ones(len(u))
+        wts[[0, -1]] = 1e3
+        return make_lsq_spline(u, points, t, k=5, w=wts)
+    u = chord
+    for _ in range(3):                       # chord length -> arc length of the fitted curve
+        sp = fit(u)
+        fine = np.concatenate([np.linspace(u[i], u[i + 1], 9)[:-1] for i in range(len(u) - 1)] + [u[-1:]])
+        d1 = np.linalg.norm(sp.derivative(1)(fine), axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(0.5 * (d1[1:] + d1[:-1]) * np.diff(fine))])
+        u_new = np.interp(u, fine, arc)
+        if np.allclose(u_new, u, rtol=0, atol=1e-6):
+            break
+        u = u_new
+    return fit(u), u
+
+
+def _speed_profile(sp, knots, speeds, a_max, ds):
+    """Parameter rate ds/dt on a grid of the path parameter (~arc length): leg speeds, curvature
+    cap, friction-circle passes, rest to rest."""
+    L = knots[-1]
+    n = max(int(math.ceil(L / ds)), 2)
+    s = np.linspace(0.0, L, n + 1)
+    leg = np.clip(np.searchsorted(knots, s, side="right") - 1, 0, len(speeds) - 1)
+    speeds = np.asarray(speeds, float)
+    # each leg's speed, and between leg midpoints no more than the straight line joining them:
+    # a speed change then ramps across the legs instead of stepping at a waypoint
+    mids = 0.5 * (knots[1:] + knots[:-1])
+    v = np.minimum(speeds[leg], np.interp(s, mids, speeds))
+    d1, d2 = sp.derivative(1)(s), sp.derivative(2)(s)
+    g = np.linalg.norm(d1, axis=1)          # |P'|: ~1, not exactly (few waypoints, sharp corners)
+    kappa = np.linalg.norm(np.cross(d1, d2), axis=1) / g**3
+    v = np.minimum(v, np.sqrt(a_max / np.maximum(kappa, 1e-9)))
+    v[0] = v[-1] = 0.0
+    h = np.diff(s)
+    for rng, step in ((range(1, n + 1), -1), (range(n - 1, -1, -1), 1)):
+        for i in rng:
+            j = i + step                      # the neighbour already fixed
+            a_t = math.sqrt(max(a_max**2 - (v[j] ** 2 * kappa[j]) ** 2, 0.0))
+            v[i] = min(v[i], math.sqrt(v[j] ** 2 + 2 * a_t * h[min(i, j)] * g[i]))
+    return s, v / g                         # the parameter's rate ds/dt, for the true speed v
+
+
+def _bump_kernels(half_width: float, dt: float) -> np.ndarray:
+    """The normalised bump k(t) = exp(-1/(1-(t/h)^2)) and its derivatives 1..3, sampled at dt."""
+    m = max(int(round(half_width / dt)), 2)
+    t = np.arange(-m, m + 1) * dt
+    x = t / (m * dt)
+    k = np.zeros_like(x)
+    inside = np.abs(x) < 1
+    k[inside] = np.exp(-1.0 / (1.0 - x[inside] ** 2))
+    k /= k.sum() * dt
+    ks = [k]
+    for _ in range(3):
+        ks.append(np.gradient(ks[-1], dt))
+    return np.array(ks)
+
+
+def _time_parametrise(s, v, dt, smoothing):
+    """s(t) and its derivatives 1..4 on a uniform grid, from the speed profile v(s), smoothed."""
+    avg = 0.5 * (v[1:] + v[:-1])
+    dts = np.where(avg > 0, np.diff(s) / np.maximum(avg, 1e-12), 0.0)  # exact for constant acceleration
+    t_s = np.concatenate([[0.0], np.cumsum(dts)])
+    fine = dt / 10.0
+    K = _bump_kernels(smoothing, fine)
+    pad = (K.shape[1] - 1) // 2
+    tg = np.arange(-2 * pad, int(math.ceil(t_s[-1] / fine)) + 2 * pad + 1) * fine
+    v_t = np.interp(tg, t_s, v, left=0.0, right=0.0)
+    s_t = np.interp(tg, t_s, s, left=0.0, right=s[-1])
+    out = [np.convolve(s_t, K[0], mode="same") * fine, np.convolve(v_t, K[0], mode="same") * fine]
+    for k in (1, 2, 3):
+        out.append(np.convolve(v_t, K[k], mode="same") * fine)
+    out = np.array(out)
+    keep = slice(pad, len(tg) - pad)            # from where the smoothed motion begins to where it ends
+    out, tg = out[:, keep], tg[keep]
+    step = int(round(dt / fine))
+    out = out[:, ::step]
+    out[0] = np.clip(out[0], 0.0, s[-1])
+    out[1] = np.maximum(out[1], 0.0)
+    return out
+
+
+def _smooth(signal: np.ndarray, dt: float, half_width: float) -> np.ndarray:
+    """signal and its derivatives 1, 2 smoothed by the bump kernel (edges held)."""
+    K = _bump_kernels(half_width, dt)
+    pad = (K.shape[1] - 1) // 2
+    ext = np.concatenate([np.full(pad, signal[0]), signal, np.full(pad, signal[-1])])
+    out = [np.convolve(ext, K[k], mode="same")[pad:-pad] * dt for k in range(3)]
+    return np.array(out)
+
+
+def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | None = None,
+                 start=None, options: MissionRefOptions | None = None, yaw0: float = 0.0,
+                 strict: bool = False) -> Reference:
+    """A reference through the mission items from ``start`` (ENU m; default: the first item)."""
+    opt = options or MissionRefOptions()
+    if opt.yaw_mode not in ("hold", "travel"):
+        raise TrajectoryError(f"yaw_mode must be 'hold' or 'travel', got {opt.yaw_mode!r}")
+    home = home or Home(0.0, 0.0, 0.0)
+    plan, _ = _parse(list(items), home, start, opt)
+    if not plan:
+        raise TrajectoryError("the mission asks for no motion: nothing to build a reference from")
+    a_max = accel_limit(params, opt)
+    pieces, segments, t0 = [], [], 0.0
+    for entry in plan:
+        if entry[0] == "hold":
+            _, dur, p = entry
+            n = max(int(round(dur / opt.dt)), 1)
+            pd = np.zeros((5, n, 3))
+            pd[0] = p
+            pieces.append((pd, [math.nan] * n))
+            segments.append(Segment("hold", t0, t0 + n * opt.dt))
+            t0 += n * opt.dt
+            continue
+        run = entry[1]
+        pts = np.array(run.points)
+        sp, knots = _path_spline(pts, opt.path_resolution)
+        s, v = _speed_profile(sp, knots, run.speeds, a_max, opt.ds)
+        sd = _time_parametrise(s, v, opt.dt, opt.smoothing)
+        path = np.array([sp.derivative(k)(sd[0]) if k else sp(sd[0]) for k in range(5)])
+        pd = compose(path, sd)
+        # the waypoint yaws, from the time each waypoint is passed
+        yaws = np.full(sd.shape[1], math.nan)
+        for kn, y in zip(knots, run.yaw_at):
+            if not math.isnan(y):
+                yaws[sd[0] >= kn - 1e-6] = y
+        if opt.yaw_mode == "travel":
+            vel = pd[1]
+            moving = np.linalg.norm(vel[:, :2], axis=1) > 0.3
+            yaws[moving] = np.arctan2(vel[moving, 1], vel[moving, 0])
+        pieces.append((pd, list(yaws)))
+        n = sd.shape[1]
+        segments.append(Segment("run", t0, t0 + (n - 1) * opt.dt, f"{len(pts)} waypoints"))
+        t0 += n * opt.dt
+    p_all = np.concatenate([pd for pd, _ in pieces], axis=1)
+    yaw_raw = np.array(sum((y for _, y in pieces), []))
+    yaw_raw[0] = yaw0 if math.isnan(yaw_raw[0]) else yaw_raw[0]
+    for i in range(1, len(yaw_raw)):                     # NaN: keep the previous yaw
+        if math.isnan(yaw_raw[i]):
+            yaw_raw[i] = yaw_raw[i - 1]
+    yaw = _smooth(np.unwrap(yaw_raw), opt.dt, opt.yaw_smoothing)
+    t = np.arange(p_all.shape[1]) * opt.dt
+    return reference_from_flat(params, FlatTrajectory(t, p_all, yaw), "mission", segments, strict=strict)
+
+
+# The lemniscate as a mission ------------------------------------------------------------------
+def lemniscate_mission(params: VehicleParams, max_speed: float = 11.24, home: Home | None = None,
+                       frame: str = "local", points_per_lap: int = 128, takeoff: bool = True,
+                       **lemniscate_kw) -> list[MissionItem]:
+    """The paper's lemniscate as standard mission items: dense waypoints on the curve, with a
+    DO_CHANGE_SPEED before each carrying the average speed of the parametric reference over
+    that leg (so the speed profile, ramp included, travels with the file).
+
+    frame "local" (MAV_FRAME_LOCAL_NED, metres as floats, the default) keeps the points exact;
+    "global" (GLOBAL_RELATIVE_ALT_INT around ``home``) quantises them to 1e-7 deg (~1 cm), which
+    from_mission's least-squares path absorbs at the price of noisier body rates.
+    """
+    if frame not in ("local", "global"):
+        raise TrajectoryError(f"frame must be 'local' or 'global', got {frame!r}")
+    from models.mission import Frame, global_item, local_item
+    from models.frames import enu_to_geodetic
+    from .trajectory import LemniscateSpec, lemniscate_points
+
+    home = home or Home(47.397742, 8.545594, 488.0)
+    spec = LemniscateSpec(max_speed=max_speed, **lemniscate_kw)
+    th_end = spec.theta_end()
+    n = max(int(math.ceil(th_end / (2 * math.pi) * points_per_lap)), 2)
+    theta = np.linspace(0.0, th_end, n + 1)
+    pts = lemniscate_points(spec, theta)
+    # time at which the parametric curve passes each theta: invert theta(t) on a dense grid
+    from .trajectory import ramped_phase
+    tg = np.linspace(0.0, spec.duration - 2 * spec.pad, 200001)
+    th_t = ramped_phase(tg, spec.omega, spec.t_ramp, spec.t_hold)[0]
+    t_at = np.interp(theta, th_t, tg)
+    dense = lemniscate_points(spec, np.linspace(0.0, th_end, 200 * n + 1))
+    seg_len = np.linalg.norm(np.diff(dense, axis=0), axis=1).reshape(n, 200).sum(axis=1)
+    leg_speed = seg_len / np.diff(t_at)
+
+    def wp(seq, cmd, p, prm=(0.0, 0.0, 0.0, math.nan)):
+        if frame == "local":
+            return local_item(seq, cmd, p[1], p[0], -p[2], params=prm)
+        lat, lon, alt = enu_to_geodetic(p, home.lat, home.lon, home.alt)
+        return global_item(seq, cmd, lat, lon, alt - home.alt, params=prm, frame=Frame.GLOBAL_RELATIVE_ALT_INT)
+
+    items: list[MissionItem] = []
+    if takeoff:
+        items.append(wp(0, Cmd.NAV_TAKEOFF, pts[0]))
+    else:
+        items.append(wp(0, Cmd.NAV_WAYPOINT, pts[0]))
+    last = None
+    for i in range(1, n + 1):
+        v = float(round(leg_speed[i - 1], 3))
+        if v != last:
+            items.append(MissionItem(len(items), int(Frame.MISSION), int(Cmd.DO_CHANGE_SPEED), param1=1.0,
+                                     param2=v, param3=-1.0, param4=0.0))
+            last = v
+        items.append(wp(len(items), Cmd.NAV_WAYPOINT, pts[i]))
+    return items
