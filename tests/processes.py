@@ -107,6 +107,8 @@ class MavPeer:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=sysid,
                                                source_component=compid, dialect="common")
         self.mav = self.conn.mav
+        # a test that looks away for a few seconds must not lose the vehicle's answers to a full buffer
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         self.seen: list = []          # observer hook: every message recv() returned, when record=True
         self.record = False
 
@@ -128,6 +130,13 @@ class MavPeer:
                 return None
             self.conn.select(min(left, 0.05))
 
+    def drain(self) -> int:
+        """Discard what is queued (a socket nobody read for a while holds stale telemetry)."""
+        n = 0
+        while self.conn.recv_msg() is not None:
+            n += 1
+        return n
+
     def wait(self, kind: str | tuple, timeout: float = 10.0, cond=None):
         """The next message of that type (and satisfying cond); AssertionError after timeout."""
         import time as _time
@@ -142,6 +151,7 @@ class MavPeer:
     def command(self, command: int, *params: float, timeout: float = 5.0, use_int: bool = False) -> int:
         """Send COMMAND_LONG (or COMMAND_INT) to 1/1 and return the COMMAND_ACK result."""
         p = list(params) + [0.0] * (7 - len(params))
+        self.drain()
         if use_int:
             self.mav.command_int_send(1, 1, 0, command, 0, 0, p[0], p[1], p[2], p[3], int(p[4]), int(p[5]), p[6])
         else:
@@ -151,61 +161,66 @@ class MavPeer:
 
 
 class LockstepDriver:
-    """Plays the offboard side of the lockstep protocol with TIMESYNC acks (docs/interfaces.md):
-    acknowledges each sync instant after seeing its ODOMETRY. Also drains a ground-station peer so
-    its socket never overflows, handing each of its messages to `on_gcs`."""
+    """Plays the offboard side of the lockstep protocol (docs/interfaces.md): at each sync instant
+    (the ODOMETRY of t_ack + P) it acknowledges with a TIMESYNC, or through `before_ack(t_us)`
+    (which sends e.g. a SET_ATTITUDE_TARGET carrying the ack). It stops only at sync instants,
+    before acking, so whatever the test sends next lands while the SITL is frozen: deterministic.
+    A ground-station peer is drained up to the same instant; its messages collect in
+    `gcs_messages`."""
 
     def __init__(self, offboard: MavPeer, gcs: MavPeer | None = None, period_us: int = 20_000):
         self.off, self.gcs = offboard, gcs
         self.period_us = period_us
         self.t_us = 0          # latest ODOMETRY time seen on the offboard link
         self.t_ack_us = 0
+        self.at_sync = False   # the SITL is frozen at t_us, waiting for our ack
         self.gcs_messages: list = []
-        self.offboard_messages: list = []
-        self.keep_offboard = False
-        self.before_ack = None   # callback(t_us) run at each sync instant before the ack (setpoints)
+        self.before_ack = None
 
-    def _drain_gcs(self) -> None:
+    def _drain_gcs(self, t_us: int, wall_timeout: float = 2.0) -> None:
+        """Collect the ground station's messages up to and including the tick at t_us."""
         if self.gcs is None:
             return
-        while True:
-            m = self.gcs.recv(0.0)
+        import time as _time
+        end = _time.monotonic() + wall_timeout
+        while _time.monotonic() < end:
+            m = self.gcs.recv(0.05)
             if m is None:
-                return
+                continue
             self.gcs_messages.append(m)
+            if m.get_type() == "ODOMETRY" and m.time_usec >= t_us:
+                return
 
-    def step(self, wall_timeout: float = 1.0) -> bool:
-        """Process what arrived; ack when the sync instant's ODOMETRY is in. False on a stall."""
+    def _ack(self) -> None:
+        self.at_sync = False
+        self.t_ack_us = self.t_us
+        if self.before_ack is not None:
+            self.before_ack(self.t_us)
+        else:
+            self.off.mav.timesync_send(0, self.t_us * 1000)
+
+    def _step(self, wall_timeout: float = 1.0) -> None:
         m = self.off.recv(wall_timeout)
-        if m is None:
-            return False
-        if self.keep_offboard:
-            self.offboard_messages.append(m)
-        if m.get_type() == "ODOMETRY":
+        if m is not None and m.get_type() == "ODOMETRY":
             self.t_us = max(self.t_us, int(m.time_usec))
             if self.t_us >= self.t_ack_us + self.period_us:
-                self._drain_gcs()
-                self.t_ack_us = self.t_us
-                if self.before_ack is not None:
-                    self.before_ack(self.t_us)
-                else:
-                    self.off.mav.timesync_send(0, self.t_us * 1000)
-        return True
+                self._drain_gcs(self.t_us)
+                self.at_sync = True
 
     def run(self, sim_seconds: float | None = None, until=None, wall_timeout: float = 60.0) -> bool:
-        """Advance simulated time by sim_seconds, or until until(driver) is true. Returns whether the
-        condition was met (or the time ran out), False on a wall timeout."""
+        """Advance simulated time by sim_seconds, or until until(driver) holds at a sync instant.
+        True when the time ran out (no until) or the condition held; False otherwise."""
         import time as _time
         end_wall = _time.monotonic() + wall_timeout
         end_t = None if sim_seconds is None else self.t_us + int(sim_seconds * 1e6)
         while _time.monotonic() < end_wall:
-            self.step()
-            if until is not None and until(self):
-                self._drain_gcs()
-                return True
-            if end_t is not None and self.t_us >= end_t:
-                self._drain_gcs()
-                return until is None
+            if self.at_sync:
+                if until is not None and until(self):
+                    return True
+                if end_t is not None and self.t_us >= end_t:
+                    return until is None
+                self._ack()
+            self._step()
         return False
 
     def gcs_of(self, kind: str) -> list:

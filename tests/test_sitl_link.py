@@ -1,0 +1,226 @@
+"""The SITL process as a ground station sees it (pymavlink on loopback): identity, telemetry rates,
+command acks, parameters, PING/TIMESYNC, the CLI, clean shutdown.
+
+Rates are counted per *simulated* second from the message timestamps, so a slow shared machine
+changes how long the test takes, not what it measures.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+
+os.environ["MAVLINK20"] = "1"
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from processes import REPO, MavPeer, free_udp_port, sitl_process
+from sitl.truth_log import load_truth_log
+
+WAIT = 10.0
+
+
+@pytest.fixture(scope="module")
+def vehicle():
+    po, pg = free_udp_port(), free_udp_port()
+    off, gcs = MavPeer(po, 1, 191), MavPeer(pg)
+    with sitl_process(offboard_port=po, gcs_port=pg, speed=3, quiet=True) as proc:
+        try:
+            gcs.wait("HEARTBEAT", 20)
+            yield proc, off, gcs
+        finally:
+            off.close()
+            gcs.close()
+
+
+def _measure(peer: MavPeer, sim_seconds: float, wall_timeout: float = 60.0):
+    """Count messages per type over sim_seconds of simulated time, timed by ODOMETRY.time_usec."""
+    peer.drain()
+    counts: dict[str, int] = {}
+    t0 = t = None
+    end = time.monotonic() + wall_timeout
+    while time.monotonic() < end:
+        m = peer.recv(1.0)
+        if m is None:
+            continue
+        kind = m.get_type()
+        if kind == "ODOMETRY":
+            t = m.time_usec
+            t0 = t0 if t0 is not None else t
+            if t - t0 >= sim_seconds * 1e6:
+                return counts, (t - t0) / 1e6
+        if t0 is not None:
+            counts[kind] = counts.get(kind, 0) + 1
+    raise AssertionError(f"only {(t - t0) / 1e6 if t0 else 0:.1f} s of simulated time in {wall_timeout} s")
+
+
+def test_heartbeat_identity(vehicle):
+    _, _, gcs = vehicle
+    hb = gcs.wait("HEARTBEAT", WAIT)
+    assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+    assert hb.type == mav.MAV_TYPE_QUADROTOR and hb.autopilot == mav.MAV_AUTOPILOT_PX4
+    assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.custom_mode == (4 << 16) | (3 << 24)          # AUTO.LOITER (Hold) at boot
+    assert hb.system_status == mav.MAV_STATE_STANDBY
+
+
+def test_telemetry_rates_within_10_percent(vehicle):
+    _, off, gcs = vehicle
+    expected = {"HEARTBEAT": 1, "ODOMETRY": 100, "ATTITUDE_QUATERNION": 50, "LOCAL_POSITION_NED": 30,
+                "GLOBAL_POSITION_INT": 10, "EXTENDED_SYS_STATE": 5, "SYS_STATUS": 5, "SYSTEM_TIME": 1,
+                "MISSION_CURRENT": 1, "HOME_POSITION": 0.5}
+    for peer in (gcs, off):   # both links stream
+        counts, span = _measure(peer, 10.0)
+        for kind, hz in expected.items():
+            rate = counts.get(kind, 0) / span
+            assert rate == pytest.approx(hz, rel=0.1), (peer, kind, counts.get(kind), span)
+
+
+def test_set_message_interval_and_request_message(vehicle):
+    _, _, gcs = vehicle
+    assert gcs.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000) == 0
+    assert gcs.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, -1) == 0
+    counts, span = _measure(gcs, 5.0)
+    assert counts.get("LOCAL_POSITION_NED", 0) / span == pytest.approx(10, rel=0.1)
+    assert counts.get("ATTITUDE_QUATERNION", 0) == 0
+    assert gcs.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0) == 0
+    assert gcs.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 0) == 0
+    assert gcs.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == mav.MAV_RESULT_DENIED
+    # REQUEST_MESSAGE: AUTOPILOT_VERSION with MISSION_INT, HOME_POSITION at the configured home
+    assert gcs.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == 0
+    av = gcs.wait("AUTOPILOT_VERSION", WAIT)
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert gcs.command(mav.MAV_CMD_GET_HOME_POSITION) == 0
+    home = gcs.wait("HOME_POSITION", WAIT)
+    assert home.latitude == round(47.397742e7) and home.altitude == 488000
+
+
+def test_commands_are_all_acked(vehicle):
+    _, _, gcs = vehicle
+    assert gcs.command(31999) == mav.MAV_RESULT_UNSUPPORTED                      # unknown command
+    assert gcs.command(31999, use_int=True) == mav.MAV_RESULT_UNSUPPORTED
+    assert gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 7) == mav.MAV_RESULT_DENIED   # not 0/1
+    # DO_SET_MODE with the armed bit in param1 (MAVSDK sends 129): the bit is ignored
+    assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 129, 4, 3) == 0
+    assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 4, 3, use_int=True) == 0
+    assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 0, 4, 3) == mav.MAV_RESULT_DENIED      # no custom flag
+    assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoint
+    assert gcs.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no mission
+    # legacy SET_MODE -> TAKEOFF shows in the heartbeat, then back to HOLD
+    gcs.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, (4 << 16) | (2 << 24))
+    gcs.wait("HEARTBEAT", WAIT, cond=lambda m: m.custom_mode == (4 << 16) | (2 << 24))
+    assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 4, 3) == 0
+    gcs.wait("HEARTBEAT", WAIT, cond=lambda m: m.custom_mode == (4 << 16) | (3 << 24))
+
+
+def test_arming_checks_and_force(vehicle):
+    _, _, gcs = vehicle
+    name = b"SIM_SENS_FAIL"
+    gcs.mav.param_set_send(1, 1, name, struct.unpack("<f", struct.pack("<i", 1))[0], mav.MAV_PARAM_TYPE_INT32)
+    gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "SIM_SENS_FAIL")
+    st = gcs.wait("SYS_STATUS", WAIT)
+    assert not st.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK
+    assert gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    gcs.wait("STATUSTEXT", WAIT, cond=lambda m: "Arming denied" in m.text)
+    assert gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196) == 0         # forced
+    gcs.wait("HEARTBEAT", WAIT, cond=lambda m: m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == 0
+    gcs.wait("HEARTBEAT", WAIT, cond=lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+    gcs.mav.param_set_send(1, 1, name, 0.0, mav.MAV_PARAM_TYPE_INT32)
+    gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "SIM_SENS_FAIL")
+    gcs.wait("SYS_STATUS", WAIT, cond=lambda m: m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK)
+
+
+def test_parameter_protocol(vehicle):
+    _, _, gcs = vehicle
+    gcs.mav.param_request_list_send(1, 1)
+    values = {}
+    count = None
+    end = time.monotonic() + WAIT
+    while time.monotonic() < end and (count is None or len(values) < count):
+        m = gcs.recv(0.5)
+        if m is not None and m.get_type() == "PARAM_VALUE":
+            values[m.param_id] = m
+            count = m.param_count
+    assert count is not None and len(values) == count
+    assert sorted(v.param_index for v in values.values()) == list(range(count))
+    for name in ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MIS_TAKEOFF_ALT", "MPC_XY_VEL_MAX", "SIM_POS_NOISE"):
+        assert name in values
+    assert values["COM_OBL_RC_ACT"].param_type == mav.MAV_PARAM_TYPE_INT32
+    assert struct.unpack("<i", struct.pack("<f", values["COM_OBL_RC_ACT"].param_value))[0] == 4
+    # read by name and by index
+    gcs.mav.param_request_read_send(1, 1, b"MIS_TAKEOFF_ALT", -1)
+    m = gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "MIS_TAKEOFF_ALT")
+    assert m.param_value == pytest.approx(2.5)
+    gcs.mav.param_request_read_send(1, 1, b"", values["COM_OF_LOSS_T"].param_index)
+    assert gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "COM_OF_LOSS_T").param_value == pytest.approx(1.0)
+    # set, and refuse out of range / NaN with the unchanged value
+    gcs.mav.param_set_send(1, 1, b"MPC_XY_VEL_MAX", 7.5, mav.MAV_PARAM_TYPE_REAL32)
+    assert gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "MPC_XY_VEL_MAX").param_value == pytest.approx(7.5)
+    for bad in (1e6, math.nan):
+        gcs.mav.param_set_send(1, 1, b"MPC_XY_VEL_MAX", bad, mav.MAV_PARAM_TYPE_REAL32)
+        assert gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "MPC_XY_VEL_MAX").param_value == pytest.approx(7.5)
+    gcs.mav.param_set_send(1, 1, b"MPC_XY_VEL_MAX", 12.0, mav.MAV_PARAM_TYPE_REAL32)
+    gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "MPC_XY_VEL_MAX")
+
+
+def test_noise_parameter_changes_odometry_covariance(vehicle):
+    _, _, gcs = vehicle
+    gcs.mav.param_set_send(1, 1, b"SIM_POS_NOISE", 0.05, mav.MAV_PARAM_TYPE_REAL32)
+    gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "SIM_POS_NOISE")
+    od = gcs.wait("ODOMETRY", WAIT, cond=lambda m: abs(m.pose_covariance[0] - 0.05 ** 2) < 1e-6)
+    assert od.frame_id == mav.MAV_FRAME_LOCAL_NED and od.child_frame_id == mav.MAV_FRAME_BODY_FRD
+    gcs.mav.param_set_send(1, 1, b"SIM_POS_NOISE", 0.007, mav.MAV_PARAM_TYPE_REAL32)
+    gcs.wait("PARAM_VALUE", WAIT, cond=lambda m: m.param_id == "SIM_POS_NOISE")
+
+
+def test_ping_and_timesync_answered(vehicle):
+    _, off, gcs = vehicle
+    gcs.mav.ping_send(123456, 7, 0, 0)
+    p = gcs.wait("PING", WAIT, cond=lambda m: m.seq == 7)
+    assert p.time_usec == 123456 and p.target_system == 255 and p.target_component == 190
+    off.drain()
+    off.mav.timesync_send(0, 987654321)
+    ts = off.wait("TIMESYNC", WAIT, cond=lambda m: m.ts1 == 987654321)
+    od = off.wait("ODOMETRY", WAIT)
+    # tc1 is the vehicle's simulated time in ns: within a second of its telemetry time
+    assert abs(ts.tc1 / 1000 - od.time_usec) < 1e6
+
+
+def test_help_lists_every_option():
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "sitl", "--help"], cwd=REPO, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0
+    for opt in ("--vehicle", "--fdm", "--noise", "--home", "--offboard", "--gcs", "--speed", "--lockstep",
+                "--lockstep-timeout", "--seed", "--truth-log", "--signing-key", "--param"):
+        assert opt in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "sitl", "--gcs", "tcp:1.2.3.4:5"], cwd=REPO, capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "udpout:HOST:PORT" in bad.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_clean_shutdown_writes_truth_log(tmp_path, sig):
+    po, pg = free_udp_port(), free_udp_port()
+    gcs = MavPeer(pg)
+    log = tmp_path / "truth.npz"
+    try:
+        with sitl_process(offboard_port=po, gcs_port=pg, speed=2, truth_log=log) as proc:
+            gcs.wait("HEARTBEAT", 20)
+            gcs.wait("ODOMETRY", WAIT, cond=lambda m: m.time_usec > 1_000_000)
+            proc.popen.send_signal(sig)
+            assert proc.popen.wait(10) == 0, proc.stderr_text()
+    finally:
+        gcs.close()
+    d = load_truth_log(log)
+    n = len(d["t"])
+    assert n > 100 and d["x"].shape == (n, 13) and d["rotor_speed"].shape == (n, 4)
+    assert d["cmd_rates"].shape == (n, 3) and d["mode"].shape == (n,) and d["armed"].shape == (n,)
+    assert list(d["t"][:3]) == pytest.approx([0.0, 0.01, 0.02])
