@@ -12,7 +12,9 @@ Rules (mavlink.io mission protocol, with PX4's choices where it leaves room):
 - A count of 0 clears; MISSION_CLEAR_ALL clears one type or all (255).
 - Items out of sequence: a duplicate of an already received item is ignored (the request for
   the expected one is still pending); a jump ahead or past the count is INVALID_SEQUENCE.
-- One transfer partner at a time; others get MAV_MISSION_DENIED until it finishes.
+- One upload at a time: while it runs, other partners' uploads and clears get MAV_MISSION_DENIED.
+  Downloads only read, so every partner may download at any time (QGC on the GCS link and the
+  offboard process both read the mission at start), each from a snapshot of its own.
 - Re-request an item after `item_timeout` (spec: 250 ms), give up after `max_retries` (5) with
   MISSION_ACK(OPERATION_CANCELLED).
 """
@@ -86,7 +88,7 @@ class MissionServer:
         self._stores: dict[int, tuple[MissionItem, ...]] = {t: () for t in STORED_TYPES}
         self._current = 0
         self._upload: _Upload | None = None
-        self._download: _Download | None = None
+        self._downloads: dict[tuple[int, int], _Download] = {}
         self._completed: _Completed | None = None
         self._lock = threading.RLock()   # the vehicle may read items() from another thread
         self._outbox: list[tuple[Reply, object]] = []
@@ -117,7 +119,7 @@ class MissionServer:
     @property
     def busy(self) -> bool:
         """An upload or download is in progress."""
-        return self._upload is not None or self._download is not None
+        return self._upload is not None or bool(self._downloads)
 
     def set_current(self, seq: int) -> bool:
         """Make `seq` the current mission item (False if out of range: nothing changes)."""
@@ -145,7 +147,8 @@ class MissionServer:
             try:
                 handler(msg, reply)
             except Exception as e:   # a bug or a message no check foresaw: refuse it, keep flying
-                self._upload = self._download = None   # staged items dropped: stored mission intact
+                self._upload = None                    # staged items dropped: stored mission intact
+                self._downloads.pop(self._partner(msg), None)
                 log.exception("mission protocol: %s failed", msg.get_type())
                 self._ack(reply, self._partner(msg), MissionResult.ERROR, self._mtype(msg),
                           f"internal error: {type(e).__name__}")
@@ -203,13 +206,13 @@ class MissionServer:
         return int(getattr(msg, "mission_type", 0) or 0)
 
     def _busy_with_other(self, partner: tuple[int, int]) -> bool:
-        t = self._upload or self._download
-        return t is not None and t.partner != partner
+        """Another partner's upload is in progress (it must not be mixed up or cleared under it)."""
+        return self._upload is not None and self._upload.partner != partner
 
     def _deny(self, msg, reply: Reply) -> None:
-        busy = self._upload or self._download
+        busy = self._upload.partner
         self._ack(reply, self._partner(msg), MissionResult.DENIED, self._mtype(msg),
-                  f"busy with a transfer for {busy.partner[0]}/{busy.partner[1]}")
+                  f"busy with an upload from {busy[0]}/{busy[1]}")
 
     def _commit(self, mission_type: int, items: tuple[MissionItem, ...]) -> None:
         self._stores[mission_type] = items
@@ -224,7 +227,8 @@ class MissionServer:
         partner, mtype, count = self._partner(msg), self._mtype(msg), int(msg.count)
         if self._busy_with_other(partner):
             return self._deny(msg, reply)
-        self._upload = self._download = None   # a new count from the partner restarts its transfer
+        self._upload = None                    # a new count from the partner restarts its transfer
+        self._downloads.pop(partner, None)
         if mtype not in STORED_TYPES:
             return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
         if count > self.max_items:
@@ -302,25 +306,23 @@ class MissionServer:
 
     def _on_request_list(self, msg, reply: Reply) -> None:
         partner, mtype = self._partner(msg), self._mtype(msg)
-        if self._busy_with_other(partner):
-            return self._deny(msg, reply)
         if mtype not in STORED_TYPES:
             return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
-        if self._upload is not None:   # the partner gave up its own upload: old mission stays
-            self._upload = None
+        if self._upload is not None and self._upload.partner == partner:
+            self._upload = None        # the partner gave up its own upload: old mission stays
         items = self._stores[mtype]
-        self._download = _Download(partner, mtype, items, self.clock()) if items else None
+        self._downloads.pop(partner, None)
+        if items:
+            self._downloads[partner] = _Download(partner, mtype, items, self.clock())
         self._send(reply, mav.MAVLink_mission_count_message(partner[0], partner[1], len(items), mtype))
 
     def _on_request(self, msg, reply: Reply) -> None:
         partner, mtype, seq = self._partner(msg), self._mtype(msg), int(msg.seq)
-        if self._busy_with_other(partner):
-            return self._deny(msg, reply)
-        if self._upload is not None:
-            return self._ack(reply, partner, MissionResult.ERROR, mtype, "item request during an upload")
+        if self._upload is not None and self._upload.partner == partner:
+            return self._ack(reply, partner, MissionResult.ERROR, mtype, "item request during your upload")
         if mtype not in STORED_TYPES:
             return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
-        down = self._download
+        down = self._downloads.get(partner)
         if down is not None and down.mission_type != mtype:
             return self._ack(reply, partner, MissionResult.ERROR, mtype,
                              f"request for type {mtype} in a type-{down.mission_type} download")
@@ -338,9 +340,10 @@ class MissionServer:
                                           int_variant=msg.get_type() == "MISSION_REQUEST_INT"))
 
     def _tick_download(self) -> None:
-        down = self._download
-        if down is not None and self.clock() - down.last_activity > self.download_timeout:
-            self._download = None   # the GCS went away: nothing to undo
+        now = self.clock()
+        for partner, down in list(self._downloads.items()):
+            if now - down.last_activity > self.download_timeout:
+                del self._downloads[partner]   # the GCS went away: nothing to undo
 
     # --- clear, ack, set current --------------------------------------------------------------
 
@@ -358,14 +361,15 @@ class MissionServer:
             return self._deny(msg, reply)
         if mtype not in STORED_TYPES and mtype != MissionType.ALL:
             return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
-        self._upload = self._download = None
+        self._upload = None                    # (its own: another's would have been denied)
+        self._downloads.pop(partner, None)
         self._clear(mtype)
         self._ack(reply, partner, MissionResult.ACCEPTED, mtype)
 
     def _on_ack(self, msg, reply: Reply) -> None:
         partner = self._partner(msg)
-        if self._download is not None and self._download.partner == partner:
-            self._download = None      # end of a download (ACCEPTED) or the GCS cancelled it
+        if partner in self._downloads:
+            del self._downloads[partner]   # end of a download (ACCEPTED) or the GCS cancelled it
         elif self._upload is not None and self._upload.partner == partner:
             up = self._upload
             if int(msg.type) == MissionResult.UNSUPPORTED and not up.flipped:

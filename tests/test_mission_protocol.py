@@ -346,11 +346,11 @@ def test_second_partner_is_denied_and_the_upload_goes_on(rig):
     gcs.count(len(items))
     assert gcs.one().seq == 0
     for send in (lambda: other.count(2), lambda: other.item(items[0]),
-                 lambda: other.send(mav.MAVLink_mission_request_list_message(1, 1, 0)),
                  lambda: other.send(mav.MAVLink_mission_clear_all_message(1, 1, 255))):
         send()
         ack = other.one()
         assert ack.type == MissionResult.DENIED and (ack.target_system, ack.target_component) == OTHER
+    assert other.download() == mission_local()       # reading is never denied
     assert gcs.take() == [] and server.items(0) == mission_local()
     for it in items:
         gcs.item(it)
@@ -428,18 +428,26 @@ def test_lost_final_ack_duplicate_last_item_is_re_acked(rig):
     assert ack.type == MissionResult.ACCEPTED and server.items(0) == items and changes == [0]
 
 
-def test_download_abandoned_by_the_gcs_frees_the_server(rig):
+def test_download_reads_a_snapshot_while_another_partner_uploads(rig):
     server, gcs, clock, _ = rig
     other = Wire(server, src=OTHER)
     stored(rig, mission_global())
     gcs.send(mav.MAVLink_mission_request_list_message(1, 1, 0))
+    assert gcs.one().count == 6
+    assert other.upload(mission_local()).type == MissionResult.ACCEPTED   # downloads never block uploads
+    got = []
+    for seq in range(6):
+        gcs.send(mav.MAVLink_mission_request_int_message(1, 1, seq, 0))
+        got.append(item_from_message(gcs.one()))
+    assert got == [it.with_seq(it.seq, current=int(it.seq == 0)) for it in mission_global()]
+    # an abandoned download's snapshot is dropped after download_timeout: requests read the store
+    gcs.send(mav.MAVLink_mission_request_list_message(1, 1, 0))
     gcs.one()
-    other.count(1)
-    assert other.one().type == MissionResult.DENIED
     clock.t += 5.1
     server.tick()
-    other.count(1)
-    assert other.one().get_type() == "MISSION_REQUEST_INT"
+    assert not server.busy
+    gcs.send(mav.MAVLink_mission_request_int_message(1, 1, 1, 0))
+    assert item_from_message(gcs.one()) == mission_local()[1]
 
 
 def test_float_request_nacked_flips_to_int(rig):
