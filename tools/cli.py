@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "table": ("tools.table_cmd", "reproduce the paper's Table I (errors and optimisation times, ours beside the paper's)"),
     "sweep": ("tools.sweep_cmd", "reproduce the paper's Fig. 5 (error vs peak speed; local pool or Ray)"),
     "results": ("tools.results_cmd", "regenerate docs/results.md and its figures (table, Fig. 4, Fig. 5, a flight)"),
+    "collect": ("tools.collect_cmd", "fly the nominal MPC through the SITL + offboard processes and write a GP dataset"),
     "train": ("tools.train_cmd", "train the GP residual model (dense -> sparse GP per axis) from a dataset"),
     "plot": ("tools.plot_cmd", "make a figure: `plot gp` (the paper's Fig. 4), ..."),
     "sitl": ("tools.sitl_cmd", "run the simulated quadrotor as a PX4-like MAVLink vehicle (same as `python -m sitl`)"),

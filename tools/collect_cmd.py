@@ -1,0 +1,237 @@
+"""`quadgp collect -o DATASET`: fly the nominal MPC through the SITL and offboard processes and
+write the GP training data (eq. 8 labels from the offboard estimate, the SITL's truth beside them).
+
+Each flight is two real processes, as on a vehicle and its companion computer: `python -m sitl
+--lockstep --truth-log ...` and `python -m offboard --controller nominal --mission ... --arm
+--log ...`, on free UDP ports. Lockstep makes a flight a function of its seed. Flights are flown
+from a plan (default: the paper's lemniscate ramped up to 11.24 m/s at the crossing, i.e. about
+8 m/s along each axis, and back to rest, alternating with random point-to-point flights as
+uzh-rpg/data_driven_mpc collects) until the data set holds `--samples` samples.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+DESCRIPTION = __doc__.split("\n\n")[0].split(": ", 1)[1].replace("\n", " ")
+DEFAULT_PLAN = "lemniscate:11.24,random,lemniscate:8,random,lemniscate:5,random"
+
+
+@dataclass(frozen=True)
+class FlightPlanItem:
+    kind: str            # "lemniscate" | "random"
+    speed: float         # lemniscate: peak speed; random: the largest leg speed
+
+
+def parse_plan(text: str, random_speed: float) -> list[FlightPlanItem]:
+    items = []
+    for word in (w.strip() for w in text.split(",") if w.strip()):
+        kind, _, value = word.partition(":")
+        if kind not in ("lemniscate", "random"):
+            raise ValueError(f"plan item {word!r}: use lemniscate[:PEAK_SPEED] or random[:MAX_SPEED]")
+        try:
+            speed = float(value) if value else (11.24 if kind == "lemniscate" else random_speed)
+        except ValueError:
+            raise ValueError(f"plan item {word!r}: the speed after ':' must be a number") from None
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"plan item {word!r}: the speed must be positive")
+        items.append(FlightPlanItem(kind, speed))
+    if not items:
+        raise ValueError("empty flight plan")
+    return items
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-o", "--output", required=True, metavar="DATASET", help="dataset file to write (.npz)")
+    p.add_argument("--samples", type=int, default=10_000, help="fly until the data set holds this many samples")
+    p.add_argument("--max-flights", type=int, default=40, help="stop after this many flights in any case")
+    p.add_argument("--plan", default=DEFAULT_PLAN,
+                   help="comma-separated flights, cycled: lemniscate[:PEAK_SPEED] (m/s at the crossing) "
+                        "or random[:MAX_SPEED] (random point-to-point waypoints)")
+    p.add_argument("--laps-at-peak", type=float, default=2.0, help="lemniscate laps at the peak rate")
+    p.add_argument("--random-waypoints", type=int, default=10, help="waypoints per random flight")
+    p.add_argument("--random-speed", type=float, default=10.0, help="largest leg speed of random flights, m/s")
+    p.add_argument("--noise", choices=("paper", "off"), default="paper", help="SITL measurement noise")
+    p.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML path)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first flight (flight i uses seed + i)")
+    p.add_argument("--keep-logs", metavar="DIR", default=None,
+                   help="keep each flight's mission, flight log and truth log here (default: a temp dir)")
+    p.add_argument("--timeout", type=float, default=600.0, help="wall seconds allowed per flight")
+
+
+# --------------------------------------------------------------------------------------------
+# missions
+# --------------------------------------------------------------------------------------------
+def random_mission(params, n_waypoints: int, max_speed: float, seed: int):
+    """TAKEOFF, then random waypoints 3..10 m apart inside a 16 m x 16 m x (1.5..5 m) box, each
+    leg with its own random speed (DO_CHANGE_SPEED), every third waypoint a stop (hold 0.5 s) so
+    the data hold accelerations from rest as well as turns at speed."""
+    import numpy as np
+
+    from models.mission import Cmd, Frame, MissionItem, local_item
+
+    rng = np.random.default_rng(seed)
+    p = np.array([0.0, 0.0, 2.5])
+    items = [local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -p[2])]
+    for i in range(n_waypoints):
+        for _ in range(100):
+            step = rng.normal(size=3)
+            step[2] *= 0.4
+            step *= rng.uniform(3.0, 10.0) / np.linalg.norm(step)
+            q = p + step
+            if np.all(np.abs(q[:2]) <= 8.0) and 1.5 <= q[2] <= 5.0:
+                break
+        else:
+            q = np.array([0.0, 0.0, 2.5])
+        speed = float(rng.uniform(1.5, max_speed))
+        items.append(MissionItem(len(items), int(Frame.MISSION), int(Cmd.DO_CHANGE_SPEED), param1=1.0,
+                                 param2=speed, param3=-1.0, param4=0.0))
+        hold = 0.5 if i % 3 == 2 else 0.0
+        # local NED: north = y (ENU), east = x, down = -z
+        items.append(local_item(len(items), Cmd.NAV_WAYPOINT, q[1], q[0], -q[2], params=(hold, 0.0, 0.0, math.nan)))
+        p = q
+    return items
+
+
+def write_flight_mission(item: FlightPlanItem, args, seed: int, path: Path) -> None:
+    from models.mission import write_mission
+    from models.params import load_params
+    from offboard.mission_ref import lemniscate_mission
+
+    params = load_params(args.params)
+    if item.kind == "lemniscate":
+        items = lemniscate_mission(params, item.speed, points_per_lap=64, laps_at_peak=args.laps_at_peak)
+    else:
+        items = random_mission(params, args.random_waypoints, item.speed, seed)
+    write_mission(path, items)
+
+
+# --------------------------------------------------------------------------------------------
+# one flight through the two processes
+# --------------------------------------------------------------------------------------------
+def _free_udp_ports(n: int) -> list[int]:
+    socks, ports = [], []
+    for _ in range(n):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def fly_once(mission: Path, flog: Path, truth: Path, args, seed: int) -> None:
+    """Fly one mission with the nominal controller; raises RuntimeError with the processes' words."""
+    p_off, p_gcs = _free_udp_ports(2)
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    sitl_err = flog.with_suffix(".sitl.txt")
+    off_err = flog.with_suffix(".offboard.txt")
+    sitl_cmd = [sys.executable, "-m", "sitl", "--lockstep", "--noise", args.noise, "--seed", str(seed),
+                "--vehicle", args.params, "--offboard", f"udpout:127.0.0.1:{p_off}",
+                "--gcs", f"udpout:127.0.0.1:{p_gcs}", "--truth-log", str(truth), "--quiet"]
+    off_cmd = [sys.executable, "-m", "offboard", "--connect", f"udpin:127.0.0.1:{p_off}", "--mission", str(mission),
+               "--controller", "nominal", "--params", args.params, "--arm", "--log", str(flog), "--quiet"]
+    with open(sitl_err, "w") as se, open(off_err, "w") as oe:
+        sitl = subprocess.Popen(sitl_cmd, stdout=se, stderr=subprocess.STDOUT, env=env)
+        try:
+            off = subprocess.run(off_cmd, stdout=oe, stderr=subprocess.STDOUT, env=env, timeout=args.timeout)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"the flight took longer than {args.timeout:g} s wall; see {off_err}") from None
+        finally:
+            _stop(sitl)  # the SITL writes its truth log on SIGTERM
+    if off.returncode != 0:
+        tail = off_err.read_text(errors="replace").strip().splitlines()[-5:]
+        raise RuntimeError(f"offboard process exited {off.returncode}: " + " | ".join(tail))
+    if not truth.is_file():
+        raise RuntimeError(f"the SITL wrote no truth log; see {sitl_err}")
+
+
+# --------------------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from models.dataset import concatenate, save_dataset
+    from models.dynamics import NominalModel
+    from models.params import ParamsError, load_params
+    from offboard.flightlog import FlightLogError, load_flight_log
+    from sitl.truth_log import load_truth_log
+    from tools.gp_data import dataset_from_logs
+
+    try:
+        plan = parse_plan(args.plan, args.random_speed)
+        nominal = NominalModel(load_params(args.params))
+    except (ValueError, ParamsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    tmp = None
+    if args.keep_logs:
+        logdir = Path(args.keep_logs)
+        logdir.mkdir(parents=True, exist_ok=True)
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="quadgp-collect-")
+        logdir = Path(tmp.name)
+    parts, flown, n = [], [], 0
+    bar = tqdm(total=args.samples, desc="samples", unit="sample")
+    started = time.time()
+    try:
+        for i in range(args.max_flights):
+            if n >= args.samples:
+                break
+            item, seed = plan[i % len(plan)], args.seed + i
+            stem = logdir / f"flight{i:03d}_{item.kind}"
+            mission = stem.with_suffix(".waypoints")
+            flog, truth = Path(f"{stem}_log.npz"), Path(f"{stem}_truth.npz")
+            write_flight_mission(item, args, seed, mission)
+            bar.set_postfix_str(f"flight {i}: {item.kind} {item.speed:g} m/s")
+            try:
+                fly_once(mission, flog, truth, args, seed)
+                ds = dataset_from_logs(nominal, load_flight_log(flog), load_truth_log(truth), flight=i)
+            except (RuntimeError, FlightLogError, ValueError, OSError) as exc:
+                print(f"\nerror: flight {i} ({item.kind} {item.speed:g} m/s, seed {seed}) failed: {exc}",
+                      file=sys.stderr)
+                return 1
+            parts.append(ds)
+            flown.append({"flight": i, "kind": item.kind, "speed": item.speed, "seed": seed, "samples": len(ds),
+                          "v_body_max": np.abs(ds.v_body).max(axis=0).round(2).tolist()})
+            n += len(ds)
+            bar.update(len(ds))
+    finally:
+        bar.close()
+        if tmp is not None:
+            tmp.cleanup()
+    if n < args.samples:
+        print(f"warning: only {n} samples after {len(parts)} flights (--max-flights {args.max_flights})",
+              file=sys.stderr)
+    meta = {"params": args.params, "noise": args.noise, "source": "quadgp collect (sitl + offboard processes, "
+            "lockstep, nominal MPC)", "plan": args.plan, "seed": args.seed, "flights": flown,
+            "laps_at_peak": args.laps_at_peak, "random_waypoints": args.random_waypoints,
+            "wall_time_s": round(time.time() - started, 1)}
+    ds = concatenate(parts, meta)
+    save_dataset(ds, args.output)
+    vmax = np.abs(ds.v_body).max(axis=0)
+    print(f"wrote {args.output}: {len(ds)} samples from {len(parts)} flights "
+          f"(|v_body| up to {vmax[0]:.1f}, {vmax[1]:.1f}, {vmax[2]:.1f} m/s; label std "
+          f"{', '.join(f'{s:.2f}' for s in ds.label.std(axis=0))} m/s^2; "
+          f"estimate-vs-truth label std {', '.join(f'{s:.2f}' for s in (ds.label - ds.truth.label).std(axis=0))})")
+    return 0
