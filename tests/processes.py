@@ -130,6 +130,16 @@ class MavPeer:
                 return None
             self.conn.select(min(left, 0.05))
 
+    @property
+    def remote(self) -> tuple[str, int]:
+        """The SITL's address on this link (known once it has sent us something)."""
+        clients = self.conn.clients
+        assert len(clients) == 1, f"expected one sender on this link, got {clients}"
+        return next(iter(clients))
+
+    def send_raw(self, data: bytes) -> None:
+        self.conn.port.sendto(data, self.remote)
+
     def drain(self) -> int:
         """Discard what is queued (a socket nobody read for a while holds stale telemetry)."""
         n = 0
