@@ -112,6 +112,27 @@ class Command:
     d_source: str = "none"           # "none" | "reference" | "prediction" | "symbolic"
 
 
+def _rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R(q)^T v for one quaternion, in plain floats (a few numpy calls cost more than this)."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx          # r x v
+    ex, ey, ez = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx          # r x (r x v)
+    return np.array([vx - 2 * w * cx + 2 * ex, vy - 2 * w * cy + 2 * ey, vz - 2 * w * cz + 2 * ez])
+
+
+def _shift_matrix(N: int, s: float) -> np.ndarray:
+    """(N+1, N+1) linear interpolation of node rows at k + s, held at node N."""
+    M = np.zeros((N + 1, N + 1))
+    for k in range(N + 1):
+        f = min(k + s, float(N))
+        i = min(int(f), N - 1)
+        a = f - i
+        M[k, i] += 1.0 - a
+        M[k, i + 1] += a
+    return M
+
+
 def _rotate_inv_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """R(q)^T v for rows of q (n,4) and v (n,3): v - 2w (r x v) + 2 r x (r x v)."""
     w, r = q[:, :1], q[:, 1:]
@@ -189,6 +210,13 @@ class MPC:
         self._p_x = slice(0, o_u)
         self._p_u = slice(o_u, o_u + NU * self.N)
         self._p_d = slice(o_u + NU * self.N, o_u + NU * self.N + ND * self.N)
+        # views of w: rows [x_k, u_k] for k < N, and x_N
+        self._W = self.w[:(NX + NU) * self.N].reshape(self.N, NX + NU)
+        self._XN = self.w[(NX + NU) * self.N:]
+        self._Z = np.zeros((self.N + 1, NX + NU))
+        self._shift: dict[float, np.ndarray] = {}
+        self._d_zero = np.zeros((self.N, ND))
+        self._dev2 = self.settings.gp_ref_deviation ** 2
 
     def _solve(self) -> None:
         self._qp_run()
@@ -209,6 +237,12 @@ class MPC:
             self.precompute_time = time.perf_counter() - t0
             if not np.all(np.isfinite(self.d_table)):
                 raise MPCError("the residual model gave non-finite corrections along the reference")
+        ref = reference
+        d_tab = self.d_table if self.d_table is not None else np.zeros((ref.t.size, ND))
+        self._table = np.hstack([ref.x_ref, ref.u_ref, d_tab])
+        self._t0, self._inv_dt = float(ref.t[0]), 1.0 / ref.dt
+        self._node_offsets = self.dt * np.arange(self.N + 1) * self._inv_dt
+        self._f_max, self._i_max = float(ref.t.size - 1), ref.t.size - 2
         self.reset()
 
     def reset(self) -> None:
@@ -220,18 +254,17 @@ class MPC:
         if self.reference is None:
             raise MPCError("call MPC.prepare(reference) before step()")
         t_start = time.perf_counter()
-        N, dt = self.N, self.dt
+        N = self.N
         x0 = np.array(x_est, dtype=float)
-        xr, ur = self.reference.sample(t, N, dt)
-        if np.dot(x0[3:7], xr[0, 3:7]) < 0:      # q and -q are one attitude: pick the reference's sign
-            x0[3:7] = -x0[3:7]
-        self._warm_start(t, xr, ur)
-        X = self.w[self._xi]
-        X[0] = x0
-        self.w[self._xi[0]] = x0
-        d, source = self._corrections(x0, X, t)
+        rows = self._sample(t)                   # (N+1, 20): x_ref | u_ref | d_ref at the nodes
+        xr = rows[:, :NX]
+        if x0[3] * xr[0, 3] + x0[4] * xr[0, 4] + x0[5] * xr[0, 5] + x0[6] * xr[0, 6] < 0:
+            x0[3:7] = -x0[3:7]                   # q and -q are one attitude: take the reference's sign
+        self._warm_start(t, rows)
+        self._W[0, :NX] = x0
+        d, source = self._corrections(x0, rows, t)
         self.p[self._p_x] = xr.ravel()
-        self.p[self._p_u] = ur.ravel()
+        self.p[self._p_u] = rows[:N, NX:NX + NU].ravel()
         self.p[self._p_d] = d.ravel()
         status = "ok"
         try:
@@ -246,61 +279,79 @@ class MPC:
         else:
             self.failures += 1
             self._t_last = None                    # next step restarts from the reference
-        u0 = self.w[self._ui[0]].copy()
-        rates = self.w[self._xi[1]][10:13].copy()
+        u0 = self._W[0, NX:].copy()
+        rates = (self._W[1, 10:13] if N > 1 else self._XN[10:13]).copy()
         if not (np.all(np.isfinite(u0)) and np.all(np.isfinite(rates))):
             ok, status = False, status if status != "ok" else "non-finite command"
         self.steps += 1
         cmd = Command(t=t, thrust_collective=float(u0.sum()), body_rates=rates, rotor_thrusts=u0, ok=ok,
                       status=status, solve_time=time.perf_counter() - t_start, d=d, d_source=source)
         if self.controller == "gp-full" and ok:       # report the symbolic corrections (not timed)
-            Xn = self.w[self._xi[1:N]]
+            Xn = self._W[1:N, :NX]
             cmd.d = np.vstack([d[:1], self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10]))])
         return cmd
 
-    def _warm_start(self, t: float, xr: np.ndarray, ur: np.ndarray) -> None:
-        """Shift the previous solution by the elapsed time; start from the reference if there is none."""
+    def _sample(self, t: float) -> np.ndarray:
+        """Reference rows (x, u, d) at the node times t + k dt, linear on the uniform grid."""
+        f = (t - self._t0) * self._inv_dt + self._node_offsets
+        np.clip(f, 0.0, self._f_max, out=f)
+        i = f.astype(int)
+        np.minimum(i, self._i_max, out=i)
+        a = (f - i)[:, None]
+        T = self._table
+        rows = T[i] * (1.0 - a) + T[i + 1] * a
+        q = rows[:, 3:7]
+        q /= np.sqrt((q * q).sum(axis=1))[:, None]
+        return rows
+
+    def _warm_start(self, t: float, rows: np.ndarray) -> None:
+        """Shift the previous solution by the elapsed time; start from the reference if there is none.
+
+        Node k of the new guess is the old solution interpolated at k + elapsed/dt (held at the
+        last node); the interpolation matrix is cached per elapsed time (50 Hz: always the same).
+        """
         N = self.N
+        Z = self._Z
         if self._t_last is None or not (0.0 <= t - self._t_last < self.settings.horizon):
-            self.w[self._xi] = xr
-            self.w[self._ui] = ur
+            Z[:, :NX + NU] = rows[:, :NX + NU]
         else:
-            s = (t - self._t_last) / self.dt
-            X, U = self.w[self._xi], self.w[self._ui]
-            f = np.arange(N + 1) + s
-            i = np.minimum(f.astype(int), N - 1)
-            a = np.clip(f - i, 0.0, 1.0)[:, None]
-            Xs = X[i] * (1 - a) + X[i + 1] * a
-            Xs[:, 3:7] /= np.linalg.norm(Xs[:, 3:7], axis=1, keepdims=True)
-            fu = f[:N]
-            iu = np.minimum(fu.astype(int), N - 2)
-            au = np.clip(fu - iu, 0.0, 1.0)[:, None]
-            self.w[self._xi] = Xs
-            self.w[self._ui] = U[iu] * (1 - au) + U[iu + 1] * au
+            Z[:N] = self._W
+            Z[N, :NX] = self._XN
+            Z[N, NX:] = self._W[N - 1, NX:]
+            key = round((t - self._t_last) / self.dt, 9)
+            M = self._shift.get(key)
+            if M is None:
+                M = self._shift[key] = _shift_matrix(N, key)
+            Z[:] = M @ Z
+            q = Z[:, 3:7]
+            q /= np.sqrt((q * q).sum(axis=1))[:, None]
+        self._W[:] = Z[:N]
+        self._XN[:] = Z[N, :NX]
         self._t_last = t
 
-    def _corrections(self, x0: np.ndarray, X: np.ndarray, t: float) -> tuple[np.ndarray, str]:
+    def _corrections(self, x0: np.ndarray, rows: np.ndarray, t: float) -> tuple[np.ndarray, str]:
         N = self.N
-        d = np.zeros((N, ND))
         if self.controller == "nominal":
-            return d, "none"
-        d[0] = self.residual.predict(_rotate_inv_batch(x0[None, 3:7], x0[None, 7:10])[0])
+            return self._d_zero.copy(), "none"
+        d = np.empty((N, ND))
+        d[0] = self.residual.predict(_rotate_inv(x0[3:7], x0[7:10]))
         if self.controller == "gp-full":
+            d[1:] = 0.0                              # unused: the dynamics evaluate the GP themselves
             return d, "symbolic"
-        ref = self.reference
-        if np.linalg.norm(x0[0:3] - ref.states_at(t)[0, 0:3]) > self.settings.gp_ref_deviation:
+        e = x0[0:3] - rows[0, 0:3]
+        if e @ e > self._dev2:
             # off the reference: the table no longer describes where the vehicle will be
             self.deviation_steps += 1
-            Xn = X[1:N]
+            Xn = self._W[1:N, :NX]
             d[1:] = self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10]))
             return d, "prediction"
-        d[1:] = ref._interp(t + self.dt * np.arange(1, N), self.d_table)
+        d[1:] = rows[1:N, NX + NU:]
         return d, "reference"
 
     # Introspection --------------------------------------------------------------------------
     def predicted(self) -> tuple[np.ndarray, np.ndarray]:
         """The current solution: states (N+1,13) and rotor thrusts (N,4)."""
-        return self.w[self._xi].copy(), self.w[self._ui].copy()
+        return np.vstack([self._W[:, :NX], self._XN[None]]), self._W[:, NX:].copy()
 
 
 def _renamed(f, name: str):
