@@ -208,6 +208,6 @@ def test_bench_command_reports_agreement(model, tmp_path, capsys):
     from tools.cli import main
 
     path = save_model(model, tmp_path / "m.npz")
-    assert main(["bench-gp", str(path), "-n", "500", "--repeat", "1"]) == 0
+    assert main(["bench", "gp", "--model", str(path), "--repeats", "1"]) == 0
     out = capsys.readouterr().out
     assert "max |casadi - batch|" in out and "DISAGREE" not in out

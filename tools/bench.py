@@ -20,9 +20,10 @@ from dataclasses import asdict, dataclass
 DESCRIPTION = (
     "Benchmarks. `physics`: steps per second of the SITL physics + rate controller at the physics "
     "rate (1 kHz default), native and JSBSim backends, in one run; real-time factor = steps/s "
-    "divided by the physics rate. A table by default, JSON with --json."
+    "divided by the physics rate. `gp`: the GP evaluators (numpy single point, batched 10,000 "
+    "points, CasADi) of --model, their times and agreement. A table by default, JSON with --json."
 )
-TARGETS = ("physics",)
+TARGETS = ("physics", "gp")  # gp: tools/bench_gp.py (GP evaluator speed and agreement)
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -34,6 +35,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=3, help="repeats per backend; the best is reported")
     p.add_argument("--no-drag", action="store_true", help="measure without the drag model")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--model", default=None,
+                   help="gp: GP model file (default: the shipped one; 'synthetic': train one on synthetic data)")
 
 
 @dataclass
@@ -116,6 +119,9 @@ def _machine() -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.target == "gp":
+        from tools.bench_gp import run_gp_bench
+        return run_gp_bench(args.model, repeats=args.repeats, as_json=args.json)
     if args.steps < 100 or args.repeats < 1:
         print("error: --steps must be >= 100 and --repeats >= 1", file=sys.stderr)
         return 2

@@ -1,46 +1,32 @@
-"""`quadgp bench-gp [MODEL]`: speed and agreement of the three GP evaluators of one loaded model.
+"""`quadgp bench gp [--model MODEL]`: speed and agreement of the three GP evaluators of one model.
 
 Budgets (issue 6): single point (node 0, all three axes) <= 20 us, batched 10,000 points
 <= 50 ms, the three evaluators agree to 1e-9. Times are measured here, never asserted in tests.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
-DESCRIPTION = __doc__.splitlines()[0].split(": ", 1)[1]
 BUDGET_SINGLE_US, BUDGET_BATCH_MS, BUDGET_AGREE = 20.0, 50.0, 1e-9
+N_BATCH = 10_000
 
 
-def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("model", nargs="?", default=None, metavar="MODEL",
-                   help="GP model file (default: the shipped default model)")
-    p.add_argument("--synthetic", action="store_true",
-                   help="bench a model trained here on synthetic drag-like data instead of a file")
-    p.add_argument("-n", "--points", type=int, default=10_000, help="points for the batched evaluator")
-    p.add_argument("--repeat", type=int, default=7, help="timing repeats (the best is reported)")
-    p.add_argument("--strict", action="store_true", help="exit 1 when a time budget is missed too")
-    p.add_argument("--seed", type=int, default=0)
+def load(model: str | None):
+    """The model to bench: a file, the shipped default (None), or 'synthetic' (trained here)."""
+    from models.gp import FitSettings, default_model_path, load_model, train_gp_residual
 
-
-def load(args):
-    from models.gp import FitSettings, load_model, train_gp_residual
-
-    if args.synthetic:
+    if model == "synthetic":
         import numpy as np
         import torch
 
         torch.set_num_threads(1)
-        rng = np.random.default_rng(args.seed)
+        rng = np.random.default_rng(0)
         v = rng.uniform(-10, 10, (4000, 3))
         a = -0.3 * v + 0.02 * v * np.abs(v) + 0.2 * rng.standard_normal(v.shape)
         return train_gp_residual(v, a, FitSettings(restarts=2)), "synthetic"
-    if args.model is None:
-        from models.gp import default_model_path
-
-        return load_model(default_model_path()), str(default_model_path())
-    return load_model(args.model), args.model
+    path = default_model_path() if model is None else model
+    return load_model(path), str(path)
 
 
 def measure(model, n: int, repeat: int, seed: int = 0) -> dict:
@@ -84,17 +70,24 @@ def measure(model, n: int, repeat: int, seed: int = 0) -> dict:
     }
 
 
-def run(args: argparse.Namespace) -> int:
+def run_gp_bench(model_name: str | None, repeats: int = 3, points: int = N_BATCH, as_json: bool = False) -> int:
+    """Print the measurements; exit code 1 if the evaluators disagree (times are only reported)."""
     from models.gp import GPModelError
 
     try:
-        model, name = load(args)
+        model, name = load(model_name)
     except GPModelError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    r = measure(model, args.points, args.repeat, args.seed)
-    ok = lambda good: "ok" if good else "OVER BUDGET"
+    r = measure(model, points, max(repeats, 1))
     agree = max(r["agree_single_batch"], r["agree_casadi_batch"])
+    if as_json:
+        import json
+
+        print(json.dumps({"target": "gp", "model": name, **r, "budgets": {
+            "single_us": BUDGET_SINGLE_US, "batch_ms": BUDGET_BATCH_MS, "agree": BUDGET_AGREE}}, indent=2))
+        return 0 if agree <= BUDGET_AGREE else 1
+    ok = lambda good: "ok" if good else "OVER BUDGET"
     print(f"GP evaluators of {name} (inducing points per axis: {model.count.tolist()})")
     print(f"  numpy single point, 3 axes : {r['single_us']:8.2f} us   (budget {BUDGET_SINGLE_US:g} us)  "
           f"{ok(r['single_us'] <= BUDGET_SINGLE_US)}")
@@ -105,8 +98,4 @@ def run(args: argparse.Namespace) -> int:
     print(f"  max |single - batch|       : {r['agree_single_batch']:.2e}")
     print(f"  max |casadi - batch|       : {r['agree_casadi_batch']:.2e}   (budget {BUDGET_AGREE:g})  "
           f"{'ok' if agree <= BUDGET_AGREE else 'DISAGREE'}")
-    if agree > BUDGET_AGREE:
-        return 1
-    if args.strict and (r["single_us"] > BUDGET_SINGLE_US or r["batch_ms"] > BUDGET_BATCH_MS):
-        return 1
-    return 0
+    return 0 if agree <= BUDGET_AGREE else 1
