@@ -23,7 +23,7 @@ DESCRIPTION = (
     "divided by the physics rate. `gp`: the GP evaluators (numpy single point, batched 10,000 "
     "points, CasADi) of --model, their times and agreement. A table by default, JSON with --json."
 )
-TARGETS = ("physics", "gp")  # gp: tools/bench_gp.py (GP evaluator speed and agreement)
+TARGETS = ("physics", "gp", "mpc")  # gp: tools/bench_gp.py (GP evaluator speed and agreement); mpc: tools/bench_mpc.py
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -35,6 +35,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=3, help="repeats per backend; the best is reported")
     p.add_argument("--no-drag", action="store_true", help="measure without the drag model")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    from tools import bench_mpc   # light module: heavy imports happen in its run()
+    bench_mpc.configure(p)
     p.add_argument("--model", default=None,
                    help="gp: GP model file (default: the shipped one; 'synthetic': train one on synthetic data)")
 
@@ -119,6 +121,9 @@ def _machine() -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.target == "mpc":
+        from tools.bench_mpc import run as run_mpc
+        return run_mpc(args)
     if args.target == "gp":
         from tools.bench_gp import run_gp_bench
         return run_gp_bench(args.model, repeats=args.repeats, as_json=args.json)

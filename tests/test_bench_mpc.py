@@ -1,0 +1,26 @@
+"""`quadgp bench mpc --json`: one run measures the three controllers on one reference (no speed asserted)."""
+import json
+
+from tools.cli import main
+
+
+def test_bench_mpc_json(capsys):
+    rc = main(["bench", "mpc", "--json", "--speed", "5", "--duration", "8", "--residual", "analytic", "--noise", "off"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    names = [c["controller"] for c in res["controllers"]]
+    assert names == ["nominal", "gp-full", "gp-ref"]
+    for c in res["controllers"]:
+        assert c["failures"] == 0 and c["route"] in ("gcc", "vm")
+        assert 0 < c["median_ms"] <= c["p95_ms"] <= c["max_ms"]
+        assert c["steps"] == round(res["reference"]["duration_s"] * 50)
+    assert res["gp_ref_precompute_ms"] > 0
+    assert res["ratios"]["paper gp-ref/nominal"] == 3.452 / 1.489
+    # the GP corrections help here too (drag law residual, 5 m/s): a behaviour, not a speed
+    errs = {c["controller"]: c["rms_error_m"] for c in res["controllers"]}
+    assert errs["gp-ref"] < errs["nominal"] and errs["gp-full"] < errs["nominal"]
+
+
+def test_bench_mpc_bad_args(capsys):
+    assert main(["bench", "mpc", "--speed", "-1"]) == 2
+    assert "positive" in capsys.readouterr().err
