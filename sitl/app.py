@@ -398,6 +398,7 @@ class Sitl:
         end_us = None if self.args.duration is None else int(self.args.duration * 1e6)
         socks = [ep.sock for ep in self.links]
         clock = self.clock
+        lockstep = isinstance(clock, LockstepClock)
         while not self.stop:
             self.serve()
             if end_us is not None and self.t_us >= end_us:
@@ -405,7 +406,10 @@ class Sitl:
             nxt = self.t_us + self.tick_us
             if nxt <= clock.allowed_until(self.t_us):
                 self.step_tick()
+                if not lockstep or not clock.in_lockstep:
+                    self.flush()   # in lockstep the frames of a period leave together at the sync
                 continue
+            self.flush()
             if isinstance(clock, LockstepClock):
                 if clock.timed_out(self.t_us):
                     self._announce(mav.MAV_SEVERITY_WARNING,
@@ -418,6 +422,10 @@ class Sitl:
             except InterruptedError:
                 pass
         return 0
+
+    def flush(self) -> None:
+        for ep in self.links:
+            ep.flush()
 
     def _keepalive(self) -> None:
         """Frozen: repeat this instant's HEARTBEAT and ODOMETRY so a peer that starts late finds us."""

@@ -31,6 +31,7 @@ from models.mission import Home, item_position_enu  # noqa: E402  (Home re-expor
 
 SYSID, COMPID = 1, 1
 MAX_DATAGRAMS_PER_POLL = 256   # bound the work per loop so a flood cannot starve the simulation
+MAX_DATAGRAM = 1200            # bytes of frames per UDP datagram (below any loopback/LAN MTU)
 
 
 class LinkError(ValueError):
@@ -76,7 +77,7 @@ class _Writer:
         self._ep = endpoint
 
     def write(self, buf: bytes) -> None:
-        self._ep._sendto(buf)
+        self._ep._queue(buf)
 
 
 @dataclass
@@ -109,6 +110,8 @@ class Endpoint:
         except OSError as exc:
             self.sock.close()
             raise LinkError(f"{name} link {connection!r}: {exc}; pick another port or address") from exc
+        self._out: list[bytes] = []
+        self._out_len = 0
         self.mav = mavlink.MAVLink(_Writer(self), srcSystem=SYSID, srcComponent=COMPID)
         self.mav.robust_parsing = True
         self.stats = LinkStats()
@@ -131,16 +134,40 @@ class Endpoint:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def _sendto(self, buf: bytes) -> None:
+    def _queue(self, buf: bytes) -> None:
+        self._out.append(buf)
+        self._out_len += len(buf)
+        if self._out_len >= MAX_DATAGRAM:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send what is queued, several frames per datagram as PX4 does: a send costs far more
+        than its bytes on a loaded machine, and every MAVLink parser takes a datagram of frames."""
+        if not self._out:
+            return
+        chunk: list[bytes] = []
+        size = 0
+        for buf in self._out:
+            if chunk and size + len(buf) > MAX_DATAGRAM:
+                self._sendto(b"".join(chunk))
+                chunk, size = [], 0
+            chunk.append(buf)
+            size += len(buf)
+        self._sendto(b"".join(chunk))
+        self._out.clear()
+        self._out_len = 0
+
+    def _sendto(self, data: bytes) -> None:
         if self.destination is None:
             return  # udpin before anyone talked: nobody to send to
         try:
-            self.sock.sendto(buf, self.destination)
+            self.sock.sendto(data, self.destination)
         except OSError:
             # nobody listening (ICMP port unreachable) or a full buffer: telemetry is best effort
             self.stats.send_errors += 1
 
     def send(self, msg) -> None:
+        """Queue a message; it leaves with the next flush() (the main loop flushes every pass)."""
         self.mav.send(msg)
 
     def poll(self) -> list:
@@ -194,6 +221,7 @@ class Endpoint:
         return good
 
     def close(self) -> None:
+        self.flush()
         self.sock.close()
 
 

@@ -100,12 +100,19 @@ class PositionController:
 
 def attitude_from_thrust_dir(a: np.ndarray, yaw: float) -> np.ndarray:
     """The attitude whose body z is along a and whose heading is yaw (ENU, from east)."""
-    z_d = a / np.linalg.norm(a)
-    x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    y_d = np.cross(z_d, x_c)
-    y_d /= np.linalg.norm(y_d)
-    x_d = np.cross(y_d, z_d)
-    return quat.from_rot_matrix(np.column_stack([x_d, y_d, z_d]))
+    n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    z = (a[0] / n, a[1] / n, a[2] / n)
+    c, s = math.cos(yaw), math.sin(yaw)
+    y = _cross(z, (c, s, 0.0))
+    n = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+    y = (y[0] / n, y[1] / n, y[2] / n)
+    x = _cross(y, z)
+    return quat.from_rot_matrix(np.array([[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]]))
+
+
+def _cross(u, v) -> tuple[float, float, float]:
+    # plain floats: numpy's cross costs ~50 us a call, this runs every tick
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
 
 
 def yaw_of(q) -> float:
