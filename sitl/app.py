@@ -337,7 +337,7 @@ class Sitl:
         if t_us < 0 or t_us > self.t_us + MAX_ACK_LEAD_US:
             self._bad_acks += 1
             return
-        if self.clock.ack(t_us):
+        if self.clock.ack(t_us, self.t_us):
             self._announce(mav.MAV_SEVERITY_INFO, "Lockstep: peer back, lockstep resumed")
 
     def _announce(self, severity: int, text: str) -> None:

@@ -61,14 +61,17 @@ class LockstepClock:
     def in_lockstep(self) -> bool:
         return self.fallback is None
 
-    def ack(self, t_us: int) -> bool:
-        """An acknowledgement of simulated time t_us from the peer. Returns True when it ended a
-        real-time fallback (the caller announces that)."""
+    def ack(self, t_us: int, now_us: int = 0) -> bool:
+        """An acknowledgement of simulated time t_us from the peer (now_us: the simulation's time).
+        Returns True when it ended a real-time fallback (the caller announces that); lockstep then
+        resumes from the current time, whatever the peer's ack says."""
         self.acks += 1
         self._last_ack_wall = self._wall()
+        resumed = self.fallback is not None
+        if resumed:
+            t_us = max(t_us, now_us)
         if t_us > self.t_ack_us:
             self.t_ack_us = int(t_us)
-        resumed = self.fallback is not None
         self.fallback = None
         return resumed
 

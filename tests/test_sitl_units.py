@@ -78,7 +78,8 @@ def test_lockstep_clock_runs_to_ack_plus_period_then_falls_back():
     assert c.timed_out(40_000) and not c.in_lockstep
     wall.t += 0.1
     assert c.allowed_until(40_000) == 40_000 + 100_000      # real time from where it stopped
-    assert c.ack(60_000) is True and c.in_lockstep
+    assert c.ack(60_000, now_us=140_000) is True and c.in_lockstep
+    assert c.allowed_until(140_000) == 160_000              # lockstep again, from the current time
 
 
 def test_real_time_clock_speed_and_lag_cap():
