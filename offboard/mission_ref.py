@@ -3,12 +3,16 @@
 1. The items become *runs*: stretches of waypoints flown without stopping, the vehicle at rest
    at both ends (start, TAKEOFF, LAND, LOITER_TIME, a waypoint with a hold time, the end), and
    *holds* (hovering for a time). DO_CHANGE_SPEED sets the speed of the legs after it.
-2. Each run's path is a quintic interpolating spline through its waypoints (C4: continuous up to
-   snap), parametrised by arc length (re-fitted on its own arc length twice, so |P'| = 1 to
-   ~1e-4), with the end tangents along the first and last legs and zero curvature at the ends.
-3. Speed along the path: the commanded leg speeds, capped by the curvature (lateral
-   acceleration) and by forward/backward acceleration passes (a friction circle: tangential
-   and normal acceleration share what the thrust allows), from rest to rest.
+2. Each run's path is a quintic spline (C4: continuous up to snap) through its waypoints
+   (interpolating, end tangents along the first and last legs and zero curvature at the ends;
+   least squares on 0.5 m knots when they are dense), parametrised by arc length (re-fitted on
+   its own arc length, so |P'| = 1 to ~1e-4 on smooth paths).
+3. Speed along the path: the commanded leg speeds (a sampled run, dense waypoints on a curve,
+   is taken as samples of a smooth speed profile: PCHIP through the leg midpoints), capped by
+   the curvature (lateral acceleration) and by forward/backward acceleration passes (a friction
+   circle: tangential and normal acceleration share what ``thrust_fraction`` of the thrust
+   allows; a sparse run also speeds up and slows down at no more than ``max_accel``), from rest
+   to rest.
 4. That profile, v(t), is smoothed in time with a C-infinity bump kernel (zero-padded: the
    vehicle is at rest before and after), so s(t) and its derivatives up to the 4th are smooth;
    the average never exceeds the largest commanded speed in the window.
@@ -24,7 +28,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import make_interp_spline, make_lsq_spline
+from scipy.interpolate import PchipInterpolator, make_interp_spline, make_lsq_spline
 
 from models.mission import Cmd, Home, MissionItem, item_position_enu
 from models.params import VehicleParams
@@ -38,7 +42,7 @@ class MissionRefOptions:
     cruise_speed: float = 5.0        # m/s until the first DO_CHANGE_SPEED
     vertical_speed: float = 1.5      # m/s for TAKEOFF and LAND
     thrust_fraction: float = 0.9     # share of the max collective thrust the reference may use
-    max_accel: float | None = None   # m/s^2 cap on the acceleration (None: from the thrust)
+    max_accel: float = 4.0           # m/s^2 cap on speeding up and slowing down along a sparse run
     smoothing: float = 0.15          # s, half-width of the speed smoothing kernel
     yaw_mode: str = "hold"           # "hold" | "travel"
     yaw_smoothing: float = 1.0       # s, half-width of the yaw smoothing kernel
@@ -58,8 +62,7 @@ def accel_limit(params: VehicleParams, opt: MissionRefOptions) -> float:
     c = opt.thrust_fraction * params.max_collective_thrust / params.mass
     if c <= params.gravity:
         raise TrajectoryError(f"thrust_fraction {opt.thrust_fraction} leaves no thrust beyond hover")
-    a = math.sqrt(c * c - params.gravity**2)
-    return a if opt.max_accel is None else min(a, opt.max_accel)
+    return math.sqrt(c * c - params.gravity**2)
 
 
 def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: MissionRefOptions):
@@ -132,7 +135,7 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
 
 
 def _path_spline(points: np.ndarray, resolution: float):
-    """Quintic spline (C4) along the points, by arc length; returns (spline, knots s_i).
+    """Quintic spline (C4) along the points, by arc length; returns (spline, knots s_i, dense).
 
     Sparse waypoints (further apart than ``resolution``) are interpolated. Dense ones (a sampled
     curve, e.g. the lemniscate file, whose global positions are quantised to 1e-7 deg, ~1 cm)
@@ -165,21 +168,29 @@ def _path_spline(points: np.ndarray, resolution: float):
         if np.allclose(u_new, u, rtol=0, atol=1e-6):
             break
         u = u_new
-    return fit(u), u
+    return fit(u), u, dense
 
 
-def _speed_profile(sp, knots, speeds, a_max, ds):
-    """Parameter rate ds/dt on a grid of the path parameter (~arc length): leg speeds, curvature
-    cap, friction-circle passes, rest to rest."""
+def _speed_profile(sp, knots, speeds, a_max, a_tan, ds, sampled):
+    """Parameter rate ds/dt on a grid of the path parameter (~arc length), rest to rest.
+
+    The commanded speeds: a *sampled* run (dense waypoints on a curve, each leg's speed a sample
+    of a smooth profile, as the lemniscate file) is interpolated smoothly (PCHIP through the
+    leg midpoints: C1, no overshoot beyond neighbouring commands) from rest to rest; a sparse run
+    takes each leg's speed, ramping between leg midpoints no faster than the straight line
+    joining them. Then the curvature cap (lateral acceleration <= a_max) and the forward and
+    backward passes: tangential acceleration <= a_tan and, with the lateral one, <= a_max.
+    """
     L = knots[-1]
     n = max(int(math.ceil(L / ds)), 2)
     s = np.linspace(0.0, L, n + 1)
-    leg = np.clip(np.searchsorted(knots, s, side="right") - 1, 0, len(speeds) - 1)
     speeds = np.asarray(speeds, float)
-    # each leg's speed, and between leg midpoints no more than the straight line joining them:
-    # a speed change then ramps across the legs instead of stepping at a waypoint
     mids = 0.5 * (knots[1:] + knots[:-1])
-    v = np.minimum(speeds[leg], np.interp(s, mids, speeds))
+    if sampled:
+        v = PchipInterpolator(np.concatenate([[0.0], mids, [L]]), np.concatenate([[0.0], speeds, [0.0]]))(s)
+    else:
+        leg = np.clip(np.searchsorted(knots, s, side="right") - 1, 0, len(speeds) - 1)
+        v = np.minimum(speeds[leg], np.interp(s, mids, speeds))
     d1, d2 = sp.derivative(1)(s), sp.derivative(2)(s)
     g = np.linalg.norm(d1, axis=1)          # |P'|: ~1, not exactly (few waypoints, sharp corners)
     kappa = np.linalg.norm(np.cross(d1, d2), axis=1) / g**3
@@ -189,7 +200,7 @@ def _speed_profile(sp, knots, speeds, a_max, ds):
     for rng, step in ((range(1, n + 1), -1), (range(n - 1, -1, -1), 1)):
         for i in rng:
             j = i + step                      # the neighbour already fixed
-            a_t = math.sqrt(max(a_max**2 - (v[j] ** 2 * kappa[j]) ** 2, 0.0))
+            a_t = min(a_tan, math.sqrt(max(a_max**2 - (v[j] ** 2 * kappa[j]) ** 2, 0.0)))
             v[i] = min(v[i], math.sqrt(v[j] ** 2 + 2 * a_t * h[min(i, j)] * g[i]))
     return s, v / g                         # the parameter's rate ds/dt, for the true speed v
 
@@ -267,8 +278,10 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
             continue
         run = entry[1]
         pts = np.array(run.points)
-        sp, knots = _path_spline(pts, opt.path_resolution)
-        s, v = _speed_profile(sp, knots, run.speeds, a_max, opt.ds)
+        sp, knots, sampled = _path_spline(pts, opt.path_resolution)
+        # a sampled curve's own speed changes are the command; a sparse run's are capped
+        a_tan = a_max if sampled else min(a_max, opt.max_accel)
+        s, v = _speed_profile(sp, knots, run.speeds, a_max, a_tan, opt.ds, sampled)
         sd = _time_parametrise(s, v, opt.dt, opt.smoothing)
         path = np.array([sp.derivative(k)(sd[0]) if k else sp(sd[0]) for k in range(5)])
         pd = compose(path, sd)
