@@ -151,3 +151,35 @@ def test_flight_log_adapter_selects_tracking_steps_and_matches_truth():
     assert np.allclose(ds.est.label, residual_batch(ds.est.x), atol=1e-9)
     with pytest.raises(ValueError, match="does not cover"):
         dataset_from_logs(NOM, flog, {"t": fine[:500], "x": truth["x"][:500]})
+
+
+def test_collect_plan_parsing():
+    from tools.collect_cmd import parse_plan
+
+    plan = parse_plan("lemniscate, random:6, lemniscate:8", random_speed=10.0)
+    assert [(p.kind, p.speed) for p in plan] == [("lemniscate", 11.24), ("random", 6.0), ("lemniscate", 8.0)]
+    for bad in ("", "circle", "random:fast", "lemniscate:-1"):
+        with pytest.raises(ValueError):
+            parse_plan(bad, 10.0)
+
+
+def test_collect_flies_the_real_processes(tmp_path):
+    """One short random flight through `python -m sitl` + `python -m offboard` (lockstep)."""
+    from tools.cli import main
+
+    out = tmp_path / "d.npz"
+    rc = main(["collect", "-o", str(out), "--plan", "random:6", "--random-waypoints", "3", "--samples", "50",
+               "--max-flights", "1", "--noise", "off", "--seed", "3", "--timeout", "240"])
+    assert rc == 0
+    ds = load_dataset(out)
+    assert len(ds) > 50 and ds.truth is not None
+    assert np.allclose(ds.dt, 0.02, atol=1e-6)
+    assert ds.metadata["noise"] == "off" and ds.metadata["flights"][0]["kind"] == "random"
+    assert np.abs(ds.truth.v_body[:, :2]).max() > 1.5  # the vehicle really flew
+    # without noise the filtered estimate stays close to the truth (one control step of
+    # acceleration is ~0.1 m/s, so a flight log matched to the truth one step apart fails this),
+    # and the labels from it follow the truth labels (its attitude lags a little: the filter
+    # blends the measured attitude in gradually)
+    assert np.abs(ds.est.v_body - ds.truth.v_body).max() < 0.05
+    for i in range(3):
+        assert np.corrcoef(ds.est.label[:, i], ds.truth.label[:, i])[0, 1] > 0.8
