@@ -24,6 +24,7 @@ kernel so the yaw rate stays small.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -35,6 +36,8 @@ from models.params import VehicleParams
 
 from .flatness import FlatTrajectory, compose
 from .trajectory import Reference, Segment, TrajectoryError, reference_from_flat
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,7 @@ class MissionRefOptions:
     dt: float = 0.01                 # s, reference grid
     ds: float = 0.01                 # m, speed-profile grid along the path
     path_resolution: float = 0.5     # m, knot spacing of the least-squares path through dense waypoints
+    max_body_rate: float = 10.0      # rad/s the reference may ask of the rate controller (else warned)
 
 
 @dataclass
@@ -71,6 +75,7 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
     pos = None if start is None else np.asarray(start, float)
     plan: list[tuple] = []
     run: _Run | None = None
+    start_yaw = [math.nan]
 
     def close_run():
         nonlocal run
@@ -82,6 +87,7 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
         nonlocal run, pos
         if pos is None:
             pos = p
+            start_yaw[0] = yaw
             return
         if run is None:
             run = _Run([pos], [], [math.nan])
@@ -131,7 +137,7 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
     close_run()
     if pos is None:
         raise TrajectoryError("the mission has no positional item (NAV_WAYPOINT, NAV_TAKEOFF, ...)")
-    return plan, pos
+    return plan, start_yaw[0]
 
 
 def _path_spline(points: np.ndarray, resolution: float):
@@ -261,7 +267,9 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
     if opt.yaw_mode not in ("hold", "travel"):
         raise TrajectoryError(f"yaw_mode must be 'hold' or 'travel', got {opt.yaw_mode!r}")
     home = home or Home(0.0, 0.0, 0.0)
-    plan, _ = _parse(list(items), home, start, opt)
+    plan, start_yaw = _parse(list(items), home, start, opt)
+    if not math.isnan(start_yaw):
+        yaw0 = start_yaw
     if not plan:
         raise TrajectoryError("the mission asks for no motion: nothing to build a reference from")
     a_max = accel_limit(params, opt)
@@ -285,11 +293,14 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
         sd = _time_parametrise(s, v, opt.dt, opt.smoothing)
         path = np.array([sp.derivative(k)(sd[0]) if k else sp(sd[0]) for k in range(5)])
         pd = compose(path, sd)
-        # the waypoint yaws, from the time each waypoint is passed
+        # a waypoint's heading is the yaw to have on arriving there: it is the target of the leg
+        # that leads to it (the smoothing then turns the vehicle around the leg's middle)
         yaws = np.full(sd.shape[1], math.nan)
-        for kn, y in zip(knots, run.yaw_at):
-            if not math.isnan(y):
-                yaws[sd[0] >= kn - 1e-6] = y
+        if not math.isnan(run.yaw_at[0]):
+            yaws[:] = run.yaw_at[0]
+        for i in range(1, len(knots)):
+            if not math.isnan(run.yaw_at[i]):
+                yaws[sd[0] > 0.5 * (knots[i - 1] + knots[i])] = run.yaw_at[i]
         if opt.yaw_mode == "travel":
             vel = pd[1]
             moving = np.linalg.norm(vel[:, :2], axis=1) > 0.3
@@ -306,7 +317,15 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
             yaw_raw[i] = yaw_raw[i - 1]
     yaw = _smooth(np.unwrap(yaw_raw), opt.dt, opt.yaw_smoothing)
     t = np.arange(p_all.shape[1]) * opt.dt
-    return reference_from_flat(params, FlatTrajectory(t, p_all, yaw), "mission", segments, strict=strict)
+    ref = reference_from_flat(params, FlatTrajectory(t, p_all, yaw), "mission", segments, strict=strict)
+    w_max = float(np.abs(ref.x_ref[:, 10:13]).max())
+    if w_max > opt.max_body_rate:
+        msg = (f"the mission's reference needs body rates up to {w_max:.1f} rad/s, above max_body_rate "
+               f"{opt.max_body_rate:g}: lower the speeds or round the corners with more waypoints")
+        if strict:
+            raise TrajectoryError(msg)
+        log.warning(msg)
+    return ref
 
 
 # The lemniscate as a mission ------------------------------------------------------------------

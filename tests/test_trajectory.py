@@ -155,3 +155,25 @@ def test_mission_lemniscate_command(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "round trip" in text and out.read_text().startswith("QGC WPL 110")
     assert main(["mission", "lemniscate", "--max-speed", "8", "-o", str(tmp_path / "lem.kml")]) == 2
+
+
+def test_mission_yaw_modes():
+    from models import quaternion as quat
+    from offboard.mission_ref import MissionRefOptions
+
+    def yaws(ref):
+        return np.degrees([quat.to_euler(q)[2] for q in ref.x_ref[:, 3:7]])
+    # heading 0 deg (north, NED) at the second waypoint: ENU yaw 90 deg on arrival, 0 at the start
+    items = [local_item(0, Cmd.NAV_WAYPOINT, 0.0, 0.0, -2.0),
+             local_item(1, Cmd.NAV_WAYPOINT, 0.0, 10.0, -2.0, params=(0, 0, 0, 0.0))]
+    y = yaws(from_mission(items, P))
+    assert y[0] == pytest.approx(0.0, abs=0.5) and y[-1] == pytest.approx(90.0, abs=0.5)
+    # travel: east then north, the vehicle faces where it goes
+    items = [local_item(0, Cmd.NAV_WAYPOINT, 0.0, 0.0, -2.0), local_item(1, Cmd.NAV_WAYPOINT, 0.0, 10.0, -2.0),
+             local_item(2, Cmd.NAV_WAYPOINT, 10.0, 10.0, -2.0)]
+    ref = from_mission(items, P, options=MissionRefOptions(yaw_mode="travel"))
+    y = yaws(ref)
+    assert y[0] == pytest.approx(0.0, abs=2.0) and y[-1] == pytest.approx(90.0, abs=2.0)
+    assert np.abs(ref.x_ref[:, 12]).max() < 3.0    # smoothed: a gentle yaw rate
+    y_hold = yaws(from_mission(items, P))
+    assert np.abs(y_hold).max() < 1.0
