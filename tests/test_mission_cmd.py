@@ -6,10 +6,10 @@ against the real SITL process are in test_sitl_missions.py.)
 """
 from __future__ import annotations
 
-import json
 import os
 import socket
 import threading
+import time
 
 os.environ["MAVLINK20"] = "1"
 
@@ -36,7 +36,6 @@ class GcsLinkVehicle(threading.Thread):
 
     def run(self) -> None:
         next_hb = 0.0
-        import time
         while not self.stop.is_set():
             if time.monotonic() >= next_hb:
                 self.conn.mav.heartbeat_send(2, 12, 1, 0, 3)

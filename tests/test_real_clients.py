@@ -10,7 +10,6 @@ Both are dev dependencies; every wait is bounded and every child process is kill
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 import os
 import re

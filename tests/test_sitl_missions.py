@@ -16,8 +16,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
-from models.mission import (Cmd, Frame, MissionItem, MissionResult, global_item, item_to_message, local_item,
-                            read_mission, read_mission_file, write_mission)
+from models.mission import MissionItem, MissionResult, item_to_message, read_mission, write_mission
 from offboard.mission_client import MissionClient, MissionRejected
 from processes import free_udp_port, sitl_process
 from test_mission_protocol import REJECTIONS, bad_item, fence, mission_global, mission_local, rally
