@@ -165,7 +165,12 @@ class OffboardProcess:
         self.mpc_settings, self.est_settings, self.s = read_settings(opts.settings)
         self.residual, self.model_path = load_residual(opts.controller, opts.model)
         self.period = 1.0 / self.mpc_settings.rate
-        self.est = StateEstimator(self.params, self.est_settings)
+        # the same estimator for every controller (a fair comparison): the known drag law, not the GP
+        drag = None
+        if self.est_settings.drag_model == "analytic":
+            from models.residual import AnalyticDragResidual
+            drag = AnalyticDragResidual(self.params)
+        self.est = StateEstimator(self.params, self.est_settings, drag)
         self.log = FlightLog(horizon=self.mpc_settings.nodes, meta={
             "controller": opts.controller, "model": self.model_path, "settings": opts.settings or "default",
             "params": self.params.name, "dt": self.period, "horizon": self.mpc_settings.nodes,
@@ -317,9 +322,9 @@ class OffboardProcess:
         self.mpc = self.busy(self._build_mpc, "MPC built")
         items = self._mission()
         home = self._home()
-        mission_ref = self._mission_reference(items, home)
+        mission_ref, takeoff_alt = self._mission_reference(items, home)
         self._arm()
-        self._takeoff(float(mission_ref.x_ref[0, 2]))
+        self._takeoff(takeoff_alt)
         self._prepare(mission_ref)
         self._track()
         return self._land()
@@ -382,22 +387,37 @@ class OffboardProcess:
         return items
 
     def _mission_reference(self, items, home):
-        from . import trajectory
-        from .flightplan import waypoints_reference
-        from .trajectory import TrajectoryError
+        """The mission as a reference (offboard.trajectory.from_mission) and the take-off altitude.
+
+        The process takes off with the vehicle's AUTO.TAKEOFF and lands with its LAND mode, so the
+        reference is built from what lies between: a leading NAV_TAKEOFF gives the take-off
+        altitude and the reference's start point; items from the first NAV_LAND / RTL on are left
+        to the vehicle's landing at the end.
+        """
+        from models.mission import Cmd, item_position_enu
+        from .trajectory import TrajectoryError, from_mission
         p_here = self.est.estimate()[0:3]
+        body = list(items)
+        for k, it in enumerate(body):
+            if it.command in (Cmd.NAV_LAND, Cmd.NAV_RETURN_TO_LAUNCH):
+                body = body[:k]
+                break
+        start = None
+        if body and body[0].command == Cmd.NAV_TAKEOFF:
+            pos = item_position_enu(body[0], home)
+            start = np.where(np.isnan(pos), p_here, pos)     # lat = lon = 0: above where it is
+            body = body[1:]
         try:
-            if hasattr(trajectory, "from_mission"):
-                ref = trajectory.from_mission(items, self.params, home)
-                builder = "offboard.trajectory.from_mission"
-            else:
-                ref = waypoints_reference(self.params, items, home, p_here, dt=0.01)
-                builder = "offboard.flightplan.waypoints_reference"
+            ref = from_mission(body, self.params, home, start=start)
         except (TrajectoryError, ValueError) as exc:
             raise OffboardError(f"cannot build a reference from the mission: {exc}") from exc
-        self.log.meta["reference_builder"] = builder
-        self.event(f"reference {ref.name!r}: {ref.duration:.1f} s, peak speed {ref.speed.max():.2f} m/s ({builder})")
-        return ref
+        takeoff_alt = float(ref.x_ref[0, 2])
+        if takeoff_alt < 0.5:
+            raise OffboardError(f"the mission reference starts {takeoff_alt:.2f} m above home: give a NAV_TAKEOFF "
+                                "or a first waypoint at least 0.5 m up")
+        self.event(f"reference {ref.name!r}: {ref.duration:.1f} s, peak speed {ref.speed.max():.2f} m/s, "
+                   f"starting at {np.round(ref.x_ref[0, 0:3], 2).tolist()}")
+        return ref, takeoff_alt
 
     def _arm(self) -> None:
         st = self.link.status

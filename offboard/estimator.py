@@ -65,6 +65,8 @@ class EstimatorSettings:
     attitude_gate: float = math.radians(10.0)  # rad, largest accepted attitude innovation
     max_rejections: int = 10               # rejections in a row before the filter restarts
     max_gap: float = 0.5                   # s, a gap longer than this restarts the filter
+    drag_model: str = "analytic"           # "analytic": the parameter set's rotor-drag law in the
+                                           # prediction (models.residual); "none": b takes it all
 
     @classmethod
     def from_dict(cls, d: dict) -> "EstimatorSettings":
@@ -72,9 +74,14 @@ class EstimatorSettings:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"[estimator]: unknown keys {sorted(unknown)}; known: {sorted(names)}")
-        values = {k: (int(v) if k == "max_rejections" else float(v)) for k, v in d.items()}
+        values = {k: (int(v) if k == "max_rejections" else v if k == "drag_model" else float(v))
+                  for k, v in d.items()}
         s = cls(**values)
+        if s.drag_model not in ("analytic", "none"):
+            raise ValueError(f"[estimator] drag_model must be 'analytic' or 'none', got {s.drag_model!r}")
         for f in fields(cls):
+            if f.name == "drag_model":
+                continue
             val = getattr(s, f.name)
             if not math.isfinite(val) or val < 0:
                 raise ValueError(f"[estimator] {f.name} must be a finite non-negative number, got {val}")
@@ -119,9 +126,13 @@ class StateEstimator:
     packet, and ``estimate(t)`` when the controller needs the state.
     """
 
-    def __init__(self, params: VehicleParams, settings: EstimatorSettings | None = None):
+    def __init__(self, params: VehicleParams, settings: EstimatorSettings | None = None, residual=None):
+        """``residual``: a models.residual.ResidualModel (body velocity -> body acceleration) whose
+        prediction is added to the commanded acceleration, e.g. the known rotor-drag law; what it
+        misses is left to the disturbance state b."""
         self.params = params
         self.s = settings or EstimatorSettings()
+        self.residual = residual
         self.stats = EstimatorStats()
         self._thrust = params.mass * params.gravity   # until the first command: hover
         self._thrust_eff = self._thrust                # the thrust the motors have reached
@@ -251,14 +262,19 @@ class StateEstimator:
         """Acceleration the command asks for: thrust along the body z axis, minus gravity."""
         if self._on_ground:
             return np.zeros(3)
-        a = quat.rotate(q, np.array([0.0, 0.0, self._thrust_eff / self.params.mass]))
+        acc_b = np.array([0.0, 0.0, self._thrust_eff / self.params.mass])
+        if self.residual is not None:
+            acc_b = acc_b + self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0]))
+        a = quat.rotate(q, acc_b)
         a[2] -= self.params.gravity
         # the disturbance b enters through F (v gets b dt); the commanded part through B
         return a
 
     def _predict(self, dt: float) -> None:
         F, B, Q = self._matrices(dt)
-        self._kf_pv.predict(u=self._accel_cmd(self._q).reshape(3, 1), B=B, F=F, Q=Q)
+        # the thrust direction at the middle of the step: at 4 rad/s it turns 2 deg in 10 ms
+        q_mid = quat.normalize(self._q + 0.5 * dt * quat.q_dot(self._q, self._kf_w.x[:, 0]))
+        self._kf_pv.predict(u=self._accel_cmd(q_mid).reshape(3, 1), B=B, F=F, Q=Q)
         if self.s.thrust_tau > 0:
             self._thrust_eff += (1.0 - math.exp(-dt / self.s.thrust_tau)) * (self._thrust - self._thrust_eff)
         else:

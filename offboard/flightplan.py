@@ -7,10 +7,9 @@ as one reference means the gp-ref table covers all of it and the MPC's horizon n
 end of a piece. ``FlightPlan.t0`` / ``duration`` locate the mission part: tracking errors are
 evaluated there only.
 
-Mission items become a reference here: the item positions (``models.mission.item_position_enu``)
-joined by rest-to-rest straight legs with a C3 smoothstep speed profile, the vehicle stopping at
-every waypoint (hold times honoured). Every leg goes through differential flatness, so the
-attitude, rates and rotor thrusts are consistent with the MPC's model.
+Every leg goes through differential flatness, so the attitude, rates and rotor thrusts are
+consistent with the MPC's model. (The mission itself becomes a reference in
+``offboard.trajectory.from_mission``.)
 """
 from __future__ import annotations
 
@@ -20,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from models import quaternion as quat
-from models.mission import Cmd, Home, MissionItem, item_position_enu
 from models.params import VehicleParams
 
 from .flatness import FlatTrajectory
@@ -105,37 +103,3 @@ def flight_plan(params: VehicleParams, mission_ref: Reference, start_position, s
             hover(params, p_end, hold_after, yaw_end, dt)]
     ref, starts = concat(legs, f"flight: {mission_ref.name}")
     return FlightPlan(reference=ref, t0=starts[2], duration=mission_ref.duration, name=mission_ref.name)
-
-
-def waypoints_reference(params: VehicleParams, items: list[MissionItem], home: Home, start_position,
-                        speed: float = 2.0, dt: float = 0.01) -> Reference:
-    """Mission items -> rest-to-rest legs through their positions (DO_CHANGE_SPEED sets the speed,
-    NAV_WAYPOINT param1 the hold time). NAV_TAKEOFF is the first point (above where the vehicle is
-    when it has no position); NAV_LAND / RTL end the mission (the process lands with the vehicle's
-    LAND mode after its final hold)."""
-    points: list[tuple[np.ndarray, float, float]] = []      # (position, hold, speed)
-    here = np.asarray(start_position, float)
-    for it in items:
-        if it.command == Cmd.DO_CHANGE_SPEED and math.isfinite(it.param2) and it.param2 > 0:
-            speed = float(it.param2)
-            continue
-        if it.command in (Cmd.NAV_LAND, Cmd.NAV_RETURN_TO_LAUNCH):
-            break
-        pos = item_position_enu(it, home)
-        if pos is None:
-            continue
-        pos = np.where(np.isnan(pos), here if not points else points[-1][0], pos)
-        hold = float(it.param1) if it.command in (Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME) and math.isfinite(it.param1) else 0.0
-        points.append((pos, max(0.0, hold), speed))
-    if not points:
-        raise TrajectoryError("the mission has no positional items to fly (NAV_TAKEOFF / NAV_WAYPOINT)")
-    legs: list[Reference] = []
-    for (a, _, _), (b, hold_b, v) in zip(points, points[1:]):
-        if np.linalg.norm(b - a) > 1e-3:
-            legs.append(transit(params, a, b, 0.0, 0.0, v, min_duration=1.0, dt=dt))
-        if hold_b > 0:
-            legs.append(hover(params, b, hold_b, 0.0, dt))
-    if not legs:
-        legs = [hover(params, points[0][0], 1.0, 0.0, dt)]
-    ref, _ = concat(legs, f"mission ({len(points)} points)")
-    return ref

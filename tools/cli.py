@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("tools.plot_cmd", "make a figure: `plot gp` (the paper's Fig. 4), ..."),
     "sitl": ("tools.sitl_cmd", "run the simulated quadrotor as a PX4-like MAVLink vehicle (same as `python -m sitl`)"),
     "mission": ("tools.mission_cmd", "missions over the GCS link: upload FILE, download -o FILE, clear, check FILE"),
+    "fly": ("tools.fly_cmd", "fly a mission (default: the lemniscate at --max-speed) through SITL + offboard processes; summary vs ground truth"),
     "offboard": ("tools.offboard_cmd", "run the offboard GP-MPC process (same as `python -m offboard`): mission, take-off, OFFBOARD flight, land"),
 }
 

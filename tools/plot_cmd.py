@@ -14,6 +14,7 @@ DESCRIPTION = "Make a figure (PNG/PDF/SVG by the output file's extension)."
 # name -> (module, one-line help)
 PLOTS: dict[str, tuple[str, str]] = {
     "gp": ("tools.plot_gp", "the paper's Fig. 4: per axis the data, the dense GP and the sparse GP with its 2-sigma band"),
+    "flight": ("tools.plot_flight", "a flight log: top view of reference and flown path, position error over time"),
 }
 
 
