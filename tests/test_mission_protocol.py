@@ -498,3 +498,49 @@ def test_unexpected_failure_is_refused_not_raised(rig, monkeypatch):
     assert [g.get_type() for g in got] == ["STATUSTEXT", "MISSION_ACK"] and "ZeroDivisionError" in got[0].text
     assert got[1].type == MissionResult.ERROR
     assert server.items(0) == mission_global() and not server.busy and changes == []
+
+
+def test_random_messages_never_raise_nor_corrupt_the_store(rig):
+    """Seeded fuzz: random mission messages with random fields, from two partners, with time
+    passing. The stored lists change only together with an ACCEPTED MISSION_ACK and always pass
+    the vehicle's own checks."""
+    import random
+    from models.mission import check_items
+    server, gcs, clock, _ = rig
+    other = Wire(server, src=OTHER)
+    rnd = random.Random(7)
+    good = mission_global()
+
+    def rnd_item(seq):
+        it = rnd.choice(good + fence() + rally())
+        if rnd.random() < 0.3:
+            it = MissionItem(**{**it.__dict__, rnd.choice(["frame", "command", "autocontinue"]): rnd.randint(0, 255)})
+        if rnd.random() < 0.3:
+            it = MissionItem(**{**it.__dict__, rnd.choice(["param1", "param2", "z"]): rnd.choice([math.nan, -1e9, 1e9, -1.0])})
+        return it.with_seq(seq)
+    makers = [
+        lambda: mav.MAVLink_mission_count_message(1, 1, rnd.choice([0, 1, 2, 3, 6, 600]), rnd.choice([0, 1, 2, 5])),
+        lambda: item_to_message(rnd_item(rnd.randint(0, 6)), 1, 1, int_variant=rnd.random() < 0.7),
+        lambda: mav.MAVLink_mission_request_list_message(1, 1, rnd.choice([0, 1, 2, 9])),
+        lambda: mav.MAVLink_mission_request_int_message(1, 1, rnd.randint(0, 8), rnd.choice([0, 1, 2])),
+        lambda: mav.MAVLink_mission_request_message(1, 1, rnd.randint(0, 8), 0),
+        lambda: mav.MAVLink_mission_clear_all_message(1, 1, rnd.choice([0, 1, 2, 255, 7])),
+        lambda: mav.MAVLink_mission_ack_message(1, 1, rnd.choice([0, 3, 15]), rnd.choice([0, 1])),
+        lambda: mav.MAVLink_mission_set_current_message(1, 1, rnd.randint(0, 9)),
+    ]
+    accepted = 0
+    for _ in range(2000):
+        before = {t: server.items(t) for t in (0, 1, 2)}
+        w = gcs if rnd.random() < 0.8 else other
+        assert w.send(rnd.choice(makers)()) is True
+        if rnd.random() < 0.2:
+            clock.t += rnd.choice([0.1, 0.3, 6.0])
+            server.tick()
+        replies = gcs.take() + other.take()
+        ok = any(r.get_type() == "MISSION_ACK" and r.type == MissionResult.ACCEPTED for r in replies)
+        accepted += ok
+        for t in (0, 1, 2):
+            now = server.items(t)
+            assert now == before[t] or ok, (t, before[t], now)
+            assert check_items(now, t) is None
+    assert accepted > 10          # the fuzz did reach commits, not only rejections

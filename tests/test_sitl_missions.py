@@ -223,3 +223,37 @@ def test_count_zero_clears(gcs):
     gcs.client.upload(mission_global())
     assert gcs.client.upload([]) == MissionResult.ACCEPTED
     assert gcs.client.download() == []
+
+
+def test_missions_in_lockstep_frozen_and_with_the_wait_hook():
+    """Lockstep: a frozen SITL still serves the mission protocol, and MissionClient's on_wait hook
+    (TIMESYNC acks, as the offboard process sends) advances simulated time during a transfer."""
+    gcs_port, offboard_port = free_udp_port(), free_udp_port()
+    with sitl_process(gcs_port=gcs_port, offboard_port=offboard_port, lockstep=True, lockstep_timeout=60,
+                      quiet=True) as proc:
+        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{offboard_port}", source_system=1, source_component=191)
+        try:
+            assert conn.wait_heartbeat(timeout=10) is not None
+            sim_us = [0]
+
+            def on_message(m):
+                if m.get_type() == "ODOMETRY":
+                    sim_us[0] = max(sim_us[0], int(m.time_usec))
+            frozen = MissionClient(conn, timeout=0.5, on_message=on_message)
+            assert frozen.upload(mission_global()) == MissionResult.ACCEPTED
+            assert frozen.download() == mission_global()
+            t_frozen = sim_us[0]
+            assert t_frozen <= 20_000          # no ack sent: time stood at the first sync instant
+            acked = [0]
+
+            def on_wait():
+                if sim_us[0] > acked[0]:
+                    conn.mav.timesync_send(0, sim_us[0] * 1000)
+                    acked[0] = sim_us[0]
+            hooked = MissionClient(conn, timeout=0.5, on_message=on_message, on_wait=on_wait)
+            for _ in range(10):
+                assert hooked.download() == mission_global()
+            assert sim_us[0] > t_frozen + 100_000
+        finally:
+            conn.close()
+        assert proc.alive(), proc.stderr_text()
