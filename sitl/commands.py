@@ -107,6 +107,8 @@ class CommandHandler:
         if not self.missions.set_current(int(a.p[0])):
             return DENIED
         self.v.on_mission_set_current(int(a.p[0]))
+        for ep in self.tel.links:       # PX4 broadcasts the new MISSION_CURRENT
+            self._send_later(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT)
         return ACCEPTED
 
     def _send_later(self, link: Endpoint, msg_id: int) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import time
 
 os.environ["MAVLINK20"] = "1"
 
@@ -18,7 +19,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from models.mission import Cmd, local_item
+from models import frames
+from models.mission import Cmd, global_item, local_item
 from models.params import load_params
 from offboard.mission_client import MissionClient
 from processes import LockstepDriver, MavPeer, free_udp_port, sitl_process
@@ -96,12 +98,23 @@ def test_takeoff_hold_land_disarm():
         assert abs(last(d, "LOCAL_POSITION_NED").z) < 0.1
 
 
-def test_mission_flown_to_completion():
+HOME = (47.397742, 8.545594, 488.0)    # sitl/settings.toml
+
+
+def _item(frame: str, seq: int, cmd: int, north: float, east: float, up: float, **kw):
+    if frame == "local":
+        return local_item(seq, cmd, north, east, -up, **kw)
+    lat, lon, _ = frames.enu_to_geodetic((east, north, up), *HOME)
+    return global_item(seq, cmd, lat, lon, up, **kw)      # relative altitude, as QGC plans
+
+
+@pytest.mark.parametrize("frame", ["local", "global"])
+def test_mission_flown_to_completion(frame):
     items = [
-        local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -3.0, current=1),
-        local_item(1, Cmd.NAV_WAYPOINT, 8.0, 0.0, -3.0),
-        local_item(2, Cmd.NAV_WAYPOINT, 8.0, 6.0, -4.0, params=(1.0, 0.5, 0.0, math.nan)),
-        local_item(3, Cmd.NAV_LAND, 8.0, 6.0, 0.0),
+        _item(frame, 0, Cmd.NAV_TAKEOFF, 0.0, 0.0, 3.0, current=1),
+        _item(frame, 1, Cmd.NAV_WAYPOINT, 8.0, 0.0, 3.0),
+        _item(frame, 2, Cmd.NAV_WAYPOINT, 8.0, 6.0, 4.0, params=(1.0, 0.5, 0.0, math.nan)),
+        _item(frame, 3, Cmd.NAV_LAND, 8.0, 6.0, 0.0),
     ]
     with lockstep_vehicle() as (proc, d, gcs):
         set_param(gcs, "MPC_XY_CRUISE", 3.0)
@@ -206,3 +219,28 @@ def test_lockstep_same_seed_same_truth_log(tmp_path):
     # another seed (other sensor noise) flies a different flight: the comparison can fail
     m = min(len(a["t"]), len(c["t"]))
     assert not np.array_equal(a["x"][:m], c["x"][:m])
+
+
+def test_lockstep_timeout_runs_on_in_real_time_then_resumes():
+    with lockstep_vehicle(lockstep_timeout=1.0) as (proc, d, gcs):
+        assert d.run(1.0)
+        frozen_at = d.t_us
+        # the peer goes silent: after 1 s wall the SITL says so and time runs on by itself
+        msg = gcs.wait("STATUSTEXT", 10, cond=lambda m: "Lockstep: no ack" in m.text)
+        assert msg is not None
+        later = gcs.wait("ODOMETRY", 10, cond=lambda m: m.time_usec > frozen_at + 300_000)
+        assert later.time_usec > frozen_at
+        # an ack brings lockstep back, from the vehicle's current time
+        d.off.drain()
+        d.off.mav.timesync_send(0, frozen_at * 1000)
+        gcs.wait("STATUSTEXT", 10, cond=lambda m: "lockstep resumed" in m.text)
+        # frozen again: the last ODOMETRY before the silence is the new sync instant
+        last = None
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end and (m := d.off.recv(0.3)) is not None:
+            if m.get_type() == "ODOMETRY":
+                last = m.time_usec
+        assert last is not None and last > frozen_at
+        d.t_us, d.t_ack_us, d.at_sync = last, last - d.period_us, True
+        assert d.run(0.5, wall_timeout=20)           # the driver steps it again
+        assert not any("no ack" in m.text for m in d.gcs_of("STATUSTEXT"))
