@@ -130,3 +130,32 @@ def test_results_command_writes_page_and_figures(tmp_path):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     flights = json.loads((out / "results_table.json").read_text())
     assert len(flights) == 2 * 3 * 2 and flights[0]["solve_times"]
+
+
+# ----------------------------------------------------------------------------- real flights (harness)
+def _harness_available() -> bool:
+    try:
+        import offboard.mpc  # noqa: F401
+        import tools.harness  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _harness_available(), reason="needs tools/harness.py and offboard/mpc.py")
+def test_sweep_ray_executor_equals_local_harness_flights(capsys):
+    """The issue's test: a tiny `quadgp sweep --executor ray` (local Ray, 2 workers) of real closed-loop
+    flights (in-process harness backend: SITL physics + MPC, paper's noise) gives the same numbers as
+    the local process pool for the same seeds. gp-ref uses the analytic drag law as its residual here,
+    so the test does not depend on a trained GP file."""
+    pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.[ray]' (it is in the dev extra)")
+    extra = ["--speeds", "2,3", "--seeds", "1", "--seed-base", "7", "--controllers", "nominal,gp-ref",
+             "--model", "analytic"]
+    local = _sweep_json(capsys, "local", "harness", extra)
+    on_ray = _sweep_json(capsys, "ray", "harness", extra)
+    assert len(local) == 4
+    assert [[f[k] for k in NUMBER_FIELDS] for f in on_ray] == [[f[k] for k in NUMBER_FIELDS] for f in local]
+    for f in local:
+        assert f["n_steps"] > 100 and f["solver_failures"] == 0
+        assert 0.0 < f["mean_error"] <= f["rms_error"] < 0.2          # it tracked, with a real error
+        assert f["peak_speed"] > 0.9 * f["spec"]["max_speed"]           # it really flew the speed

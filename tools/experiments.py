@@ -233,14 +233,44 @@ def _free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+ANALYTIC_MODEL = "analytic"   # FlightSpec.model for the rotor-drag law instead of a GP (harness only)
+TRAJECTORY_OPTIONS = ("radius", "altitude", "accel", "laps_at_peak", "pad")
+
+
+def load_residual(spec: FlightSpec):
+    """The residual model of a spec: None for nominal, the drag law for "analytic", else a GP file."""
+    if spec.controller == "nominal":
+        return None
+    from models import gp  # noqa: PLC0415
+    if spec.model == ANALYTIC_MODEL:
+        from models.params import load_params  # noqa: PLC0415
+        from models.residual import AnalyticDragResidual  # noqa: PLC0415
+        return AnalyticDragResidual(load_params(spec.params))
+    path = spec.model or gp.default_model_path()
+    if not os.path.isfile(path):
+        raise ExperimentError(f"{spec.controller} needs a GP model and {path} does not exist: train one "
+                              "(`quadgp collect`, `quadgp train`) and pass --model FILE")
+    return gp.load_model(path)
+
+
 def fly_harness(spec: FlightSpec) -> FlightResult:
-    """One flight through the in-process harness (tools.harness)."""
-    try:
-        harness = importlib.import_module("tools.harness")
-    except ImportError as exc:
-        raise ExperimentError("the harness backend needs tools/harness.py (the in-process flight); "
-                              f"it is not importable here ({exc}). Use --backend processes.") from exc
-    return _adapt(spec, harness.fly_spec(spec))
+    """One flight through the in-process harness (tools.harness): the SITL physics and the MPC in
+    one loop, no MAVLink, the MPC fed the newest raw measurement (no Kalman filter)."""
+    from models.dynamics import NominalModel  # noqa: PLC0415
+    from models.params import load_params  # noqa: PLC0415
+    from offboard.mpc import MPC  # noqa: PLC0415
+    from offboard.trajectory import lemniscate  # noqa: PLC0415
+    from sitl.simulator import Simulator  # noqa: PLC0415
+    from tools.harness import fly  # noqa: PLC0415
+
+    params = load_params(spec.params)
+    opts = spec.option_dict
+    mpc = MPC(NominalModel(params), settings=opts.get("settings"), controller=spec.controller,
+              residual=load_residual(spec))
+    ref = lemniscate(params, spec.max_speed, **{k: opts[k] for k in TRAJECTORY_OPTIONS if k in opts})
+    r = fly(mpc, ref, Simulator(params, noise=spec.noise, seed=spec.seed))
+    return result_from_arrays(spec, r.t, r.x_true[:, 0:3], r.x_ref[:, 0:3], r.x_true[:, 7:10], r.solve_time,
+                              solver_failures=r.failures, deviation_steps=int(r.deviation_steps), route=r.route)
 
 
 def fly_processes(spec: FlightSpec) -> FlightResult:
