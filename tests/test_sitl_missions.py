@@ -257,3 +257,21 @@ def test_missions_in_lockstep_frozen_and_with_the_wait_hook():
         finally:
             conn.close()
         assert proc.alive(), proc.stderr_text()
+
+
+def test_set_current_and_garbage_on_the_link(gcs):
+    items = mission_global()
+    gcs.client.upload(items)
+    gcs.send(mav.MAVLink_mission_set_current_message(1, 1, 3))
+    assert gcs.expect("MISSION_CURRENT", timeout=3).seq in (0, 3)      # the stream may be first
+    assert gcs.expect("MISSION_CURRENT", timeout=3).seq == 3
+    assert [it.current for it in gcs.client.download()] == [0, 0, 0, 1, 0, 0]
+    # Malformed MAVLink: garbage, a frame with a bad CRC, a truncated mission item. The vehicle
+    # drops them; the stored mission and the protocol are untouched.
+    sitl_addr = next(iter(gcs.conn.clients))      # where the SITL sends from (pymavlink udpin)
+    packet = bytearray(item_to_message(bad_item(0, command=31000), 1, 1).pack(mav.MAVLink(None, 255, 190)))
+    bad_crc = bytes(packet[:-2]) + bytes([packet[-2] ^ 0xFF, packet[-1]])
+    for junk in (b"\x00" * 40, b"\xfd" + bytes(range(60)), bad_crc, bytes(packet[:len(packet) // 2])):
+        gcs.conn.port.sendto(junk, sitl_addr)
+    assert gcs.client.download() == [it.with_seq(it.seq, current=int(it.seq == 3)) for it in items]
+    assert gcs.client.upload(mission_local()) == MissionResult.ACCEPTED
