@@ -156,6 +156,11 @@ def test_offboard_refusal_rejection_and_loss_failsafe():
             sent["bad"] += 1
 
         d.before_ack = good
+        d.run(0.05)
+        d.before_ack = None
+        d.run(0.6)                                                     # older than COM_OF_LOSS_T now
+        assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 129, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+        d.before_ack = good
         d.run(0.2)
         assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 129, 6, 0) == 0     # fresh setpoint: accepted
         d.gcs_messages.clear()
@@ -244,3 +249,19 @@ def test_lockstep_timeout_runs_on_in_real_time_then_resumes():
         d.t_us, d.t_ack_us, d.at_sync = last, last - d.period_us, True
         assert d.run(0.5, wall_timeout=20)           # the driver steps it again
         assert not any("no ack" in m.text for m in d.gcs_of("STATUSTEXT"))
+
+
+def test_lockstep_waits_for_a_late_peer():
+    po, pg = free_udp_port(), free_udp_port()
+    with sitl_process(offboard_port=po, gcs_port=pg, lockstep=True, quiet=True) as proc:
+        time.sleep(2.5)                              # longer than the lockstep timeout: no peer yet
+        off = MavPeer(po, 1, 191)
+        try:
+            od = off.wait("ODOMETRY", 10)            # the keep-alive repeat finds the late peer
+            assert od.time_usec == 20_000            # frozen at the first sync instant all along
+            d = LockstepDriver(off)
+            d.t_us, d.t_ack_us, d.at_sync = od.time_usec, 0, True
+            assert d.run(1.0, wall_timeout=30)
+            assert d.t_us >= 1_000_000
+        finally:
+            off.close()

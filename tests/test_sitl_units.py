@@ -222,3 +222,59 @@ def test_vehicle_refuses_offboard_and_arming_without_reason():
     assert r.v.set_mode(4, 9)[0] == mav.MAV_RESULT_DENIED
     assert r.v.mode == HOLD
     assert r.v.set_mode(4, 2)[0] == mav.MAV_RESULT_ACCEPTED and r.v.mode == TAKEOFF
+
+
+def _airborne(rig: Rig, alt: float = 3.0) -> None:
+    rig.store.set("MIS_TAKEOFF_ALT", alt)
+    assert rig.v.arm()[0] == mav.MAV_RESULT_ACCEPTED
+    rig.v.takeoff()
+    rig.step(5.0)
+    assert rig.v.mode == HOLD
+
+
+def _offboard_then_lose(rig: Rig) -> None:
+    from sitl.link import RateSetpoint
+    hover = rig.p.mass * rig.p.gravity
+    rig.v.offboard_setpoint(RateSetpoint(hover, (0.0, 0.0, 0.0), None))
+    assert rig.v.set_mode(6, 0)[0] == mav.MAV_RESULT_ACCEPTED
+    rig.step(rig.store["COM_OF_LOSS_T"] + 0.05)      # no more setpoints
+
+
+@pytest.mark.parametrize("action,expect", [(5, "hold"), (4, "land"), (7, "disarm"), (3, "rtl")])
+def test_offboard_loss_action_follows_com_obl_rc_act(action, expect):
+    r = Rig(COM_OBL_RC_ACT=action, COM_FAIL_ACT_T=0.5, COM_OF_LOSS_T=0.3, RTL_RETURN_ALT=3.0)
+    _airborne(r)
+    _offboard_then_lose(r)
+    assert r.v.mode == HOLD and "Failsafe: offboard signal lost, holding" in r.texts()
+    r.step(0.6)
+    modes = {"hold": HOLD, "land": LAND, "rtl": (4, 5)}
+    if expect == "disarm":
+        assert not r.v.armed
+    else:
+        assert r.v.armed and r.v.mode == modes[expect]
+
+
+def test_rtl_returns_home_and_lands():
+    r = Rig(RTL_RETURN_ALT=4.0, MPC_XY_CRUISE=4.0)
+    _airborne(r)
+    from sitl.position_controller import Target
+    r.v.hold = Target(np.array([10.0, -6.0, 3.0]), 0.0)   # fly away in HOLD
+    r.step(8.0)
+    assert np.linalg.norm(r.sim.x[:2] - [10.0, -6.0]) < 0.5
+    r.v.rtl()
+    r.step(20.0)
+    assert np.linalg.norm(r.sim.x[:2]) < 0.5 and r.sim.on_ground and not r.v.armed
+
+
+def test_offboard_attitude_setpoint_tilts_the_vehicle():
+    from sitl.link import RateSetpoint
+    r = Rig()
+    _airborne(r)
+    q_d = quat.from_euler(0.2, 0.0, quat.to_euler(r.sim.x[3:7])[2])   # roll 0.2 rad, same heading
+    hover = r.p.mass * r.p.gravity / math.cos(0.2)
+    for _ in range(100):
+        r.v.offboard_setpoint(RateSetpoint(hover, None, tuple(q_d), 0.0))
+        if r.v.mode != OFFBOARD:
+            assert r.v.set_mode(6, 0)[0] == mav.MAV_RESULT_ACCEPTED
+        r.step(0.01)
+    assert quat.to_euler(r.sim.x[3:7])[0] == pytest.approx(0.2, abs=0.03)
