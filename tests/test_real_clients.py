@@ -5,7 +5,8 @@
 - MAVSDK-Python (the gRPC API, mavsdk<4, whose wheel ships mavsdk_server): connect, telemetry
   (position, health), mission_raw upload and download, arm, offboard with set_attitude_rate.
 
-Both are dev dependencies; every wait is bounded and every child process is killed.
+Both are dev dependencies (a missing one fails, not skips); every wait is bounded and every
+child process is killed.
 """
 from __future__ import annotations
 
@@ -96,8 +97,8 @@ class Console:
         self.proc.wait(10)
 
 
-@pytest.mark.skipif(MAVPROXY is None, reason="mavproxy.py not on PATH (pip install -e .[dev])")
 def test_mavproxy_wp_load_list_arm_modes(tmp_path):
+    assert MAVPROXY, "mavproxy.py is not on PATH: MAVProxy is a dev dependency (pip install -e .[dev])"
     gcs_port, offboard_port = free_udp_port(), free_udp_port()
     wp = tmp_path / "mission.waypoints"
     write_mission(wp, MISSION)
@@ -151,7 +152,11 @@ def free_tcp_port() -> int:
 def _import_mavsdk():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)   # "renamed to mavsdk-grpc": same API
-        return pytest.importorskip("mavsdk")
+        try:
+            import mavsdk
+        except ImportError as e:   # a dev dependency: missing is a broken install, not a skip
+            raise AssertionError("mavsdk<4 is a dev dependency: pip install -e .[dev]") from e
+        return mavsdk
 
 
 async def _first(stream, pred=lambda v: True):
