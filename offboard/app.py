@@ -514,19 +514,20 @@ class OffboardProcess:
         x = self.est.estimate(self.t)
         cmd = self.mpc.step(x, t_ref)
         thrust, rates, fb = cmd.thrust_collective, cmd.body_rates, 0
-        if cmd.ok:
+        ok = cmd.ok and math.isfinite(thrust) and bool(np.all(np.isfinite(rates)))   # never send NaN
+        if ok:
             Xp, Up = self.mpc.predicted()
             self._good = _Good(t_ref, Xp, Up)
             if self._fallback_since is not None:
                 self.event(f"solver recovered after {self._fallback_steps} fallback steps")
             self._fallback_since, self._fallback_steps = None, 0
         else:
-            thrust, rates, fb = self._fallback(t_ref, cmd.status)
+            thrust, rates, fb = self._fallback(t_ref, cmd.status if not cmd.ok else "non-finite command")
         self.link.send_rates(self.t, thrust, rates)        # the lockstep ack: last message of the step
         step_time = time.perf_counter() - t0
         self._streaming = True
         self.est.set_input(thrust, rates, on_ground=self.link.status.landed_state == LANDED_ON_GROUND)
-        self.log.step(self.t, phase, self.plan.reference.states_at(t_ref)[0], x, thrust, rates, cmd.ok, fb,
+        self.log.step(self.t, phase, self.plan.reference.states_at(t_ref)[0], x, thrust, rates, ok, fb,
                       cmd.d, cmd.solve_time, step_time)
 
     def _fallback(self, t_ref: float, why: str):

@@ -183,3 +183,45 @@ def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
     _upright_and_down(truth)
     # it came down, it did not fall: vertical speed never beyond 3 m/s downwards
     assert truth["x"][:, 9].min() > -3.0
+
+
+def _until_flying(flight, timeout=120.0) -> None:
+    log = flight.paths["offboard_log"]
+    end = time.monotonic() + timeout
+    while "flying the reference" not in log.read_text(errors="replace"):
+        assert flight.offboard.poll() is None, log.read_text()
+        assert time.monotonic() < end, "never reached OFFBOARD"
+        time.sleep(0.05)
+
+
+def test_ctrl_c_leaves_the_vehicle_hovering_in_hold(tmp_path):
+    setup = _setup(tmp_path, "sigint", max_speed=3.0, controller="nominal", sitl_args=["--lockstep-timeout", "1"])
+    with Flight(setup) as flight:
+        flight.start()
+        _until_flying(flight)
+        time.sleep(1.0)
+        flight.offboard.send_signal(signal.SIGINT)
+        assert flight.offboard.wait(30) == 130
+        time.sleep(3.0)              # the SITL runs on by itself (real time after the lockstep timeout)
+    assert "HOLD accepted" in flight.paths["offboard_log"].read_text()
+    truth = load_truth(flight.paths["truth"])
+    assert truth["mode"][-1] == (4 << 16) | (3 << 24), hex(int(truth["mode"][-1]))    # AUTO.LOITER (HOLD)
+    assert truth["armed"][-1] and truth["x"][-1, 2] > 1.0                             # in the air, not falling
+    assert np.linalg.norm(truth["x"][-1, 7:10]) < 0.5
+
+
+def test_lost_link_stops_setpoints_and_is_reported(tmp_path):
+    setup = _setup(tmp_path, "linkloss", max_speed=3.0, controller="nominal")
+    with Flight(setup) as flight:
+        flight.start()
+        _until_flying(flight)
+        time.sleep(0.5)
+        flight.sitl.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert flight.offboard.wait(30) == 3
+        assert time.monotonic() - t_kill < 10.0
+    text = flight.paths["offboard_log"].read_text()
+    assert "link lost" in text and "setpoints stopped" in text
+    from offboard.flightlog import load_flight_log
+    f = load_flight_log(flight.paths["log"])
+    assert f["meta"]["exit_code"] == 3 and any("link lost" in e["text"] for e in f["events"])

@@ -80,3 +80,94 @@ def test_no_vehicle_is_a_clear_error_not_a_hang(tmp_path):
     assert out.returncode == 2
     assert "no HEARTBEAT" in out.stderr and "is the SITL running" in out.stderr
     assert (tmp_path / "f.npz").is_file()          # the (empty) flight log is still written
+
+
+# --- the solve fallback, with a scripted MPC and a recording link ------------------------------
+class _Link:
+    def __init__(self):
+        from offboard.link import VehicleStatus
+        self.status = VehicleStatus()
+        self.tick_us = 0
+        self.sent = []
+
+    def send_rates(self, t, thrust, rates):
+        assert np.isfinite(thrust) and np.all(np.isfinite(rates)), "a non-finite setpoint reached the link"
+        self.sent.append(("rates", round(t, 6), float(thrust), np.array(rates, float)))
+
+    def send_command(self, cmd, *p):
+        self.sent.append(("cmd", cmd, p))
+
+    def send_timesync_ack(self, t_us):
+        self.sent.append(("ts", t_us))
+
+
+class _MPC:
+    """Good solves until fail_from, then failures (NaN output, as a broken QP gives)."""
+
+    def __init__(self, fail_from, recover_at=None):
+        from offboard.mpc import MPCSettings
+        self.settings, self.dt, self.N = MPCSettings(), 0.1, 10
+        self.fail_from, self.recover_at, self.k = fail_from, recover_at, 0
+        self.X = np.zeros((11, 13))
+        self.X[:, 10] = np.arange(11)               # rates at node j: (j, 0, 0)
+        self.U = np.tile(np.arange(1.0, 11.0)[:, None], (1, 4))   # thrust at node i: 4 (i + 1)
+
+    def step(self, x, t):
+        from offboard.mpc import Command
+        k, self.k = self.k, self.k + 1
+        bad = k >= self.fail_from and (self.recover_at is None or k < self.recover_at)
+        nan = float("nan")
+        return Command(t=t, thrust_collective=nan if bad else 7.0, body_rates=np.full(3, nan) if bad else np.zeros(3),
+                       rotor_thrusts=np.zeros(4), ok=not bad, status="QP failed: scripted" if bad else "ok",
+                       solve_time=1e-4, d=np.zeros((10, 3)))
+
+    def predicted(self):
+        return self.X.copy(), self.U.copy()
+
+
+def _process(mpc):
+    from offboard.app import OffboardProcess, Options
+    from offboard.estimator import Odometry
+    from offboard.flightplan import FlightPlan
+    from offboard.trajectory import hover
+    proc = OffboardProcess(Options(controller="nominal", quiet=True))
+    proc.link, proc.mpc = _Link(), mpc
+    ref = hover(PARAMS, (0, 0, 2), 5.0)
+    proc.plan = FlightPlan(ref, 0.0, 5.0, "hover")
+    proc.est.update(Odometry(0.0, np.array([0, 0, 2.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)))
+    return proc
+
+
+def test_failed_solves_fly_the_shifted_solution_then_hold():
+    from offboard.app import FlightEnded
+    proc = _process(_MPC(fail_from=3))
+    with pytest.raises(FlightEnded, match="HOLD requested"):
+        for k in range(100):
+            proc.t = 0.02 * k
+            proc.link.tick_us = int(round(proc.t * 1e6))
+            proc.control_step(proc.t, "track")
+    sent = proc.link.sent
+    rates = [m for m in sent if m[0] == "rates"]
+    # 3 good steps, then the shifted solution of t = 0.04: at 0.06 still node 0 (thrust 4, rates of
+    # node 1), at 0.14 node 1 (thrust 8, rates of node 2) ...
+    assert [m[2] for m in rates[:3]] == [7.0, 7.0, 7.0]
+    assert rates[3][2] == pytest.approx(4.0) and rates[3][3][0] == 1.0
+    assert rates[8][1] == pytest.approx(0.16) and rates[8][2] == pytest.approx(8.0) and rates[8][3][0] == 2.0
+    # bounded: no setpoint once the fallback is older than fallback_max (0.2 s from 0.06)
+    assert rates[-1][1] <= 0.06 + 0.2 + 1e-9
+    # the tick that gives up sends HOLD (DO_SET_MODE 1, 4, 3) and a time ack, no setpoint
+    assert sent[-2] == ("cmd", 176, (1, 4, 3)) and sent[-1][0] == "ts"
+    log = proc.log.arrays()
+    assert log["fallback"][3] == 1 and not log["cmd_ok"][3] and np.all(np.isfinite(log["cmd_thrust"]))
+    assert any("requesting HOLD" in e["text"] for e in proc.log.events)
+
+
+def test_solver_recovers_within_the_bound():
+    proc = _process(_MPC(fail_from=3, recover_at=6))
+    for k in range(20):
+        proc.t = 0.02 * k
+        proc.control_step(proc.t, "track")
+    log = proc.log.arrays()
+    assert log["fallback"].tolist()[:8] == [0, 0, 0, 1, 2, 3, 0, 0]
+    assert any("recovered" in e["text"] for e in proc.log.events)
+    assert not any(m[0] == "cmd" for m in proc.link.sent)
