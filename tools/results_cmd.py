@@ -165,6 +165,59 @@ def gp_figure(args: argparse.Namespace, path: Path) -> tuple[Path | None, str]:
     return (path if rc == 0 else None), f"`quadgp plot gp {model} {' '.join(sets)}` (exit {rc})"
 
 
+def model_note(model: str | None) -> str:
+    """Where the GP model of the flights came from, from its own metadata."""
+    if model == ex.ANALYTIC_MODEL:
+        return ("`analytic`: the rotor-drag law (models.residual.AnalyticDragResidual), **not a learned GP**; "
+                "a development stand-in")
+    try:
+        from models import gp  # noqa: PLC0415
+        path = Path(model) if model else gp.default_model_path()
+        m = gp.load_model(path)
+    except Exception as exc:  # the page still says what happened
+        return f"`{model or 'bundled default'}` (could not be read: {exc})"
+    i = m.info
+    return (f"`{os.path.relpath(path, REPO) if path.is_absolute() else path}`: parameter set `{i.params}`, data noise "
+            f"`{i.noise}`, {i.n_samples} training samples, data set sha256 `{i.dataset_sha256[:12]}`, created "
+            f"{i.created}\n\n```\n{gp.describe(m)}\n```")
+
+
+def models_lines(results: list[ex.FlightResult]) -> list[str]:
+    """One paragraph per distinct GP model the GP flights used, with the noise levels it flew."""
+    used: dict[str | None, list[str]] = {}
+    for r in results:
+        if r.spec.controller != "nominal":
+            noises = used.setdefault(r.spec.model, [])
+            if r.spec.noise not in noises:
+                noises.append(r.spec.noise)
+    return [f"GP model of the flights with noise {', '.join(n)}: {model_note(m)}\n" for m, n in used.items()]
+
+
+METHOD = """\
+## How it was measured
+
+- **Flights.** The paper's lemniscate x = 5 cos(th) - 5, y = 5 sin(th) cos(th), z = 2.5 m, ramped
+  from hover to the peak speed at the crossing and back to rest (`offboard.trajectory.lemniscate`).
+  Backend `processes`: a SITL process and an offboard process per flight, in lockstep over MAVLink
+  on free local UDP ports (`quadgp fly`); the offboard side estimates the state with its Kalman filter
+  from the (noisy) 100 Hz ODOMETRY. Backend `harness`: the same simulator and MPC in one process,
+  the MPC fed the newest raw measurement.
+- **Errors** are of the SITL's *true* position against the reference at the 50 Hz control instants,
+  over the mission reference only (take-off, holds and landing excluded). RMS = sqrt(mean |e|^2);
+  mean Eucl. = mean |e| (what uzh-rpg/data_driven_mpc prints as "RMSE", and most likely what the
+  paper's Table I reports; see the table's notes). RMS xy: the horizontal part only (the paper quotes
+  39 mm on x, y for both GP controllers).
+- **Noise** `paper`: zero-mean Gaussian on the measured state, 7 mm, 0.4 deg, 7 mm/s, 0.4 deg/s.
+- **Seeds** seed the simulator's random numbers (the sensor noise); a lockstep flight is
+  deterministic for its seed. Reductions are given on the seed means and paired per seed.
+- **Optimisation time** is the wall time of the MPC solve per 50 Hz step, as the offboard process
+  logs it, pooled over every step of every flight of the controller. The table's flights run one at a
+  time, interleaved by controller, so the three controllers see the same machine load; the machine is
+  shared, so compare the medians (the means and p95 carry the load of other processes).
+- Same model for gp-full and gp-ref, from one data set (below).
+"""
+
+
 # --------------------------------------------------------------------------------------------
 # The page
 # --------------------------------------------------------------------------------------------
@@ -194,6 +247,8 @@ def page(command: str, machine: dict[str, Any], table: table_cmd.TableReport, sw
         "",
         table.markdown(),
         "",
+        METHOD,
+        *models_lines(table.results),
         "## Fig. 4: the GP residual model",
         "",
         f"![Fig. 4]({_rel(figs.get('fig4'), out_dir)})" if figs.get("fig4") else f"Not drawn: {gp_note}.",
