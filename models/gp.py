@@ -5,8 +5,9 @@ k(a, b) = sf2 * exp(-(a - b)^2 / (2 l^2)) and a constant prior mean m.
 
 Training (`train_gp_residual`), as the paper's Section IV-B:
 1. Dense GP per axis on the medians of (up to) 400 equal-width velocity bins (empty bins are
-   skipped). The hyperparameters (l, sf2, sn2, m) maximise the exact log marginal likelihood,
-   computed in torch float64 and optimised by L-BFGS from a few starts.
+   skipped), each median with the noise sn2 * min(1, pi / 2n) of a median of n labels. The
+   hyperparameters (l, sf2, sn2, m) maximise the exact log marginal likelihood, computed in
+   torch float64 and optimised by L-BFGS from a few starts.
 2. Sparse GP per axis with (up to) 20 inducing inputs Z = the mean velocity of each of 20
    equal-width bins of the whole data set. Its targets are the dense GP's posterior at Z
    (mean mu_Z, variance s2_Z): the paper's "effective prior". What is implemented exactly:
@@ -56,7 +57,7 @@ class RBFHyper:
     """Hyperparameters of one 1-D GP. Variances, not standard deviations."""
     lengthscale: float
     signal_var: float   # sf2
-    noise_var: float    # sn2, the label noise the dense GP was fitted with
+    noise_var: float    # sn2, the noise of one label (a bin median of n labels: ~ sn2 pi / 2n)
     mean: float         # constant prior mean m
 
 
@@ -116,8 +117,12 @@ class FitSettings:
     seed: int = 0
 
 
-def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings()) -> tuple[RBFHyper, float]:
+def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(),
+              rel_noise: np.ndarray | None = None) -> tuple[RBFHyper, float]:
     """Maximise the exact log marginal likelihood of a 1-D RBF GP with constant mean.
+
+    The noise of point i is sn2 * rel_noise[i] (default 1): for bin medians, the relative
+    variance of a median of n_i samples (`median_noise_ratio`), so sn2 is the noise of one label.
 
     Returns the hyperparameters and the negative log marginal likelihood per point. The data are
     standardised first (so the starts and the noise floor are scale free) and the result mapped
@@ -136,6 +141,10 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
     torch.manual_seed(settings.seed)
     X = torch.tensor((x - xm) / xs, dtype=torch.float64)
     Y = torch.tensor((y - ym) / ys, dtype=torch.float64)
+    r = np.ones_like(x) if rel_noise is None else np.asarray(rel_noise, float)
+    if r.shape != x.shape or np.any(~np.isfinite(r)) or np.any(r <= 0):
+        raise ValueError("fit_hyper: rel_noise must be positive, one per point")
+    R = torch.tensor(r, dtype=torch.float64)
     floor = settings.min_noise_ratio
     best = None
     starts = np.geomspace(0.1, 2.0, max(1, settings.restarts))
@@ -148,14 +157,14 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
 
         def closure():
             opt.zero_grad()
-            loss = _nlml(raw, X, Y, floor, lb, ub)
+            loss = _nlml(raw, X, Y, R, floor, lb, ub)
             loss.backward()
             return loss
 
         try:
             opt.step(closure)
             with torch.no_grad():
-                loss = float(_nlml(raw, X, Y, floor, lb, ub))
+                loss = float(_nlml(raw, X, Y, R, floor, lb, ub))
         except RuntimeError:  # a Cholesky failure in a bad start: try the next start
             continue
         if math.isfinite(loss) and (best is None or loss < best[0]):
@@ -182,13 +191,13 @@ def _bounded(raw, lb, ub):
     return lb + (ub - lb) / (1.0 + math.exp(-raw))
 
 
-def _nlml(raw, X, Y, floor, lb, ub):
+def _nlml(raw, X, Y, R, floor, lb, ub):
     import torch
 
     l = _bounded(raw[0], lb, ub)
     sf2, sn2, m = torch.exp(raw[1]), torch.exp(raw[2]) + floor, raw[3]
     d = X[:, None] - X[None, :]
-    K = sf2 * torch.exp(-0.5 * (d / l) ** 2) + sn2 * torch.eye(len(X), dtype=X.dtype)
+    K = sf2 * torch.exp(-0.5 * (d / l) ** 2) + torch.diag(sn2 * R)
     L = torch.linalg.cholesky(K)
     r = (Y - m)[:, None]
     a = torch.cholesky_solve(r, L)
@@ -206,15 +215,26 @@ def _bin_index(x: np.ndarray, n_bins: int) -> np.ndarray:
     return np.minimum(((x - lo) / (hi - lo) * n_bins).astype(int), n_bins - 1)
 
 
-def bin_medians(x: np.ndarray, y: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray]:
-    """Median (x, y) of each non-empty equal-width bin of x. Medians resist label outliers."""
+def bin_medians(x: np.ndarray, y: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median (x, y) and sample count of each non-empty equal-width bin of x.
+
+    Medians resist label outliers. The counts matter: at the edges of the velocity range a bin
+    holds one or two samples, in the middle hundreds, so the medians' noise differs by 10x.
+    """
     idx = _bin_index(x, n_bins)
-    xs, ys = [], []
+    xs, ys, ns = [], [], []
     for b in np.unique(idx):
         sel = idx == b
         xs.append(np.median(x[sel]))
         ys.append(np.median(y[sel]))
-    return np.array(xs), np.array(ys)
+        ns.append(int(sel.sum()))
+    return np.array(xs), np.array(ys), np.array(ns)
+
+
+def median_noise_ratio(counts: np.ndarray) -> np.ndarray:
+    """Variance of the median of n Gaussian samples relative to one sample: ~ pi / (2n) for
+    large n (and at most 1: the median of one sample is that sample)."""
+    return np.minimum(1.0, np.pi / (2.0 * np.asarray(counts, float)))
 
 
 def bin_means(x: np.ndarray, n_bins: int) -> np.ndarray:
@@ -239,11 +259,12 @@ class AxisModel:
 
 def fit_axis(v: np.ndarray, a: np.ndarray, settings: FitSettings = FitSettings()) -> AxisModel:
     """Dense GP on bin medians, then the sparse GP from the dense posterior at the bin means."""
-    xd, yd = bin_medians(v, a, settings.n_dense)
+    xd, yd, counts = bin_medians(v, a, settings.n_dense)
+    rel = median_noise_ratio(counts)
     if len(xd) < 3:
         raise ValueError(f"only {len(xd)} distinct velocity bins: the data do not vary along this axis")
-    hyper, nlml = fit_hyper(xd, yd, settings)
-    dense = ExactGP1D(xd, yd, hyper, np.full(len(xd), hyper.noise_var))
+    hyper, nlml = fit_hyper(xd, yd, settings, rel)
+    dense = ExactGP1D(xd, yd, hyper, hyper.noise_var * rel)
     Z = bin_means(v, settings.n_inducing)
     mu_z, s2_z = dense.mean(Z), dense.var(Z)
     jitter = settings.jitter_ratio * hyper.signal_var

@@ -51,10 +51,10 @@ def test_recovers_known_function(model):
         assert np.abs(dense - model.predict_batch(G)[:, i]).max() < 0.05
 
 
-def test_learned_noise_is_the_noise_of_the_bin_medians(model):
-    # the dense GP's training points are medians of ~27 samples: noise std ~ 1.25*0.15/sqrt(27)
+def test_learned_noise_is_the_label_noise(model):
+    # the bin medians are weighted by their sample counts, so sn is the noise of one label
     sn = np.sqrt(model.noise_var)
-    assert np.all((sn > 0.015) & (sn < 0.08)), sn
+    assert np.all(np.abs(sn / NOISE - 1) < 0.25), sn
 
 
 def test_explains_label_variance_on_fresh_data(model):
@@ -109,8 +109,8 @@ def test_bin_medians_reject_label_outliers():
     x = np.repeat(np.arange(10.0), 11)
     y = np.zeros_like(x)
     y[::11] = 1e3  # one wild label per bin
-    xm, ym = bin_medians(x, y, 10)
-    assert np.allclose(xm, np.arange(10.0)) and np.allclose(ym, 0.0)
+    xm, ym, n = bin_medians(x, y, 10)
+    assert np.allclose(xm, np.arange(10.0)) and np.allclose(ym, 0.0) and np.all(n == 11)
 
 
 # ---- model files -------------------------------------------------------------------------------
