@@ -181,7 +181,7 @@ class Sitl:
         except ValueError as exc:
             raise SitlError(f"simulator: {exc}") from exc
         self.params = params
-        self.sensor_rate = self.sim.physics_rate // self.sim._sensor_every
+        self.sensor_rate = self.sim.sensor_rate
         self.tick_us = 1_000_000 // self.sensor_rate
         if 1_000_000 % self.sensor_rate:
             raise SitlError(f"sensor rate {self.sensor_rate} Hz: use a rate whose period is a whole number of us")
@@ -219,6 +219,7 @@ class Sitl:
         self._motors_on = None
         self._last_emit_wall = time.monotonic()
         self._bad_acks = 0
+        self._notified: dict[str, int] = {}
 
     def _init_parameters(self, args) -> None:
         n = self.sim.noise
@@ -306,6 +307,14 @@ class Sitl:
             self.missions.handle(msg, ep.send)
 
     def _notify(self, text: str) -> None:
+        """A refusal worth telling the user, at most once per text per simulated second: a
+        client hammering the vehicle with bad requests must not turn into a STATUSTEXT flood."""
+        last = self._notified.get(text)
+        if last is not None and self.t_us - last < 1_000_000:
+            return
+        self._notified[text] = self.t_us
+        if len(self._notified) > 256:
+            self._notified.clear()
         self.vehicle._event(mav.MAV_SEVERITY_WARNING, text)
 
     def _setpoint(self, msg, ep: Endpoint) -> None:

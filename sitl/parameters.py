@@ -104,7 +104,7 @@ class ParameterStore:
         """Set from a Python number (settings files, the CLI); range-checked."""
         p = self.get(name)
         if not math.isfinite(float(value)) or not p.minimum <= float(value) <= p.maximum:
-            raise ParameterError(f"{name}={value} outside its range {p.minimum:g}..{p.maximum:g}")
+            raise ParameterError(f"{float(value):g} outside {p.minimum:g}..{p.maximum:g}")
         p.value = int(value) if p.kind == "int" else float(value)
         if self.on_change is not None:
             self.on_change(name, p.value)
@@ -116,7 +116,7 @@ class ParameterStore:
         if p.kind == "int":
             v = _int_from_wire(wire_value, p.minimum, p.maximum)
             if v is None:
-                raise ParameterError(f"{name}: value not an integer in {p.minimum:g}..{p.maximum:g}")
+                raise ParameterError(f"not an integer in {p.minimum:g}..{p.maximum:g}")
             return self.set(name, v)
         return self.set(name, wire_value)
 
