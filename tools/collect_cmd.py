@@ -140,8 +140,9 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait(5)
 
 
-def fly_once(mission: Path, flog: Path, truth: Path, args, seed: int) -> None:
-    """Fly one mission with the nominal controller; raises RuntimeError with the processes' words."""
+def fly_once(mission: Path, flog: Path, truth: Path, args, seed: int, controller: str = "nominal",
+             model: str | None = None) -> None:
+    """Fly one mission (collection: the nominal controller); RuntimeError with the processes' words."""
     p_off, p_gcs = _free_udp_ports(2)
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     sitl_err = flog.with_suffix(".sitl.txt")
@@ -150,7 +151,9 @@ def fly_once(mission: Path, flog: Path, truth: Path, args, seed: int) -> None:
                 "--vehicle", args.params, "--offboard", f"udpout:127.0.0.1:{p_off}",
                 "--gcs", f"udpout:127.0.0.1:{p_gcs}", "--truth-log", str(truth), "--quiet"]
     off_cmd = [sys.executable, "-m", "offboard", "--connect", f"udpin:127.0.0.1:{p_off}", "--mission", str(mission),
-               "--controller", "nominal", "--params", args.params, "--arm", "--log", str(flog), "--quiet"]
+               "--controller", controller, "--params", args.params, "--arm", "--log", str(flog), "--quiet"]
+    if model is not None:
+        off_cmd += ["--model", str(model)]
     with open(sitl_err, "w") as se, open(off_err, "w") as oe:
         sitl = subprocess.Popen(sitl_cmd, stdout=se, stderr=subprocess.STDOUT, env=env)
         try:
