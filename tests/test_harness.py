@@ -54,3 +54,17 @@ def test_gp_ref_uses_the_reference_table_on_track(at_8):
     assert r.deviation_steps == 0                  # never 0.5 m off the reference
     assert set(r.d_source) == {"reference"}
     assert np.abs(r.d[:, 1:]).max() > 1.0          # drag of m/s^2 order at 8 m/s was applied
+
+
+def test_noisy_lemniscate_with_the_kalman_filter():
+    """The paper's noise (7 mm, 0.4 deg, ...): the offboard Kalman filter in the loop beats raw measurements."""
+    from tools.harness import KalmanEstimate
+    ref = lemniscate(P, 5.0)
+    raw = fly(MPC(MODEL), ref, Simulator(P, noise="paper", seed=1))
+    kf = fly(MPC(MODEL), ref, Simulator(P, noise="paper", seed=1),
+             estimator=KalmanEstimate(P, ref.x_ref[0], residual=RES))
+    for r in (raw, kf):
+        assert r.failures == 0 and r.finite
+        assert r.rms_error < 0.15
+    # noise-driven command jitter is what a filter removes
+    assert np.std(np.diff(kf.rates, axis=0)) < np.std(np.diff(raw.rates, axis=0))

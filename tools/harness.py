@@ -5,7 +5,7 @@ composed in one loop that reads like the paper's block diagram:
 
     u = mpc.step(x_est, t)          # MPC -> collective thrust + body rates
     y = sim.advance(dt)             # rate controller, motors, drag, sensors
-    x_est = estimator(y)            # the latest measurement (or a filter)
+    x_est = estimator(y)            # the latest measurement, or the offboard Kalman filter
 
 For fast tests and benchmarks. Noise on/off and seeds come from the simulator's NoiseConfig.
 """
@@ -29,6 +29,28 @@ class LatestMeasurement:
     def __call__(self, measurements) -> np.ndarray:
         if measurements:
             self.x = np.array(measurements[-1].x, dtype=float)
+        return self.x
+
+
+class KalmanEstimate:
+    """The offboard process's Kalman filter (offboard.estimator) in the harness: fed every
+    measurement as ODOMETRY would carry it, and every command the MPC sends."""
+
+    def __init__(self, params, x0: np.ndarray, settings=None, residual=None):
+        from offboard.estimator import StateEstimator
+        self.filter = StateEstimator(params, settings, residual)
+        self.x = np.array(x0, dtype=float)
+
+    def command(self, cmd: Command) -> None:
+        if cmd.ok:
+            self.filter.set_input(cmd.thrust_collective, cmd.body_rates)
+
+    def __call__(self, measurements) -> np.ndarray:
+        from offboard.estimator import Odometry
+        for m in measurements:
+            self.filter.update(Odometry(t=m.t, p=m.p, q=m.q, v=m.v, w=m.w))
+        if self.filter.initialised:
+            self.x = self.filter.estimate()
         return self.x
 
 
@@ -84,7 +106,11 @@ class FlightResult:
 
 def fly(mpc: MPC, reference: Reference, sim: Simulator, estimator=None, duration: float | None = None,
         x0: np.ndarray | None = None) -> FlightResult:
-    """Fly ``reference`` with ``mpc`` on ``sim`` from x0 (default: the reference's start, airborne)."""
+    """Fly ``reference`` with ``mpc`` on ``sim`` from x0 (default: the reference's start, airborne).
+
+    ``estimator``: a callable measurements -> x13 (with an optional ``command(cmd)`` method that
+    sees every command sent); default :class:`LatestMeasurement`, or :class:`KalmanEstimate`.
+    """
     dt = 1.0 / mpc.settings.rate
     mpc.prepare(reference)
     x_start = reference.x_ref[0] if x0 is None else np.asarray(x0, float)
@@ -99,6 +125,8 @@ def fly(mpc: MPC, reference: Reference, sim: Simulator, estimator=None, duration
         rec.add(k, t, sim.x, cmd)
         if cmd.ok:                                           # a failed solve is recorded, and the
             sim.set_rate_command(cmd.thrust_collective, cmd.body_rates)   # last good command held
+            if hasattr(est, "command"):
+                est.command(cmd)
         y = sim.advance(dt)                                  # vehicle
         x_est = est(y)                                       # estimator
     return FlightResult(controller=mpc.controller, reference_name=reference.name, t=rec.t,
