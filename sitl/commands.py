@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+from . import link as wire
 from .link import Endpoint, mavlink as mav
 from .telemetry import Snapshot, Telemetry
 from .vehicle import ACCEPTED, DENIED, Vehicle
@@ -24,6 +25,8 @@ class CommandArgs:
     command: int
     p: tuple[float, float, float, float, float, float, float]   # param1..param7 (x, y, z for INT)
     sender: tuple[int, int]
+    is_int: bool = False        # COMMAND_INT: p[4], p[5] are degE7 integers, p[6] per `frame`
+    frame: int = 0
 
 
 def args_of(msg) -> CommandArgs:
@@ -33,7 +36,9 @@ def args_of(msg) -> CommandArgs:
     else:
         p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
     hdr = msg.get_header()
-    return CommandArgs(int(msg.command), tuple(float(v) for v in p), (hdr.srcSystem, hdr.srcComponent))
+    is_int = msg.get_type() == "COMMAND_INT"
+    return CommandArgs(int(msg.command), tuple(float(v) for v in p), (hdr.srcSystem, hdr.srcComponent),
+                       is_int, int(msg.frame) if is_int else mav.MAV_FRAME_GLOBAL)
 
 
 class CommandHandler:
@@ -56,6 +61,8 @@ class CommandHandler:
             mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._autopilot_capabilities,
             mav.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_message_interval,
             mav.MAV_CMD_GET_HOME_POSITION: self._get_home,
+            mav.MAV_CMD_DO_REPOSITION: self._reposition,
+            mav.MAV_CMD_DO_CHANGE_SPEED: lambda a, link: self.v.change_speed(a.p[1])[0],
         }
         self.followups: list[Callable[[], None]] = []
 
@@ -100,6 +107,18 @@ class CommandHandler:
     def _mission_start(self, a: CommandArgs, link) -> int:
         first = int(a.p[0]) if math.isfinite(a.p[0]) and a.p[0] >= 0 else 0
         return self.v.mission_start(first)[0]
+
+    def _reposition(self, a: CommandArgs, link) -> int:
+        lat, lon, alt = a.p[4], a.p[5], a.p[6]
+        if a.is_int:
+            lat, lon = lat / 1e7, lon / 1e7
+            if not math.isfinite(alt) or a.frame not in wire.GLOBAL_ALT_FRAMES:
+                return mav.MAV_RESULT_UNSUPPORTED_MAV_FRAME if math.isfinite(alt) else DENIED
+        if any(math.isinf(v) for v in (lat, lon, alt)):
+            return DENIED
+        relative = a.is_int and a.frame in wire.RELATIVE_ALT_FRAMES
+        target = wire.reposition_target_enu(lat, lon, alt, relative, self.v.home)
+        return self.v.reposition(target, a.p[0])[0]
 
     def _set_mission_current(self, a: CommandArgs, link) -> int:
         if not math.isfinite(a.p[0]) or a.p[0] < 0:

@@ -328,6 +328,19 @@ def mission_position_enu(item, home: Home) -> np.ndarray | None:
     return item_position_enu(item, home)
 
 
+GLOBAL_ALT_FRAMES = (0, 3, 5, 6)        # GLOBAL, GLOBAL_RELATIVE_ALT and their _INT variants
+RELATIVE_ALT_FRAMES = (3, 6)
+
+
+def reposition_target_enu(lat: float, lon: float, alt: float, relative: bool, home: Home) -> np.ndarray:
+    """DO_REPOSITION's point (deg, deg, m AMSL or above home) in the internal frame; NaN = keep."""
+    up = alt if relative else alt - home.alt
+    if math.isnan(lat) or math.isnan(lon):
+        return np.array([math.nan, math.nan, up])
+    e, n, _ = frames.geodetic_to_enu(lat, lon, home.alt, home.lat, home.lon, home.alt)
+    return np.array([e, n, up])
+
+
 def yaw_ned_deg_to_enu(yaw_deg: float) -> float:
     """A mission heading (deg, clockwise from north) as internal yaw (rad, anticlockwise from east)."""
     return math.pi / 2 - math.radians(yaw_deg)

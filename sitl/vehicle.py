@@ -219,6 +219,29 @@ class Vehicle:
         self._enter(LAND)
         return ACCEPTED, "land"
 
+    def reposition(self, target_enu: np.ndarray, speed: float = math.nan) -> tuple[int, str]:
+        """DO_REPOSITION: hold at a new point (NaN components keep the current ones), as PX4's
+        Hold with a goto setpoint. Needs to be flying."""
+        if not self.armed or self.landed:
+            self._event(SEV_WARNING, "Reposition denied: not flying")
+            return REJECTED, "not flying"
+        here = self._here()
+        p = np.where(np.isnan(target_enu), here.p, target_enu)
+        self.failsafe = None
+        if self.mode != HOLD:
+            self._enter(HOLD)
+        self.hold = Target(p, here.yaw)
+        if math.isfinite(speed) and speed > 0:
+            self.run.cruise = float(speed)
+        return ACCEPTED, "reposition"
+
+    def change_speed(self, speed: float) -> tuple[int, str]:
+        """DO_CHANGE_SPEED: the horizontal speed of MISSION legs (capped by MPC_XY_VEL_MAX)."""
+        if not (math.isfinite(speed) and speed > 0):
+            return ACCEPTED, "no change"     # -1 / -2 / NaN: no change, as the spec says
+        self.run.cruise = float(speed)
+        return ACCEPTED, "speed"
+
     def rtl(self) -> tuple[int, str]:
         self.failsafe = None
         self._enter(RTL)

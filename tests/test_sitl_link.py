@@ -113,6 +113,13 @@ def test_commands_are_all_acked(vehicle):
     assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 0, 4, 3) == mav.MAV_RESULT_DENIED      # no custom flag
     assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoint
     assert gcs.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no mission
+    assert gcs.command(mav.MAV_CMD_DO_CHANGE_SPEED, 1, 3.0) == 0
+    # DO_REPOSITION on the ground: refused (COMMAND_INT, degE7 and relative altitude)
+    gcs.drain()
+    gcs.mav.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_CMD_DO_REPOSITION, 0, 0,
+                             -1, 1, 0, math.nan, 473977420, 85455940, 5.0)
+    ack = gcs.wait("COMMAND_ACK", WAIT, cond=lambda m: m.command == mav.MAV_CMD_DO_REPOSITION)
+    assert ack.result == mav.MAV_RESULT_TEMPORARILY_REJECTED
     # legacy SET_MODE -> TAKEOFF shows in the heartbeat, then back to HOLD
     gcs.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, (4 << 16) | (2 << 24))
     gcs.wait("HEARTBEAT", WAIT, cond=lambda m: m.custom_mode == (4 << 16) | (2 << 24))

@@ -278,3 +278,18 @@ def test_offboard_attitude_setpoint_tilts_the_vehicle():
             assert r.v.set_mode(6, 0)[0] == mav.MAV_RESULT_ACCEPTED
         r.step(0.01)
     assert quat.to_euler(r.sim.x[3:7])[0] == pytest.approx(0.2, abs=0.03)
+
+
+def test_reposition_moves_the_hold_point():
+    from sitl.link import reposition_target_enu
+    r = Rig()
+    _airborne(r)
+    lat, lon, _ = frames.enu_to_geodetic((5.0, -4.0, 0.0), 47.0, 8.0, 400.0)
+    target = reposition_target_enu(lat, lon, 4.0, True, r.v.home)
+    assert target == pytest.approx([5.0, -4.0, 4.0], abs=1e-6)
+    assert r.v.reposition(target)[0] == mav.MAV_RESULT_ACCEPTED
+    r.step(8.0)
+    assert r.sim.x[:3] == pytest.approx([5.0, -4.0, 4.0], abs=0.25)
+    r.v.land()
+    r.step(12.0)
+    assert r.v.reposition(target)[0] == mav.MAV_RESULT_TEMPORARILY_REJECTED   # on the ground
