@@ -347,12 +347,14 @@ class GPResidual:
 
     def __init__(self, Z: np.ndarray, alpha: np.ndarray, count: np.ndarray, A_chol: np.ndarray,
                  lengthscale: np.ndarray, signal_var: np.ndarray, noise_var: np.ndarray, mean: np.ndarray,
-                 dense_x: np.ndarray, dense_alpha: np.ndarray, dense_count: np.ndarray,
-                 dense_chol: np.ndarray, pseudo_targets: np.ndarray, pseudo_noise: np.ndarray,
+                 dense_x: np.ndarray, dense_y: np.ndarray, dense_noise: np.ndarray, dense_alpha: np.ndarray,
+                 dense_count: np.ndarray, pseudo_targets: np.ndarray, pseudo_noise: np.ndarray,
                  info: TrainInfo | None = None):
         self.Z, self.alpha, self.count, self.A_chol = Z, alpha, count.astype(int), A_chol
         self.lengthscale, self.signal_var, self.noise_var, self.mean = lengthscale, signal_var, noise_var, mean
-        self.dense_x, self.dense_alpha, self.dense_count, self.dense_chol = dense_x, dense_alpha, dense_count.astype(int), dense_chol
+        self.dense_x, self.dense_y, self.dense_noise = dense_x, dense_y, dense_noise
+        self.dense_alpha, self.dense_count = dense_alpha, dense_count.astype(int)
+        self._dense_chol: dict[int, np.ndarray] = {}  # built when first needed (plots, checks)
         self.pseudo_targets, self.pseudo_noise = pseudo_targets, pseudo_noise
         self.info = info or TrainInfo()
         # precomputed for the single-point evaluator: one vectorised expression for 3 axes
@@ -365,17 +367,17 @@ class GPResidual:
         Nd = max(len(a.dense.x) for a in axes)
         Z, alpha, A_chol = np.zeros((3, M)), np.zeros((3, M)), np.zeros((3, M, M))
         tz, nz = np.zeros((3, M)), np.zeros((3, M))
-        dx, da, dL = np.zeros((3, Nd)), np.zeros((3, Nd)), np.zeros((3, Nd, Nd))
+        dx, dy, dn, da = np.zeros((3, Nd)), np.zeros((3, Nd)), np.zeros((3, Nd)), np.zeros((3, Nd))
         for i, a in enumerate(axes):
             m, n = len(a.Z), len(a.dense.x)
             Z[i, :m], alpha[i, :m], A_chol[i, :m, :m] = a.Z, a.sparse.alpha, a.sparse._chol
             tz[i, :m], nz[i, :m] = a.sparse.y, a.sparse.noise
-            dx[i, :n], da[i, :n], dL[i, :n, :n] = a.dense.x, a.dense.alpha, a.dense._chol
+            dx[i, :n], dy[i, :n], dn[i, :n], da[i, :n] = a.dense.x, a.dense.y, a.dense.noise, a.dense.alpha
         hs = [a.hyper for a in axes]
         return cls(Z, alpha, np.array([len(a.Z) for a in axes]), A_chol,
                    np.array([h.lengthscale for h in hs]), np.array([h.signal_var for h in hs]),
                    np.array([h.noise_var for h in hs]), np.array([h.mean for h in hs]),
-                   dx, da, np.array([len(a.dense.x) for a in axes]), dL, tz, nz, info)
+                   dx, dy, dn, da, np.array([len(a.dense.x) for a in axes]), tz, nz, info)
 
     # ---- the three evaluators (ResidualModel) ---------------------------------------------
     def predict(self, v_body: np.ndarray) -> np.ndarray:
@@ -430,7 +432,10 @@ class GPResidual:
         n = int(self.dense_count[axis])
         d = self.dense_x[axis, :n, None] - np.asarray(v, float)[None, :]
         k = self.signal_var[axis] * np.exp(d * d * self._nhl2[axis, 0])
-        w = np.linalg.solve(self.dense_chol[axis, :n, :n], k)
+        if axis not in self._dense_chol:
+            h, x = self.hyper(axis), self.dense_x[axis, :n]
+            self._dense_chol[axis] = np.linalg.cholesky(rbf(x, x, h) + np.diag(self.dense_noise[axis, :n]))
+        w = np.linalg.solve(self._dense_chol[axis], k)
         return np.maximum(self.signal_var[axis] - np.sum(w * w, axis=0), 0.0)
 
     def dense_training_points(self, axis: int) -> np.ndarray:
@@ -447,8 +452,8 @@ class GPResidual:
             "lengthscale": self.lengthscale, "signal_var": self.signal_var,
             "noise_var": self.noise_var, "prior_mean": self.mean,
             "pseudo_targets": self.pseudo_targets, "pseudo_noise": self.pseudo_noise,
-            "dense_x": self.dense_x, "dense_alpha": self.dense_alpha,
-            "dense_count": self.dense_count, "dense_chol": self.dense_chol,
+            "dense_x": self.dense_x, "dense_y": self.dense_y, "dense_noise": self.dense_noise,
+            "dense_alpha": self.dense_alpha, "dense_count": self.dense_count,
         }
 
 
@@ -460,13 +465,14 @@ class GPResidual:
 #   Z (3,M), alpha (3,M), count (3,) int, A_chol (3,M,M)       sparse GP: mean; Cholesky of A for var
 #   lengthscale, signal_var, noise_var, prior_mean (3,)         shared hyperparameters
 #   pseudo_targets, pseudo_noise (3,M)                          dense posterior at Z
-#   dense_x, dense_alpha (3,Nd), dense_count (3,), dense_chol (3,Nd,Nd)   the dense GP
+#   dense_x, dense_y, dense_noise, dense_alpha (3,Nd), dense_count (3,)   the dense GP
 #   check_v (K,3), check_mean (K,3), check_var (K,3)            reference predictions
 _SHAPES = {  # name -> shape pattern; "M", "N", "K" are consistent symbols
     "Z": (3, "M"), "alpha": (3, "M"), "count": (3,), "A_chol": (3, "M", "M"),
     "lengthscale": (3,), "signal_var": (3,), "noise_var": (3,), "prior_mean": (3,),
     "pseudo_targets": (3, "M"), "pseudo_noise": (3, "M"),
-    "dense_x": (3, "N"), "dense_alpha": (3, "N"), "dense_count": (3,), "dense_chol": (3, "N", "N"),
+    "dense_x": (3, "N"), "dense_y": (3, "N"), "dense_noise": (3, "N"), "dense_alpha": (3, "N"),
+    "dense_count": (3,),
     "check_v": ("K", 3), "check_mean": ("K", 3), "check_var": ("K", 3),
 }
 CHECK_TOL = 1e-9
@@ -534,7 +540,7 @@ def load_model(path: str | Path) -> GPResidual:
     info = TrainInfo(**{k: v for k, v in meta.items() if k in known})
     model = GPResidual(data["Z"], data["alpha"], data["count"], data["A_chol"], data["lengthscale"],
                        data["signal_var"], data["noise_var"], data["prior_mean"], data["dense_x"],
-                       data["dense_alpha"], data["dense_count"], data["dense_chol"],
+                       data["dense_y"], data["dense_noise"], data["dense_alpha"], data["dense_count"],
                        data["pseudo_targets"], data["pseudo_noise"], info)
     model.content_sha256 = stored_hash
     err_m = np.max(np.abs(model.predict_batch(data["check_v"]) - data["check_mean"]))

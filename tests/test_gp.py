@@ -101,6 +101,9 @@ def test_variance_small_near_data_and_prior_far_away(model):
     assert np.all(near >= 0) and np.all(far >= 0)
     assert np.all(near.max(axis=0) < 0.05 * model.signal_var)
     assert np.allclose(far[0], model.signal_var, rtol=1e-6)
+    for i in range(3):  # the dense GP's variance (rebuilt from the stored points) agrees in kind
+        dv = model.dense_var(i, interior_grid(20)[:, i])
+        assert np.all(dv >= 0) and dv.max() < 0.05 * model.signal_var[i]
     noisy = model.variance_batch(interior_grid(20), include_noise=True)
     assert np.allclose(noisy - near, model.noise_var)
 
