@@ -57,6 +57,7 @@ class MPCSettings:
     Q_T: tuple = (10.0,) * 3 + (0.1,) * 4 + (0.05,) * 6
     R: tuple = (0.01,) * 4
     gp_ref_deviation: float = 0.5
+    gp_full_in_stages: bool = True
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
     hpipm: dict = field(default_factory=dict)
@@ -156,7 +157,7 @@ class MPC:
         self.layout = OCPLayout(self.N)
         t0 = time.perf_counter()
         f, H = build_qp_data(model, self.N, self.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
-                             residual if controller == "gp-full" else None)
+                             residual if controller == "gp-full" else None, s.gp_full_in_stages)
         if controller == "gp-full":     # its own name: its own compiled library in the cache
             f = _renamed(f, "qp_data_gpfull")
         self.compiled = compile_function(f, s.compile, tuple(s.gcc_flags))

@@ -60,10 +60,25 @@ class OCPLayout:
         return np.array([[k * (NX + NU) + NX + i for i in range(NU)] for k in range(self.N)])
 
 
-def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None) -> tuple[ca.Function, ca.DM]:
+def rk4_with_residual(model: NominalModel, residual, x, u, dt: float):
+    """One RK4 step of the nominal model with d = residual(R(q)^T v) re-evaluated at every stage:
+    the GP inside the dynamics, as Torrente et al.'s ERK integrator has it."""
+    def f(xs):
+        return model.f(xs, u, residual.casadi(quat.rotate_inv(xs[3:7], xs[7:10])))
+    k1 = f(x)
+    k2 = f(x + 0.5 * dt * k1)
+    k3 = f(x + 0.5 * dt * k2)
+    k4 = f(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
+                  residual_in_stages: bool = True) -> tuple[ca.Function, ca.DM]:
     """SX function qp_data(w, p) -> (g, A, b, lbx, ubx) and the constant Hessian H.
 
-    ``residual`` given: gp-full, d_k = residual.casadi(R(q_k)^T v_k) for k >= 1.
+    ``residual`` given: gp-full, for k >= 1 the residual of the predicted state inside the
+    dynamics: at every RK4 stage (``residual_in_stages``, Torrente et al.) or once at the node
+    and held over the interval (eq. 3's d(x_k)).
     """
     L = OCPLayout(N)
     w = ca.SX.sym("w", L.nw)
@@ -77,10 +92,12 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     F = model.casadi_rk4(dt)
     gaps = []
     for k in range(N):
+        if residual is not None and k >= 1 and residual_in_stages:
+            gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt) - xs[k + 1])
+            continue
         d = ds[k]
         if residual is not None and k >= 1:
-            v_body = quat.rotate_inv(xs[k][3:7], xs[k][7:10])
-            d = residual.casadi(v_body)
+            d = residual.casadi(quat.rotate_inv(xs[k][3:7], xs[k][7:10]))
         gaps.append(F(xs[k], us[k], d) - xs[k + 1])
     G = ca.vertcat(*gaps)
     wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
