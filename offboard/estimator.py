@@ -2,12 +2,14 @@
 
 Three small filters, each matched to what is known about its part of the state:
 
-* position / velocity: a linear Kalman filter (filterpy) per axis on [p, v, b], where b is a
-  slowly varying world-frame acceleration disturbance (rotor drag, motor lag, thrust-map error,
-  ground contact). The prediction is driven by the *commanded* collective thrust along the
-  estimated attitude, minus gravity, so the filter knows how the vehicle was pushed between two
-  measurements and can smooth the noise without lagging behind manoeuvres. b soaks up what the
-  nominal model leaves out, so the filter does not keep a bias when the drag is large.
+* position / velocity: a linear Kalman filter (filterpy) on [p, v, b, c]: b a slowly varying
+  world-frame acceleration disturbance (what the drag law misses, wind), c the error of the
+  thrust along the body z axis (the motors and mixer do not produce exactly the commanded
+  collective thrust, and that error changes fast in agile flight). The prediction is driven by
+  the *commanded* collective thrust along the estimated attitude, the known drag law and
+  gravity, so the filter knows how the vehicle was pushed between two measurements and can
+  smooth the noise without lagging behind manoeuvres; b and c soak up what that model leaves out,
+  each along its own direction, so one fast thrust error does not loosen all three axes.
 * body rates: a Kalman filter per axis driven by the commanded rates through a first-order lag
   (the vehicle's rate loop).
 * attitude: propagated with the estimated rates and pulled towards the measured attitude with a
@@ -55,8 +57,10 @@ class EstimatorSettings:
     accel_noise: float = 0.02              # m/s^2/sqrt(Hz): white acceleration the model misses
     accel_noise_unknown: float = 2.0       # the same while the input is only roughly known (the
                                            # vehicle flies itself: take-off, hold, land)
-    disturbance_noise: float = 1.0         # m/s^3/sqrt(Hz): how fast the disturbance b may change
+    disturbance_noise: float = 0.5         # m/s^3/sqrt(Hz): how fast the disturbance b may change
     disturbance_init: float = 2.0          # m/s^2, initial standard deviation of b
+    thrust_error_noise: float = 3.0        # m/s^3/sqrt(Hz): how fast the thrust error c may change
+    thrust_error_init: float = 1.0         # m/s^2, initial standard deviation of c
     rate_tau: float = 0.03                 # s, time constant of the vehicle's rate loop
     thrust_tau: float = 0.01               # s, lag of the produced thrust behind the command (motors)
     rate_noise: float = 2.0                # rad/s^2/sqrt(Hz): rate changes the lag model misses
@@ -144,6 +148,7 @@ class StateEstimator:
         self._kf_pv: KalmanFilter | None = None
         self._kf_w: KalmanFilter | None = None
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._cache: dict = {}
 
     # ---------------------------------------------------------------------------------------
     @property
@@ -168,11 +173,11 @@ class StateEstimator:
             self._thrust = float(thrust_collective)
             self._rates_cmd = rates.copy()
         if bool(on_ground) != self._on_ground and self._kf_pv is not None:
-            # lift-off or touch-down: the ground force appears or vanishes; b starts afresh
-            self._kf_pv.x[6:9] = 0.0
-            self._kf_pv.P[6:9, :] = 0.0
-            self._kf_pv.P[:, 6:9] = 0.0
-            self._kf_pv.P[6:9, 6:9] = np.eye(3) * self.s.disturbance_init**2
+            # lift-off or touch-down: the ground force appears or vanishes; b and c start afresh
+            self._kf_pv.x[6:10] = 0.0
+            self._kf_pv.P[6:10, :] = 0.0
+            self._kf_pv.P[:, 6:10] = 0.0
+            self._kf_pv.P[6:10, 6:10] = np.diag([self.s.disturbance_init**2] * 3 + [self.s.thrust_error_init**2])
         self._known, self._on_ground = bool(known), bool(on_ground)
 
     def update(self, m: Odometry) -> Outcome:
@@ -229,10 +234,11 @@ class StateEstimator:
     # ---------------------------------------------------------------------------------------
     def _init(self, m: Odometry) -> None:
         s = self.s
-        kf = KalmanFilter(dim_x=9, dim_z=6, dim_u=3)
-        kf.x = np.concatenate([m.p, m.v, np.zeros(3)]).reshape(9, 1)
-        kf.P = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3 + [s.disturbance_init**2] * 3)
-        kf.H = np.hstack([np.eye(6), np.zeros((6, 3))])
+        kf = KalmanFilter(dim_x=10, dim_z=6, dim_u=3)
+        kf.x = np.concatenate([m.p, m.v, np.zeros(4)]).reshape(10, 1)
+        kf.P = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3 + [s.disturbance_init**2] * 3
+                       + [s.thrust_error_init**2])
+        kf.H = np.hstack([np.eye(6), np.zeros((6, 4))])
         kf.R = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3)
         self._kf_pv = kf
         kw = KalmanFilter(dim_x=3, dim_z=3, dim_u=3)
@@ -250,13 +256,38 @@ class StateEstimator:
         self._init(m)
         return Outcome.RESTARTED
 
-    def _matrices(self, dt: float):
-        """F (9,9), B (9,3), Q (9,9) for [p(3), v(3), b(3)] from the per-axis matrices."""
-        qa = self.s.accel_noise if self._known else self.s.accel_noise_unknown
-        Fa, Ba, Qa = _axis_matrices(dt, qa**2, self.s.disturbance_noise**2)
-        # state order p0 p1 p2 v0 v1 v2 b0 b1 b2: axis matrix entry (i, j) -> block (i, j) * I3
-        F, B, Q = np.kron(Fa, np.eye(3)), np.kron(Ba, np.eye(3)), np.kron(Qa, np.eye(3))
+    def _matrices(self, dt: float, q: np.ndarray | None = None):
+        """F (10,10), B (10,3), Q (10,10) for [p(3), v(3), b(3), c] over dt, the body z axis of q
+        held over the step. Both disturbances are random walks entering the acceleration, b along
+        the world axes, c along body z: for a source of density q_s entering v through D (3 x k)
+        the exact discretisation gives the blocks below (dt^5/20, dt^4/8, dt^3/6, ... times q_s)."""
+        F, B, Q = (a.copy() for a in self._base_matrices(dt))
+        zb = quat.rot_matrix(self._q if q is None else q)[:, 2]
+        F[0:3, 9], F[3:6, 9] = 0.5 * dt * dt * zb, dt * zb
+        qc, D = self.s.thrust_error_noise**2, np.outer(zb, zb)
+        Q[0:3, 0:3] += qc * dt**5 / 20 * D
+        Q[0:3, 3:6] += qc * dt**4 / 8 * D
+        Q[3:6, 0:3] += qc * dt**4 / 8 * D
+        Q[3:6, 3:6] += qc * dt**3 / 3 * D
+        Q[0:3, 9] = Q[9, 0:3] = qc * dt**3 / 6 * zb
+        Q[3:6, 9] = Q[9, 3:6] = qc * dt**2 / 2 * zb
+        Q[9, 9] = qc * dt
         return F, B, Q
+
+    def _base_matrices(self, dt: float):
+        """The attitude-free part of F, B, Q (p, v, b: per-axis matrices times I3, entry (i, j) ->
+        block (i, j)); cached per step length, which is nearly always the sensor period."""
+        key = (int(round(dt * 1e7)), self._known)
+        hit = self._cache.get(key)
+        if hit is None:
+            qa = self.s.accel_noise if self._known else self.s.accel_noise_unknown
+            Fa, Ba, Qa = _axis_matrices(dt, qa**2, self.s.disturbance_noise**2)
+            F, B, Q = np.eye(10), np.zeros((10, 3)), np.zeros((10, 10))
+            F[:9, :9], B[:9], Q[:9, :9] = np.kron(Fa, np.eye(3)), np.kron(Ba, np.eye(3)), np.kron(Qa, np.eye(3))
+            if len(self._cache) > 64:
+                self._cache.clear()
+            hit = self._cache[key] = (F, B, Q)
+        return hit
 
     def _accel_cmd(self, q: np.ndarray) -> np.ndarray:
         """Acceleration the command asks for: thrust along the body z axis, minus gravity."""
@@ -271,9 +302,9 @@ class StateEstimator:
         return a
 
     def _predict(self, dt: float) -> None:
-        F, B, Q = self._matrices(dt)
         # the thrust direction at the middle of the step: at 4 rad/s it turns 2 deg in 10 ms
         q_mid = quat.normalize(self._q + 0.5 * dt * quat.q_dot(self._q, self._kf_w.x[:, 0]))
+        F, B, Q = self._matrices(dt, q_mid)
         self._kf_pv.predict(u=self._accel_cmd(q_mid).reshape(3, 1), B=B, F=F, Q=Q)
         if self.s.thrust_tau > 0:
             self._thrust_eff += (1.0 - math.exp(-dt / self.s.thrust_tau)) * (self._thrust - self._thrust_eff)
