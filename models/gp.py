@@ -283,6 +283,7 @@ class TrainInfo:
     created: str = ""
     settings: dict = field(default_factory=dict)
     summary: list = field(default_factory=list)  # per axis: fit numbers
+    evaluation: dict = field(default_factory=dict)  # held-out scores: {name: {labels: [R2 x, y, z]}}
     notes: str = ""
 
 

@@ -122,6 +122,8 @@ def test_train_and_plot_commands_recover_the_drag(tmp_path):
     assert rc == 0
     model = load_model(out)
     assert model.info.params == "hummingbird" and len(model.info.dataset_sha256) == 64
+    r2 = model.info.evaluation["held-out flights 3"]["truth"]  # the held-out score is stored
+    assert len(r2) == 3 and min(r2) > 0.9
     held = ds.select(ds.flight == 3)
     pred = model.predict_batch(held.v_body)
     assert np.abs(pred - held.label).max() < 0.05 * np.abs(held.label).max() + 0.02

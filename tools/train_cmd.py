@@ -57,7 +57,6 @@ def run(args: argparse.Namespace) -> int:
     settings = FitSettings(n_dense=args.n_dense, n_inducing=args.n_inducing, restarts=args.restarts, seed=args.seed)
     print(f"training on {len(train)} samples ({args.labels} labels) from {len(args.datasets)} file(s)")
     model = train_gp_residual(src.v_body, src.label, settings, info, progress=True)
-    save_model(model, args.output)
     print(describe(model))
     print(_table(model.info.summary))
     scored = []
@@ -72,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
     for name, d in scored:
         print(f"explained label variance on {name} ({len(d)} samples):")
         print(score_text(model, d))
+        model.info.evaluation[name] = {k: [round(float(r), 4) for r in v] for k, v in score(model, d).items()}
+    save_model(model, args.output)  # after scoring: the held-out numbers go into the metadata
     print(f"wrote {args.output}")
     return 0
 
