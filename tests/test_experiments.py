@@ -159,3 +159,41 @@ def test_sweep_ray_executor_equals_local_harness_flights(capsys):
         assert f["n_steps"] > 100 and f["solver_failures"] == 0
         assert 0.0 < f["mean_error"] <= f["rms_error"] < 0.2          # it tracked, with a real error
         assert f["peak_speed"] > 0.9 * f["spec"]["max_speed"]           # it really flew the speed
+
+
+def _processes_available() -> bool:
+    try:
+        import tools.fly_cmd  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _processes_available(), reason="needs tools/fly_cmd.py (quadgp fly)")
+def test_table_through_real_processes_same_numbers_on_ray(capsys):
+    """`quadgp table` flies real SITL + offboard processes; one lockstep flight run by the local
+    executor and again as a Ray task gives the same numbers (the determinism the executors rely on)."""
+    pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.[ray]' (it is in the dev extra)")
+    argv = ["table", "--backend", "processes", "--controllers", "nominal", "--noise", "paper", "--seeds", "1",
+            "--max-speed", "3", "--no-progress", "--json"]
+    runs = []
+    for executor in ("local", "ray"):
+        rc = main(argv + ["--executor", executor])
+        data = json.loads(capsys.readouterr().out)
+        assert rc == 0, [f["error"] for f in data["flights"]]
+        runs.append(data["flights"][0])
+    local, on_ray = runs
+    assert local["n_steps"] > 500 and local["solver_failures"] == 0
+    assert 0.0 < local["mean_error"] <= local["rms_error"] < 0.2
+    assert local["peak_speed"] > 2.7
+    assert local["solve_time_median"] > 0
+    for k in ("rms_error", "mean_error", "max_error", "peak_speed"):
+        assert on_ray[k] == pytest.approx(local[k], rel=0.02), k
+    assert abs(on_ray["n_steps"] - local["n_steps"]) <= 2
+    if [local[k] for k in NUMBER_FIELDS] != [on_ray[k] for k in NUMBER_FIELDS]:
+        # Known (measured 2026-12-12): the processes path is not bit-identical run to run, even on one
+        # executor: the simulated instant of arming / take-off, hence ref_t0, shifts by a 20 ms step
+        # between runs (truth logs part at t ~ 11 s), so errors differ by ~0.2 % with noise, ~1e-8
+        # noise-free. The harness test above shows exact equality of the executors.
+        pytest.xfail(f"processes flights not bit-identical run to run: rms {local['rms_error']!r} vs "
+                     f"{on_ray['rms_error']!r}, steps {local['n_steps']} vs {on_ray['n_steps']}")
