@@ -225,3 +225,32 @@ def test_lost_link_stops_setpoints_and_is_reported(tmp_path):
     from offboard.flightlog import load_flight_log
     f = load_flight_log(flight.paths["log"])
     assert f["meta"]["exit_code"] == 3 and any("link lost" in e["text"] for e in f["events"])
+
+
+def test_waits_for_a_ground_station_to_arm(tmp_path):
+    """Without --arm the process waits (in wall-clock pace) until a ground station arms."""
+    from processes import MavPeer, free_udp_port
+    gcs_port = free_udp_port()
+    mission = _mission(tmp_path / "hover.waypoints", [
+        local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -1.5),
+        local_item(1, Cmd.NAV_WAYPOINT, 0.0, 0.0, -1.5, params=(1.0, 0.0, 0.0, math.nan)),
+    ])
+    setup = _setup(tmp_path, "gcs", mission=mission, controller="nominal", arm=False, gcs_port=gcs_port)
+    gcs = MavPeer(gcs_port)
+    try:
+        with Flight(setup) as flight:
+            flight.start()
+            log = flight.paths["offboard_log"]
+            end = time.monotonic() + 120
+            while "waiting for a ground station" not in log.read_text(errors="replace"):
+                gcs.drain()
+                assert flight.offboard.poll() is None, log.read_text()
+                assert time.monotonic() < end, "never asked for arming"
+                time.sleep(0.05)
+            time.sleep(1.0)
+            assert "] armed" not in log.read_text()             # it really waited
+            assert gcs.command(400, 1.0, timeout=10.0) == 0     # MAV_CMD_COMPONENT_ARM_DISARM: arm
+            assert flight.wait(180) == 0, log.read_text()[-2000:]
+    finally:
+        gcs.close()
+    assert "landed and disarmed" in flight.paths["offboard_log"].read_text()

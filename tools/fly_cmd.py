@@ -73,6 +73,7 @@ class FlightSetup:
     offboard_port: int | None = None
     gcs_port: int | None = None
     timeout: float = 600.0               # wall s for the whole flight
+    arm: bool = True                     # False: the offboard process waits for a ground station to arm
 
 
 class Flight:
@@ -122,8 +123,10 @@ class Flight:
         p_gcs = s.gcs_port or free_udp_port()
         mission = self.write_mission()
         off = [sys.executable, "-m", "offboard", "--connect", f"udpin:127.0.0.1:{p_off}", "--mission", str(mission),
-               "--controller", self.controller, "--arm", "--params", s.params, "--log", str(self.paths["log"]),
+               "--controller", self.controller, "--params", s.params, "--log", str(self.paths["log"]),
                "--tlog", str(self.paths["tlog"]), "--seed", str(s.seed)]
+        if s.arm:
+            off.append("--arm")
         if self.model:
             off += ["--model", self.model]
         if s.settings:
