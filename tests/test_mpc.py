@@ -122,3 +122,21 @@ def test_vm_route_gives_the_same_command():
         m.prepare(ref)
     a, b = vm.step(x, 0.0), gcc.step(x, 0.0)
     assert a.rotor_thrusts == pytest.approx(b.rotor_thrusts, abs=1e-9)
+
+
+def test_gp_ref_falls_back_while_off_the_reference_and_returns():
+    """Start 1.5 m off a moving reference: the prediction-based corrections are used until the
+    vehicle is back within gp_ref_deviation, then the precomputed table again."""
+    from offboard.trajectory import lemniscate
+    mpc = MPC(MODEL, controller="gp-ref", residual=AnalyticDragResidual(P))
+    ref = lemniscate(P, 5.0)
+    x0 = ref.x_ref[0].copy()
+    x0[0:3] += [1.0, -1.0, 0.5]
+    r = fly(mpc, ref, Simulator(P, noise="off"), x0=x0, duration=6.0)
+    assert r.failures == 0 and r.finite
+    src = np.array(r.d_source)
+    assert src[0] == "prediction" and src[-1] == "reference"
+    assert 0 < r.deviation_steps == np.count_nonzero(src == "prediction") < src.size
+    back = np.argmax(src == "reference")
+    assert np.all(src[back:] == "reference")       # once back, it stays on the table
+    assert r.position_error[back] <= mpc.settings.gp_ref_deviation
