@@ -313,16 +313,15 @@ def fly_spec(spec, offboard_port: int | None = None, gcs_port: int | None = None
     """One FlightSpec through the processes: the time series tools.experiments wants."""
     from offboard.flightlog import load_flight_log
     opts = spec.option_dict
+    model = spec.model
+    if spec.controller != "nominal" and model is None:
+        _, model, _ = default_controller()
+        if model is None:
+            raise FlyError(f"{spec.controller} needs a GP model and none is shipped: give FlightSpec.model")
     with tempfile.TemporaryDirectory(prefix="quadgp-fly-") as tmp:
         setup = FlightSetup(out=Path(opts.get("out", tmp)), max_speed=spec.max_speed, controller=spec.controller,
-                            model=spec.model, params=spec.params, noise=spec.noise, seed=spec.seed,
+                            model=model, params=spec.params, noise=spec.noise, seed=spec.seed,
                             offboard_port=offboard_port, gcs_port=gcs_port)
-        if spec.controller != "nominal" and spec.model is None:
-            setup.controller = "auto"
-            ctrl, model, _ = default_controller()
-            if ctrl != spec.controller and ctrl == "nominal":
-                raise FlyError(f"{spec.controller} needs a GP model and none is shipped: give FlightSpec.model")
-            setup.controller, setup.model = spec.controller, model
         summary = fly(setup, plot=None)
         f = load_flight_log(setup.out / "flight.npz")
         tr = load_truth(setup.out / "truth.npz")
