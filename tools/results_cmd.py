@@ -182,6 +182,33 @@ def model_note(model: str | None) -> str:
             f"{i.created}\n\n```\n{gp.describe(m)}\n```")
 
 
+def reference_note(params_name: str, max_speed: float) -> str:
+    """Peak speed, duration and the feasibility warning of the table's reference, for the page."""
+    import logging  # noqa: PLC0415
+    from models.params import load_params  # noqa: PLC0415
+    from offboard.trajectory import lemniscate  # noqa: PLC0415
+
+    class _Keep(logging.Handler):
+        def __init__(self) -> None:
+            super().__init__(logging.WARNING)
+            self.messages: list[str] = []
+
+        def emit(self, record: logging.LogRecord) -> None:
+            self.messages.append(record.getMessage())
+
+    keep, logger = _Keep(), logging.getLogger("offboard.trajectory")
+    logger.addHandler(keep)
+    try:
+        ref = lemniscate(load_params(params_name), max_speed)
+    finally:
+        logger.removeHandler(keep)
+    v = float(np.max(np.linalg.norm(ref.x_ref[:, 7:10], axis=1)))
+    note = f"Reference of the table: the lemniscate, peak speed {v:.2f} m/s, {ref.duration:.1f} s."
+    if keep.messages:
+        note += " The trajectory generator warned: " + "; ".join(keep.messages) + "."
+    return note
+
+
 def models_lines(results: list[ex.FlightResult]) -> list[str]:
     """One paragraph per distinct GP model the GP flights used, with the noise levels it flew."""
     used: dict[str | None, list[str]] = {}
@@ -248,6 +275,8 @@ def page(command: str, machine: dict[str, Any], table: table_cmd.TableReport, sw
         table.markdown(),
         "",
         METHOD,
+        reference_note(table.results[0].spec.params, table.max_speed) if table.results else "",
+        "",
         *models_lines(table.results),
         "## Fig. 4: the GP residual model",
         "",
