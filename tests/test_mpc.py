@@ -140,3 +140,29 @@ def test_gp_ref_falls_back_while_off_the_reference_and_returns():
     back = np.argmax(src == "reference")
     assert np.all(src[back:] == "reference")       # once back, it stays on the table
     assert r.position_error[back] <= mpc.settings.gp_ref_deviation
+
+
+def test_every_step_solves_its_own_qp(nominal):
+    """Guards the buffer workaround (casadi 3.8.2's HPIPM conic re-binds its results): the step
+    taken equals an independent solver's solution of the same QP data, step after step."""
+    import casadi as ca
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    nominal.prepare(ref)
+    f = nominal.compiled.function
+    A_sp = f.sparsity_out("a")
+    check = ca.conic("check", "qrqp", {"h": ca.Sparsity.diag(nominal.layout.nw), "a": A_sp},
+                     {"print_iter": False, "print_header": False})
+    x = ref.x_ref[0].copy()
+    previous = None
+    for k, offset in enumerate([0.4, -0.3, 0.2]):
+        x[0] = offset
+        nominal.step(x, 0.02 * k)
+        w_before = nominal.w - nominal.dw
+        g, a, b, lbx, ubx = f(w_before, nominal.p)
+        sol = check(h=ca.DM(ca.Sparsity.diag(nominal.layout.nw), nominal.h), g=g, a=a, lba=b, uba=b, lbx=lbx, ubx=ubx)
+        ref_dw = np.array(sol["x"]).ravel()
+        # HPIPM stops at residuals of 1e-6 (an interior point, +-1e8 state bounds): ~1e-4 agreement
+        assert np.abs(ref_dw - nominal.dw).max() < 1e-3 * max(1.0, np.abs(ref_dw).max())
+        if previous is not None:                   # a stale result would repeat the last step
+            assert np.abs(nominal.dw - previous).max() > 0.05
+        previous = nominal.dw.copy()
