@@ -68,3 +68,21 @@ def test_noisy_lemniscate_with_the_kalman_filter():
         assert r.rms_error < 0.15
     # noise-driven command jitter is what a filter removes
     assert np.std(np.diff(kf.rates, axis=0)) < np.std(np.diff(raw.rates, axis=0))
+
+
+def test_mission_from_the_ground_to_the_ground():
+    """A square mission (take-off, four waypoints, land) -> reference -> MPC on the truth simulator."""
+    from models.mission import Cmd, local_item
+    from offboard.trajectory import from_mission
+    items = [local_item(0, Cmd.NAV_TAKEOFF, 0, 0, -3), local_item(1, Cmd.NAV_WAYPOINT, 20, 0, -3),
+             local_item(2, Cmd.NAV_WAYPOINT, 20, 20, -3), local_item(3, Cmd.NAV_WAYPOINT, 0, 20, -3),
+             local_item(4, Cmd.NAV_WAYPOINT, 0, 0, -3), local_item(5, Cmd.NAV_LAND, 0, 0, 0)]
+    ref = from_mission(items, P)
+    assert ref.speed.max() <= 5.0 * 1.01 and 0 <= ref.u_ref.min() and ref.u_ref.max() <= P.max_thrust
+    sim = Simulator(P, noise="off")
+    r = fly(MPC(MODEL), ref, sim)
+    assert r.failures == 0 and r.finite
+    assert r.rms_error < 0.2
+    # ends at rest just above the touch-down point (cutting the motors is the vehicle's landing
+    # logic, not the reference's)
+    assert np.linalg.norm(r.x_true[-1, 0:3]) < 0.05 and np.linalg.norm(r.x_true[-1, 7:10]) < 0.05
