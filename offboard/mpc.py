@@ -206,7 +206,6 @@ class MPC:
         self._sv_buf, self._sv_run = self.solver.buffer()
         for i, arr in enumerate(self._sv_in):
             self._sv_buf.set_arg(i, memoryview(arr))
-        self._xi, self._ui = L.x_idx(), L.u_idx()
         o_u = NX * (self.N + 1)
         self._p_x = slice(0, o_u)
         self._p_u = slice(o_u, o_u + NU * self.N)
