@@ -42,10 +42,9 @@ def sitl_command(**options) -> list[str]:
         elif value is False or value is None:
             continue
         elif isinstance(value, (list, tuple)):
-            for v in value:
-                cmd += [flag, str(v)]
+            cmd += [f"{flag}={v}" for v in value]
         else:
-            cmd += [flag, str(value)]
+            cmd.append(f"{flag}={value}")     # "=" so that values like "-33.9,151.2,58" stay values
     return cmd
 
 

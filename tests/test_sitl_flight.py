@@ -120,8 +120,11 @@ def test_mission_flown_to_completion(frame):
         set_param(gcs, "MPC_XY_CRUISE", 3.0)
         gcs.drain()
         assert MissionClient(gcs.conn, 1, 1, timeout=0.5).upload(items) == 0
-        assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 4, 4) == 0
-        assert gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        if frame == "local":
+            assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 4, 4) == 0
+            assert gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        else:
+            assert gcs.command(mav.MAV_CMD_MISSION_START, 0, 3) == 0       # switches mode and arms
         assert d.run(90, until=disarmed, wall_timeout=120), texts(d)
         reached = [m.seq for m in d.gcs_of("MISSION_ITEM_REACHED")]
         assert reached == [0, 1, 2, 3], texts(d)

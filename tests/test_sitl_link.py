@@ -23,13 +23,14 @@ from processes import REPO, MavPeer, free_udp_port, sitl_process
 from sitl.truth_log import load_truth_log
 
 WAIT = 10.0
+HOME = (-33.8568, 151.2153, 58.0)     # not the default home: --home must take effect
 
 
 @pytest.fixture(scope="module")
 def vehicle():
     po, pg = free_udp_port(), free_udp_port()
     off, gcs = MavPeer(po, 1, 191), MavPeer(pg)
-    with sitl_process(offboard_port=po, gcs_port=pg, speed=3, quiet=True) as proc:
+    with sitl_process(offboard_port=po, gcs_port=pg, speed=3, quiet=True, home=",".join(map(str, HOME))) as proc:
         try:
             gcs.wait("HEARTBEAT", 20)
             yield proc, off, gcs
@@ -99,7 +100,10 @@ def test_set_message_interval_and_request_message(vehicle):
     assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     assert gcs.command(mav.MAV_CMD_GET_HOME_POSITION) == 0
     home = gcs.wait("HOME_POSITION", WAIT)
-    assert home.latitude == round(47.397742e7) and home.altitude == 488000
+    assert (home.latitude, home.longitude, home.altitude) == (round(HOME[0] * 1e7), round(HOME[1] * 1e7), 58000)
+    gp = gcs.wait("GLOBAL_POSITION_INT", WAIT)       # on the ground at home
+    assert abs(gp.lat - home.latitude) < 50 and abs(gp.lon - home.longitude) < 50
+    assert abs(gp.alt - 58000) < 100 and abs(gp.relative_alt) < 100
 
 
 def test_commands_are_all_acked(vehicle):
