@@ -112,17 +112,24 @@ class FitSettings:
     # rotor drag from driving l and sf2 to infinity (the RBF's linear limit), which would make
     # the Gram matrices singular and the extrapolation beyond the data grow without bound.
     min_lengthscale: float = 0.02
+    # ... and at least this many inducing-bin widths (range / n_inducing): the sparse GP cannot
+    # represent structure finer than its inducing grid (between the points its mean would fall
+    # back to the prior), and the time-correlated noise of flight data (a flight crosses a
+    # velocity bin in one stretch of time, so neighbouring bins share errors) otherwise lets
+    # the marginal likelihood prefer such fine wiggles on an axis with little signal (z).
+    min_lengthscale_bins: float = 1.0
     max_lengthscale: float = 2.0
     jitter_ratio: float = 1e-8      # jitter on the sparse Gram matrix, relative to sf2
     seed: int = 0
 
 
 def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(),
-              rel_noise: np.ndarray | None = None) -> tuple[RBFHyper, float]:
+              rel_noise: np.ndarray | None = None, min_lengthscale: float = 0.0) -> tuple[RBFHyper, float]:
     """Maximise the exact log marginal likelihood of a 1-D RBF GP with constant mean.
 
     The noise of point i is sn2 * rel_noise[i] (default 1): for bin medians, the relative
     variance of a median of n_i samples (`median_noise_ratio`), so sn2 is the noise of one label.
+    `min_lengthscale` (in the units of x) raises the lower length-scale bound of the settings.
 
     Returns the hyperparameters and the negative log marginal likelihood per point. The data are
     standardised first (so the starts and the noise floor are scale free) and the result mapped
@@ -148,7 +155,8 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
     floor = settings.min_noise_ratio
     best = None
     starts = np.geomspace(0.1, 2.0, max(1, settings.restarts))
-    lb, ub = settings.min_lengthscale, settings.max_lengthscale
+    lb = max(settings.min_lengthscale, min_lengthscale / xs)   # bounds in units of std(x)
+    ub = max(settings.max_lengthscale, 2.0 * lb)
     for l0 in starts:
         l0 = min(max(l0, 1.01 * lb), 0.99 * ub)
         raw = torch.tensor([math.log((l0 - lb) / (ub - l0)), 0.0, math.log(0.1), 0.0], dtype=torch.float64,
@@ -263,7 +271,8 @@ def fit_axis(v: np.ndarray, a: np.ndarray, settings: FitSettings = FitSettings()
     rel = median_noise_ratio(counts)
     if len(xd) < 3:
         raise ValueError(f"only {len(xd)} distinct velocity bins: the data do not vary along this axis")
-    hyper, nlml = fit_hyper(xd, yd, settings, rel)
+    width = (float(np.max(v)) - float(np.min(v))) / settings.n_inducing
+    hyper, nlml = fit_hyper(xd, yd, settings, rel, settings.min_lengthscale_bins * width)
     dense = ExactGP1D(xd, yd, hyper, hyper.noise_var * rel)
     Z = bin_means(v, settings.n_inducing)
     mu_z, s2_z = dense.mean(Z), dense.var(Z)
