@@ -178,6 +178,7 @@ class Vehicle:
             self._event(SEV_CRITICAL, "Disarming denied: not landed")
             return REJECTED, "not landed"
         self.armed = False
+        self.failsafe = None      # a disarmed vehicle is no longer in a failsafe (PX4 clears it too)
         self._event(SEV_INFO, "Disarmed" + (f": {why}" if why else " (forced)" if force else ""))
         return ACCEPTED, "disarmed"
 

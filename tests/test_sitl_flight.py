@@ -188,6 +188,7 @@ def test_offboard_refusal_rejection_and_loss_failsafe():
         assert (d.t_us - t_fail) / 1e6 == pytest.approx(1.0, abs=0.05)   # after COM_FAIL_ACT_T of hold
         assert d.run(30, until=disarmed), texts(d)
         assert last(d, "HEARTBEAT").custom_mode == LAND
+        assert last(d, "HEARTBEAT").system_status == mav.MAV_STATE_STANDBY   # failsafe over once disarmed
 
 
 def _flight(log, seed: int) -> None:
