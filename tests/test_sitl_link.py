@@ -205,6 +205,20 @@ def test_ping_and_timesync_answered(vehicle):
     assert abs(ts.tc1 / 1000 - od.time_usec) < 1e6
 
 
+def test_ground_station_alone_takeoff_and_land_in_real_time(vehicle):
+    """The default clock: no offboard peer, a ground station flies it with commands."""
+    _, _, gcs = vehicle
+    assert gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    assert gcs.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
+    gcs.wait("STATUSTEXT", 60, cond=lambda m: "Takeoff complete" in m.text)
+    lp = gcs.wait("LOCAL_POSITION_NED", WAIT)
+    assert lp.z == pytest.approx(-2.5, abs=0.25)           # MIS_TAKEOFF_ALT
+    assert gcs.command(mav.MAV_CMD_NAV_LAND) == 0
+    gcs.wait("HEARTBEAT", 60, cond=lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+    es = gcs.wait("EXTENDED_SYS_STATE", WAIT)
+    assert es.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+
+
 def test_help_lists_every_option():
     out = subprocess.run([sys.executable, "-m", "tools.cli", "sitl", "--help"], cwd=REPO, capture_output=True,
                          text=True, timeout=60)
