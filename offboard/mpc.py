@@ -60,7 +60,7 @@ class MPCSettings:
     gp_full_in_stages: bool = True
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
-    hpipm: dict = field(default_factory=dict)
+    hpipm: dict = field(default_factory=lambda: {"mode": "speed_abs", "iter_max": 50})
 
     @property
     def dt(self) -> float:
