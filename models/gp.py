@@ -120,6 +120,9 @@ class FitSettings:
     min_lengthscale_bins: float = 1.0
     max_lengthscale: float = 2.0
     jitter_ratio: float = 1e-8      # jitter on the sparse Gram matrix, relative to sf2
+    # jitter on the dense Gram matrix, relative to sf2: with (near-)noise-free data on a linear
+    # trend sn2 falls to its floor while sf2 and l grow, and the Cholesky factorisation fails
+    dense_jitter_ratio: float = 1e-6
     seed: int = 0
 
 
@@ -165,14 +168,14 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
 
         def closure():
             opt.zero_grad()
-            loss = _nlml(raw, X, Y, R, floor, lb, ub)
+            loss = _nlml(raw, X, Y, R, floor, lb, ub, settings.dense_jitter_ratio)
             loss.backward()
             return loss
 
         try:
             opt.step(closure)
             with torch.no_grad():
-                loss = float(_nlml(raw, X, Y, R, floor, lb, ub))
+                loss = float(_nlml(raw, X, Y, R, floor, lb, ub, settings.dense_jitter_ratio))
         except RuntimeError:  # a Cholesky failure in a bad start: try the next start
             continue
         if math.isfinite(loss) and (best is None or loss < best[0]):
@@ -199,13 +202,13 @@ def _bounded(raw, lb, ub):
     return lb + (ub - lb) / (1.0 + math.exp(-raw))
 
 
-def _nlml(raw, X, Y, R, floor, lb, ub):
+def _nlml(raw, X, Y, R, floor, lb, ub, jitter):
     import torch
 
     l = _bounded(raw[0], lb, ub)
     sf2, sn2, m = torch.exp(raw[1]), torch.exp(raw[2]) + floor, raw[3]
     d = X[:, None] - X[None, :]
-    K = sf2 * torch.exp(-0.5 * (d / l) ** 2) + torch.diag(sn2 * R)
+    K = sf2 * torch.exp(-0.5 * (d / l) ** 2) + torch.diag(sn2 * R + jitter * sf2)
     L = torch.linalg.cholesky(K)
     r = (Y - m)[:, None]
     a = torch.cholesky_solve(r, L)
@@ -273,7 +276,7 @@ def fit_axis(v: np.ndarray, a: np.ndarray, settings: FitSettings = FitSettings()
         raise ValueError(f"only {len(xd)} distinct velocity bins: the data do not vary along this axis")
     width = (float(np.max(v)) - float(np.min(v))) / settings.n_inducing
     hyper, nlml = fit_hyper(xd, yd, settings, rel, settings.min_lengthscale_bins * width)
-    dense = ExactGP1D(xd, yd, hyper, hyper.noise_var * rel)
+    dense = ExactGP1D(xd, yd, hyper, hyper.noise_var * rel + settings.dense_jitter_ratio * hyper.signal_var)
     Z = bin_means(v, settings.n_inducing)
     mu_z, s2_z = dense.mean(Z), dense.var(Z)
     jitter = settings.jitter_ratio * hyper.signal_var
