@@ -164,7 +164,8 @@ class Vehicle:
         self.arm_t_us = self.t_us
         self.took_off = False
         self._event(SEV_INFO, "Armed" + (" (forced)" if force else ""))
-        self._enter(self.mode, quiet=True)
+        # re-plan the mode from here; a take-off altitude given before arming still counts
+        self._enter(self.mode, quiet=True, keep_takeoff_alt=True)
         return ACCEPTED, "armed"
 
     def _deny_arm(self, why: str) -> tuple[int, str]:

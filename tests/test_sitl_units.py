@@ -293,3 +293,14 @@ def test_reposition_moves_the_hold_point():
     r.v.land()
     r.step(12.0)
     assert r.v.reposition(target)[0] == mav.MAV_RESULT_TEMPORARILY_REJECTED   # on the ground
+
+
+def test_takeoff_altitude_given_before_arming_is_kept():
+    r = Rig()
+    assert r.v.takeoff(400.0 + 3.5)[0] == mav.MAV_RESULT_ACCEPTED      # AMSL, home at 400 m
+    assert r.v.mode == TAKEOFF and not r.v.armed
+    r.step(1.0)
+    assert r.sim.on_ground                                               # waits for arming
+    assert r.v.arm()[0] == mav.MAV_RESULT_ACCEPTED
+    r.step(6.0)
+    assert r.v.mode == HOLD and r.sim.x[2] == pytest.approx(3.5, abs=0.2)
