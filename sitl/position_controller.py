@@ -23,6 +23,9 @@ class Gains:
     pos_z: float = 1.0
     vel_xy: float = 1.8        # 1/s, velocity error -> acceleration
     vel_z: float = 4.0
+    int_xy: float = 0.4        # 1/s^2, velocity error integral (PX4 MPC_XY_VEL_I_ACC): holds in wind
+    int_z: float = 1.5         # PX4 MPC_Z_VEL_I_ACC-like: no sag from thrust or drag errors
+    max_int: float = 3.0       # m/s^2, anti-windup bound per axis
     att: float = 6.0           # 1/s, roll/pitch error -> rate
     yaw: float = 2.0
     max_tilt: float = math.radians(35.0)
@@ -52,6 +55,11 @@ class PositionController:
         self.params = params
         self.g = gains
         self._t_max = params.max_collective_thrust
+        self._i = np.zeros(3)      # velocity-error integral, m/s^2 (world)
+
+    def reset(self) -> None:
+        """Forget the integral (on the ground, after arming)."""
+        self._i = np.zeros(3)
 
     def velocity_setpoint(self, p: np.ndarray, target: Target, limits: Limits) -> np.ndarray:
         g = self.g
@@ -63,11 +71,13 @@ class PositionController:
         v[2] = min(max(v[2], -limits.down), limits.up)
         return v
 
-    def update(self, p, v, q, target: Target, limits: Limits) -> tuple[float, tuple[float, float, float]]:
-        """Collective thrust (N) and body rates (FLU) steering towards target."""
+    def update(self, p, v, q, target: Target, limits: Limits, dt: float = 0.01) -> tuple[float, tuple[float, float, float]]:
+        """Collective thrust (N) and body rates (FLU) steering towards target; dt since the last call."""
         g, m = self.g, self.params.mass
         v_sp = self.velocity_setpoint(np.asarray(p, float), target, limits)
-        a = (v_sp - v) * np.array([g.vel_xy, g.vel_xy, g.vel_z])
+        err = v_sp - v
+        self._i = np.clip(self._i + err * np.array([g.int_xy, g.int_xy, g.int_z]) * dt, -g.max_int, g.max_int)
+        a = err * np.array([g.vel_xy, g.vel_xy, g.vel_z]) + self._i
         n = math.hypot(a[0], a[1])
         if n > g.max_acc_xy:
             a[:2] *= g.max_acc_xy / n
@@ -95,6 +105,7 @@ class PositionController:
 
     def idle(self) -> tuple[float, tuple[float, float, float]]:
         """Armed on the ground: spin at idle, no rates (PX4's landed idle)."""
+        self.reset()
         return 0.05 * self._t_max, (0.0, 0.0, 0.0)
 
 

@@ -113,6 +113,7 @@ class Vehicle:
         self.events: list[Event] = []
         self.reached: list[int] = []
         self.output = Output(False)
+        self._dt = 0.0
 
     # -- small helpers -------------------------------------------------------------------------
     def _event(self, severity: int, text: str) -> None:
@@ -323,6 +324,7 @@ class Vehicle:
 
     # -- the tick ------------------------------------------------------------------------------
     def update(self, t_us: int, meas, on_ground: bool) -> Output:
+        self._dt = min(max((t_us - self.t_us) / 1e6, 0.0), 0.05)
         self.t_us = t_us
         if meas is not None:
             self.meas = meas
@@ -330,6 +332,7 @@ class Vehicle:
         self._check_failsafes()
         self._auto_disarm()
         if not self.armed or self.meas is None:
+            self.pc.reset()
             self.output = Output(False)
             return self.output
         thrust, rates = self._control()
@@ -412,7 +415,7 @@ class Vehicle:
         target, limits = self._auto_target()
         if target is None:
             return pc.idle()
-        return pc.update(m.p, m.v, m.q, target, limits)
+        return pc.update(m.p, m.v, m.q, target, limits, self._dt)
 
     def _auto_target(self) -> tuple[Target | None, Limits]:
         mode = self.mode

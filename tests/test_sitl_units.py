@@ -173,9 +173,9 @@ def test_parser_survives_garbage_datagrams():
 # -- the vehicle on the simulator, no links ---------------------------------------------------------
 
 class Rig:
-    def __init__(self, **params):
+    def __init__(self, wind=None, **params):
         self.p = load_params("hummingbird")
-        self.sim = Simulator(self.p, noise="paper", seed=1)
+        self.sim = Simulator(self.p, noise="paper", seed=1, wind=wind)
         self.store = ParameterStore()
         for k, v in params.items():
             self.store.set(k, v)
@@ -304,3 +304,12 @@ def test_takeoff_altitude_given_before_arming_is_kept():
     assert r.v.arm()[0] == mav.MAV_RESULT_ACCEPTED
     r.step(6.0)
     assert r.v.mode == HOLD and r.sim.x[2] == pytest.approx(3.5, abs=0.2)
+
+
+def test_hold_stays_put_in_steady_wind():
+    from sitl.wind import WindConfig
+    r = Rig(wind=WindConfig(mean=(4.0, -2.0, 0.0)))
+    _airborne(r)
+    target = r.v.hold.p.copy()
+    r.step(10.0)
+    assert np.linalg.norm(r.sim.x[:3] - target) < 0.1      # the integral takes the drag out
