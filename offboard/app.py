@@ -123,7 +123,7 @@ def read_settings(path: str | Path | None):
 class Options:
     connect: str = DEFAULT_URL
     mission: str | None = None
-    controller: str = "gp-ref"
+    controller: str = "auto"
     model: str | None = None
     settings: str | None = None
     params: str = "hummingbird"
@@ -133,6 +133,14 @@ class Options:
     drop_telemetry: float = 0.0
     seed: int = 0
     quiet: bool = False
+
+
+def resolve_controller(controller: str, model: str | None) -> str:
+    """"auto": gp-ref when a GP model is at hand (--model, or the shipped default), else nominal."""
+    if controller != "auto":
+        return controller
+    from models import gp
+    return "gp-ref" if model or gp.default_model_path().is_file() else "nominal"
 
 
 def load_residual(controller: str, model: str | None):
@@ -160,6 +168,11 @@ class _Good:
 
 class OffboardProcess:
     def __init__(self, opts: Options):
+        if opts.controller == "auto":
+            opts.controller = resolve_controller(opts.controller, opts.model)
+            if opts.controller == "nominal" and not opts.quiet:
+                print("offboard: --controller auto: no GP model (none shipped, no --model): flying the nominal MPC",
+                      file=sys.stderr)
         self.opts = opts
         self.params: VehicleParams = load_params(opts.params)
         self.mpc_settings, self.est_settings, self.s = read_settings(opts.settings)
@@ -209,21 +222,28 @@ class OffboardProcess:
             if out is Outcome.RESTARTED:
                 self.event(f"estimator restarted at a packet of t={o.t:.3f} (long gap or a run of outliers)")
 
+    # Lockstep turns (docs/interfaces.md): when a tick's telemetry has arrived the SITL is frozen
+    # and the turn is ours: everything we send lands at that instant; the turn ends with exactly
+    # one ack (a setpoint or a TIMESYNC), after which the SITL runs to the next tick. Every flight
+    # step below starts owning the turn and ends owning the next one, so every message lands at a
+    # simulated instant that does not depend on wall-clock timing: same seed, same flight.
     def _wait_tick(self) -> None:
+        """Wait for the next tick (the turn is ours again); feed the estimator what came in."""
         tick_us, odos = self.link.wait_tick(self.s.link_timeout)
         self.t = tick_us * 1e-6
         self._ingest(odos)
         self.link.heartbeat_if_due(tick_us)
 
     def idle_tick(self, pace_wall: bool = False) -> None:
-        """One tick without setpoints: the vehicle flies itself; TIMESYNC acknowledges the time."""
-        self._wait_tick()
+        """End this turn without a setpoint (the vehicle flies itself): TIMESYNC acknowledges the
+        time; then wait for the next tick."""
         st = self.link.status
         if st.applied is not None:          # what the vehicle's own controller commands
             self.est.set_input(*st.applied, known=False, on_ground=st.landed_state == LANDED_ON_GROUND)
         if pace_wall:
             self._pace()
         self.link.send_timesync_ack(self.link.tick_us)
+        self._wait_tick()
 
     def _pace(self) -> None:
         """Keep simulated time at wall-clock speed (while a human is in the loop)."""
@@ -236,14 +256,17 @@ class OffboardProcess:
         elif lead < -0.5:
             self._wall0 = now - self.t
 
-    def _tick_nonblocking(self) -> None:
-        """MissionClient's wait hook: advance lockstep time whenever a tick has come in."""
-        tick = self.link.try_tick()
-        if tick is not None:
-            self.t = tick * 1e-6
-            self._ingest(self.link.take_odometry())
-            self.link.heartbeat_if_due(tick)
-            self.link.send_timesync_ack(tick)
+    def _keepalive_hook(self):
+        """MissionClient's wait hook: the transfer happens inside our turn (the SITL frozen, still
+        serving the mission protocol); keep-alives stop its lockstep timeout meanwhile."""
+        last = [time.monotonic()]
+
+        def hook() -> None:
+            now = time.monotonic()
+            if now - last[0] >= self.s.keepalive:
+                last[0] = now
+                self.link.send_timesync_ack(self.link.tick_us)     # same time: no advance
+        return hook
 
     def busy(self, work, what: str):
         """Run work() in a thread while the main thread keeps a lockstep SITL frozen and alive."""
@@ -261,8 +284,7 @@ class OffboardProcess:
         while th.is_alive():
             th.join(self.s.keepalive)
             self.link.poll()
-            if self.link.tick_us is not None:
-                self.link.send_timesync_ack(self.link.tick_us)   # same time: a keep-alive
+            self.link.send_timesync_ack(self.link.tick_us)   # same time: a keep-alive
         if "error" in result:
             raise result["error"]
         self.say(f"{what}: {time.monotonic() - t0:.1f} s")
@@ -330,14 +352,16 @@ class OffboardProcess:
         return self._land()
 
     def _wait_vehicle(self) -> None:
+        """HEARTBEAT and the first tick, without acknowledging anything: the turn is then ours (a
+        lockstep SITL stays frozen at its first sync instant and repeats its HEARTBEAT meanwhile)."""
         end = time.monotonic() + self.s.heartbeat_timeout
         st = self.link.status
-        while st.heartbeat_wall is None or st.t_us is None:
-            if self.link.try_tick() is not None:
+        ticked = False
+        while st.heartbeat_wall is None or not ticked:
+            if not ticked and self.link.try_tick() is not None:
+                ticked = True
                 self.t = self.link.tick_us * 1e-6
-                self._ingest(self.link.take_odometry())
-                if st.heartbeat_wall is None:
-                    self.link.send_timesync_ack(self.link.tick_us)   # run on to the next HEARTBEAT
+            self._ingest(self.link.take_odometry())
             if time.monotonic() > end:
                 raise OffboardError(f"no HEARTBEAT and telemetry from the vehicle on {self.opts.connect} within "
                                     f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
@@ -369,7 +393,8 @@ class OffboardProcess:
         from models.mission import MissionFileError, read_mission
         from .mission_client import MissionClient, MissionError
         client = MissionClient(self.link.mission_connection(), target_system=1, target_component=1,
-                               timeout=self.s.mission_timeout, on_wait=self._tick_nonblocking)
+                               timeout=self.s.mission_timeout, on_wait=self._keepalive_hook(),
+                               on_message=lambda m: None)
         try:
             if self.opts.mission:
                 items = read_mission(self.opts.mission)
@@ -477,15 +502,9 @@ class OffboardProcess:
         tries = 0
         k = 0
         while True:
-            self._wait_tick()
             k += 1
             if self.t_start is None:
                 # pre-stream at the start of the reference, then ask for OFFBOARD (resend on timeout)
-                if k > n_pre and (mode_sent_t is None or self.t - mode_sent_t > self.s.command_timeout):
-                    if tries >= self.s.command_retries:
-                        raise FlightEnded("OFFBOARD was not accepted; the vehicle stays in its mode")
-                    self.link.send_command(MAV_CMD_DO_SET_MODE, 1, 6, 0)
-                    mode_sent_t, tries = self.t, tries + 1
                 ack = st.acks.get(MAV_CMD_DO_SET_MODE)
                 if ack is not None and mode_sent_t is not None:
                     if ack[0] != MAV_RESULT_ACCEPTED:
@@ -494,9 +513,15 @@ class OffboardProcess:
                     self.log.meta["t_start"] = self.t_start
                     self.log.meta["ref_t0"] = self.t_start + self.plan.t0
                     self.event("OFFBOARD: flying the reference")
+                elif k > n_pre and (mode_sent_t is None or self.t - mode_sent_t > self.s.command_timeout):
+                    if tries >= self.s.command_retries:
+                        raise FlightEnded("OFFBOARD was not accepted; the vehicle stays in its mode")
+                    self.link.send_command(MAV_CMD_DO_SET_MODE, 1, 6, 0)
+                    mode_sent_t, tries = self.t, tries + 1
             t_ref = 0.0 if self.t_start is None else self.t - self.t_start
             self._check_mode()
             self.control_step(t_ref, "track" if self.t_start is not None else "ground")
+            self._wait_tick()
             if self.t_start is not None and t_ref >= ref_T:
                 return
 
@@ -554,9 +579,10 @@ class OffboardProcess:
         """Ask for HOLD with this tick's message (no setpoint follows): the vehicle hovers itself."""
         self.event(f"requesting HOLD: {why}")
         self.link.send_command(MAV_CMD_DO_SET_MODE, 1, 4, 3)
-        self.link.send_timesync_ack(self.link.tick_us)
+        self.link.send_timesync_ack(self.link.tick_us)     # this turn's ack: no setpoint
         self._streaming = False
         self._hold_requested = True
+        self._wait_tick()                                   # the next turn, for what follows
 
     # -- the end ---------------------------------------------------------------------------------
     def _land(self) -> int:
@@ -566,10 +592,10 @@ class OffboardProcess:
         self.link.send_command(MAV_CMD_DO_SET_MODE, 1, 4, 3)
         t_end = self.t + self.s.command_timeout * self.s.command_retries
         while MAV_CMD_DO_SET_MODE not in st.acks or st.acks[MAV_CMD_DO_SET_MODE][0] != MAV_RESULT_ACCEPTED:
-            self._wait_tick()
-            self.control_step(self.plan.reference.duration, "hold")
             if self.t > t_end:
                 raise FlightEnded("HOLD was not accepted at the end of the reference")
+            self.control_step(self.plan.reference.duration, "hold")
+            self._wait_tick()
         self._streaming = False
         self.event("HOLD: reference done, landing")
         return self._land_and_wait()
@@ -657,8 +683,9 @@ def configure(p) -> None:
                    help="pymavlink connection string to the vehicle (PX4 offboard convention: listen on 14540)")
     p.add_argument("--mission", metavar="FILE", default=None,
                    help="upload this mission (.plan or QGC WPL .waypoints) first; default: fly the one stored on the vehicle")
-    p.add_argument("--controller", choices=("nominal", "gp-full", "gp-ref"), default="gp-ref",
-                   help="MPC corrections: none, GP at every node, or GP precomputed along the reference (the paper)")
+    p.add_argument("--controller", choices=("auto", "nominal", "gp-full", "gp-ref"), default="auto",
+                   help="MPC corrections: none, GP at every node, or GP precomputed along the reference (the paper); "
+                        "auto: gp-ref with the GP model (--model or the shipped one), nominal without one")
     p.add_argument("--model", metavar="FILE", default=None, help="GP model file (default: the shipped model)")
     p.add_argument("--settings", metavar="FILE", default=None,
                    help="settings TOML ([mpc], [estimator], [offboard]); default offboard/settings/default.toml")

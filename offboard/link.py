@@ -123,7 +123,9 @@ class VehicleLink:
         self.status = VehicleStatus()
         self._drop = float(drop_telemetry)
         self._rng = np.random.default_rng(seed)
-        self._tick_us: int | None = None       # the last tick acted on
+        # the last tick: 0 at the start, as a lockstep SITL starts with t_ack = 0 (its first sync
+        # instant is then the first period)
+        self._tick_us: int = 0
         self._pending: list[Odometry] = []
         self._dropped: list[Odometry] = []           # lost on purpose (drop_telemetry), for the log
         self._mission_queue: deque = deque()         # mission-protocol replies for MissionClient
@@ -232,10 +234,11 @@ class VehicleLink:
         st = self.status
         if mtype == "ODOMETRY":
             t_us = int(msg.time_usec)
-            if st.t_us is None or t_us > st.t_us:
-                st.t_us, st.t = t_us, t_us * 1e-6
             st.telemetry_wall = time.monotonic()
-            dropped = bool(self._drop) and self._rng.random() < self._drop
+            # one draw per new packet only: repeats of an instant (a frozen SITL's keep-alive, sent
+            # on wall-clock time) must not shift the seeded sequence
+            new = st.t_us is None or t_us > st.t_us
+            dropped = bool(self._drop) and new and self._rng.random() < self._drop
             try:
                 odo = decode_odometry(msg)
             except (TypeError, ValueError):
@@ -243,6 +246,8 @@ class VehicleLink:
             if odo is None:
                 st.bad_packets += 1
                 return None
+            if new:
+                st.t_us, st.t = t_us, t_us * 1e-6
             if dropped:
                 st.dropped += 1
                 self._dropped.append(odo)
@@ -295,7 +300,7 @@ class VehicleLink:
         """Non-blocking: the new tick (us) if the telemetry has reached last tick + period, else None."""
         self.poll()
         t_us = self.status.t_us
-        if t_us is not None and (self._tick_us is None or t_us >= self._tick_us + self.period_us):
+        if t_us is not None and t_us >= self._tick_us + self.period_us:
             # ticks on the grid of the period: in lockstep the SITL syncs at t_ack + P, and acks on
             # the grid keep it there whichever packet of a burst was read first (determinism)
             self._tick_us = (int(t_us) // self.period_us) * self.period_us
@@ -321,8 +326,8 @@ class VehicleLink:
                 raise LinkError(f"no telemetry from the vehicle for {timeout:.1f} s")
             if not nudged and now - start > 0.3 * timeout:
                 nudged = True
-                self.send_timesync_ack(self._tick_us if self._tick_us is not None else 0)   # keep-alive
-            if st.sim_now_us is not None and self._tick_us is not None and st.sim_now_us > self._tick_us:
+                self.send_timesync_ack(self._tick_us)   # keep-alive
+            if st.sim_now_us is not None and st.sim_now_us > self._tick_us:
                 # the vehicle's clock is ahead of what we acknowledged: let it run to there
                 self.send_timesync_ack(st.sim_now_us)
                 st.sim_now_us = None
@@ -340,7 +345,7 @@ class VehicleLink:
         return MissionConnection(self)
 
     @property
-    def tick_us(self) -> int | None:
+    def tick_us(self) -> int:
         return self._tick_us
 
     def telemetry_age(self) -> float:

@@ -254,3 +254,33 @@ def test_waits_for_a_ground_station_to_arm(tmp_path):
     finally:
         gcs.close()
     assert "landed and disarmed" in flight.paths["offboard_log"].read_text()
+
+
+def test_hover_in_real_time(tmp_path):
+    """The same process against a SITL running in real time (no lockstep): it paces itself on the
+    telemetry as it arrives."""
+    mission = _mission(tmp_path / "hover.waypoints", [
+        local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -1.5),
+        local_item(1, Cmd.NAV_WAYPOINT, 0.0, 0.0, -1.5, params=(2.0, 0.0, 0.0, math.nan)),
+    ])
+    s = fly(_setup(tmp_path, "rt", mission=mission, controller="nominal", lockstep=False), plot=None)
+    assert s["offboard_exit_code"] == 0, s["events"]
+    assert s["rms_error"] < 0.05
+    _upright_and_down(load_truth(tmp_path / "rt" / "truth.npz"))
+
+
+def test_lockstep_flights_repeat_exactly(tmp_path):
+    """Same seed, same flight: every message lands at a simulated instant that does not depend on
+    wall-clock timing, so two lockstep runs give bit-identical flight and truth logs."""
+    mission = _mission(tmp_path / "m.waypoints", [
+        local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -1.5),
+        local_item(1, Cmd.NAV_WAYPOINT, 1.5, 0.5, -2.0, params=(0.5, 0.0, 0.0, math.nan)),
+    ])
+    runs = [fly(_setup(tmp_path, f"run{i}", mission=mission, controller="nominal", seed=4, drop_telemetry=0.1),
+                plot=None) for i in range(2)]
+    a, b = (np.load(Path(r["out"]) / "flight.npz") for r in runs)
+    for key in ("t", "x_est", "cmd_thrust", "cmd_rates", "x_ref"):
+        assert np.array_equal(a[key], b[key]), key
+    ta, tb = (load_truth(Path(r["out"]) / "truth.npz") for r in runs)
+    n = min(len(ta["t"]), len(tb["t"]))
+    assert np.array_equal(ta["x"][:n], tb["x"][:n])

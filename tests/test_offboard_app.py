@@ -100,6 +100,16 @@ class _Link:
     def send_timesync_ack(self, t_us):
         self.sent.append(("ts", t_us))
 
+    def wait_tick(self, timeout):
+        self.tick_us += 20_000
+        return self.tick_us, []
+
+    def take_dropped(self):
+        return []
+
+    def heartbeat_if_due(self, t_us):
+        pass
+
 
 class _MPC:
     """Good solves until fail_from, then failures (NaN output, as a broken QP gives)."""
