@@ -458,7 +458,7 @@ class Sitl:
             meta = {"vehicle": self.params.name, "fdm": self.args.fdm, "seed": self.args.seed,
                     "noise": self.args.noise, "sensor_rate": self.sensor_rate, "lockstep": self.cfg.lockstep}
             path = self.truth.save(meta)
-            self._log(f"truth log {path} ({len(self.truth.t)} rows)")
+            self._log(f"truth log {path} ({len(self.truth)} rows)")
         self._log("stopped: " + self.stats())
         for ep in self.links:
             ep.close()

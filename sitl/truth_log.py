@@ -15,6 +15,10 @@ import numpy as np
 SCHEMA_VERSION = 1
 
 
+BLOCK_ROWS = 4096   # rows per preallocated block: hours of logging stay compact (~190 B a row)
+COLUMNS = 13 + 4 + 1 + 3 + 1 + 1 + 1   # t, x, rotor_speed, cmd_thrust, cmd_rates, mode, armed
+
+
 class TruthLog:
     def __init__(self, path: str | Path, every_ticks: int = 1):
         self.path = Path(path)
@@ -24,14 +28,12 @@ class TruthLog:
             raise ValueError(f"--truth-log {path}: directory {self.path.parent} does not exist")
         self.every = max(1, int(every_ticks))
         self._n = 0
-        self.t: list[float] = []
-        self.x: list[np.ndarray] = []
-        self.rotor_speed: list[np.ndarray] = []
-        self.cmd_thrust: list[float] = []
-        self.cmd_rates: list[tuple[float, float, float]] = []
-        self.mode: list[int] = []
-        self.armed: list[bool] = []
+        self._blocks: list[np.ndarray] = []
+        self._rows = 0                    # rows kept
         self.events: list[dict] = []
+
+    def __len__(self) -> int:
+        return self._rows
 
     def tick(self, t: float, truth, thrust: float, rates, mode: int, armed: bool) -> None:
         """Called every sensor tick; keeps every `every`-th."""
@@ -39,33 +41,33 @@ class TruthLog:
         self._n += 1
         if n % self.every:
             return
-        self.t.append(t)
-        self.x.append(truth.x)
-        self.rotor_speed.append(truth.rotor_speed)
-        self.cmd_thrust.append(float(thrust))
-        self.cmd_rates.append(tuple(rates))
-        self.mode.append(int(mode))
-        self.armed.append(bool(armed))
+        i = self._rows % BLOCK_ROWS
+        if i == 0:
+            self._blocks.append(np.empty((BLOCK_ROWS, COLUMNS)))
+        row = self._blocks[-1][i]
+        row[0] = t
+        row[1:14] = truth.x
+        row[14:18] = truth.rotor_speed
+        row[18] = thrust
+        row[19:22] = rates
+        row[22] = mode          # custom_mode < 2**32: exact in a float64
+        row[23] = 1.0 if armed else 0.0
+        self._rows += 1
 
     def event(self, t: float, text: str) -> None:
         self.events.append({"t": round(float(t), 6), "text": text})
 
+    def columns(self) -> dict[str, np.ndarray]:
+        a = np.concatenate(self._blocks)[: self._rows] if self._blocks else np.empty((0, COLUMNS))
+        return {"t": a[:, 0].copy(), "x": a[:, 1:14].copy(), "rotor_speed": a[:, 14:18].copy(),
+                "cmd_thrust": a[:, 18].copy(), "cmd_rates": a[:, 19:22].copy(),
+                "mode": a[:, 22].astype(np.uint32), "armed": a[:, 23] > 0.5}
+
     def save(self, meta: dict | None = None) -> Path:
-        n = len(self.t)
         tmp = self.path.with_name(self.path.name + ".tmp.npz")
         with open(tmp, "wb") as fh:
-            np.savez(
-                fh,
-                t=np.asarray(self.t, dtype=float),
-                x=np.asarray(self.x, dtype=float).reshape(n, 13),
-                rotor_speed=np.asarray(self.rotor_speed, dtype=float).reshape(n, 4),
-                cmd_thrust=np.asarray(self.cmd_thrust, dtype=float),
-                cmd_rates=np.asarray(self.cmd_rates, dtype=float).reshape(n, 3),
-                mode=np.asarray(self.mode, dtype=np.uint32),
-                armed=np.asarray(self.armed, dtype=bool),
-                events=np.array(json.dumps(self.events)),
-                meta=np.array(json.dumps({"schema": SCHEMA_VERSION, **(meta or {})}, sort_keys=True)),
-            )
+            np.savez(fh, **self.columns(), events=np.array(json.dumps(self.events)),
+                     meta=np.array(json.dumps({"schema": SCHEMA_VERSION, **(meta or {})}, sort_keys=True)))
         os.replace(tmp, self.path)
         return self.path
 

@@ -313,3 +313,23 @@ def test_hold_stays_put_in_steady_wind():
     target = r.v.hold.p.copy()
     r.step(10.0)
     assert np.linalg.norm(r.sim.x[:3] - target) < 0.1      # the integral takes the drag out
+
+
+def test_truth_log_round_trip_across_blocks(tmp_path):
+    from types import SimpleNamespace
+    from sitl.truth_log import BLOCK_ROWS, TruthLog, load_truth_log
+    log = TruthLog(tmp_path / "t.npz", every_ticks=2)
+    n_ticks = 2 * BLOCK_ROWS + 11
+    for k in range(n_ticks):
+        truth = SimpleNamespace(x=np.full(13, float(k)), rotor_speed=np.full(4, -float(k)))
+        log.tick(k * 0.01, truth, 0.5 * k, (k, -k, 2 * k), custom_mode(OFFBOARD if k % 3 else HOLD), k % 2 == 0)
+    log.event(0.5, "Armed")
+    d = load_truth_log(log.save({"seed": 3}))
+    kept = np.arange(0, n_ticks, 2)
+    assert len(d["t"]) == len(kept) == len(log)
+    assert np.array_equal(d["x"][:, 5], kept.astype(float)) and np.array_equal(d["rotor_speed"][:, 0], -kept)
+    assert np.array_equal(d["cmd_rates"][:, 2], 2.0 * kept) and d["armed"].all()
+    assert d["mode"].dtype == np.uint32 and d["mode"][1] == custom_mode(OFFBOARD)
+    assert d["events"] == [{"t": 0.5, "text": "Armed"}] and d["meta"]["seed"] == 3
+    with pytest.raises(ValueError):
+        TruthLog(tmp_path / "t.csv")
