@@ -177,6 +177,16 @@ class OffboardProcess:
         self.params: VehicleParams = load_params(opts.params)
         self.mpc_settings, self.est_settings, self.s = read_settings(opts.settings)
         self.residual, self.model_path = load_residual(opts.controller, opts.model)
+        self.upload_items = None
+        if opts.mission:            # read (and check) the file before talking to any vehicle
+            from models.mission import MissionFileError, check_items, read_mission
+            try:
+                self.upload_items = read_mission(opts.mission)
+            except MissionFileError as exc:
+                raise OffboardError(str(exc)) from exc
+            bad = check_items(self.upload_items, 0)
+            if bad is not None:
+                raise OffboardError(f"{opts.mission}: the vehicle would reject it: {bad}")
         self.period = 1.0 / self.mpc_settings.rate
         # the same estimator for every controller (a fair comparison): the known drag law, not the GP
         drag = None
@@ -390,19 +400,15 @@ class OffboardProcess:
         return Home(*st.home)
 
     def _mission(self):
-        from models.mission import MissionFileError, read_mission
         from .mission_client import MissionClient, MissionError
         client = MissionClient(self.link.mission_connection(), target_system=1, target_component=1,
                                timeout=self.s.mission_timeout, on_wait=self._keepalive_hook(),
                                on_message=lambda m: None)
         try:
-            if self.opts.mission:
-                items = read_mission(self.opts.mission)
-                client.upload(items)
-                self.event(f"mission {self.opts.mission} uploaded ({len(items)} items)")
+            if self.upload_items is not None:
+                client.upload(self.upload_items)
+                self.event(f"mission {self.opts.mission} uploaded ({len(self.upload_items)} items)")
             items = client.download()
-        except MissionFileError as exc:
-            raise OffboardError(str(exc)) from exc
         except MissionError as exc:
             raise OffboardError(f"mission transfer failed: {exc}") from exc
         if not items:

@@ -181,3 +181,13 @@ def test_solver_recovers_within_the_bound():
     assert log["fallback"].tolist()[:8] == [0, 0, 0, 1, 2, 3, 0, 0]
     assert any("recovered" in e["text"] for e in proc.log.events)
     assert not any(m[0] == "cmd" for m in proc.link.sent)
+
+
+def test_bad_mission_file_fails_before_any_vehicle(tmp_path):
+    bad = tmp_path / "bad.waypoints"
+    bad.write_text("QGC WPL 110\n0\t1\t3\t16\tnot-a-number\n")
+    for path in (bad, tmp_path / "missing.plan"):
+        out = subprocess.run([sys.executable, "-m", "offboard", "--connect", "udpin:127.0.0.1:1", "--controller",
+                              "nominal", "--mission", str(path)], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2, out.stderr
+        assert str(path.name) in out.stderr and "Traceback" not in out.stderr
