@@ -214,3 +214,29 @@ def test_bench_command_reports_agreement(model, tmp_path, capsys):
     assert main(["bench", "gp", "--model", str(path), "--repeats", "1"]) == 0
     out = capsys.readouterr().out
     assert "max |casadi - batch|" in out and "DISAGREE" not in out
+
+
+def test_shipped_model_loads_and_matches_its_checks():
+    """The default model in models/data/ (regenerate: `quadgp gp-default`)."""
+    from models.gp import default_model_path
+
+    path = default_model_path()
+    model = load_model(path)  # verifies the content hash and the stored checks
+    with np.load(path, allow_pickle=False) as z:
+        cv, cm, cvar = z["check_v"], z["check_mean"], z["check_var"]
+    assert np.abs(model.predict_batch(cv) - cm).max() <= CHECK_TOL
+    assert np.abs(np.array([model.predict(v) for v in cv]) - cm).max() <= CHECK_TOL
+    sym = ca.SX.sym("v", 3)
+    f = ca.Function("f", [sym], [model.casadi(sym)])
+    assert np.abs(np.array([np.array(f(v)).ravel() for v in cv]) - cm).max() <= CHECK_TOL
+    assert np.abs(model.variance_batch(cv) - cvar).max() <= CHECK_TOL
+    assert model.info.params == "hummingbird" and model.info.noise == "paper"
+    assert model.info.n_samples >= 9000 and "gp-default" in model.info.notes
+    # what it learned is rotor drag: along x and y it opposes the body velocity
+    for i in (0, 1):
+        v = np.zeros(3)
+        v[i] = 3.0
+        assert model.predict(v)[i] < model.predict(np.zeros(3))[i] < model.predict(-v)[i]
+    # held-out flights: the issue's bar with the paper's noise (>= 50 % of the label variance)
+    (scores,) = model.info.evaluation.values()
+    assert min(scores["estimate"][:2]) >= 0.5
