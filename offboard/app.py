@@ -326,9 +326,12 @@ class OffboardProcess:
         o = self.opts
         code = 2
         try:
-            self.link = VehicleLink(o.connect, max_collective_thrust=self.params.max_collective_thrust,
-                                    period=self.period, tlog=o.tlog, drop_telemetry=o.drop_telemetry,
-                                    seed=o.seed, on_text=lambda t, text: self.event(text, t))
+            try:
+                self.link = VehicleLink(o.connect, max_collective_thrust=self.params.max_collective_thrust,
+                                        period=self.period, tlog=o.tlog, drop_telemetry=o.drop_telemetry,
+                                        seed=o.seed, on_text=lambda t, text: self.event(text, t))
+            except (LinkError, ValueError, OSError) as exc:
+                raise OffboardError(f"cannot open the link: {exc}") from exc
             self.say(f"listening on {o.connect}; controller {o.controller}"
                      + (f", model {self.model_path}" if self.model_path else ""))
             code = self._fly()

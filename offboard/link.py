@@ -116,7 +116,8 @@ class VehicleLink:
             self.conn = mavutil.mavlink_connection(url, source_system=OWN_SYSID, source_component=OWN_COMPID,
                                                    robust_parsing=True, autoreconnect=False)
         except OSError as exc:
-            raise LinkError(f"cannot open {url!r}: {exc}; is another offboard process using that port?") from exc
+            raise LinkError(f"cannot open {url!r}: {exc}; check the connection string (udpin:HOST:PORT) and that "
+                            "no other process holds that port") from exc
         self.url = url
         self.max_collective_thrust = float(max_collective_thrust)
         self.period_us = int(round(period * 1e6))
