@@ -171,3 +171,12 @@ def test_tlog_holds_both_directions(pair):
             break
         types.append(m.get_type())
     assert {"HEARTBEAT", "ODOMETRY", "SET_ATTITUDE_TARGET", "COMMAND_LONG"} <= set(types)
+    # and the standard tool reads it
+    import shutil
+    import subprocess
+    import sys
+    tool = shutil.which("mavlogdump.py")
+    cmd = [tool] if tool else [sys.executable, "-m", "pymavlink.tools.mavlogdump"]
+    out = subprocess.run(cmd + ["--types", "SET_ATTITUDE_TARGET", str(path)], capture_output=True, text=True,
+                         timeout=60, env=dict(os.environ, MAVLINK20="1"))
+    assert out.returncode == 0 and "SET_ATTITUDE_TARGET" in out.stdout, out.stderr
