@@ -164,6 +164,9 @@ def run(args: argparse.Namespace) -> int:
               f"{t['paper_ms']:>6.3f}ms {ratio:>6.2f} ({t['paper_ms'] / PAPER_MS['nominal']:.2f}) {t['failures']:>5} "
               f"{t['rms_error_m'] * 1e3:>7.1f} {t['mean_error_m'] * 1e3:>8.1f} {t['build_s']:>8.1f}")
     print(f"gp-ref precompute for the whole reference ({r['samples']} samples): {res['gp_ref_precompute_ms']:.2f} ms")
+    if any(t["route"] == "vm" for t in res["controllers"]):
+        print("note: route 'vm' = the QP data ran in CasADi's virtual machine (no working gcc), slower "
+              "than the compiled route; install gcc to measure that")
     m = res["machine"]
     print(f"machine: {m['cpus']} cpus, load average {m['load_average_1min']} (timings share the machine: "
           f"re-run when idle; medians are the robust figure)")
