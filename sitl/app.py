@@ -450,7 +450,8 @@ class Sitl:
         for ep in self.links:
             s = ep.stats
             parts.append(f"{ep.name}: {s.messages} msgs, {s.bad} bad, {s.unknown} unknown, "
-                         f"{s.rejected_unsigned} unsigned/badly signed dropped")
+                         f"{s.rejected_unsigned} unsigned/badly signed dropped, "
+                         f"{s.extra.get('handler_errors', 0)} handler errors")
         return "; ".join(parts)
 
     def close(self) -> None:

@@ -79,9 +79,10 @@ def _malformed(rng: random.Random, frames: list[bytes], i: int) -> bytes:
 
 
 def _stats(stderr: str, link: str) -> dict[str, int]:
-    m = re.search(rf"{link}: (\d+) msgs, (\d+) bad, (\d+) unknown, (\d+) unsigned", stderr)
+    m = re.search(rf"{link}: (\d+) msgs, (\d+) bad, (\d+) unknown, (\d+) unsigned.*?, (\d+) handler errors",
+                  stderr)
     assert m, stderr[-2000:]
-    return dict(zip(("msgs", "bad", "unknown", "unsigned"), map(int, m.groups())))
+    return dict(zip(("msgs", "bad", "unknown", "unsigned", "handler_errors"), map(int, m.groups())))
 
 
 def test_fuzz_both_links_vehicle_keeps_flowing():
@@ -141,6 +142,7 @@ def test_fuzz_both_links_vehicle_keeps_flowing():
         for link in ("offboard", "gcs"):
             s = _stats(err, link)
             assert s["bad"] + s["unknown"] > PACKETS_PER_LINK * 0.4, s    # parsed and counted, not dropped
+            assert s["handler_errors"] == 0, s                          # no message reached a failing handler
         assert "Armed" not in err
     finally:
         off.close()
