@@ -86,3 +86,14 @@ def test_mission_from_the_ground_to_the_ground():
     # ends at rest just above the touch-down point (cutting the motors is the vehicle's landing
     # logic, not the reference's)
     assert np.linalg.norm(r.x_true[-1, 0:3]) < 0.05 and np.linalg.norm(r.x_true[-1, 7:10]) < 0.05
+
+
+def test_gp_ref_with_the_shipped_gp_model(at_8):
+    """The GP behind the same interface as the drag law (models.gp.GPResidual, trained on SITL flights)."""
+    from models.gp import default_model_path, load_model
+    path = default_model_path()
+    if not path.exists():
+        pytest.skip(f"no shipped GP model at {path}")
+    r = fly(MPC(MODEL, controller="gp-ref", residual=load_model(path)), lemniscate(P, 8.0), Simulator(P, noise="off"))
+    assert r.failures == 0 and r.finite
+    assert r.rms_error <= 0.6 * at_8["nominal"].rms_error, r.summary()
