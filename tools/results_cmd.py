@@ -35,7 +35,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out-dir", type=Path, default=REPO / "docs", help="where results.md and the PNGs go")
     parser.add_argument("--backend", choices=list(ex.BACKENDS), default="processes",
                         help="flight backend (see `quadgp table --help`)")
-    parser.add_argument("--model", default=None, help="GP model for gp-full and gp-ref (default: bundled)")
+    parser.add_argument("--gp", choices=("retrain", "shipped"), default="retrain",
+                        help="retrain: collect a data set and train the GP in this run (`quadgp gp-default` "
+                             "into --gp-workdir), then fly with it; shipped: fly models/data/hummingbird_gp.npz "
+                             "(Fig. 4 then needs its data set: runs/gp-default/train.npz or --dataset)")
+    parser.add_argument("--gp-workdir", type=Path, default=REPO / "runs" / "results-gp",
+                        help="where --gp retrain puts its data sets and model (not committed)")
+    parser.add_argument("--gp-samples", type=int, default=10_000, help="training samples for --gp retrain")
+    parser.add_argument("--reuse-gp", action="store_true",
+                        help="with --gp retrain: reuse the model and data set already in --gp-workdir")
+    parser.add_argument("--model", default=None, help="GP model file for gp-full and gp-ref (overrides --gp)")
     parser.add_argument("--model-noisy", default=None, help="GP model for the noisy flights (default: --model)")
     parser.add_argument("--dataset", nargs="*", default=None,
                         help="data set file(s) shown in Fig. 4 (default: the bundled one, if any)")
@@ -146,23 +155,43 @@ def flight_plot(results: list[ex.FlightResult], noise: str, seed: int, path: Pat
     return path
 
 
-def default_gp_files() -> tuple[str | None, list[str]]:
-    """The bundled GP model and data set in models/data/, if there are any."""
-    data = REPO / "models" / "data"
-    models = sorted(str(p) for p in data.glob("*.npz") if "model" in p.name or "gp" in p.name) if data.exists() else []
-    sets = sorted(str(p) for p in data.glob("*.npz") if "data" in p.name and str(p) not in models) if data.exists() else []
-    return (models[0] if models else None), sets[:1]
+def prepare_gp(args: argparse.Namespace) -> str:
+    """Settle the GP model (and Fig. 4's data set) of the run; returns a note for the page.
+
+    Sets ``args.model`` (the file every GP flight uses) and ``args.dataset``.
+    """
+    if args.model:
+        return f"given: `--model {args.model}`"
+    if args.gp == "shipped":
+        from models.gp import default_model_path  # noqa: PLC0415
+        args.model = str(default_model_path())
+        shipped_data = REPO / "runs" / "gp-default" / "train.npz"
+        if not args.dataset and shipped_data.is_file():
+            args.dataset = [str(shipped_data)]
+        return "the shipped model (`quadgp gp-default`)"
+    work = args.gp_workdir
+    model, data = work / "model.npz", work / "train.npz"
+    if not (args.reuse_gp and model.is_file() and data.is_file()):
+        from tools.cli import main  # noqa: PLC0415
+        argv = ["gp-default", "-o", str(model), "--workdir", str(work), "--samples", str(args.gp_samples),
+                "--params", args.params]
+        print("$ quadgp " + " ".join(argv), flush=True)
+        if main(argv) != 0:
+            raise ex.ExperimentError(f"`quadgp {' '.join(argv)}` failed: see its output above")
+        how = f"trained in this run: `quadgp {' '.join(argv)}`"
+    else:
+        how = f"reused from {work} (`--reuse-gp`)"
+    args.model = str(model)
+    args.dataset = args.dataset or [str(data)]
+    return how
 
 
 def gp_figure(args: argparse.Namespace, path: Path) -> tuple[Path | None, str]:
-    model, sets = default_gp_files()
-    model = args.model or model
-    sets = args.dataset or sets
-    if not model or not sets:
-        return None, "no GP model and data set given or bundled in models/data/: pass --model and --dataset"
+    if not args.model or not args.dataset:
+        return None, "no data set for the GP model: pass --dataset FILE (the model's training data)"
     from tools.cli import main  # noqa: PLC0415
-    rc = main(["plot", "gp", model, *sets, "-o", str(path)])
-    return (path if rc == 0 else None), f"`quadgp plot gp {model} {' '.join(sets)}` (exit {rc})"
+    rc = main(["plot", "gp", args.model, *args.dataset, "-o", str(path)])
+    return (path if rc == 0 else None), f"`quadgp plot gp {args.model} {' '.join(args.dataset)}` (exit {rc})"
 
 
 def model_note(model: str | None) -> str:
@@ -253,7 +282,8 @@ def _rel(path: Path | None, out_dir: Path) -> str | None:
 
 
 def page(command: str, machine: dict[str, Any], table: table_cmd.TableReport, sweep: sweep_cmd.SweepReport,
-         figs: dict[str, Path | None], gp_note: str, out_dir: Path, started: str, minutes: float) -> str:
+         figs: dict[str, Path | None], gp_note: str, gp_how: str, out_dir: Path, started: str,
+         minutes: float) -> str:
     pk = ", ".join(f"{k} {v}" for k, v in machine["packages"].items())
     lines = [
         "# quadgp results: reproducing Choo & Kayacan, Table I and Fig. 5",
@@ -278,6 +308,8 @@ def page(command: str, machine: dict[str, Any], table: table_cmd.TableReport, sw
         reference_note(table.results[0].spec.params, table.max_speed) if table.results else "",
         "",
         *models_lines(table.results),
+        f"How the model was made: {gp_how}.",
+        "",
         "## Fig. 4: the GP residual model",
         "",
         f"![Fig. 4]({_rel(figs.get('fig4'), out_dir)})" if figs.get("fig4") else f"Not drawn: {gp_note}.",
@@ -307,6 +339,7 @@ def run(args: argparse.Namespace) -> int:
         else "quadgp results"
     machine = machine_info()
     try:
+        gp_how = "none (synthetic backend)" if args.backend == "synthetic" else prepare_gp(args)
         targs = table_args(args)
         specs = [replace(s, keep_trace=True) for s in table_cmd.build_specs(targs, [targs.max_speed], list(ex.NOISE_LEVELS))]
         table = table_cmd.TableReport(args.max_speed, args.backend, table_cmd.execute(targs, specs, "table"))
@@ -319,7 +352,7 @@ def run(args: argparse.Namespace) -> int:
             "flight": flight_plot(table.results, "paper", 0, args.out_dir / "flight.png")}
     figs["fig4"], gp_note = gp_figure(args, args.out_dir / "fig4_gp.png")
     minutes = (dt.datetime.now(dt.timezone.utc) - started).total_seconds() / 60.0
-    text = page(command, machine, table, sweep, figs, gp_note, args.out_dir,
+    text = page(command, machine, table, sweep, figs, gp_note, gp_how, args.out_dir,
                 started.strftime("%Y-%m-%d %H:%M"), minutes)
     (args.out_dir / "results.md").write_text(text)
     print(f"wrote {args.out_dir / 'results.md'} and its figures")

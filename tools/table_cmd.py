@@ -157,11 +157,11 @@ class TableReport:
         if {"nominal", "gp-ref"} <= have:
             ratio = t["gp-ref"] / t["nominal"]
             out.append(Check("gp-ref median optimisation time <= 1.10 x nominal's", bool(ratio <= 1.10),
-                             f"{t['gp-ref'] * 1e3:.3f} / {t['nominal'] * 1e3:.3f} ms = {ratio:.2f} x"))
+                             f"{t['gp-ref'] * 1e3:.3f} / {t['nominal'] * 1e3:.3f} ms = {ratio:.3f} x"))
         if {"gp-ref", "gp-full"} <= have:
             ratio = t["gp-full"] / t["gp-ref"]
             out.append(Check("gp-full median optimisation time > gp-ref's", bool(ratio > 1.0),
-                             f"{t['gp-full'] * 1e3:.3f} / {t['gp-ref'] * 1e3:.3f} ms = {ratio:.2f} x "
+                             f"{t['gp-full'] * 1e3:.3f} / {t['gp-ref'] * 1e3:.3f} ms = {ratio:.3f} x "
                              f"(paper: {ex.PAPER_OPT_TIME_MS['gp-full'] / ex.PAPER_OPT_TIME_MS['gp-ref']:.2f} x of means)"))
         return out
 
