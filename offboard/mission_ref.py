@@ -18,9 +18,10 @@
    the average never exceeds the largest commanded speed in the window.
 5. p(t) = P(s(t)) by the chain rule (``offboard.flatness.compose``), then differential flatness.
 
-Yaw: "hold" keeps the start yaw (or the waypoints' param4 heading where given, NED degrees),
-"travel" faces the direction of travel (held when slower than 0.3 m/s); smoothed with a wider
-kernel so the yaw rate stays small.
+Yaw, as the items say: a waypoint's param4 (heading, NED degrees) is the yaw to have on arriving
+there; a NaN param4 means "the yaw mode" (PX4): ``yaw_mode="hold"`` keeps the current heading,
+``"travel"`` faces the direction of travel (held when slower than 0.3 m/s). Smoothed with a
+wider kernel so the yaw rate stays small.
 """
 from __future__ import annotations
 
@@ -181,8 +182,8 @@ def _speed_profile(sp, knots, speeds, a_max, a_tan, ds, sampled):
     """Parameter rate ds/dt on a grid of the path parameter (~arc length), rest to rest.
 
     The commanded speeds: a *sampled* run (dense waypoints on a curve, each leg's speed a sample
-    of a smooth profile, as the lemniscate file) is interpolated smoothly (PCHIP through the
-    leg midpoints: C1, no overshoot beyond neighbouring commands) from rest to rest; a sparse run
+    of a smooth profile, as the lemniscate file) is interpolated smoothly (PCHIP of v^2 through
+    the leg midpoints: C1, no overshoot beyond neighbouring commands) from rest to rest; a sparse run
     takes each leg's speed, ramping between leg midpoints no faster than the straight line
     joining them. Then the curvature cap (lateral acceleration <= a_max) and the forward and
     backward passes: tangential acceleration <= a_tan and, with the lateral one, <= a_max.
@@ -193,7 +194,15 @@ def _speed_profile(sp, knots, speeds, a_max, a_tan, ds, sampled):
     speeds = np.asarray(speeds, float)
     mids = 0.5 * (knots[1:] + knots[:-1])
     if sampled:
-        v = PchipInterpolator(np.concatenate([[0.0], mids, [L]]), np.concatenate([[0.0], speeds, [0.0]]))(s)
+        # interpolate v^2, not v: v^2 linear in s near rest is a constant acceleration (v
+        # linear in s would never leave rest: t = integral ds / v diverges)
+        v2 = PchipInterpolator(mids, speeds**2)(s) if len(mids) > 1 else np.full_like(s, speeds[0] ** 2)
+        # from rest to the first leg's midpoint (and from the last one to rest) at constant
+        # acceleration: v^2 linear in s (a PCHIP end slope of zero would make v ~ s there)
+        head, tail = s < mids[0], s > mids[-1]
+        v2[head] = speeds[0] ** 2 * s[head] / mids[0]
+        v2[tail] = speeds[-1] ** 2 * (L - s[tail]) / (L - mids[-1])
+        v = np.sqrt(np.maximum(v2, 0.0))
     else:
         leg = np.clip(np.searchsorted(knots, s, side="right") - 1, 0, len(speeds) - 1)
         v = np.minimum(speeds[leg], np.interp(s, mids, speeds))
@@ -296,15 +305,22 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
         # a waypoint's heading is the yaw to have on arriving there: it is the target of the leg
         # that leads to it (the smoothing then turns the vehicle around the leg's middle)
         yaws = np.full(sd.shape[1], math.nan)
-        if not math.isnan(run.yaw_at[0]):
-            yaws[:] = run.yaw_at[0]
-        for i in range(1, len(knots)):
-            if not math.isnan(run.yaw_at[i]):
-                yaws[sd[0] > 0.5 * (knots[i - 1] + knots[i])] = run.yaw_at[i]
         if opt.yaw_mode == "travel":
+            # NaN headings (PX4: "use the yaw mode") face the direction of travel; a waypoint's
+            # own heading holds over the leg that leads to it
             vel = pd[1]
             moving = np.linalg.norm(vel[:, :2], axis=1) > 0.3
             yaws[moving] = np.arctan2(vel[moving, 1], vel[moving, 0])
+            for i in range(1, len(knots)):
+                if not math.isnan(run.yaw_at[i]):
+                    yaws[(sd[0] > knots[i - 1]) & (sd[0] <= knots[i])] = run.yaw_at[i]
+        else:
+            # hold: NaN keeps the current heading; a heading is held from its leg on
+            if not math.isnan(run.yaw_at[0]):
+                yaws[:] = run.yaw_at[0]
+            for i in range(1, len(knots)):
+                if not math.isnan(run.yaw_at[i]):
+                    yaws[sd[0] > 0.5 * (knots[i - 1] + knots[i])] = run.yaw_at[i]
         pieces.append((pd, list(yaws)))
         n = sd.shape[1]
         segments.append(Segment("run", t0, t0 + (n - 1) * opt.dt, f"{len(pts)} waypoints"))
@@ -361,7 +377,8 @@ def lemniscate_mission(params: VehicleParams, max_speed: float = 11.24, home: Ho
     seg_len = np.linalg.norm(np.diff(dense, axis=0), axis=1).reshape(n, 200).sum(axis=1)
     leg_speed = seg_len / np.diff(t_at)
 
-    def wp(seq, cmd, p, prm=(0.0, 0.0, 0.0, math.nan)):
+    heading = (90.0 - math.degrees(spec.yaw)) % 360.0      # the held ENU yaw as a NED heading
+    def wp(seq, cmd, p, prm=(0.0, 0.0, 0.0, heading)):
         if frame == "local":
             return local_item(seq, cmd, p[1], p[0], -p[2], params=prm)
         lat, lon, alt = enu_to_geodetic(p, home.lat, home.lon, home.alt)

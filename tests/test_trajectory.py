@@ -177,3 +177,17 @@ def test_mission_yaw_modes():
     assert np.abs(ref.x_ref[:, 12]).max() < 3.0    # smoothed: a gentle yaw rate
     y_hold = yaws(from_mission(items, P))
     assert np.abs(y_hold).max() < 1.0
+
+
+def test_lemniscate_mission_says_its_heading():
+    """The file carries the held yaw as each waypoint's heading, so any yaw mode keeps it."""
+    from models import quaternion as quat
+    from offboard.mission_ref import MissionRefOptions
+    items = lemniscate_mission(P, 8.0)
+    wps = [it for it in items if it.command == Cmd.NAV_WAYPOINT]
+    assert all(it.param4 == 90.0 for it in wps)          # NED heading east = ENU yaw 0
+    ref = from_mission(items, P, options=MissionRefOptions(yaw_mode="travel"))
+    run = [s for s in ref.segments if s.kind == "run"][-1]
+    sel = (ref.t > run.t0 + 1.5) & (ref.t < run.t1 - 1.5)
+    yaw = np.array([quat.to_euler(q)[2] for q in ref.x_ref[sel, 3:7]])
+    assert np.abs(yaw).max() < np.radians(1.0)
