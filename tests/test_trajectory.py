@@ -112,6 +112,9 @@ def test_lemniscate_mission_round_trip(tmp_path, suffix, frame):
     assert ref.speed.max() == pytest.approx(11.24, rel=0.03)
     assert np.linalg.norm(ref.x_ref[0, 7:10]) < 1e-6 and np.linalg.norm(ref.x_ref[-1, 7:10]) < 1e-6
     assert ref.x_ref[0, 2] == pytest.approx(0.0, abs=1e-6)     # took off from the ground
+    # and in about the time of the parametric flight (its ramp included): no crawl from rest
+    par = lemniscate(P, 11.24)
+    assert run.t1 - run.t0 == pytest.approx(par.duration - 2 * 1.0, rel=0.15)
     if frame == "local":
         # exact points: the rebuilt body rates stay near the parametric reference's (8.2 rad/s);
         # global positions are quantised to ~1 cm, which the rates show (documented, not tested)
