@@ -5,17 +5,25 @@ checks and the symbolic MPC use the same lines.
 """
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
+
+# casadi is imported only when a symbolic argument arrives: the SITL process uses these functions
+# on numpy arrays and should not pay casadi's import.
 
 
 def _is_sym(*xs) -> bool:
-    return any(isinstance(x, (ca.SX, ca.MX, ca.DM)) for x in xs)
+    return any(type(x).__module__.startswith("casadi") for x in xs)
+
+
+def _ca():
+    import casadi
+
+    return casadi
 
 
 def _stack(items, like):
     if _is_sym(*like):
-        return ca.vertcat(*items)
+        return _ca().vertcat(*items)
     return np.array(items, dtype=float)
 
 
@@ -44,6 +52,7 @@ def rot_matrix(q):
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ]
     if _is_sym(q):
+        ca = _ca()
         return ca.vertcat(*[ca.horzcat(*r) for r in rows])
     return np.array(rows, dtype=float)
 
@@ -52,7 +61,7 @@ def rotate(q, v):
     """q (.) v = q v q^-1: body vector v expressed in the world frame."""
     R = rot_matrix(q)
     if _is_sym(q, v):
-        return ca.mtimes(R, v)
+        return _ca().mtimes(R, v)
     return R @ np.asarray(v, dtype=float)
 
 
@@ -60,7 +69,7 @@ def rotate_inv(q, v):
     """World vector v expressed in the body frame."""
     R = rot_matrix(q)
     if _is_sym(q, v):
-        return ca.mtimes(R.T, v)
+        return _ca().mtimes(R.T, v)
     return R.T @ np.asarray(v, dtype=float)
 
 
@@ -71,7 +80,7 @@ def q_dot(q, w_body):
 
 def normalize(q):
     if _is_sym(q):
-        return q / ca.norm_2(q)
+        return q / _ca().norm_2(q)
     q = np.asarray(q, dtype=float)
     return q / np.linalg.norm(q)
 
