@@ -1,7 +1,8 @@
 """`quadgp bench mpc`: per-step controller time of nominal, gp-full and gp-ref on one lemniscate.
 
 The three controllers fly the same lemniscate reference in the in-process closed loop
-(tools.harness: SITL physics + MPC), one after the other. The per-step time is the whole
+(tools.harness: SITL physics + MPC), each on its own simulator, one control step of each in
+turn, so that the shared machine's load varies alike for the three. The per-step time is the whole
 ``MPC.step``: reference sampling, corrections, QP data (compiled or VM), the HPIPM solve and
 unpacking; median, p95 and max over the flight. The gp-ref precompute (one batched prediction
 along the whole reference, before flight) is timed separately. The paper's figures (Table I,
@@ -33,6 +34,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     g.add_argument("--noise", default="paper", help="sensor noise preset of the simulator ('paper' or 'off')")
     g.add_argument("--seed", type=int, default=0, help="simulator seed")
     g.add_argument("--settings", default=None, help="MPC settings TOML (default offboard/settings/default.toml)")
+    g.add_argument("--sequential", action="store_true",
+                   help="fly the controllers one after the other (warm caches: lower absolute times, but a "
+                        "load burst on the shared machine then hits one controller only) instead of in turn")
 
 
 @dataclass
@@ -76,7 +80,7 @@ def make_residual(name: str, params, seed: int = 0):
 
 
 def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, seed: int,
-              settings_path: str | None, progress: bool = True) -> dict:
+              settings_path: str | None, progress: bool = True, sequential: bool = False) -> dict:
     import numpy as np
 
     from models.dynamics import NominalModel
@@ -84,7 +88,7 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
     from offboard.mpc import MPC, MPCSettings
     from offboard.trajectory import LemniscateSpec, lemniscate
     from sitl.simulator import Simulator
-    from tools.harness import fly
+    from tools.harness import fly, fly_together
 
     params = load_params("hummingbird")
     model = NominalModel(params)
@@ -94,21 +98,28 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
     ref = lemniscate(params, speed, laps_at_peak=laps)
     residual, res_desc = make_residual(residual_name, params, seed)
     out: list[ControllerTiming] = []
-    precompute_ms = None
+    mpcs, builds = [], []
     for c in CONTROLLERS:
         if progress:
-            print(f"  {c}: building and flying {ref.duration:.1f} s ...", flush=True)
+            print(f"  building {c} ...", flush=True)
         t0 = time.perf_counter()
-        mpc = MPC(model, settings, c, None if c == "nominal" else residual)
-        build = time.perf_counter() - t0
-        r = fly(mpc, ref, Simulator(params, noise=noise, seed=seed))
-        if c == "gp-ref":
-            # precompute timed on its own, best of 5 (fly() prepared once already)
-            times = []
-            for _ in range(5):
-                mpc.prepare(ref)
-                times.append(mpc.precompute_time)
-            precompute_ms = 1e3 * min(times)
+        mpcs.append(MPC(model, settings, c, None if c == "nominal" else residual))
+        builds.append(time.perf_counter() - t0)
+    if progress:
+        print(f"  flying the three {'one after the other' if sequential else 'in turn'}, "
+              f"{ref.duration:.1f} s each ...", flush=True)
+    sims = [Simulator(params, noise=noise, seed=seed) for _ in CONTROLLERS]
+    if sequential:
+        results = [fly(m, ref, s) for m, s in zip(mpcs, sims)]
+    else:                                     # in turn, so that the machine's load varies alike
+        results = fly_together(mpcs, ref, sims)
+    gp_ref = mpcs[CONTROLLERS.index("gp-ref")]
+    times = []
+    for _ in range(5):                        # the precompute on its own, best of 5
+        gp_ref.prepare(ref)
+        times.append(gp_ref.precompute_time)
+    precompute_ms = 1e3 * min(times)
+    for c, mpc, r, build in zip(CONTROLLERS, mpcs, results, builds):
         st = 1e3 * r.solve_time
         out.append(ControllerTiming(c, mpc.route, int(st.size), float(np.median(st)), float(np.percentile(st, 95)),
                                     float(st.max()), float(st.mean()), r.failures, r.rms_error, r.mean_error,
@@ -120,6 +131,7 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
                       "peak_speed": float(ref.speed.max())},
         "residual": res_desc,
         "noise": noise,
+        "schedule": "sequential" if sequential else "interleaved",
         "settings": {"nodes": settings.nodes, "horizon": settings.horizon, "rate": settings.rate,
                      "hpipm": dict(settings.hpipm), "compile": settings.compile},
         "controllers": [asdict(t) for t in out],
@@ -143,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         res = bench_mpc(args.speed, args.duration, args.residual, args.noise, args.seed, args.settings,
-                        progress=not args.json)
+                        progress=not args.json, sequential=args.sequential)
     except (MPCError, TrajectoryError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -154,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     r = res["reference"]
     print(f"MPC per-step time on {r['name']} ({r['duration_s']:.1f} s, peak {r['peak_speed']:.2f} m/s), "
-          f"closed loop in the harness, noise {res['noise']}; residual: {res['residual']}")
+          f"closed loop in the harness ({res['schedule']}), noise {res['noise']}; residual: {res['residual']}")
     print(f"{'controller':<9} {'route':<5} {'median':>8} {'p95':>8} {'max':>8} {'paper':>8} {'x nominal':>10} "
           f"{'fails':>6} {'rms mm':>7} {'mean mm':>8} {'build s':>8}")
     nom = res["controllers"][0]["median_ms"]

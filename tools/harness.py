@@ -111,28 +111,55 @@ def fly(mpc: MPC, reference: Reference, sim: Simulator, estimator=None, duration
     ``estimator``: a callable measurements -> x13 (with an optional ``command(cmd)`` method that
     sees every command sent); default :class:`LatestMeasurement`, or :class:`KalmanEstimate`.
     """
-    dt = 1.0 / mpc.settings.rate
-    mpc.prepare(reference)
-    x_start = reference.x_ref[0] if x0 is None else np.asarray(x0, float)
-    sim.reset(x_start)
-    est = estimator or LatestMeasurement(sim.x)
-    n = int(round((reference.duration if duration is None else duration) / dt))
-    rec = _Recorder(n, mpc.N)
-    x_est, t = est([]), 0.0
+    flight = _Flight(mpc, reference, sim, estimator, duration, x0)
+    for k in range(flight.n):
+        flight.step(k)
+    return flight.result()
+
+
+def fly_together(mpcs: list[MPC], reference: Reference, sims: list[Simulator],
+                 duration: float | None = None) -> list[FlightResult]:
+    """Several controllers on the same reference, one control step of each in turn (the order
+    rotating every step): on a shared machine a load burst then hits all of them alike, which
+    makes their timings comparable. Each has its own simulator; the flights do not interact."""
+    flights = [_Flight(m, reference, s, None, duration, None) for m, s in zip(mpcs, sims)]
+    n = flights[0].n
     for k in range(n):
-        t = k * dt
-        cmd = mpc.step(x_est, t)                             # MPC
-        rec.add(k, t, sim.x, cmd)
+        for j in range(len(flights)):
+            flights[(j + k) % len(flights)].step(k)
+    return [f.result() for f in flights]
+
+
+class _Flight:
+    """One closed loop: MPC -> vehicle -> estimator, a control period at a time."""
+
+    def __init__(self, mpc: MPC, reference: Reference, sim: Simulator, estimator, duration, x0):
+        self.mpc, self.reference, self.sim = mpc, reference, sim
+        self.dt = 1.0 / mpc.settings.rate
+        mpc.prepare(reference)
+        sim.reset(reference.x_ref[0] if x0 is None else np.asarray(x0, float))
+        self.est = estimator or LatestMeasurement(sim.x)
+        self.n = int(round((reference.duration if duration is None else duration) / self.dt))
+        self.rec = _Recorder(self.n, mpc.N)
+        self.x_est = self.est([])
+
+    def step(self, k: int) -> None:
+        t = k * self.dt
+        cmd = self.mpc.step(self.x_est, t)                   # MPC
+        self.rec.add(k, t, self.sim.x, cmd)
         if cmd.ok:                                           # a failed solve is recorded, and the
-            sim.set_rate_command(cmd.thrust_collective, cmd.body_rates)   # last good command held
-            if hasattr(est, "command"):
-                est.command(cmd)
-        y = sim.advance(dt)                                  # vehicle
-        x_est = est(y)                                       # estimator
-    return FlightResult(controller=mpc.controller, reference_name=reference.name, t=rec.t,
-                        x_true=rec.x, x_ref=reference.states_at(rec.t), thrust=rec.thrust, rates=rec.rates,
-                        rotors=rec.rotors, solve_time=rec.solve, ok=rec.ok, d=rec.d, d_source=rec.src,
-                        deviation_steps=mpc.deviation_steps, route=mpc.route)
+            self.sim.set_rate_command(cmd.thrust_collective, cmd.body_rates)   # last good command held
+            if hasattr(self.est, "command"):
+                self.est.command(cmd)
+        y = self.sim.advance(self.dt)                        # vehicle
+        self.x_est = self.est(y)                             # estimator
+
+    def result(self) -> FlightResult:
+        rec, mpc = self.rec, self.mpc
+        return FlightResult(controller=mpc.controller, reference_name=self.reference.name, t=rec.t,
+                            x_true=rec.x, x_ref=self.reference.states_at(rec.t), thrust=rec.thrust,
+                            rates=rec.rates, rotors=rec.rotors, solve_time=rec.solve, ok=rec.ok, d=rec.d,
+                            d_source=rec.src, deviation_steps=mpc.deviation_steps, route=mpc.route)
 
 
 class _Recorder:
