@@ -13,7 +13,8 @@ The three controllers differ only in the per-node corrections d_k (body-frame ac
   reference, d_1..d_{N-1} come from the previous solution's predicted trajectory instead
   (counted in ``MPC.deviation_steps``);
 - ``gp-full`` (Torrente et al.): the residual's symbolic mean inside the dynamics at nodes
-  1..N-1 (its own compiled QP data), node 0 at the measured state as a parameter.
+  1..N-1, at every RK4 stage (``gp_full_in_stages``; its own compiled QP data), node 0 at the
+  measured state as a parameter.
 
 A failed QP, or a non-finite result, gives ``Command.ok = False`` with the reason in
 ``Command.status``; the caller decides the fallback. Nothing is hidden.
@@ -224,7 +225,6 @@ class MPC:
         for i, mv in enumerate(self._sv_out):
             set_res(i, mv)
         self._sv_run()
-
 
     # Before flight ------------------------------------------------------------------------
     def prepare(self, reference: Reference) -> None:
