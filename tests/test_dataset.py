@@ -130,6 +130,7 @@ def test_train_and_plot_commands_recover_the_drag(tmp_path):
     png = tmp_path / "fig4.png"
     assert main(["plot", "gp", str(out), str(path), "-o", str(png)]) == 0
     assert png.stat().st_size > 10_000
+    assert main(["plot", "gp", str(out), "-o", str(tmp_path / "own.png")]) == 0  # from the model alone
 
 
 def test_flight_log_adapter_selects_tracking_steps_and_matches_truth():

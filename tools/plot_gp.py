@@ -7,7 +7,9 @@ import sys
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", metavar="MODEL", help="GP model file (`quadgp train`)")
-    p.add_argument("dataset", metavar="DATASET", nargs="+", help="dataset file(s) to show as data")
+    p.add_argument("dataset", metavar="DATASET", nargs="*",
+                   help="dataset file(s) to show as data (none: the model's own dense-GP training points, "
+                        "the bin medians, which every model file carries)")
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="figure file (.png, .pdf, .svg)")
     p.add_argument("--labels", choices=("estimate", "truth"), default="estimate",
                    help="which labels to scatter: from the offboard estimate or the SITL's truth")
@@ -24,28 +26,36 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         model = load_model(args.model)
-        ds = concatenate([load_dataset(p) for p in args.dataset])
+        ds = concatenate([load_dataset(p) for p in args.dataset]) if args.dataset else None
     except (GPModelError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    src = ds.truth if args.labels == "truth" else ds.est
-    if src is None:
-        print("error: the dataset has no ground truth; use --labels estimate", file=sys.stderr)
-        return 2
-    rng = np.random.default_rng(0)  # the scatter subsample only
-    idx = np.arange(len(ds))
-    if len(idx) > args.max_points:
-        idx = np.sort(rng.choice(idx, args.max_points, replace=False))
+    if ds is not None:
+        src = ds.truth if args.labels == "truth" else ds.est
+        if src is None:
+            print("error: the dataset has no ground truth; use --labels estimate", file=sys.stderr)
+            return 2
+        rng = np.random.default_rng(0)  # the scatter subsample only
+        idx = np.arange(len(ds))
+        if len(idx) > args.max_points:
+            idx = np.sort(rng.choice(idx, args.max_points, replace=False))
     fig, axs = plt.subplots(1, 3, figsize=(15, 4.2))
     for i, ax in enumerate(axs):
-        v, a = src.v_body[idx, i], src.label[idx, i]
+        if ds is not None:
+            v, a = src.v_body[idx, i], src.label[idx, i]
+            what = f"data ({args.labels}, n={len(ds)})"
+        else:
+            n = int(model.dense_count[i])
+            v, a = model.dense_x[i, :n], model.dense_y[i, :n]
+            what = "bin medians (the model's dense-GP points)"
         span = max(float(np.ptp(v)), 1e-3)
         g = np.linspace(v.min() - 0.1 * span, v.max() + 0.1 * span, 400)
         G = np.zeros((len(g), 3))
         G[:, i] = g
         mean = model.predict_batch(G)[:, i]
         sd = np.sqrt(model.variance_batch(G)[:, i])
-        ax.scatter(v, a, s=2, alpha=0.25, color="0.55", rasterized=True, label=f"data ({args.labels}, n={len(ds)})")
+        ax.scatter(v, a, s=2 if ds is not None else 5, alpha=0.25 if ds is not None else 0.6, color="0.55",
+                   rasterized=True, label=what)
         ax.plot(g, model.dense_mean(i, g), color="tab:blue", lw=1.2, ls="--",
                 label=f"dense GP ({model.dense_count[i]} pts)")
         ax.plot(g, mean, color="tab:orange", lw=1.8, label=f"sparse GP ({model.count[i]} inducing)")
