@@ -178,8 +178,8 @@ def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
             time.sleep(0.2)
     truth = load_truth(flight.paths["truth"])
     text = " ".join(e["text"] for e in json.loads(str(np.load(flight.paths["truth"])["events"])))
-    assert "offboard signal lost" in text.lower() or "offboard" in text.lower(), text
-    assert "landing" in text.lower(), text
+    assert "offboard signal lost" in text.lower(), text       # the vehicle's failsafe, not a command
+    assert "failsafe: landing" in text.lower(), text
     _upright_and_down(truth)
     # it came down, it did not fall: vertical speed never beyond 3 m/s downwards
     assert truth["x"][:, 9].min() > -3.0
