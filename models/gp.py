@@ -537,7 +537,10 @@ def load_model(path: str | Path) -> GPResidual:
     fmt = str(data.pop("format", ""))
     if fmt != MODEL_FORMAT:
         raise GPModelError(f"{path}: not a quadgp GP model (format {fmt!r}, expected {MODEL_FORMAT!r})")
-    version = int(data.pop("version", -1))
+    try:
+        version = int(data.pop("version", -1))
+    except (TypeError, ValueError):
+        version = -1
     if version != MODEL_VERSION:
         raise GPModelError(f"{path}: GP model file version {version}, this quadgp reads version "
                            f"{MODEL_VERSION}; {redo}")

@@ -174,6 +174,8 @@ def test_rejects_edited_wrong_version_and_wrong_shape(model, tmp_path):
         load_model(_rewrite(path, tmp_path / "edit.npz", alpha=alpha))
     with pytest.raises(GPModelError, match="version 7.*reads version 1"):
         load_model(_rewrite(path, tmp_path / "v7.npz", version=np.array(7)))
+    with pytest.raises(GPModelError, match="version -1"):
+        load_model(_rewrite(path, tmp_path / "vs.npz", version=np.array("one")))
     with pytest.raises(GPModelError, match="'Z' has shape"):
         load_model(_rewrite(path, tmp_path / "shape.npz", Z=Z[:2]))
     with pytest.raises(GPModelError, match="missing arrays"):
