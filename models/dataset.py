@@ -201,8 +201,12 @@ def load_dataset(path: str | Path) -> Dataset:
         raise DatasetError(f"{path}: not a readable npz dataset ({exc}); re-run `quadgp collect`") from exc
     if str(data.get("format", "")) != DATASET_FORMAT:
         raise DatasetError(f"{path}: not a quadgp GP dataset (format {str(data.get('format', ''))!r})")
-    if int(data.get("version", -1)) != DATASET_VERSION:
-        raise DatasetError(f"{path}: dataset version {int(data.get('version', -1))}, this quadgp reads "
+    try:
+        version = int(data.get("version", -1))
+    except (TypeError, ValueError):
+        version = -1
+    if version != DATASET_VERSION:
+        raise DatasetError(f"{path}: dataset version {version}, this quadgp reads "
                            f"{DATASET_VERSION}; re-run `quadgp collect`")
     try:
         meta = json.loads(str(data["metadata"]))

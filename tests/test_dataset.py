@@ -103,6 +103,9 @@ def test_file_roundtrip_and_errors(tmp_path):
     np.savez(tmp_path / "shape.npz", **data)
     with pytest.raises(DatasetError, match="'label' has shape"):
         load_dataset(tmp_path / "shape.npz")
+    np.savez(tmp_path / "v2.npz", **(data | {"label": back.label, "version": np.array(2)}))
+    with pytest.raises(DatasetError, match="version 2"):
+        load_dataset(tmp_path / "v2.npz")
 
 
 def test_train_and_plot_commands_recover_the_drag(tmp_path):
