@@ -189,3 +189,19 @@ def test_collect_flies_the_real_processes(tmp_path):
     assert np.abs(ds.est.v_body - ds.truth.v_body).max() < 0.05
     for i in range(3):
         assert np.corrcoef(ds.est.label[:, i], ds.truth.label[:, i])[0, 1] > 0.8
+
+
+def test_collect_in_process_backend(tmp_path):
+    """--backend harness: the same simulator, filter and MPC in one process, same file format."""
+    from tools.cli import main
+
+    out = tmp_path / "h.npz"
+    rc = main(["collect", "-o", str(out), "--backend", "harness", "--plan", "lemniscate:4", "--laps-at-peak", "0.5",
+               "--samples", "50", "--max-flights", "1", "--noise", "off", "--seed", "2"])
+    assert rc == 0
+    ds = load_dataset(out)
+    assert ds.metadata["backend"] == "harness" and len(ds) > 200
+    assert np.abs(ds.truth.v_body[:, :2]).max() > 2.0
+    assert np.abs(ds.est.v_body - ds.truth.v_body).max() < 0.05
+    for i in range(2):
+        assert np.corrcoef(ds.est.label[:, i], ds.truth.label[:, i])[0, 1] > 0.8

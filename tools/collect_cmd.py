@@ -3,7 +3,9 @@ write the GP training data (eq. 8 labels from the offboard estimate, the SITL's 
 
 Each flight is two real processes, as on a vehicle and its companion computer: `python -m sitl
 --lockstep --truth-log ...` and `python -m offboard --controller nominal --mission ... --arm
---log ...`, on free UDP ports. Lockstep makes a flight a function of its seed. Flights are flown
+--log ...`, on free UDP ports. Lockstep makes a flight a function of its seed. For quick
+development `--backend harness` flies the same simulator, Kalman filter and MPC in this process
+(tools.harness: no MAVLink, no take-off; the MPC's own node-0 rotor thrusts for the labels). Flights are flown
 from a plan (default: the paper's lemniscate ramped up to 11.24 m/s at the crossing, i.e. about
 8 m/s along each axis, and back to rest, alternating with random point-to-point flights as
 uzh-rpg/data_driven_mpc collects) until the data set holds `--samples` samples.
@@ -66,6 +68,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-logs", metavar="DIR", default=None,
                    help="keep each flight's mission, flight log and truth log here (default: a temp dir)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall seconds allowed per flight")
+    p.add_argument("--backend", choices=("processes", "harness"), default="processes",
+                   help="the real SITL + offboard processes, or the in-process harness (development)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -170,6 +174,45 @@ def fly_once(mission: Path, flog: Path, truth: Path, args, seed: int, controller
 
 
 # --------------------------------------------------------------------------------------------
+# one flight in this process (tools.harness), for development
+# --------------------------------------------------------------------------------------------
+def fly_harness(item: FlightPlanItem, args, seed: int, flight: int, nominal):
+    """The same simulator, Kalman filter and MPC without the links; starts hovering at the
+    reference's start (no take-off). Samples as from the processes, labels from the filter."""
+    import numpy as np
+
+    from models.dataset import samples_from_log
+    from models.mission import Home
+    from offboard.mpc import MPC
+    from offboard.trajectory import from_mission, lemniscate
+    from sitl.simulator import Simulator
+    from tools import harness
+
+    params = nominal.params
+    if item.kind == "lemniscate":
+        ref = lemniscate(params, item.speed, laps_at_peak=args.laps_at_peak)
+    else:
+        items = [it for it in random_mission(params, args.random_waypoints, item.speed, seed) if it.seq > 0]
+        ref = from_mission(items, params, Home(0.0, 0.0, 0.0), start=[0.0, 0.0, 2.5])
+
+    class Recording(harness.KalmanEstimate):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.log = []
+
+        def __call__(self, measurements):
+            x = super().__call__(measurements)
+            self.log.append(np.array(x))
+            return x
+
+    est = Recording(params, ref.x_ref[0])
+    sim = Simulator(params, noise=args.noise, seed=seed)
+    res = harness.fly(MPC(nominal, controller="nominal"), ref, sim, estimator=est)
+    x_est = np.array(est.log[: len(res.t)])  # log[k] is the estimate the MPC got at step k
+    return samples_from_log(nominal, res.t, x_est, res.rotors, x_true=res.x_true, valid=res.ok, flight=flight)
+
+
+# --------------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
@@ -205,11 +248,14 @@ def run(args: argparse.Namespace) -> int:
             stem = logdir / f"flight{i:03d}_{item.kind}"
             mission = stem.with_suffix(".waypoints")
             flog, truth = Path(f"{stem}_log.npz"), Path(f"{stem}_truth.npz")
-            write_flight_mission(item, args, seed, mission)
             bar.set_postfix_str(f"flight {i}: {item.kind} {item.speed:g} m/s")
             try:
-                fly_once(mission, flog, truth, args, seed)
-                ds = dataset_from_logs(nominal, load_flight_log(flog), load_truth_log(truth), flight=i)
+                if args.backend == "harness":
+                    ds = fly_harness(item, args, seed, i, nominal)
+                else:
+                    write_flight_mission(item, args, seed, mission)
+                    fly_once(mission, flog, truth, args, seed)
+                    ds = dataset_from_logs(nominal, load_flight_log(flog), load_truth_log(truth), flight=i)
             except (RuntimeError, FlightLogError, ValueError, OSError) as exc:
                 print(f"\nerror: flight {i} ({item.kind} {item.speed:g} m/s, seed {seed}) failed: {exc}",
                       file=sys.stderr)
@@ -226,8 +272,10 @@ def run(args: argparse.Namespace) -> int:
     if n < args.samples:
         print(f"warning: only {n} samples after {len(parts)} flights (--max-flights {args.max_flights})",
               file=sys.stderr)
-    meta = {"params": args.params, "noise": args.noise, "source": "quadgp collect (sitl + offboard processes, "
-            "lockstep, nominal MPC)", "plan": args.plan, "seed": args.seed, "flights": flown,
+    source = ("sitl + offboard processes, lockstep" if args.backend == "processes"
+              else "in-process harness (development)")
+    meta = {"params": args.params, "noise": args.noise, "source": f"quadgp collect ({source}, nominal MPC)",
+            "backend": args.backend, "plan": args.plan, "seed": args.seed, "flights": flown,
             "laps_at_peak": args.laps_at_peak, "random_waypoints": args.random_waypoints,
             "wall_time_s": round(time.time() - started, 1)}
     ds = concatenate(parts, meta)
