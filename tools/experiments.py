@@ -433,7 +433,7 @@ class Stat:
 
 
 METRICS = ("rms_error", "mean_error", "max_error", "rms_error_xy", "mean_error_xy", "peak_speed",
-           "solve_time_median", "solve_time_mean", "solve_time_p95", "solve_time_max")
+           "solve_time_median", "solve_time_mean", "solve_time_p95", "solve_time_max", "solver_failures")
 
 
 @dataclass

@@ -128,6 +128,13 @@ class TableReport:
         times = [t for r in self.results if r.ok and r.spec.controller == controller for t in r.solve_times]
         return ex.solve_time_stats(times)
 
+    def step_time(self, controller: str) -> str:
+        """Median of the flights' whole control-step times (estimate + corrections + solve + send),
+        where the backend measures it (processes)."""
+        v = [r.extra["step_time_median_ms"] for r in self.results
+             if r.ok and r.spec.controller == controller and "step_time_median_ms" in r.extra]
+        return f"{np.median(v):.3f}" if v else "–"
+
     @property
     def controllers(self) -> list[str]:
         return [c for c in ex.CONTROLLERS if any(r.spec.controller == c for r in self.results)]
@@ -179,8 +186,8 @@ class TableReport:
             f"Tracking error on the lemniscate to {self.max_speed:g} m/s ({spread}; backend `{self.backend}`).",
             "",
             "| noise σ | controller | RMS [mm] (ours) | mean Eucl. [mm] (ours) | paper \"RMSE\" [mm] "
-            "| %↓ RMS (ours) | %↓ mean Eucl. (ours) | %↓ (paper) | RMS xy [mm] | peak speed [m/s] | failed |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| %↓ RMS (ours) | %↓ mean Eucl. (ours) | %↓ (paper) | RMS xy [mm] | peak speed [m/s] | failed solves | failed flights |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for noise in self.noises:
             for c in self.controllers:
@@ -196,23 +203,24 @@ class TableReport:
                     f"| {NOISE_TITLES[noise]} | {c} ({ex.PAPER_NAMES[c]}) | {g.stats['rms_error'].fmt(1e3)} "
                     f"| {g.stats['mean_error'].fmt(1e3)} | {ex.PAPER_RMSE_MM[noise][c]:.1f} | {red} | {red_m} "
                     f"| {paper_red} | {g.stats['rms_error_xy'].fmt(1e3)} | {g.stats['peak_speed'].fmt(digits=2)} "
-                    f"| {g.n_failed} |")
+                    f"| {g.stats['solver_failures'].fmt(digits=0)} | {g.n_failed} |")
         return lines
 
     def _timing_table(self) -> list[str]:
         lines = [
             "Optimisation time per MPC step, over every step of every flight above (one run):",
             "",
-            "| controller | median [ms] | mean [ms] | p95 [ms] | max [ms] | median / nominal | paper mean [ms] | paper / nominal |",
-            "|---|---|---|---|---|---|---|---|",
+            "| controller | median [ms] | mean [ms] | p95 [ms] | max [ms] | median / nominal | paper mean [ms] "
+            "| paper / nominal | control step median [ms] |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         base = self.timing("nominal")["median"] if "nominal" in self.controllers else float("nan")
         for c in self.controllers:
             t = self.timing(c)
             lines.append(
                 f"| {c} ({ex.PAPER_NAMES[c]}) | {t['median'] * 1e3:.3f} | {t['mean'] * 1e3:.3f} | {t['p95'] * 1e3:.3f} "
-                f"| {t['max'] * 1e3:.3f} | {t['median'] / base:.2f} | {ex.PAPER_OPT_TIME_MS[c]:.3f} "
-                f"| {ex.PAPER_OPT_TIME_MS[c] / ex.PAPER_OPT_TIME_MS['nominal']:.2f} |")
+                f"| {t['max'] * 1e3:.3f} | {t['median'] / base:.3f} | {ex.PAPER_OPT_TIME_MS[c]:.3f} "
+                f"| {ex.PAPER_OPT_TIME_MS[c] / ex.PAPER_OPT_TIME_MS['nominal']:.2f} | {self.step_time(c)} |")
         return lines
 
     def _check_lines(self) -> list[str]:
