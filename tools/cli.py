@@ -16,7 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before anything imports pymavlink's m
 # name -> (module, one-line help). Add a subcommand by adding a line here and a module.
 COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.sim_cmd", "fly the SITL physics + rate controller: take-off, hover, steps, landing; print a summary"),
-    "bench": ("tools.bench", "measure speeds: `bench physics` (native and JSBSim physics + rate controller steps/s)"),
+    "bench": ("tools.bench", "measure speeds: `bench physics` (native and JSBSim physics + rate controller steps/s), `bench gp`, `bench mpc` (per-step time of nominal, gp-full, gp-ref)"),
     "table": ("tools.table_cmd", "reproduce the paper's Table I (errors and optimisation times, ours beside the paper's)"),
     "sweep": ("tools.sweep_cmd", "reproduce the paper's Fig. 5 (error vs peak speed; local pool or Ray)"),
     "results": ("tools.results_cmd", "regenerate docs/results.md and its figures (table, Fig. 4, Fig. 5, a flight)"),
