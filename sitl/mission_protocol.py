@@ -73,7 +73,7 @@ class _Completed:
 
 class MissionServer:
     def __init__(self, sysid: int = 1, compid: int = 1, clock: Callable[[], float] = time.monotonic,
-                 max_items: int = 500, on_change: Callable[[int], None] | None = None,
+                 max_items: int = 2000, on_change: Callable[[int], None] | None = None,
                  on_set_current: Callable[[int], None] | None = None, item_timeout: float = 0.25,
                  max_retries: int = 5, download_timeout: float = 5.0, statustext: bool = True):
         self.sysid, self.compid = int(sysid), int(compid)
