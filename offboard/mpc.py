@@ -22,6 +22,7 @@ A failed QP, or a non-finite result, gives ``Command.ok = False`` with the reaso
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -61,7 +62,7 @@ class MPCSettings:
     gp_full_in_stages: bool = True
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
-    hpipm: dict = field(default_factory=lambda: {"mode": "speed_abs", "iter_max": 50})
+    hpipm: dict = field(default_factory=lambda: {"mode": "speed_abs", "mu0": 0.1, "iter_max": 50})
 
     @property
     def dt(self) -> float:
@@ -183,8 +184,11 @@ class MPC:
         solution again), so they are re-bound before every solve (_solve). Fusing both into one
         MX function, the other fast route, segfaults with this build.
         """
-        L = self.layout
-        self.w = np.zeros(L.nw)
+        L, N = self.layout, self.N
+        # w lives in a padded buffer of N+1 rows [x_k, u_k] (the last u is padding): the
+        # shifted warm start is then one matrix product on a view, with no stacking per step
+        self._wpad = np.zeros((N + 1) * (NX + NU))
+        self.w = self._wpad[:L.nw]
         self.p = np.zeros(L.np_)
         f = self.compiled.function
         self.g = np.zeros(L.nw)
@@ -192,10 +196,14 @@ class MPC:
         self.b = np.zeros(L.nc)
         self.lbx = np.zeros(L.nw)
         self.ubx = np.zeros(L.nw)
+        # gp-full's function also returns the residual at the nodes 1..N-1 of the iterate (the
+        # values its dynamics use, shared subexpressions): the reported corrections cost nothing
+        self._d_sym = np.zeros(ND * (N - 1)) if f.n_out() > 5 else None
         self._qp_buf, self._qp_run = f.buffer()
         for i, arr in enumerate((self.w, self.p)):
             self._qp_buf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate((self.g, self.a, self.b, self.lbx, self.ubx)):
+        outs = (self.g, self.a, self.b, self.lbx, self.ubx) + ((self._d_sym,) if self._d_sym is not None else ())
+        for i, arr in enumerate(outs):
             self._qp_buf.set_res(i, memoryview(arr))
         self.h = np.asarray(H.nonzeros(), float)
         self.dw = np.zeros(L.nw)
@@ -207,16 +215,18 @@ class MPC:
         self._sv_buf, self._sv_run = self.solver.buffer()
         for i, arr in enumerate(self._sv_in):
             self._sv_buf.set_arg(i, memoryview(arr))
-        o_u = NX * (self.N + 1)
-        self._p_x = slice(0, o_u)
-        self._p_u = slice(o_u, o_u + NU * self.N)
-        self._p_d = slice(o_u + NU * self.N, o_u + NU * self.N + ND * self.N)
-        # views of w: rows [x_k, u_k] for k < N, and x_N
-        self._W = self.w[:(NX + NU) * self.N].reshape(self.N, NX + NU)
-        self._XN = self.w[(NX + NU) * self.N:]
-        self._Z = np.zeros((self.N + 1, NX + NU))
+        o_u = NX * (N + 1)
+        o_d = o_u + NU * N
+        # views of p and w written in place each step
+        self._p_xr = self.p[:o_u].reshape(N + 1, NX)
+        self._p_ur = self.p[o_u:o_d].reshape(N, NU)
+        self._p_dr = self.p[o_d:o_d + ND * N].reshape(N, ND)
+        self._Z = self._wpad.reshape(N + 1, NX + NU)
+        self._W = self._Z[:N]
+        self._XN = self.w[(NX + NU) * N:]
+        self._Zs = np.empty_like(self._Z)
+        self._rows = np.empty((N + 1, NX + NU + ND))
         self._shift: dict[float, np.ndarray] = {}
-        self._d_zero = np.zeros((self.N, ND))
         self._dev2 = self.settings.gp_ref_deviation ** 2
 
     def _solve(self) -> None:
@@ -243,6 +253,10 @@ class MPC:
         self._t0, self._inv_dt = float(ref.t[0]), 1.0 / ref.dt
         self._node_offsets = self.dt * np.arange(self.N + 1) * self._inv_dt
         self._f_max, self._i_max = float(ref.t.size - 1), ref.t.size - 2
+        # node spacing a whole number of grid steps (0.1 s on 0.01 s): the node rows are strided
+        # views of the table and one blend weight serves all of them
+        stride = self.dt * self._inv_dt
+        self._stride = int(round(stride)) if abs(stride - round(stride)) < 1e-9 and stride >= 1 else 0
         self.reset()
 
     def reset(self) -> None:
@@ -255,23 +269,22 @@ class MPC:
             raise MPCError("call MPC.prepare(reference) before step()")
         t_start = time.perf_counter()
         N = self.N
-        x0 = np.array(x_est, dtype=float)
         rows = self._sample(t)                   # (N+1, 20): x_ref | u_ref | d_ref at the nodes
-        xr = rows[:, :NX]
-        if x0[3] * xr[0, 3] + x0[4] * xr[0, 4] + x0[5] * xr[0, 5] + x0[6] * xr[0, 6] < 0:
-            x0[3:7] = -x0[3:7]                   # q and -q are one attitude: take the reference's sign
         self._warm_start(t, rows)
-        self._W[0, :NX] = x0
-        d, source = self._corrections(x0, rows, t)
-        self.p[self._p_x] = xr.ravel()
-        self.p[self._p_u] = rows[:N, NX:NX + NU].ravel()
-        self.p[self._p_d] = d.ravel()
+        x0 = self._W[0, :NX]                     # the iterate's x_0 is the estimate (a view of w)
+        x0[:] = x_est
+        q0, qr = x0[3:7], rows[0, 3:7]
+        if q0[0] * qr[0] + q0[1] * qr[1] + q0[2] * qr[2] + q0[3] * qr[3] < 0:
+            q0 *= -1.0                           # q and -q are one attitude: take the reference's sign
+        self._p_xr[:] = rows[:, :NX]
+        self._p_ur[:] = rows[:N, NX:NX + NU]
+        source = self._corrections(x0, rows)
         status = "ok"
         try:
             self._solve()
         except RuntimeError as exc:
             status = f"QP failed: {str(exc).splitlines()[-1][:120]}"
-        if status == "ok" and not np.all(np.isfinite(self.dw)):
+        if status == "ok" and not np.isfinite(self.dw).all():
             status = "QP returned non-finite values"
         ok = status == "ok"
         if ok:
@@ -281,28 +294,39 @@ class MPC:
             self._t_last = None                    # next step restarts from the reference
         u0 = self._W[0, NX:].copy()
         rates = (self._W[1, 10:13] if N > 1 else self._XN[10:13]).copy()
-        if not (np.all(np.isfinite(u0)) and np.all(np.isfinite(rates))):
+        thrust = float(u0.sum())
+        if not math.isfinite(thrust + float(rates.sum())):   # NaN and inf propagate through sums
             ok, status = False, status if status != "ok" else "non-finite command"
+        d = self._p_dr.copy()
+        if self._d_sym is not None:              # gp-full: the residual its dynamics used
+            d[1:] = self._d_sym.reshape(N - 1, ND)
         self.steps += 1
-        cmd = Command(t=t, thrust_collective=float(u0.sum()), body_rates=rates, rotor_thrusts=u0, ok=ok,
-                      status=status, solve_time=time.perf_counter() - t_start, d=d, d_source=source)
-        if self.controller == "gp-full" and ok:       # report the symbolic corrections (not timed)
-            Xn = self._W[1:N, :NX]
-            cmd.d = np.vstack([d[:1], self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10]))])
-        return cmd
+        return Command(t=t, thrust_collective=thrust, body_rates=rates, rotor_thrusts=u0, ok=ok,
+                       status=status, solve_time=time.perf_counter() - t_start, d=d, d_source=source)
 
     def _sample(self, t: float) -> np.ndarray:
         """Reference rows (x, u, d) at the node times t + k dt, linear on the uniform grid."""
-        f = (t - self._t0) * self._inv_dt + self._node_offsets
-        np.clip(f, 0.0, self._f_max, out=f)
-        i = f.astype(int)
-        np.minimum(i, self._i_max, out=i)
-        a = (f - i)[:, None]
-        T = self._table
-        rows = T[i] * (1.0 - a) + T[i + 1] * a
-        q = rows[:, 3:7]
-        q /= np.sqrt((q * q).sum(axis=1))[:, None]
-        return rows
+        T, R = self._table, self._rows
+        f0 = (t - self._t0) * self._inv_dt
+        i0 = int(f0)
+        span = self._stride * self.N
+        if self._stride and f0 >= 0.0 and i0 + span + 1 <= self._f_max:
+            a = f0 - i0
+            lo = T[i0:i0 + span + 1:self._stride]
+            np.subtract(T[i0 + 1:i0 + span + 2:self._stride], lo, out=R)
+            R *= a
+            R += lo
+        else:                                    # the ends of the reference: clipped, held
+            f = f0 + self._node_offsets
+            np.clip(f, 0.0, self._f_max, out=f)
+            i = f.astype(int)
+            np.minimum(i, self._i_max, out=i)
+            a = (f - i)[:, None]
+            np.multiply(T[i], 1.0 - a, out=R)
+            R += T[i + 1] * a
+        q = R[:, 3:7]
+        q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+        return R
 
     def _warm_start(self, t: float, rows: np.ndarray) -> None:
         """Shift the previous solution by the elapsed time; start from the reference if there is none.
@@ -310,43 +334,38 @@ class MPC:
         Node k of the new guess is the old solution interpolated at k + elapsed/dt (held at the
         last node); the interpolation matrix is cached per elapsed time (50 Hz: always the same).
         """
-        N = self.N
-        Z = self._Z
+        N, Z = self.N, self._Z
         if self._t_last is None or not (0.0 <= t - self._t_last < self.settings.horizon):
-            Z[:, :NX + NU] = rows[:, :NX + NU]
+            Z[:] = rows[:, :NX + NU]
         else:
-            Z[:N] = self._W
-            Z[N, :NX] = self._XN
-            Z[N, NX:] = self._W[N - 1, NX:]
             key = round((t - self._t_last) / self.dt, 9)
             M = self._shift.get(key)
             if M is None:
                 M = self._shift[key] = _shift_matrix(N, key)
-            Z[:] = M @ Z
-            q = Z[:, 3:7]
-            q /= np.sqrt((q * q).sum(axis=1))[:, None]
-        self._W[:] = Z[:N]
-        self._XN[:] = Z[N, :NX]
+            Z[N, NX:] = Z[N - 1, NX:]              # the padding row holds the last input
+            np.matmul(M, Z, out=self._Zs)
+            q = self._Zs[:, 3:7]
+            q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+            Z[:] = self._Zs
         self._t_last = t
 
-    def _corrections(self, x0: np.ndarray, rows: np.ndarray, t: float) -> tuple[np.ndarray, str]:
-        N = self.N
+    def _corrections(self, x0: np.ndarray, rows: np.ndarray) -> str:
+        """Write d_0..d_{N-1} into p (nominal: left at zero; gp-full: only d_0 is a parameter)."""
         if self.controller == "nominal":
-            return self._d_zero.copy(), "none"
-        d = np.empty((N, ND))
+            return "none"
+        N, d = self.N, self._p_dr
         d[0] = self.residual.predict(_rotate_inv(x0[3:7], x0[7:10]))
         if self.controller == "gp-full":
-            d[1:] = 0.0                              # unused: the dynamics evaluate the GP themselves
-            return d, "symbolic"
-        e = x0[0:3] - rows[0, 0:3]
-        if e @ e > self._dev2:
+            return "symbolic"                     # d_1.. are the residual inside the dynamics
+        e0, e1, e2 = x0[0] - rows[0, 0], x0[1] - rows[0, 1], x0[2] - rows[0, 2]
+        if e0 * e0 + e1 * e1 + e2 * e2 > self._dev2:
             # off the reference: the table no longer describes where the vehicle will be
             self.deviation_steps += 1
             Xn = self._W[1:N, :NX]
             d[1:] = self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10]))
-            return d, "prediction"
+            return "prediction"
         d[1:] = rows[1:N, NX + NU:]
-        return d, "reference"
+        return "reference"
 
     # Introspection --------------------------------------------------------------------------
     def predicted(self) -> tuple[np.ndarray, np.ndarray]:

@@ -60,12 +60,18 @@ class OCPLayout:
         return np.array([[k * (NX + NU) + NX + i for i in range(NU)] for k in range(self.N)])
 
 
-def rk4_with_residual(model: NominalModel, residual, x, u, dt: float):
+def residual_at(residual, x):
+    """The residual model's correction at a state: d(R(q)^T v), body frame."""
+    return residual.casadi(quat.rotate_inv(x[3:7], x[7:10]))
+
+
+def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None):
     """One RK4 step of the nominal model with d = residual(R(q)^T v) re-evaluated at every stage:
-    the GP inside the dynamics, as Torrente et al.'s ERK integrator has it."""
-    def f(xs):
-        return model.f(xs, u, residual.casadi(quat.rotate_inv(xs[3:7], xs[7:10])))
-    k1 = f(x)
+    the GP inside the dynamics, as Torrente et al.'s ERK integrator has it. ``d_x``: the
+    residual at x already built (the same expression, so it is evaluated once)."""
+    def f(xs, d=None):
+        return model.f(xs, u, residual_at(residual, xs) if d is None else d)
+    k1 = f(x, d_x)
     k2 = f(x + 0.5 * dt * k1)
     k3 = f(x + 0.5 * dt * k2)
     k4 = f(x + dt * k3)
@@ -78,7 +84,9 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
 
     ``residual`` given: gp-full, for k >= 1 the residual of the predicted state inside the
     dynamics: at every RK4 stage (``residual_in_stages``, Torrente et al.) or once at the node
-    and held over the interval (eq. 3's d(x_k)).
+    and held over the interval (eq. 3's d(x_k)). Its function has a sixth output ``d``: the
+    residual at the iterate's nodes 1..N-1 (the node value the dynamics use, the same
+    expression, so reporting it costs no second evaluation).
     """
     L = OCPLayout(N)
     w = ca.SX.sym("w", L.nw)
@@ -90,14 +98,14 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
     ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
     F = model.casadi_rk4(dt)
-    gaps = []
+    gaps, d_nodes = [], []
     for k in range(N):
-        if residual is not None and k >= 1 and residual_in_stages:
-            gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt) - xs[k + 1])
-            continue
-        d = ds[k]
         if residual is not None and k >= 1:
-            d = residual.casadi(quat.rotate_inv(xs[k][3:7], xs[k][7:10]))
+            d_nodes.append(residual_at(residual, xs[k]))
+            if residual_in_stages:
+                gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1]) - xs[k + 1])
+                continue
+        d = d_nodes[-1] if residual is not None and k >= 1 else ds[k]
         gaps.append(F(xs[k], us[k], d) - xs[k + 1])
     G = ca.vertcat(*gaps)
     wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
@@ -112,8 +120,11 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
         hi += [ca.DM.zeros(NX) if k == 0 else inf * ca.DM.ones(NX), model.u_max - us[k]]
     lo.append(-inf * ca.DM.ones(NX))
     hi.append(inf * ca.DM.ones(NX))
-    f = ca.Function("qp_data", [w, p], [g, A, -G, ca.vertcat(*lo), ca.vertcat(*hi)],
-                    ["w", "p"], ["g", "a", "b", "lbx", "ubx"])
+    outs, names = [g, A, -G, ca.vertcat(*lo), ca.vertcat(*hi)], ["g", "a", "b", "lbx", "ubx"]
+    if residual is not None:
+        outs.append(ca.vertcat(*d_nodes))
+        names.append("d")
+    f = ca.Function("qp_data", [w, p], outs, ["w", "p"], names)
     return f, H
 
 

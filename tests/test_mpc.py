@@ -166,3 +166,25 @@ def test_every_step_solves_its_own_qp(nominal):
         if previous is not None:                   # a stale result would repeat the last step
             assert np.abs(nominal.dw - previous).max() > 0.05
         previous = nominal.dw.copy()
+
+
+def test_gp_full_reports_the_residual_its_dynamics_used():
+    """gp-full's corrections come out of the compiled QP data (no batched GP call after the
+    solve): d_0 at the estimate, d_1.. the residual at the nodes of the iterate the QP was built at."""
+    from offboard.mpc import _rotate_inv_batch
+    res = AnalyticDragResidual(P)
+    mpc = MPC(MODEL, controller="gp-full", residual=res)
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    mpc.prepare(ref)
+    x = ref.x_ref[0].copy()
+    x[7:10] = [3.0, -1.0, 0.5]
+    for k in range(3):
+        cmd = mpc.step(x, 0.02 * k)
+        assert cmd.ok and cmd.d_source == "symbolic"
+        w_before = mpc.w - mpc.dw
+        Xn = w_before[:(13 + 4) * mpc.N].reshape(mpc.N, 17)[1:, :13]
+        expected = res.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10]))
+        assert cmd.d[0] == pytest.approx(res.predict(np.array([3.0, -1.0, 0.5])))
+        assert np.abs(cmd.d[1:] - expected).max() < 1e-9
+    # from the second step on the iterate is the shifted solution, which moves: real drag reported
+    assert np.abs(cmd.d[1:]).max() > 0.1
