@@ -17,6 +17,9 @@
    vehicle is at rest before and after), so s(t) and its derivatives up to the 4th are smooth;
    the average never exceeds the largest commanded speed in the window.
 5. p(t) = P(s(t)) by the chain rule (``offboard.flatness.compose``), then differential flatness.
+6. Sparse runs are checked against the vehicle (rotor thrusts in [0, T_max] with a margin, body
+   rates) and slowed down locally where they fail, then rebuilt, until they pass
+   (``from_mission``); a sampled curve keeps its commanded speeds (warned if infeasible).
 
 Yaw, as the items say: a waypoint's param4 (heading, NED degrees) is the yaw to have on arriving
 there; a NaN param4 means "the yaw mode" (PX4): ``yaw_mode="hold"`` keeps the current heading,
@@ -35,7 +38,7 @@ from scipy.interpolate import PchipInterpolator, make_interp_spline, make_lsq_sp
 from models.mission import Cmd, Home, MissionItem, item_position_enu
 from models.params import VehicleParams
 
-from .flatness import FlatTrajectory, compose
+from .flatness import FlatTrajectory, compose, flat_to_state
 from .trajectory import Reference, Segment, TrajectoryError, reference_from_flat
 
 log = logging.getLogger(__name__)
@@ -53,7 +56,11 @@ class MissionRefOptions:
     dt: float = 0.01                 # s, reference grid
     ds: float = 0.01                 # m, speed-profile grid along the path
     path_resolution: float = 0.5     # m, knot spacing of the least-squares path through dense waypoints
-    max_body_rate: float = 10.0      # rad/s the reference may ask of the rate controller (else warned)
+    max_body_rate: float = 10.0      # rad/s the reference may ask of the rate controller
+    thrust_margin: float = 0.02      # share of T_max kept free at both ends of the rotor range
+    stretch_step: float = 0.9        # speed factor per round where a sparse run is infeasible
+    stretch_window: float = 1.0      # m of path either side of an infeasible sample slowed down
+    stretch_iterations: int = 40     # rounds at most (then what is left is clipped and warned)
 
 
 @dataclass
@@ -268,10 +275,131 @@ def _smooth(signal: np.ndarray, dt: float, half_width: float) -> np.ndarray:
     return np.array(out)
 
 
+@dataclass
+class _Piece:
+    """One stretch of the reference: a run's flat outputs on the grid, or a hold."""
+    p_derivs: np.ndarray             # (5, n, 3)
+    yaws: np.ndarray                 # (n,) target yaw, NaN = keep
+    s: np.ndarray | None = None      # (n,) path parameter at each sample (runs)
+    s_grid: np.ndarray | None = None # speed-profile grid (runs)
+    v: np.ndarray | None = None      # the profile's parameter rate on s_grid (before stretching)
+    stretch: np.ndarray | None = None  # multiplier on v where the vehicle's limits need it
+    sparse: bool = True              # a run through sparse waypoints (stretched if infeasible)
+    label: str = ""
+
+
+def _run_piece(run: _Run, opt: MissionRefOptions, a_max: float) -> _Piece:
+    pts = np.array(run.points)
+    sp, knots, sampled = _path_spline(pts, opt.path_resolution)
+    # a sampled curve's own speed changes are the command; a sparse run's are capped
+    a_tan = a_max if sampled else min(a_max, opt.max_accel)
+    s, v = _speed_profile(sp, knots, run.speeds, a_max, a_tan, opt.ds, sampled)
+    piece = _Piece(np.zeros((5, 0, 3)), np.zeros(0), s_grid=s, v=v, stretch=np.ones_like(v),
+                   sparse=not sampled, label=f"{len(pts)} waypoints")
+    piece.spline, piece.knots, piece.run = sp, knots, run
+    _time_piece(piece, opt)
+    return piece
+
+
+def _time_piece(piece: _Piece, opt: MissionRefOptions) -> None:
+    """Time-parametrise the run at its (stretched) speed profile; flat outputs and yaw targets."""
+    sp, knots, run = piece.spline, piece.knots, piece.run
+    sd = _time_parametrise(piece.s_grid, piece.v * piece.stretch, opt.dt, opt.smoothing)
+    path = np.array([sp.derivative(k)(sd[0]) if k else sp(sd[0]) for k in range(5)])
+    pd = compose(path, sd)
+    # a waypoint's heading is the yaw to have on arriving there: it is the target of the leg
+    # that leads to it (the smoothing then turns the vehicle around the leg's middle)
+    yaws = np.full(sd.shape[1], math.nan)
+    if opt.yaw_mode == "travel":
+        # NaN headings (PX4: "use the yaw mode") face the direction of travel; a waypoint's
+        # own heading holds over the leg that leads to it
+        vel = pd[1]
+        moving = np.linalg.norm(vel[:, :2], axis=1) > 0.3
+        yaws[moving] = np.arctan2(vel[moving, 1], vel[moving, 0])
+        for i in range(1, len(knots)):
+            if not math.isnan(run.yaw_at[i]):
+                yaws[(sd[0] > knots[i - 1]) & (sd[0] <= knots[i])] = run.yaw_at[i]
+    else:
+        # hold: NaN keeps the current heading; a heading is held from its leg on
+        if not math.isnan(run.yaw_at[0]):
+            yaws[:] = run.yaw_at[0]
+        for i in range(1, len(knots)):
+            if not math.isnan(run.yaw_at[i]):
+                yaws[sd[0] > 0.5 * (knots[i - 1] + knots[i])] = run.yaw_at[i]
+    piece.p_derivs, piece.yaws, piece.s = pd, yaws, sd[0]
+
+
+def _assemble(pieces: list[_Piece], opt: MissionRefOptions, yaw0: float):
+    """(t, p_derivs, yaw_derivs, segments, start index of each piece)."""
+    segments, starts, t0, k = [], [], 0.0, 0
+    for pc in pieces:
+        n = pc.p_derivs.shape[1]
+        starts.append(k)
+        if pc.s is None:
+            segments.append(Segment("hold", t0, t0 + n * opt.dt))
+        else:
+            segments.append(Segment("run", t0, t0 + (n - 1) * opt.dt, pc.label))
+        t0 += n * opt.dt
+        k += n
+    p_all = np.concatenate([pc.p_derivs for pc in pieces], axis=1)
+    yaw_raw = np.concatenate([pc.yaws for pc in pieces])
+    yaw_raw[0] = yaw0 if math.isnan(yaw_raw[0]) else yaw_raw[0]
+    for i in range(1, len(yaw_raw)):                     # NaN: keep the previous yaw
+        if math.isnan(yaw_raw[i]):
+            yaw_raw[i] = yaw_raw[i - 1]
+    yaw = _smooth(np.unwrap(yaw_raw), opt.dt, opt.yaw_smoothing)
+    t = np.arange(p_all.shape[1]) * opt.dt
+    return t, p_all, yaw, segments, starts
+
+
+def _limit_violations(params: VehicleParams, flat: FlatTrajectory, opt: MissionRefOptions) -> np.ndarray:
+    """Samples whose rotor thrusts leave [m, T_max - m] (m = thrust_margin T_max) or whose body
+    rates exceed max_body_rate."""
+    st = flat_to_state(params, flat)
+    m = opt.thrust_margin * params.max_thrust
+    bad = (st.u.min(axis=1) < m) | (st.u.max(axis=1) > params.max_thrust - m)
+    return bad | (np.abs(st.x[:, 10:13]).max(axis=1) > opt.max_body_rate)
+
+
+def _stretch(pieces: list[_Piece], starts: list[int], bad: np.ndarray, opt: MissionRefOptions) -> bool:
+    """Slow the sparse runs down around their infeasible samples; False if none can be slowed.
+
+    Scaling the speed by k scales the acceleration by ~k^2, the jerk (body rates) by ~k^3 and
+    the snap (angular acceleration, so the rotor-thrust differences) by ~k^4, so a few 10 %
+    steps bring a short overshoot back into range; the window spreads the slowdown over a
+    stretch of path so the profile stays smooth.
+    """
+    changed = False
+    for pc, k0 in zip(pieces, starts):
+        if pc.s is None or not pc.sparse:
+            continue
+        idx = np.flatnonzero(bad[k0:k0 + pc.s.size])
+        if idx.size == 0:
+            continue
+        # a raised-cosine dip around each infeasible stretch of path (a step in the multiplier
+        # would itself be a jerk and snap spike); overlapping dips take the deepest
+        dist = np.full(pc.s_grid.size, np.inf)
+        for s_bad in np.unique(np.round(pc.s[idx], 2)):
+            np.minimum(dist, np.abs(pc.s_grid - s_bad), out=dist)
+        taper = 0.5 * (1.0 + np.cos(np.pi * np.minimum(dist / opt.stretch_window, 1.0)))
+        pc.stretch *= 1.0 - (1.0 - opt.stretch_step) * taper
+        _time_piece(pc, opt)
+        changed = True
+    return changed
+
+
 def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | None = None,
                  start=None, options: MissionRefOptions | None = None, yaw0: float = 0.0,
                  strict: bool = False) -> Reference:
-    """A reference through the mission items from ``start`` (ENU m; default: the first item)."""
+    """A reference through the mission items from ``start`` (ENU m; default: the first item).
+
+    Runs through sparse waypoints honour the vehicle: where the flatness-derived rotor thrusts
+    leave [0, T_max] (with ``thrust_margin``) or the body rates exceed ``max_body_rate``, the
+    run is slowed down around those samples and rebuilt, until none is left (at most
+    ``stretch_iterations`` rounds). A sampled curve (dense waypoints carrying their own speed
+    profile, as the lemniscate file) keeps its commanded speeds: what it needs beyond the
+    vehicle is clipped with a warning, as for the parametric lemniscate.
+    """
     opt = options or MissionRefOptions()
     if opt.yaw_mode not in ("hold", "travel"):
         raise TrajectoryError(f"yaw_mode must be 'hold' or 'travel', got {opt.yaw_mode!r}")
@@ -282,57 +410,22 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
     if not plan:
         raise TrajectoryError("the mission asks for no motion: nothing to build a reference from")
     a_max = accel_limit(params, opt)
-    pieces, segments, t0 = [], [], 0.0
+    pieces: list[_Piece] = []
     for entry in plan:
         if entry[0] == "hold":
             _, dur, p = entry
             n = max(int(round(dur / opt.dt)), 1)
             pd = np.zeros((5, n, 3))
             pd[0] = p
-            pieces.append((pd, [math.nan] * n))
-            segments.append(Segment("hold", t0, t0 + n * opt.dt))
-            t0 += n * opt.dt
-            continue
-        run = entry[1]
-        pts = np.array(run.points)
-        sp, knots, sampled = _path_spline(pts, opt.path_resolution)
-        # a sampled curve's own speed changes are the command; a sparse run's are capped
-        a_tan = a_max if sampled else min(a_max, opt.max_accel)
-        s, v = _speed_profile(sp, knots, run.speeds, a_max, a_tan, opt.ds, sampled)
-        sd = _time_parametrise(s, v, opt.dt, opt.smoothing)
-        path = np.array([sp.derivative(k)(sd[0]) if k else sp(sd[0]) for k in range(5)])
-        pd = compose(path, sd)
-        # a waypoint's heading is the yaw to have on arriving there: it is the target of the leg
-        # that leads to it (the smoothing then turns the vehicle around the leg's middle)
-        yaws = np.full(sd.shape[1], math.nan)
-        if opt.yaw_mode == "travel":
-            # NaN headings (PX4: "use the yaw mode") face the direction of travel; a waypoint's
-            # own heading holds over the leg that leads to it
-            vel = pd[1]
-            moving = np.linalg.norm(vel[:, :2], axis=1) > 0.3
-            yaws[moving] = np.arctan2(vel[moving, 1], vel[moving, 0])
-            for i in range(1, len(knots)):
-                if not math.isnan(run.yaw_at[i]):
-                    yaws[(sd[0] > knots[i - 1]) & (sd[0] <= knots[i])] = run.yaw_at[i]
+            pieces.append(_Piece(pd, np.full(n, math.nan)))
         else:
-            # hold: NaN keeps the current heading; a heading is held from its leg on
-            if not math.isnan(run.yaw_at[0]):
-                yaws[:] = run.yaw_at[0]
-            for i in range(1, len(knots)):
-                if not math.isnan(run.yaw_at[i]):
-                    yaws[sd[0] > 0.5 * (knots[i - 1] + knots[i])] = run.yaw_at[i]
-        pieces.append((pd, list(yaws)))
-        n = sd.shape[1]
-        segments.append(Segment("run", t0, t0 + (n - 1) * opt.dt, f"{len(pts)} waypoints"))
-        t0 += n * opt.dt
-    p_all = np.concatenate([pd for pd, _ in pieces], axis=1)
-    yaw_raw = np.array(sum((y for _, y in pieces), []))
-    yaw_raw[0] = yaw0 if math.isnan(yaw_raw[0]) else yaw_raw[0]
-    for i in range(1, len(yaw_raw)):                     # NaN: keep the previous yaw
-        if math.isnan(yaw_raw[i]):
-            yaw_raw[i] = yaw_raw[i - 1]
-    yaw = _smooth(np.unwrap(yaw_raw), opt.dt, opt.yaw_smoothing)
-    t = np.arange(p_all.shape[1]) * opt.dt
+            pieces.append(_run_piece(entry[1], opt, a_max))
+    for _ in range(opt.stretch_iterations):
+        t, p_all, yaw, segments, starts = _assemble(pieces, opt, yaw0)
+        bad = _limit_violations(params, FlatTrajectory(t, p_all, yaw), opt)
+        if not bad.any() or not _stretch(pieces, starts, bad, opt):
+            break
+    t, p_all, yaw, segments, starts = _assemble(pieces, opt, yaw0)
     ref = reference_from_flat(params, FlatTrajectory(t, p_all, yaw), "mission", segments, strict=strict)
     w_max = float(np.abs(ref.x_ref[:, 10:13]).max())
     if w_max > opt.max_body_rate:

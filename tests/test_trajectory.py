@@ -194,3 +194,22 @@ def test_lemniscate_mission_says_its_heading():
     sel = (ref.t > run.t0 + 1.5) & (ref.t < run.t1 - 1.5)
     yaw = np.array([quat.to_euler(q)[2] for q in ref.x_ref[sel, 3:7]])
     assert np.abs(yaw).max() < np.radians(1.0)
+
+
+def test_waypoint_mission_with_short_legs_honours_the_vehicle(caplog):
+    """Short legs at a high commanded speed: the runs are slowed where the flatness says the
+    rotors or the rate controller could not follow, so nothing is clipped and nothing warned."""
+    import logging
+    from models.mission import MissionItem
+    items = [local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -2.0),
+             MissionItem(1, 2, int(Cmd.DO_CHANGE_SPEED), param1=1.0, param2=12.0, param3=-1.0)]
+    for i, (n, e) in enumerate([(2, 0), (2, 2), (0, 2), (0, 4), (3, 4), (3, 1)]):
+        items.append(local_item(2 + i, Cmd.NAV_WAYPOINT, n, e, -2.0))
+    with caplog.at_level(logging.WARNING):
+        ref = from_mission(items, P)
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert ref.u_ref.min() > 0.0 and ref.u_ref.max() < P.max_thrust     # unclipped: within range
+    assert np.abs(ref.x_ref[:, 10:13]).max() <= 10.0
+    assert ref.speed.max() > 2.0                                          # slowed, not crawling
+    assert np.linalg.norm(ref.x_ref[-1, 7:10]) < 1e-6                     # ends at rest
+    assert ref.x_ref[-1, 0:3] == pytest.approx([1.0, 3.0, 2.0], abs=1e-6)
