@@ -49,8 +49,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", nargs="*", default=None,
                         help="data set file(s) shown in Fig. 4 (default: the bundled one, if any)")
     parser.add_argument("--params", default="hummingbird", help="vehicle parameter set")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds of the table")
-    parser.add_argument("--sweep-seeds", type=int, default=2, help="seeds per point of the sweep")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds of the table")
+    parser.add_argument("--sweep-seeds", type=int, default=3, help="seeds per point of the sweep")
     parser.add_argument("--speeds", default="2,4,6,8,10,12", help="sweep peak reference speeds, m/s")
     parser.add_argument("--max-speed", type=float, default=ex.PAPER_MAX_SPEED, help="table speed, m/s")
     parser.add_argument("--executor", choices=list(ex.EXECUTORS), default="local", help="for the sweep")
