@@ -2,8 +2,9 @@
 
 SQP real-time iteration: each control step solves one QP (HPIPM) around the previous solution
 shifted by the elapsed time, then takes the full step. The QP data (gradient, constraint
-Jacobian, gaps, bounds) come from one compiled CasADi function (``offboard.ocp``); both calls go
-through ``Function.buffer()`` on preallocated numpy arrays, so a step costs no conversions.
+Jacobian, gaps, bounds) come from one compiled CasADi function (``offboard.ocp``), called through
+``Function.buffer()`` on preallocated numpy arrays that HPIPM reads in place (called directly,
+``offboard.hpipm_direct``; or CasADi's HPIPM conic), so a step costs no conversions.
 
 The three controllers differ only in the per-node corrections d_k (body-frame accelerations):
 - ``nominal``: d = 0;
@@ -33,7 +34,9 @@ import numpy as np
 from models.dynamics import NU, NX, NominalModel
 from models.residual import ResidualModel
 
-from .ocp import ND, OCPLayout, build_qp_data, compile_function, hpipm_solver
+from .hpipm_direct import STATUS as HPIPM_STATUS
+from .hpipm_direct import DirectHPIPM, DirectHPIPMError
+from .ocp import ND, OCPLayout, build_qp_data, cache_dir, compile_function, hpipm_solver
 from .trajectory import Reference
 
 if sys.version_info >= (3, 11):
@@ -62,7 +65,8 @@ class MPCSettings:
     gp_full_in_stages: bool = True
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
-    hpipm: dict = field(default_factory=lambda: {"mode": "speed_abs", "mu0": 0.1, "iter_max": 50})
+    qp_solver: str = "direct"          # "direct" (offboard.hpipm_direct) | "casadi" (the HPIPM conic)
+    hpipm: dict = field(default_factory=lambda: {"mode": "speed_abs", "mu0": 0.01, "iter_max": 50})
 
     @property
     def dt(self) -> float:
@@ -97,6 +101,8 @@ class MPCSettings:
             raise MPCError(f"{where}: Q and Q_T need {NX} weights, R needs {NU}")
         if min(self.Q) < 0 or min(self.Q_T) < 0 or min(self.R) <= 0:
             raise MPCError(f"{where}: weights must be >= 0 (R > 0)")
+        if self.qp_solver not in ("direct", "casadi"):
+            raise MPCError(f"{where}: qp_solver must be 'direct' or 'casadi', got {self.qp_solver!r}")
         if self.compile not in ("gcc", "vm"):
             raise MPCError(f"{where}: compile must be 'gcc' or 'vm', got {self.compile!r}")
 
@@ -164,8 +170,11 @@ class MPC:
             f = _renamed(f, "qp_data_gpfull")
         self.compiled = compile_function(f, s.compile, tuple(s.gcc_flags))
         self.route = self.compiled.route
-        self.solver = hpipm_solver(H, f.sparsity_out("a"), self.N, s.hpipm)
+        self._direct = self._direct_solver(H, f) if s.qp_solver == "direct" else None
+        self.qp_route = "hpipm-direct" if self._direct is not None else "casadi-conic"
+        self.solver = None if self._direct is not None else hpipm_solver(H, f.sparsity_out("a"), self.N, s.hpipm)
         self.build_time = time.perf_counter() - t0
+        self.qp_iterations = -1            # HPIPM iterations of the last solve (direct route)
         self._bind(H)
         self.reference: Reference | None = None
         self.d_table: np.ndarray | None = None
@@ -174,6 +183,17 @@ class MPC:
         self.steps = 0
         self.failures = 0
         self._t_last: float | None = None
+
+    def _direct_solver(self, H, f) -> "DirectHPIPM | None":
+        """HPIPM called directly (offboard.hpipm_direct); None, with a warning, if it cannot be
+        set up here (no gcc, or a casadi wheel without libhpipm.so): the conic route then runs."""
+        try:
+            rows, cols = f.sparsity_out("a").get_triplet()
+            return DirectHPIPM(self.N, np.asarray(H.nonzeros(), float), np.array(rows), np.array(cols),
+                               dict(self.settings.hpipm), cache_dir(), tuple(self.settings.gcc_flags))
+        except DirectHPIPMError as exc:
+            log.warning("direct HPIPM route unavailable (%s): using CasADi's HPIPM conic (slower)", exc)
+            return None
 
     # Buffers ------------------------------------------------------------------------------
     def _bind(self, H) -> None:
@@ -191,11 +211,13 @@ class MPC:
         self.w = self._wpad[:L.nw]
         self.p = np.zeros(L.np_)
         f = self.compiled.function
-        self.g = np.zeros(L.nw)
+        D = self._direct
+        # the direct route's padded arrays are written by the QP-data function in place
+        self.g = D.g[:L.nw] if D else np.zeros(L.nw)
         self.a = np.zeros(f.nnz_out(1))
         self.b = np.zeros(L.nc)
-        self.lbx = np.zeros(L.nw)
-        self.ubx = np.zeros(L.nw)
+        self.lbx = D.lb[:L.nw] if D else np.zeros(L.nw)
+        self.ubx = D.ub[:L.nw] if D else np.zeros(L.nw)
         # gp-full's function also returns the residual at the nodes 1..N-1 of the iterate (the
         # values its dynamics use, shared subexpressions): the reported corrections cost nothing
         self._d_sym = np.zeros(ND * (N - 1)) if f.n_out() > 5 else None
@@ -206,15 +228,11 @@ class MPC:
         for i, arr in enumerate(outs):
             self._qp_buf.set_res(i, memoryview(arr))
         self.h = np.asarray(H.nonzeros(), float)
-        self.dw = np.zeros(L.nw)
-        bind_in = {"h": self.h, "g": self.g, "a": self.a, "lba": self.b, "uba": self.b,
-                   "lbx": self.lbx, "ubx": self.ubx}
-        names_in, names_out = self.solver.name_in(), self.solver.name_out()
-        self._sv_in = [bind_in.get(n, np.zeros(self.solver.nnz_in(n))) for n in names_in]
-        self._sv_out = [memoryview(self.dw if n == "x" else np.zeros(self.solver.nnz_out(n))) for n in names_out]
-        self._sv_buf, self._sv_run = self.solver.buffer()
-        for i, arr in enumerate(self._sv_in):
-            self._sv_buf.set_arg(i, memoryview(arr))
+        self.dw = D.dw[:L.nw] if D else np.zeros(L.nw)
+        if D:
+            D.bind(self.a, self.b)
+        else:
+            self._bind_conic()
         o_u = NX * (N + 1)
         o_d = o_u + NU * N
         # views of p and w written in place each step
@@ -229,8 +247,26 @@ class MPC:
         self._shift: dict[float, np.ndarray] = {}
         self._dev2 = self.settings.gp_ref_deviation ** 2
 
+    def _bind_conic(self) -> None:
+        bind_in = {"h": self.h, "g": self.g, "a": self.a, "lba": self.b, "uba": self.b,
+                   "lbx": self.lbx, "ubx": self.ubx}
+        names_in, names_out = self.solver.name_in(), self.solver.name_out()
+        self._sv_in = [bind_in.get(n, np.zeros(self.solver.nnz_in(n))) for n in names_in]
+        self._sv_out = [memoryview(self.dw if n == "x" else np.zeros(self.solver.nnz_out(n))) for n in names_out]
+        self._sv_buf, self._sv_run = self.solver.buffer()
+        for i, arr in enumerate(self._sv_in):
+            self._sv_buf.set_arg(i, memoryview(arr))
+
     def _solve(self) -> None:
+        """QP data, then the QP; a failed QP raises RuntimeError (the step reports it)."""
         self._qp_run()
+        if self._direct is not None:
+            r = self._direct.solve()
+            self.qp_iterations = r.iterations
+            if r.status != 0:
+                raise RuntimeError(f"HPIPM status {r.status}: {HPIPM_STATUS.get(r.status, 'unknown')} "
+                                   f"after {r.iterations} iterations")
+            return
         set_res = self._sv_buf.set_res
         for i, mv in enumerate(self._sv_out):
             set_res(i, mv)

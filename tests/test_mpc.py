@@ -188,3 +188,23 @@ def test_gp_full_reports_the_residual_its_dynamics_used():
         assert np.abs(cmd.d[1:] - expected).max() < 1e-9
     # from the second step on the iterate is the shifted solution, which moves: real drag reported
     assert np.abs(cmd.d[1:]).max() > 0.1
+
+
+def test_direct_and_conic_hpipm_routes_agree():
+    """The default direct HPIPM route and CasADi's HPIPM conic solve the same QPs."""
+    conic = MPC(MODEL, MPCSettings.load(qp_solver="casadi", hpipm={"mode": "speed_abs", "mu0": 0.1, "iter_max": 50}))
+    direct = MPC(MODEL)
+    assert (direct.qp_route, conic.qp_route) == ("hpipm-direct", "casadi-conic")
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    x = ref.x_ref[0].copy()
+    x[0:3] += [0.8, -0.4, 0.3]
+    x[7:10] = [1.0, 0.5, -0.2]
+    for m in (conic, direct):
+        m.prepare(ref)
+    for k in range(3):
+        a, b = conic.step(x, 0.02 * k), direct.step(x, 0.02 * k)
+        assert a.ok and b.ok
+        # both interior points stop at ~1e-8 complementarity: ~1e-3 N agreement on the rotors
+        assert a.rotor_thrusts == pytest.approx(b.rotor_thrusts, abs=1e-2)
+        assert np.abs(conic.dw - direct.dw).max() < 1e-2 * max(1.0, np.abs(conic.dw).max())
+    assert 0 < direct.qp_iterations < 50

@@ -43,6 +43,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 class ControllerTiming:
     controller: str
     route: str                 # "gcc" or "vm" (QP data)
+    qp_route: str              # "hpipm-direct" or "casadi-conic" (the QP solver)
     steps: int
     median_ms: float
     p95_ms: float
@@ -121,7 +122,7 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
     precompute_ms = 1e3 * min(times)
     for c, mpc, r, build in zip(CONTROLLERS, mpcs, results, builds):
         st = 1e3 * r.solve_time
-        out.append(ControllerTiming(c, mpc.route, int(st.size), float(np.median(st)), float(np.percentile(st, 95)),
+        out.append(ControllerTiming(c, mpc.route, mpc.qp_route, int(st.size), float(np.median(st)), float(np.percentile(st, 95)),
                                     float(st.max()), float(st.mean()), r.failures, r.rms_error, r.mean_error,
                                     build, PAPER_MS[c]))
     by = {t.controller: t for t in out}
@@ -133,7 +134,7 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
         "noise": noise,
         "schedule": "sequential" if sequential else "interleaved",
         "settings": {"nodes": settings.nodes, "horizon": settings.horizon, "rate": settings.rate,
-                     "hpipm": dict(settings.hpipm), "compile": settings.compile},
+                     "hpipm": dict(settings.hpipm), "compile": settings.compile, "qp_solver": settings.qp_solver},
         "controllers": [asdict(t) for t in out],
         "gp_ref_precompute_ms": precompute_ms,
         "ratios": {"gp-ref/nominal": by["gp-ref"].median_ms / by["nominal"].median_ms,
@@ -167,12 +168,12 @@ def run(args: argparse.Namespace) -> int:
     r = res["reference"]
     print(f"MPC per-step time on {r['name']} ({r['duration_s']:.1f} s, peak {r['peak_speed']:.2f} m/s), "
           f"closed loop in the harness ({res['schedule']}), noise {res['noise']}; residual: {res['residual']}")
-    print(f"{'controller':<9} {'route':<5} {'median':>8} {'p95':>8} {'max':>8} {'paper':>8} {'x nominal':>10} "
+    print(f"{'controller':<9} {'route':<5} {'qp':<13} {'median':>8} {'p95':>8} {'max':>8} {'paper':>8} {'x nominal':>10} "
           f"{'fails':>6} {'rms mm':>7} {'mean mm':>8} {'build s':>8}")
     nom = res["controllers"][0]["median_ms"]
     for t in res["controllers"]:
         ratio = t["median_ms"] / nom
-        print(f"{t['controller']:<9} {t['route']:<5} {t['median_ms']:>7.3f}ms {t['p95_ms']:>6.3f}ms {t['max_ms']:>6.2f}ms "
+        print(f"{t['controller']:<9} {t['route']:<5} {t['qp_route']:<13} {t['median_ms']:>7.3f}ms {t['p95_ms']:>6.3f}ms {t['max_ms']:>6.2f}ms "
               f"{t['paper_ms']:>6.3f}ms {ratio:>6.2f} ({t['paper_ms'] / PAPER_MS['nominal']:.2f}) {t['failures']:>5} "
               f"{t['rms_error_m'] * 1e3:>7.1f} {t['mean_error_m'] * 1e3:>8.1f} {t['build_s']:>8.1f}")
     print(f"gp-ref precompute for the whole reference ({r['samples']} samples): {res['gp_ref_precompute_ms']:.2f} ms")

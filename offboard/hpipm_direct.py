@@ -1,0 +1,241 @@
+"""HPIPM called directly (ctypes + a small compiled C shim) for the MPC's RTI QP.
+
+Why not CasADi's HPIPM conic (the route measured first, still selectable with
+``qp_solver = "casadi"``): in casadi 3.8.2 it puts a +-1e8 box on every state (nbx = nx at every
+stage), mallocs HPIPM's workspaces on every call (~30 us fixed per solve) and zeroes the
+multipliers. Here the QP is handed to HPIPM as what it is: x_0 eliminated (nx_0 = 0, it is fixed
+to the estimate), bounds only on the rotor thrusts, the workspaces created once. On 500 QPs of
+the 11.24 m/s noisy lemniscate replayed (HPIPM alone, median): conic 176-182 us, direct 97 us
+(3 iterations median, 6 at most), closer to a 1e-12-tolerance solve (rotor thrusts within 7e-4 N).
+
+The library is the ``libhpipm.so`` that ships inside the casadi wheel. Only HPIPM's stable
+per-stage setters and getters are used (``d_ocp_qp_set_A(stage, ptr, qp)`` ...), from C, so a
+solve is one ctypes call; the ``*_set_all`` entry points differ between HPIPM versions and are
+avoided. The shim is compiled with gcc once and cached like the QP data (``offboard.ocp``).
+"""
+from __future__ import annotations
+
+import ctypes as C
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from models.dynamics import NU, NX
+
+MODES = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}    # enum hpipm_mode
+STATUS = {0: "ok", 1: "max iterations reached", 2: "minimum step length reached", 3: "NaN in the computations"}
+
+_SHIM = r"""
+/* One RTI QP solve through HPIPM's per-stage setters (opaque structs, no headers needed). */
+void d_ocp_qp_set_A(int stage, double *mat, void *qp);
+void d_ocp_qp_set_B(int stage, double *mat, void *qp);
+void d_ocp_qp_set_b(int stage, double *vec, void *qp);
+void d_ocp_qp_set_q(int stage, double *vec, void *qp);
+void d_ocp_qp_set_r(int stage, double *vec, void *qp);
+void d_ocp_qp_set_lbu(int stage, double *vec, void *qp);
+void d_ocp_qp_set_ubu(int stage, double *vec, void *qp);
+void d_ocp_qp_ipm_solve(void *qp, void *sol, void *arg, void *ws);
+void d_ocp_qp_ipm_get_status(void *ws, int *status);
+void d_ocp_qp_ipm_get_iter(void *ws, int *iter);
+void d_ocp_qp_sol_get_x(int stage, void *sol, double *vec);
+void d_ocp_qp_sol_get_u(int stage, void *sol, double *vec);
+
+/* w layout [x_0 u_0 x_1 u_1 ... u_{N-1} x_N] (stage stride nx+nu); x_0 is fixed (dw_x0 = 0).
+   a: the sparse constraint Jacobian's nonzeros, a_dest[i] their place in ab (per stage the
+   dense [A_k | B_k], column-major; -1: the -I of x_{k+1}); b = -G (the gaps, negated);
+   g, lb, ub, dw in w layout. Returns HPIPM's status. */
+int quadgp_hpipm_rti(void *qp, void *sol, void *arg, void *ws, int N, int nx, int nu,
+                     const double *a, const int *a_dest, int nnz, double *ab, const double *b,
+                     double *gap, double *g, double *lb, double *ub, double *dw, int *iter)
+{
+    int k, i, s = nx + nu, blk = nx * s, status = -1;
+    for (i = 0; i < nnz; i++) if (a_dest[i] >= 0) ab[a_dest[i]] = a[i];
+    for (i = 0; i < N * nx; i++) gap[i] = -b[i];
+    for (k = 0; k < N; k++) {
+        if (k > 0) d_ocp_qp_set_A(k, ab + k * blk, qp);
+        d_ocp_qp_set_B(k, ab + k * blk + nx * nx, qp);
+        d_ocp_qp_set_b(k, gap + k * nx, qp);
+        if (k > 0) d_ocp_qp_set_q(k, g + k * s, qp);
+        d_ocp_qp_set_r(k, g + k * s + nx, qp);
+        d_ocp_qp_set_lbu(k, lb + k * s + nx, qp);
+        d_ocp_qp_set_ubu(k, ub + k * s + nx, qp);
+    }
+    d_ocp_qp_set_q(N, g + N * s, qp);
+    d_ocp_qp_ipm_solve(qp, sol, arg, ws);
+    d_ocp_qp_ipm_get_status(ws, &status);
+    d_ocp_qp_ipm_get_iter(ws, iter);
+    for (i = 0; i < nx; i++) dw[i] = 0.0;
+    for (k = 0; k < N; k++) {
+        if (k > 0) d_ocp_qp_sol_get_x(k, sol, dw + k * s);
+        d_ocp_qp_sol_get_u(k, sol, dw + k * s + nx);
+    }
+    d_ocp_qp_sol_get_x(N, sol, dw + N * s);
+    return status;
+}
+"""
+
+
+class DirectHPIPMError(RuntimeError):
+    """The direct route cannot be set up here (no gcc, no libhpipm.so in the casadi wheel)."""
+
+
+def hpipm_library() -> Path:
+    import casadi
+    lib = Path(casadi.__file__).parent / "libhpipm.so"
+    if not lib.exists():
+        raise DirectHPIPMError(f"{lib} not found (the casadi wheel ships it; this build does not)")
+    return lib
+
+
+def _shim_library(cache: Path, flags: tuple[str, ...]) -> Path:
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        raise DirectHPIPMError("gcc not found: the direct HPIPM route needs it for its small C shim")
+    lib = hpipm_library()
+    key = hashlib.sha256((_SHIM + " ".join(flags) + str(lib)).encode()).hexdigest()[:16]
+    cache.mkdir(parents=True, exist_ok=True)
+    so = cache / f"hpipm_rti_{key}.so"
+    if so.exists():
+        return so
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        c_file = Path(tmp) / "hpipm_rti.c"
+        c_file.write_text(_SHIM)
+        tmp_so = Path(tmp) / so.name
+        cmd = [gcc, *flags, "-fPIC", "-shared", str(c_file), "-o", str(tmp_so), f"-L{lib.parent}",
+               f"-l:{lib.name}", f"-Wl,-rpath,{lib.parent}"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise DirectHPIPMError(f"gcc failed ({' '.join(cmd)}): {res.stderr[-500:]}")
+        os.replace(tmp_so, so)       # atomic: concurrent processes never load a half-written file
+    return so
+
+
+_SIZES = ("d_ocp_qp_dim_strsize", "d_ocp_qp_dim_memsize", "d_ocp_qp_strsize", "d_ocp_qp_memsize",
+          "d_ocp_qp_sol_strsize", "d_ocp_qp_sol_memsize", "d_ocp_qp_ipm_arg_strsize",
+          "d_ocp_qp_ipm_arg_memsize", "d_ocp_qp_ipm_ws_strsize", "d_ocp_qp_ipm_ws_memsize")
+
+
+@dataclass
+class SolveResult:
+    status: int          # HPIPM's: 0 ok, 1 max iterations, 2 min step, 3 NaN
+    iterations: int
+
+
+class DirectHPIPM:
+    """The RTI QP of ``offboard.ocp`` (N stages, x_0 fixed, rotor-thrust bounds), solved by HPIPM.
+
+    Buffers (numpy, padded to (N+1)*(nx+nu) in w layout so every stage has its slice): ``g``,
+    ``lb``, ``ub`` (the QP data function writes them), ``a`` is the caller's, ``dw`` the step.
+    """
+
+    def __init__(self, N: int, h_diag: np.ndarray, a_rows: np.ndarray, a_cols: np.ndarray,
+                 options: dict, cache: Path, flags: tuple[str, ...] = ("-O2",)):
+        self.N = N
+        L = C.CDLL(str(hpipm_library()), mode=C.RTLD_GLOBAL)
+        shim = C.CDLL(str(_shim_library(cache, flags)))
+        for name in _SIZES:
+            getattr(L, name).restype = C.c_size_t
+        self._mem: list = []
+        self._create(L, N, options)
+        self._set_constants(L, N, np.asarray(h_diag, float))
+        S = NX + NU
+        self.ab = np.zeros(N * NX * S)
+        self.gap = np.zeros(N * NX)
+        self.g, self.lb, self.ub, self.dw = (np.zeros((N + 1) * S) for _ in range(4))
+        self.a_dest = _jacobian_map(N, np.asarray(a_rows), np.asarray(a_cols))
+        self._iter = C.c_int(0)
+        self._fn = shim.quadgp_hpipm_rti
+        self._fn.restype = C.c_int
+        self._a_ptr: C.c_void_p | None = None
+
+    def _buf(self, size: int):
+        b = C.create_string_buffer(int(size) + 64)
+        self._mem.append(b)
+        return b
+
+    def _create(self, L, N: int, options: dict) -> None:
+        self.dim = self._buf(L.d_ocp_qp_dim_strsize())
+        L.d_ocp_qp_dim_create(N, self.dim, self._buf(L.d_ocp_qp_dim_memsize(N)))
+        for k in range(N + 1):
+            L.d_ocp_qp_dim_set_nx(k, 0 if k == 0 else NX, self.dim)     # x_0 eliminated: it is fixed
+            L.d_ocp_qp_dim_set_nu(k, NU if k < N else 0, self.dim)
+            L.d_ocp_qp_dim_set_nbu(k, NU if k < N else 0, self.dim)     # rotor-thrust bounds only
+        self.qp = self._buf(L.d_ocp_qp_strsize())
+        L.d_ocp_qp_create(self.dim, self.qp, self._buf(L.d_ocp_qp_memsize(self.dim)))
+        self.sol = self._buf(L.d_ocp_qp_sol_strsize())
+        L.d_ocp_qp_sol_create(self.dim, self.sol, self._buf(L.d_ocp_qp_sol_memsize(self.dim)))
+        self.arg = self._buf(L.d_ocp_qp_ipm_arg_strsize())
+        L.d_ocp_qp_ipm_arg_create(self.dim, self.arg, self._buf(L.d_ocp_qp_ipm_arg_memsize(self.dim)))
+        mode = options.get("mode", "speed_abs")
+        if mode not in MODES:
+            raise DirectHPIPMError(f"hpipm mode {mode!r}: use one of {', '.join(MODES)}")
+        L.d_ocp_qp_ipm_arg_set_default(MODES[mode], self.arg)
+        setters = {"mu0": (C.c_double, L.d_ocp_qp_ipm_arg_set_mu0),
+                   "iter_max": (C.c_int, L.d_ocp_qp_ipm_arg_set_iter_max),
+                   "tol_stat": (C.c_double, L.d_ocp_qp_ipm_arg_set_tol_stat),
+                   "tol_eq": (C.c_double, L.d_ocp_qp_ipm_arg_set_tol_eq),
+                   "tol_ineq": (C.c_double, L.d_ocp_qp_ipm_arg_set_tol_ineq),
+                   "tol_comp": (C.c_double, L.d_ocp_qp_ipm_arg_set_tol_comp)}
+        unknown = set(options) - set(setters) - {"mode"}
+        if unknown:
+            raise DirectHPIPMError(f"hpipm options {sorted(unknown)} are not known to the direct route; "
+                                   f"known: mode, {', '.join(setters)}")
+        for key, value in options.items():
+            if key in setters:
+                ctype, fn = setters[key]
+                v = ctype(value)
+                self._mem.append(v)
+                fn(C.byref(v), self.arg)
+        self.ws = self._buf(L.d_ocp_qp_ipm_ws_strsize())
+        L.d_ocp_qp_ipm_ws_create(self.dim, self.arg, self.ws, self._buf(L.d_ocp_qp_ipm_ws_memsize(self.dim, self.arg)))
+
+    def _set_constants(self, L, N: int, h: np.ndarray) -> None:
+        """The Hessian (constant: the cost is quadratic) and the bound indices, set once."""
+        hpad = np.concatenate([h, np.zeros(NU)]).reshape(N + 1, NX + NU)
+        idx = np.arange(NU, dtype=np.int32)
+        self._mem.append(idx)
+        for k in range(N + 1):
+            mats = []
+            if k > 0:
+                mats.append((L.d_ocp_qp_set_Q, np.diag(hpad[k, :NX])))
+            if k < N:
+                mats.append((L.d_ocp_qp_set_R, np.diag(hpad[k, NX:])))
+                if k > 0:
+                    mats.append((L.d_ocp_qp_set_S, np.zeros((NU, NX))))
+                L.d_ocp_qp_set_idxbu(k, idx.ctypes.data_as(C.c_void_p), self.qp)
+            for fn, m in mats:
+                col = np.asfortranarray(m).ravel(order="F").copy()
+                self._mem.append(col)
+                fn(k, col.ctypes.data_as(C.c_void_p), self.qp)
+
+    def bind(self, a: np.ndarray, b: np.ndarray) -> None:
+        """The caller's arrays of the Jacobian nonzeros and of -G (written by the QP-data function)."""
+        vp = lambda arr: C.c_void_p(arr.ctypes.data)
+        self._keep = (a, b)
+        self._args = (C.c_void_p(C.addressof(self.qp)), C.c_void_p(C.addressof(self.sol)),
+                      C.c_void_p(C.addressof(self.arg)), C.c_void_p(C.addressof(self.ws)),
+                      C.c_int(self.N), C.c_int(NX), C.c_int(NU), vp(a), vp(self.a_dest),
+                      C.c_int(a.size), vp(self.ab), vp(b), vp(self.gap), vp(self.g), vp(self.lb),
+                      vp(self.ub), vp(self.dw), C.byref(self._iter))
+
+    def solve(self) -> SolveResult:
+        status = self._fn(*self._args)
+        return SolveResult(status, self._iter.value)
+
+
+def _jacobian_map(N: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Where each nonzero of A = dG/dw (G_k = F(x_k, u_k) - x_{k+1}) goes in the per-stage
+    dense [A_k | B_k] blocks (column-major); -1 for the -I of x_{k+1}."""
+    S = NX + NU
+    k = rows // NX
+    inside = (cols >= S * k) & (cols < S * k + S)
+    dest = np.where(inside, k * NX * S + (cols - S * k) * NX + (rows - NX * k), -1)
+    if np.any(~inside & (cols != S * (k + 1) + (rows - NX * k))):
+        raise DirectHPIPMError("the constraint Jacobian is not in the [A_k B_k -I] shape the direct route expects")
+    return dest.astype(np.int32)
