@@ -286,6 +286,9 @@ class _Piece:
     stretch: np.ndarray | None = None  # multiplier on v where the vehicle's limits need it
     sparse: bool = True              # a run through sparse waypoints (stretched if infeasible)
     label: str = ""
+    spline: object = None            # the run's path P(s) (scipy BSpline)
+    knots: np.ndarray | None = None  # s at the waypoints
+    run: _Run | None = None
 
 
 def _run_piece(run: _Run, opt: MissionRefOptions, a_max: float) -> _Piece:
@@ -295,8 +298,7 @@ def _run_piece(run: _Run, opt: MissionRefOptions, a_max: float) -> _Piece:
     a_tan = a_max if sampled else min(a_max, opt.max_accel)
     s, v = _speed_profile(sp, knots, run.speeds, a_max, a_tan, opt.ds, sampled)
     piece = _Piece(np.zeros((5, 0, 3)), np.zeros(0), s_grid=s, v=v, stretch=np.ones_like(v),
-                   sparse=not sampled, label=f"{len(pts)} waypoints")
-    piece.spline, piece.knots, piece.run = sp, knots, run
+                   sparse=not sampled, label=f"{len(pts)} waypoints", spline=sp, knots=knots, run=run)
     _time_piece(piece, opt)
     return piece
 
