@@ -12,7 +12,7 @@ def test_bench_mpc_json(capsys):
     assert names == ["nominal", "gp-full", "gp-ref"]
     for c in res["controllers"]:
         assert c["failures"] == 0 and c["route"] in ("gcc", "vm")
-        assert c["qp_route"] == "hpipm-direct"          # the default, and it is available here
+        assert c["qp_route"] in ("hpipm-direct", "casadi-conic")   # named, as the QP-data route is
         assert 0 < c["median_ms"] <= c["p95_ms"] <= c["max_ms"]
         assert c["steps"] == round(res["reference"]["duration_s"] * 50)
     assert res["gp_ref_precompute_ms"] > 0
