@@ -206,9 +206,12 @@ def model_note(model: str | None) -> str:
     except Exception as exc:  # the page still says what happened
         return f"`{model or 'bundled default'}` (could not be read: {exc})"
     i = m.info
+    ranges = ", ".join(f"{s.get('axis')} [{s['v_range'][0]:+.1f}, {s['v_range'][1]:+.1f}]"
+                       for s in (i.summary or []) if isinstance(s, dict) and "v_range" in s)
     return (f"`{os.path.relpath(path, REPO) if path.is_absolute() else path}`: parameter set `{i.params}`, data noise "
             f"`{i.noise}`, {i.n_samples} training samples, data set sha256 `{i.dataset_sha256[:12]}`, created "
-            f"{i.created}\n\n```\n{gp.describe(m)}\n```")
+            f"{i.created}; body velocities in the training data (m/s): {ranges or 'not recorded'} (beyond them the "
+            f"GP returns towards its prior mean)\n\n```\n{gp.describe(m)}\n```")
 
 
 def reference_note(params_name: str, max_speed: float) -> str:
@@ -335,8 +338,8 @@ def page(command: str, machine: dict[str, Any], table: table_cmd.TableReport, sw
 def run(args: argparse.Namespace) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     started = dt.datetime.now(dt.timezone.utc)
-    command = "quadgp results " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["results"] \
-        else "quadgp results"
+    command = " ".join(["quadgp results", *(shlex.quote(a) for a in sys.argv[2:])]) \
+        if sys.argv[1:2] == ["results"] else "quadgp results"
     machine = machine_info()
     try:
         gp_how = "none (synthetic backend)" if args.backend == "synthetic" else prepare_gp(args)
