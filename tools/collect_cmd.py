@@ -113,7 +113,9 @@ def write_flight_mission(item: FlightPlanItem, args, seed: int, path: Path) -> N
 
     params = load_params(args.params)
     if item.kind == "lemniscate":
-        items = lemniscate_mission(params, item.speed, points_per_lap=64, laps_at_peak=args.laps_at_peak)
+        # the default waypoint density: from_mission flies a densely sampled curve at the speeds it
+        # carries, but treats a coarser one as sparse waypoints and slows it to its own limits
+        items = lemniscate_mission(params, item.speed, laps_at_peak=args.laps_at_peak)
     else:
         items = random_mission(params, args.random_waypoints, item.speed, seed)
     write_mission(path, items)
