@@ -280,6 +280,12 @@ METHOD = """\
 # --------------------------------------------------------------------------------------------
 # The page
 # --------------------------------------------------------------------------------------------
+def _repo_rel(path: str) -> str:
+    """A path inside the repository as the page shows it: relative to the repository root."""
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(path)
+
+
 def _rel(path: Path | None, out_dir: Path) -> str | None:
     return os.path.relpath(path, out_dir) if path else None
 
@@ -301,7 +307,7 @@ def page(command: str, machine: dict[str, Any], table: table_cmd.TableReport, sw
         f"- python {machine['python']}; {pk}",
         f"- git commit {machine['git_commit'] or 'unknown'}{' (with uncommitted changes)' if machine['git_dirty'] else ''}",
         f"- flight backend `{table.backend}`; vehicle `{table.results[0].spec.params if table.results else '?'}`; "
-        f"GP model `{table.results[0].spec.model if table.results and table.results[0].spec.model else 'bundled default'}`",
+        f"GP model `{_repo_rel(table.results[0].spec.model) if table.results and table.results[0].spec.model else 'bundled default'}`",
         "",
         "## Table I",
         "",
