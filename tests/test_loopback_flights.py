@@ -202,7 +202,9 @@ def test_ctrl_c_leaves_the_vehicle_hovering_in_hold(tmp_path):
         time.sleep(1.0)
         flight.offboard.send_signal(signal.SIGINT)
         assert flight.offboard.wait(30) == 130
-        time.sleep(3.0)              # the SITL runs on by itself (real time after the lockstep timeout)
+        # the SITL runs on by itself (real time after the lockstep timeout); on a loaded machine it
+        # may fall behind real time, so give the HOLD brake from 3 m/s several seconds to settle
+        time.sleep(6.0)
     assert "HOLD accepted" in flight.paths["offboard_log"].read_text()
     truth = load_truth(flight.paths["truth"])
     assert truth["mode"][-1] == (4 << 16) | (3 << 24), hex(int(truth["mode"][-1]))    # AUTO.LOITER (HOLD)
