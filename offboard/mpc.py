@@ -122,9 +122,10 @@ class Command:
 
 
 def _rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """R(q)^T v for one quaternion, in plain floats (a few numpy calls cost more than this)."""
-    w, x, y, z = q
-    vx, vy, vz = v
+    """R(q)^T v for one quaternion, in plain floats (a few numpy calls cost more than this;
+    tolist() first: arithmetic on numpy scalars costs twice that on Python floats)."""
+    w, x, y, z = q.tolist()
+    vx, vy, vz = v.tolist()
     cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx          # r x v
     ex, ey, ez = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx          # r x (r x v)
     return np.array([vx - 2 * w * cx + 2 * ex, vy - 2 * w * cy + 2 * ey, vz - 2 * w * cz + 2 * ez])
