@@ -275,7 +275,7 @@ class OffboardProcess:
             now = time.monotonic()
             if now - last[0] >= self.s.keepalive:
                 last[0] = now
-                self.link.send_timesync_ack(self.link.tick_us)     # same time: no advance
+                self.link.send_keepalive()     # the last acked time: no advance
         return hook
 
     def busy(self, work, what: str):
@@ -294,7 +294,7 @@ class OffboardProcess:
         while th.is_alive():
             th.join(self.s.keepalive)
             self.link.poll()
-            self.link.send_timesync_ack(self.link.tick_us)   # same time: a keep-alive
+            self.link.send_keepalive()   # the last acked time: no advance
         if "error" in result:
             raise result["error"]
         self.say(f"{what}: {time.monotonic() - t0:.1f} s")

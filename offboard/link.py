@@ -127,6 +127,9 @@ class VehicleLink:
         # the last tick: 0 at the start, as a lockstep SITL starts with t_ack = 0 (its first sync
         # instant is then the first period)
         self._tick_us: int = 0
+        # the latest simulated time we acknowledged (0 at the start, as the SITL's t_ack): a
+        # keep-alive must repeat exactly this, since any later time lets the SITL run on
+        self._acked_us: int = 0
         self._pending: list[Odometry] = []
         self._dropped: list[Odometry] = []           # lost on purpose (drop_telemetry), for the log
         self._mission_queue: deque = deque()         # mission-protocol replies for MissionClient
@@ -154,13 +157,22 @@ class VehicleLink:
         """SET_ATTITUDE_TARGET at simulated time t (its time_boot_ms is the lockstep ack)."""
         r = frames.flu_to_frd(rates_flu)
         thrust = min(1.0, max(0.0, frames.thrust_to_normalized(thrust_n, self.max_collective_thrust)))
+        self._acked_us = max(self._acked_us, self._t_ms(t) * 1000)
         self.conn.mav.set_attitude_target_send(
             self._t_ms(t), VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0],
             float(r[0]), float(r[1]), float(r[2]), thrust)
 
     def send_timesync_ack(self, t_us: int) -> None:
         """TIMESYNC with tc1 = 0: acknowledges simulated time t_us (docs/interfaces.md)."""
+        self._acked_us = max(self._acked_us, int(t_us))
         self.conn.mav.timesync_send(0, int(t_us) * 1000)
+
+    def send_keepalive(self) -> None:
+        """A lockstep keep-alive: TIMESYNC repeating the time last acknowledged, so the SITL stays
+        frozen (its lockstep timeout restarts). Not the current tick: before our first ack the SITL
+        waits at t = P with t_ack = 0, and an ack of P would let it run on by one period, at a
+        moment set by wall-clock time (how long the MPC build took) instead of simulated time."""
+        self.conn.mav.timesync_send(0, self._acked_us * 1000)
 
     def send_command(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
@@ -327,7 +339,7 @@ class VehicleLink:
                 raise LinkError(f"no telemetry from the vehicle for {timeout:.1f} s")
             if not nudged and now - start > 0.3 * timeout:
                 nudged = True
-                self.send_timesync_ack(self._tick_us)   # keep-alive
+                self.send_keepalive()
             if st.sim_now_us is not None and st.sim_now_us > self._tick_us:
                 # the vehicle's clock is ahead of what we acknowledged: let it run to there
                 self.send_timesync_ack(st.sim_now_us)

@@ -190,10 +190,7 @@ def test_table_through_real_processes_same_numbers_on_ray(capsys):
     for k in ("rms_error", "mean_error", "max_error", "peak_speed"):
         assert on_ray[k] == pytest.approx(local[k], rel=0.02), k
     assert abs(on_ray["n_steps"] - local["n_steps"]) <= 2
-    if [local[k] for k in NUMBER_FIELDS] != [on_ray[k] for k in NUMBER_FIELDS]:
-        # Known (measured 2026-12-12): the processes path is not bit-identical run to run, even on one
-        # executor: the simulated instant of arming / take-off, hence ref_t0, shifts by a 20 ms step
-        # between runs (truth logs part at t ~ 11 s), so errors differ by ~0.2 % with noise, ~1e-8
-        # noise-free. The harness test above shows exact equality of the executors.
-        pytest.xfail(f"processes flights not bit-identical run to run: rms {local['rms_error']!r} vs "
-                     f"{on_ray['rms_error']!r}, steps {local['n_steps']} vs {on_ray['n_steps']}")
+    # lockstep: the same spec gives bit-identical numbers whichever executor runs it (before the
+    # offboard keep-alives repeated the last acked time, the arming instant depended on how long the
+    # MPC build took in wall time and shifted by a 20 ms step between runs)
+    assert [local[k] for k in NUMBER_FIELDS] == [on_ray[k] for k in NUMBER_FIELDS]

@@ -191,3 +191,40 @@ def test_bad_mission_file_fails_before_any_vehicle(tmp_path):
                               "nominal", "--mission", str(path)], capture_output=True, text=True, timeout=60)
         assert out.returncode == 2, out.stderr
         assert str(path.name) in out.stderr and "Traceback" not in out.stderr
+
+
+def test_keepalives_before_the_first_ack_do_not_advance_lockstep_time():
+    """A lockstep SITL starts frozen at t = P with t_ack = 0. The offboard process's keep-alives while
+    it builds the MPC must repeat the last acknowledged time (0), not its first tick P: an ack of P
+    lets the SITL run on one period, so the arming instant depended on how long the build took in
+    wall time (>= one keep-alive interval or not), and replays of a seed differed by a 20 ms step."""
+    import time
+    from types import SimpleNamespace
+
+    from offboard.app import OffboardProcess
+    from offboard.link import VehicleLink
+    from tests.processes import free_udp_port, sitl_process
+
+    port = free_udp_port()
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", max_collective_thrust=load_params("hummingbird").max_collective_thrust)
+    try:
+        with sitl_process(offboard_port=port, gcs_port=free_udp_port(), lockstep=True, quiet=True):
+            end = time.monotonic() + 20.0
+            while link.try_tick() is None:
+                assert time.monotonic() < end, "no telemetry from the SITL"
+                link.conn.select(0.05)
+            assert link.tick_us == 20_000
+            # the main thread of OffboardProcess.busy, around a "build" that takes 3 keep-alive intervals
+            proc = SimpleNamespace(link=link, s=OffboardSettings(keepalive=0.1), say=lambda text: None)
+            OffboardProcess.busy(proc, lambda: time.sleep(0.35), "build")
+            hook = OffboardProcess._keepalive_hook(proc)      # the mission transfer's keep-alives
+            end = time.monotonic() + 0.35
+            while time.monotonic() < end:
+                hook()
+                link.poll()
+                time.sleep(0.02)
+            link.conn.select(0.3)
+            link.poll()
+            assert link.status.t_us == 20_000, "a keep-alive let the SITL run on"
+    finally:
+        link.close()
