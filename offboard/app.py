@@ -715,6 +715,9 @@ def run(args) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)     # a polite kill gets the same HOLD as Ctrl-C
+    # Ctrl-C must reach us even when the launcher ignored SIGINT (a background job of a
+    # non-interactive shell passes SIG_IGN on, and Python then installs no handler)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         proc = OffboardProcess(opts)
     except OffboardError as exc:
