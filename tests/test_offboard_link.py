@@ -107,12 +107,15 @@ def test_silence_is_a_link_error_and_timesync_keepalive_is_sent(pair):
     veh.odometry(20_000)
     link.wait_heartbeat(2.0)
     link.wait_tick(1.0)
+    link.send_timesync_ack(20_000)           # the offboard side acks the tick it has seen
     t0 = time.monotonic()
     with pytest.raises(LinkError, match="no telemetry"):
         link.wait_tick(0.5)
     assert 0.45 < time.monotonic() - t0 < 2.0
     ts = veh.received("TIMESYNC")
-    assert ts and ts[0].tc1 == 0 and ts[0].ts1 == 20_000 * 1000   # keep-alive repeats the last tick
+    # the ack, then the keep-alive nudge while waiting: it repeats the last ack (never a newer
+    # tick, which would let a lockstep SITL run on)
+    assert len(ts) >= 2 and all(m.tc1 == 0 and m.ts1 == 20_000 * 1000 for m in ts)
 
 
 def test_malformed_packets_and_bad_values_do_not_crash(pair):
