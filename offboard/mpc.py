@@ -62,6 +62,7 @@ class MPCSettings:
     Q_T: tuple = (10.0,) * 3 + (0.1,) * 4 + (0.05,) * 6
     R: tuple = (0.01,) * 4
     gp_ref_deviation: float = 0.5
+    rate_lead: float = 0.045           # s: the body rates sent are the prediction at t + rate_lead
     gp_full_in_stages: bool = True
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
@@ -101,6 +102,9 @@ class MPCSettings:
             raise MPCError(f"{where}: Q and Q_T need {NX} weights, R needs {NU}")
         if min(self.Q) < 0 or min(self.Q_T) < 0 or min(self.R) <= 0:
             raise MPCError(f"{where}: weights must be >= 0 (R > 0)")
+        if not 0.0 < self.rate_lead <= self.dt:
+            raise MPCError(f"{where}: rate_lead must be in (0, {self.dt:g}] s (0 < lead <= horizon/nodes), "
+                           f"got {self.rate_lead}")
         if self.qp_solver not in ("direct", "casadi"):
             raise MPCError(f"{where}: qp_solver must be 'direct' or 'casadi', got {self.qp_solver!r}")
         if self.compile not in ("gcc", "vm"):
@@ -112,7 +116,7 @@ class Command:
     """One control step's output, for the rate controller (thrust + body rates) or the rotors."""
     t: float
     thrust_collective: float         # N
-    body_rates: np.ndarray           # FLU rad/s: the predicted rates at node 1
+    body_rates: np.ndarray           # FLU rad/s: the predicted rates at t + rate_lead
     rotor_thrusts: np.ndarray        # (4,) N, node 0
     ok: bool
     status: str                      # "ok" or what failed
@@ -247,6 +251,7 @@ class MPC:
         self._rows = np.empty((N + 1, NX + NU + ND))
         self._shift: dict[float, np.ndarray] = {}
         self._dev2 = self.settings.gp_ref_deviation ** 2
+        self._lead_frac = self.settings.rate_lead / self.settings.dt
 
     def _bind_conic(self) -> None:
         bind_in = {"h": self.h, "g": self.g, "a": self.a, "lba": self.b, "uba": self.b,
@@ -330,7 +335,8 @@ class MPC:
             self.failures += 1
             self._t_last = None                    # next step restarts from the reference
         u0 = self._W[0, NX:].copy()
-        rates = (self._W[1, 10:13] if N > 1 else self._XN[10:13]).copy()
+        w0, w1 = self._W[0, 10:13], (self._W[1, 10:13] if N > 1 else self._XN[10:13])
+        rates = w0 + self._lead_frac * (w1 - w0)     # linear between nodes 0 and 1 (see rate_lead)
         thrust = float(u0.sum())
         if not math.isfinite(thrust + float(rates.sum())):   # NaN and inf propagate through sums
             ok, status = False, status if status != "ok" else "non-finite command"

@@ -32,6 +32,28 @@ def test_settings_file_is_read_and_checked(tmp_path):
         MPCSettings.load(bad)
 
 
+def test_rate_lead_picks_the_predicted_rates_ahead(nominal):
+    """The body rates sent are the prediction rate_lead ahead: node 1 at lead = dt, linear before."""
+    for bad in (0.0, -0.01, 0.2):
+        with pytest.raises(MPCError, match="rate_lead"):
+            MPCSettings.load(rate_lead=bad)
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    x = ref.x_ref[0].copy()
+    x[0] += 0.5                                  # off the reference: the plan has to rotate
+    x[10:13] = (0.2, -0.1, 0.05)
+    rates = {}
+    for lead in (0.1, 0.05, 0.025):
+        mpc = MPC(MODEL, settings=MPCSettings.load(rate_lead=lead), controller="nominal")
+        mpc.prepare(ref)
+        cmd = mpc.step(x, 0.0)
+        xs, _ = mpc.predicted()
+        assert cmd.ok
+        frac = lead / mpc.dt
+        assert cmd.body_rates == pytest.approx(xs[0, 10:13] + frac * (xs[1, 10:13] - xs[0, 10:13]), abs=1e-12)
+        rates[lead] = cmd.body_rates
+    assert np.abs(rates[0.1] - rates[0.025]).max() > 1e-2     # the lead changes what is sent
+
+
 def test_gp_controllers_need_a_residual():
     with pytest.raises(MPCError, match="residual"):
         MPC(MODEL, controller="gp-ref")
