@@ -36,7 +36,7 @@ from models.residual import ResidualModel
 
 from .hpipm_direct import STATUS as HPIPM_STATUS
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
-from .ocp import ND, OCPLayout, build_qp_data, cache_dir, compile_function, hpipm_solver
+from .ocp import ND, OCPLayout, build_qp_data, cache_dir, compile_function, hpipm_solver, residual_at
 from .trajectory import Reference
 
 if sys.version_info >= (3, 11):
@@ -125,16 +125,6 @@ class Command:
     d_source: str = "none"           # "none" | "reference" | "prediction" | "symbolic"
 
 
-def _rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """R(q)^T v for one quaternion, in plain floats (a few numpy calls cost more than this;
-    tolist() first: arithmetic on numpy scalars costs twice that on Python floats)."""
-    w, x, y, z = q.tolist()
-    vx, vy, vz = v.tolist()
-    cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx          # r x v
-    ex, ey, ez = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx          # r x (r x v)
-    return np.array([vx - 2 * w * cx + 2 * ex, vy - 2 * w * cy + 2 * ey, vz - 2 * w * cz + 2 * ez])
-
-
 def _shift_matrix(N: int, s: float) -> np.ndarray:
     """(N+1, N+1) linear interpolation of node rows at k + s, held at node N."""
     M = np.zeros((N + 1, N + 1))
@@ -175,6 +165,10 @@ class MPC:
             f = _renamed(f, "qp_data_gpfull")
         self.compiled = compile_function(f, s.compile, tuple(s.gcc_flags))
         self.route = self.compiled.route
+        # d_0 = residual(R(q_0)^T v_0) of the current state, compiled like the QP data: a call
+        # costs ~0.4 us, the same in numpy ~5 us (a tenth of the Python side of a step)
+        self._node0 = (compile_function(_node0_function(residual), s.compile, tuple(s.gcc_flags))
+                       if controller != "nominal" else None)
         self._direct = self._direct_solver(H, f) if s.qp_solver == "direct" else None
         self.qp_route = "hpipm-direct" if self._direct is not None else "casadi-conic"
         self.solver = None if self._direct is not None else hpipm_solver(H, f.sparsity_out("a"), self.N, s.hpipm)
@@ -252,6 +246,10 @@ class MPC:
         self._shift: dict[float, np.ndarray] = {}
         self._dev2 = self.settings.gp_ref_deviation ** 2
         self._lead_frac = self.settings.rate_lead / self.settings.dt
+        if self._node0 is not None:          # reads x_0 in the iterate, writes d_0 in p
+            self._n0_buf, self._n0_run = self._node0.function.buffer()
+            self._n0_buf.set_arg(0, memoryview(self._W[0, :NX]))
+            self._n0_buf.set_res(0, memoryview(self._p_dr[0]))
 
     def _bind_conic(self) -> None:
         bind_in = {"h": self.h, "g": self.g, "a": self.a, "lba": self.b, "uba": self.b,
@@ -397,7 +395,7 @@ class MPC:
         if self.controller == "nominal":
             return "none"
         N, d = self.N, self._p_dr
-        d[0] = self.residual.predict(_rotate_inv(x0[3:7], x0[7:10]))
+        self._n0_run()                            # d[0] = residual(R(q_0)^T v_0)
         if self.controller == "gp-full":
             return "symbolic"                     # d_1.. are the residual inside the dynamics
         e0, e1, e2 = x0[0] - rows[0, 0], x0[1] - rows[0, 1], x0[2] - rows[0, 2]
@@ -414,6 +412,13 @@ class MPC:
     def predicted(self) -> tuple[np.ndarray, np.ndarray]:
         """The current solution: states (N+1,13) and rotor thrusts (N,4)."""
         return np.vstack([self._W[:, :NX], self._XN[None]]), self._W[:, NX:].copy()
+
+
+def _node0_function(residual):
+    """x_0 (13) -> d_0 (3): the residual at the body-frame velocity of the current state."""
+    import casadi as ca
+    x0 = ca.SX.sym("x0", NX)
+    return ca.Function("node0_residual", [x0], [residual_at(residual, x0)], ["x0"], ["d0"])
 
 
 def _renamed(f, name: str):

@@ -126,6 +126,13 @@ def test_gp_ref_corrections_come_from_the_table_and_fall_back_off_reference():
     assert cmd.d[0] == pytest.approx(res.predict(np.array([2.0, 0.0, 0.0])))
     assert np.allclose(cmd.d[1:], 0.0)            # the reference is at rest: no drag along it
     assert mpc.deviation_steps == 0
+    # d_0 is the residual at the body-frame velocity: tilted, the world velocity is rotated
+    from models.quaternion import from_euler, rotate_inv
+    xt = x.copy()
+    xt[3:7] = from_euler(0.3, -0.2, 0.7)
+    cmd = mpc.step(xt, 0.0)
+    assert cmd.d[0] == pytest.approx(res.predict(rotate_inv(xt[3:7], xt[7:10])), abs=1e-12)
+    assert abs(rotate_inv(xt[3:7], xt[7:10])[0] - 2.0) > 0.1     # the rotation matters here
     x[0] += 2 * mpc.settings.gp_ref_deviation      # far off the reference
     cmd = mpc.step(x, 0.02)
     assert cmd.ok and cmd.d_source == "prediction"
