@@ -194,3 +194,13 @@ def test_table_through_real_processes_same_numbers_on_ray(capsys):
     # offboard keep-alives repeated the last acked time, the arming instant depended on how long the
     # MPC build took in wall time and shifted by a 20 ms step between runs)
     assert [local[k] for k in NUMBER_FIELDS] == [on_ray[k] for k in NUMBER_FIELDS]
+
+def test_results_page_describes_the_reference_each_backend_flies():
+    """processes flights track the lemniscate *mission* as the offboard process rebuilds it, the
+    harness the parametric curve: the page must say which, with that reference's own peak."""
+    from tools.results_cmd import reference_note
+    proc, harn = reference_note("hummingbird", 6.0, "processes"), reference_note("hummingbird", 6.0, "harness")
+    assert "mission of" in proc and "from_mission" in proc
+    assert "parametric" in harn and "mission" not in harn
+    peak = float(proc.split("its peak speed ")[1].split(" m/s")[0])
+    assert 5.8 <= peak <= 6.0 and "its peak speed 6.00 m/s" in harn

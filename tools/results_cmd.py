@@ -214,11 +214,13 @@ def model_note(model: str | None) -> str:
             f"GP returns towards its prior mean)\n\n```\n{gp.describe(m)}\n```")
 
 
-def reference_note(params_name: str, max_speed: float) -> str:
-    """Peak speed, duration and the feasibility warning of the table's reference, for the page."""
+def reference_note(params_name: str, max_speed: float, backend: str = "processes") -> str:
+    """Peak speed, duration and the feasibility warnings of the reference the table's flights
+    track: for the processes backend the lemniscate *mission* (what `quadgp fly` uploads) as the
+    offboard process turns it into a reference; for the harness the parametric curve."""
     import logging  # noqa: PLC0415
     from models.params import load_params  # noqa: PLC0415
-    from offboard.trajectory import lemniscate  # noqa: PLC0415
+    from offboard.trajectory import from_mission, lemniscate  # noqa: PLC0415
 
     class _Keep(logging.Handler):
         def __init__(self) -> None:
@@ -228,16 +230,26 @@ def reference_note(params_name: str, max_speed: float) -> str:
         def emit(self, record: logging.LogRecord) -> None:
             self.messages.append(record.getMessage())
 
-    keep, logger = _Keep(), logging.getLogger("offboard.trajectory")
+    params = load_params(params_name)
+    keep, logger = _Keep(), logging.getLogger("offboard")      # offboard.trajectory, offboard.mission_ref
     logger.addHandler(keep)
     try:
-        ref = lemniscate(load_params(params_name), max_speed)
+        if backend == "processes":
+            from offboard.mission_ref import lemniscate_mission  # noqa: PLC0415
+            items = lemniscate_mission(params, max_speed)
+            ref = from_mission(items, params)
+            what = (f"the lemniscate at {max_speed:g} m/s as a mission of {len(items)} items "
+                    "(`offboard.mission_ref.lemniscate_mission`), turned into a reference by the offboard "
+                    "process (`offboard.trajectory.from_mission`)")
+        else:
+            ref = lemniscate(params, max_speed)
+            what = f"the parametric lemniscate at {max_speed:g} m/s (`offboard.trajectory.lemniscate`)"
     finally:
         logger.removeHandler(keep)
     v = float(np.max(np.linalg.norm(ref.x_ref[:, 7:10], axis=1)))
-    note = f"Reference of the table: the lemniscate, peak speed {v:.2f} m/s, {ref.duration:.1f} s."
+    note = f"Reference of the table: {what}; its peak speed {v:.2f} m/s, {ref.duration:.1f} s."
     if keep.messages:
-        note += " The trajectory generator warned: " + "; ".join(keep.messages) + "."
+        note += " The trajectory generator warned: " + "; ".join(dict.fromkeys(keep.messages)) + "."
     return note
 
 
@@ -258,8 +270,10 @@ METHOD = """\
 - **Flights.** The paper's lemniscate x = 5 cos(th) - 5, y = 5 sin(th) cos(th), z = 2.5 m, ramped
   from hover to the peak speed at the crossing and back to rest (`offboard.trajectory.lemniscate`).
   Backend `processes`: a SITL process and an offboard process per flight, in lockstep over MAVLink
-  on free local UDP ports (`quadgp fly`); the offboard side estimates the state with its Kalman filter
-  from the (noisy) 100 Hz ODOMETRY. Backend `harness`: the same simulator and MPC in one process,
+  on free local UDP ports (`quadgp fly`). The curve travels as a mission (dense waypoints, each leg's
+  speed in a DO_CHANGE_SPEED), which the offboard process turns back into a reference (see below for
+  what it became); the offboard side estimates the state with its Kalman filter from the (noisy)
+  100 Hz ODOMETRY. Backend `harness`: the same simulator and MPC in one process,
   the MPC fed the newest raw measurement.
 - **Errors** are of the SITL's *true* position against the reference at the 50 Hz control instants,
   over the mission reference only (take-off, holds and landing excluded). RMS = sqrt(mean |e|^2);
@@ -273,7 +287,9 @@ METHOD = """\
   logs it, pooled over every step of every flight of the controller. The table's flights run one at a
   time, interleaved by controller, so the three controllers see the same machine load; the machine is
   shared, so compare the medians (the means and p95 carry the load of other processes).
-- Same model for gp-full and gp-ref, from one data set (below).
+- Same model for gp-full and gp-ref, from one data set (below). Same controller settings for all
+  three (`offboard/settings/default.toml`: N = 10 nodes over 1 s, 50 Hz, the same weights; body
+  rates sent 45 ms ahead of the plan for the vehicle's rate loop, `rate_lead` in `docs/mpc.md`).
 """
 
 
@@ -314,7 +330,8 @@ def page(command: str, machine: dict[str, Any], table: table_cmd.TableReport, sw
         table.markdown(),
         "",
         METHOD,
-        reference_note(table.results[0].spec.params, table.max_speed) if table.results else "",
+        reference_note(table.results[0].spec.params, table.max_speed, table.results[0].spec.backend)
+        if table.results else "",
         "",
         *models_lines(table.results),
         f"How the model was made: {gp_how}.",
