@@ -148,40 +148,21 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
     return plan, start_yaw[0]
 
 
-FINE_KNOT_SPACING = 0.2   # m: the closest knots of a dense path fit
-FINE_FIT_TOLERANCE = 1e-3  # m RMS: points that a fine fit misses by more are noisy (quantised)
-
-
 def _path_spline(points: np.ndarray, resolution: float):
     """Quintic spline (C4) along the points, by arc length; returns (spline, knots s_i, dense).
 
     Sparse waypoints (further apart than ``resolution``) are interpolated. Dense ones (a sampled
-    curve, e.g. the lemniscate file) are fitted by least squares, ends weighted to be met: an
+    curve, e.g. the lemniscate file, whose global positions are quantised to 1e-7 deg, ~1 cm)
+    are fitted by least squares on knots ``resolution`` apart, ends weighted to be met: an
     interpolating quintic through centimetre noise would have wild third and fourth derivatives,
-    which the flatness turns into body rates and rotor thrusts. The knots go every two waypoints
-    (at least FINE_KNOT_SPACING apart), which follows a fast curve's snap closely, if the points
-    are precise (a local-frame file: 0.1 mm); if that fit misses them by more than
-    FINE_FIT_TOLERANCE (global positions are quantised to 1e-7 deg, ~1 cm), the knots go
-    ``resolution`` apart instead, which averages the quantisation out.
+    which the flatness turns into body rates and rotor thrusts.
     """
-    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    chord = np.concatenate([[0.0], np.cumsum(steps)])
-    dense = len(points) >= 2 * int(math.ceil(chord[-1] / resolution)) + 6   # >= 2 waypoints per `resolution`
-    if not dense:
-        return _arc_length_fit(points, chord, None) + (False,)
-    fine = min(resolution, max(2.0 * float(np.median(steps)), FINE_KNOT_SPACING))
-    if fine < resolution:
-        sp, u = _arc_length_fit(points, chord, int(math.ceil(chord[-1] / fine)))
-        if np.sqrt(np.mean(np.sum((sp(u) - points) ** 2, axis=1))) <= FINE_FIT_TOLERANCE:
-            return sp, u, True
-    return _arc_length_fit(points, chord, int(math.ceil(chord[-1] / resolution))) + (True,)
+    chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    n_knots = int(math.ceil(chord[-1] / resolution))
+    dense = len(points) >= 2 * n_knots + 6        # at least two waypoints per knot span
 
-
-def _arc_length_fit(points: np.ndarray, chord: np.ndarray, n_knots: int | None):
-    """The quintic through (n_knots None) or fitted to (n_knots spans) the points, parametrised
-    by the fitted curve's own arc length; returns (spline, parameters of the points)."""
     def fit(u):
-        if n_knots is None:
+        if not dense:
             t0 = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
             t1 = (points[-1] - points[-2]) / np.linalg.norm(points[-1] - points[-2])
             bc = ([(1, t0), (2, np.zeros(3))], [(1, t1), (2, np.zeros(3))])
@@ -201,7 +182,7 @@ def _arc_length_fit(points: np.ndarray, chord: np.ndarray, n_knots: int | None):
         if np.allclose(u_new, u, rtol=0, atol=1e-6):
             break
         u = u_new
-    return fit(u), u
+    return fit(u), u, dense
 
 
 def _speed_profile(sp, knots, speeds, a_max, a_tan, ds, sampled):
@@ -460,7 +441,7 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
 
 # The lemniscate as a mission ------------------------------------------------------------------
 def lemniscate_mission(params: VehicleParams, max_speed: float = 11.24, home: Home | None = None,
-                       frame: str = "local", points_per_lap: int = 256, takeoff: bool = True,
+                       frame: str = "local", points_per_lap: int = 128, takeoff: bool = True,
                        **lemniscate_kw) -> list[MissionItem]:
     """The paper's lemniscate as standard mission items: dense waypoints on the curve, with a
     DO_CHANGE_SPEED before each carrying the average speed of the parametric reference over

@@ -119,10 +119,6 @@ def test_lemniscate_mission_round_trip(tmp_path, suffix, frame):
         # exact points: the rebuilt body rates stay near the parametric reference's (8.2 rad/s);
         # global positions are quantised to ~1 cm, which the rates show (documented, not tested)
         assert np.abs(ref.x_ref[:, 10:13]).max() < 1.5 * np.abs(lemniscate(P, 11.24).x_ref[:, 10:13]).max()
-        # and its angular accelerations (the rotor thrusts' differential part, from the snap)
-        # too: the fine path fit follows the curve's 4th derivative (the 0.5 m knots gave 1.8 x)
-        wdot = np.abs(np.gradient(ref.x_ref[:, 10:13], ref.t, axis=0)).max()
-        assert wdot < 1.2 * np.abs(np.gradient(par.x_ref[:, 10:13], par.t, axis=0)).max()
 
 
 def test_mission_waypoints_speeds_and_holds():

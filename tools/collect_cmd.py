@@ -113,11 +113,9 @@ def write_flight_mission(item: FlightPlanItem, args, seed: int, path: Path) -> N
 
     params = load_params(args.params)
     if item.kind == "lemniscate":
-        # 128 points per lap: dense enough that from_mission flies it at the speeds it carries (a
-        # coarser one counts as sparse waypoints and is slowed), and half the default's items, so
-        # several laps at peak fit the vehicle's 2000-item store; the labels come from measurements
-        # and do not need the default's closer fit of the curve's snap
-        items = lemniscate_mission(params, item.speed, laps_at_peak=args.laps_at_peak, points_per_lap=128)
+        # the default waypoint density: from_mission flies a densely sampled curve at the speeds it
+        # carries, but treats a coarser one as sparse waypoints and slows it to its own limits
+        items = lemniscate_mission(params, item.speed, laps_at_peak=args.laps_at_peak)
     else:
         items = random_mission(params, args.random_waypoints, item.speed, seed)
     write_mission(path, items)

@@ -27,7 +27,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="local NED metres (exact) or global lat/lon relative altitude around --home")
     p.add_argument("--home", type=float, nargs=3, default=(47.397742, 8.545594, 488.0), metavar=("LAT", "LON", "ALT"),
                    help="home for the global frame and the .plan file")
-    p.add_argument("--points-per-lap", type=int, default=256, help="waypoints per lap of the curve (more: a closer fit of its higher derivatives)")
+    p.add_argument("--points-per-lap", type=int, default=128, help="waypoints per lap of the curve")
     p.add_argument("--no-takeoff", action="store_true", help="start with a waypoint instead of NAV_TAKEOFF")
     p.add_argument("--no-check", action="store_true", help="skip rebuilding the reference to report the round trip")
 
