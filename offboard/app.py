@@ -421,28 +421,12 @@ class OffboardProcess:
         return items
 
     def _mission_reference(self, items, home):
-        """The mission as a reference (offboard.trajectory.from_mission) and the take-off altitude.
-
-        The process takes off with the vehicle's AUTO.TAKEOFF and lands with its LAND mode, so the
-        reference is built from what lies between: a leading NAV_TAKEOFF gives the take-off
-        altitude and the reference's start point; items from the first NAV_LAND / RTL on are left
-        to the vehicle's landing at the end.
-        """
-        from models.mission import Cmd, item_position_enu
-        from .trajectory import TrajectoryError, from_mission
-        p_here = self.est.estimate()[0:3]
-        body = list(items)
-        for k, it in enumerate(body):
-            if it.command in (Cmd.NAV_LAND, Cmd.NAV_RETURN_TO_LAUNCH):
-                body = body[:k]
-                break
-        start = None
-        if body and body[0].command == Cmd.NAV_TAKEOFF:
-            pos = item_position_enu(body[0], home)
-            start = np.where(np.isnan(pos), p_here, pos)     # lat = lon = 0: above where it is
-            body = body[1:]
+        """The mission as a reference (offboard.mission_ref.flown_reference: what lies between the
+        vehicle's take-off and its landing) and the take-off altitude."""
+        from .mission_ref import flown_reference
+        from .trajectory import TrajectoryError
         try:
-            ref = from_mission(body, self.params, home, start=start)
+            ref = flown_reference(items, self.params, home, self.est.estimate()[0:3])
         except (TrajectoryError, ValueError) as exc:
             raise OffboardError(f"cannot build a reference from the mission: {exc}") from exc
         takeoff_alt = float(ref.x_ref[0, 2])

@@ -440,6 +440,28 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
 
 
 # The lemniscate as a mission ------------------------------------------------------------------
+def flown_reference(items: list[MissionItem], params: VehicleParams, home: Home | None,
+                    here: np.ndarray, options: MissionRefOptions | None = None) -> Reference:
+    """The part of a mission the offboard process flies, as a reference.
+
+    The process takes off with the vehicle's AUTO.TAKEOFF and lands with its LAND mode, so the
+    reference is built from what lies between: a leading NAV_TAKEOFF gives the reference's start
+    point (its missing coordinates: ``here``, ENU); items from the first NAV_LAND / RTL on are
+    left to the vehicle's landing at the end.
+    """
+    body = list(items)
+    for k, it in enumerate(body):
+        if it.command in (Cmd.NAV_LAND, Cmd.NAV_RETURN_TO_LAUNCH):
+            body = body[:k]
+            break
+    start = None
+    if body and body[0].command == Cmd.NAV_TAKEOFF:
+        pos = item_position_enu(body[0], home)
+        start = np.where(np.isnan(pos), np.asarray(here, float), pos)     # lat = lon = 0: above where it is
+        body = body[1:]
+    return from_mission(body, params, home, start=start, options=options)
+
+
 def lemniscate_mission(params: VehicleParams, max_speed: float = 11.24, home: Home | None = None,
                        frame: str = "local", points_per_lap: int = 128, takeoff: bool = True,
                        **lemniscate_kw) -> list[MissionItem]:

@@ -200,7 +200,7 @@ def test_results_page_describes_the_reference_each_backend_flies():
     harness the parametric curve: the page must say which, with that reference's own peak."""
     from tools.results_cmd import reference_note
     proc, harn = reference_note("hummingbird", 6.0, "processes"), reference_note("hummingbird", 6.0, "harness")
-    assert "mission of" in proc and "from_mission" in proc
+    assert "mission of" in proc and "flown_reference" in proc
     assert "parametric" in harn and "mission" not in harn
     peak = float(proc.split("its peak speed ")[1].split(" m/s")[0])
     assert 5.8 <= peak <= 6.0 and "its peak speed 6.00 m/s" in harn

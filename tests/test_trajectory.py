@@ -213,3 +213,19 @@ def test_waypoint_mission_with_short_legs_honours_the_vehicle(caplog):
     assert ref.speed.max() > 2.0                                          # slowed, not crawling
     assert np.linalg.norm(ref.x_ref[-1, 7:10]) < 1e-6                     # ends at rest
     assert ref.x_ref[-1, 0:3] == pytest.approx([1.0, 3.0, 2.0], abs=1e-6)
+
+
+def test_flown_reference_is_what_lies_between_take_off_and_landing():
+    """The offboard process flies from the NAV_TAKEOFF point to the item before NAV_LAND."""
+    from offboard.mission_ref import flown_reference
+    items = [local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -2.0),
+             local_item(1, Cmd.NAV_WAYPOINT, 6.0, 0.0, -2.0),
+             local_item(2, Cmd.NAV_LAND, 6.0, 4.0, 0.0)]
+    ref = flown_reference(items, P, None, np.array([1.0, 1.0, 0.0]))
+    assert ref.x_ref[0, 0:3] == pytest.approx([0.0, 0.0, 2.0], abs=1e-6)     # ENU: the take-off point
+    assert ref.x_ref[-1, 0:3] == pytest.approx([0.0, 6.0, 2.0], abs=1e-6)    # 6 m north, before the landing
+    assert ref.x_ref[:, 2].min() > 1.99                                      # no climb from the ground
+    # a take-off without a position starts above where the vehicle is
+    items[0] = local_item(0, Cmd.NAV_TAKEOFF, float("nan"), float("nan"), -2.0)
+    ref = flown_reference(items, P, None, np.array([1.0, 1.0, 0.0]))
+    assert ref.x_ref[0, 0:3] == pytest.approx([1.0, 1.0, 2.0], abs=1e-6)
