@@ -33,7 +33,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator, make_interp_spline, make_lsq_spline
+from scipy.interpolate import PchipInterpolator, make_interp_spline
 
 from models.mission import Cmd, Home, MissionItem, item_position_enu
 from models.params import VehicleParams
@@ -152,26 +152,16 @@ def _path_spline(points: np.ndarray, resolution: float):
     """Quintic spline (C4) along the points, by arc length; returns (spline, knots s_i, dense).
 
     Sparse waypoints (further apart than ``resolution``) are interpolated. Dense ones (a sampled
-    curve, e.g. the lemniscate file, whose global positions are quantised to 1e-7 deg, ~1 cm)
-    are fitted by least squares on knots ``resolution`` apart, ends weighted to be met: an
-    interpolating quintic through centimetre noise would have wild third and fourth derivatives,
-    which the flatness turns into body rates and rotor thrusts.
+    curve, e.g. the lemniscate file) are fitted, ends weighted to be met: the rotor thrusts of a
+    fast curve live in its snap, and an interpolating quintic through the points' quantisation
+    (on the wire: 0.1 mm local, ~1 cm global) has wild third and fourth derivatives. The fit
+    (`_smoothing_fit`) has knots every two waypoints and a penalty on the snap, weighted so that
+    it misses the points by their own noise level and no more.
     """
     chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     n_knots = int(math.ceil(chord[-1] / resolution))
-    dense = len(points) >= 2 * n_knots + 6        # at least two waypoints per knot span
-
-    def fit(u):
-        if not dense:
-            t0 = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
-            t1 = (points[-1] - points[-2]) / np.linalg.norm(points[-1] - points[-2])
-            bc = ([(1, t0), (2, np.zeros(3))], [(1, t1), (2, np.zeros(3))])
-            return make_interp_spline(u, points, k=5, bc_type=bc)
-        inner = np.linspace(u[0], u[-1], max(n_knots, 1) + 1)[1:-1]
-        t = np.concatenate([[u[0]] * 6, inner, [u[-1]] * 6])
-        wts = np.ones(len(u))
-        wts[[0, -1]] = 1e3
-        return make_lsq_spline(u, points, t, k=5, w=wts)
+    dense = len(points) >= 2 * n_knots + 6        # at least two waypoints per `resolution`
+    fit = _smoothing_fit(points, max(n_knots, 1)) if dense else _interpolating_fit(points)
     u = chord
     for _ in range(3):                       # chord length -> arc length of the fitted curve
         sp = fit(u)
@@ -183,6 +173,71 @@ def _path_spline(points: np.ndarray, resolution: float):
             break
         u = u_new
     return fit(u), u, dense
+
+
+def _interpolating_fit(points: np.ndarray):
+    t0 = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
+    t1 = (points[-1] - points[-2]) / np.linalg.norm(points[-1] - points[-2])
+    bc = ([(1, t0), (2, np.zeros(3))], [(1, t1), (2, np.zeros(3))])
+    return lambda u: make_interp_spline(u, points, k=5, bc_type=bc)
+
+
+def _smoothing_fit(points: np.ndarray, n_spans: int):
+    """u -> the quintic B-spline c minimising sum_i w_i |c(u_i) - p_i|^2 + lam int |snap|^2 du.
+
+    lam by the discrepancy principle: the noise level sigma is estimated from the residual of
+    the unpenalised fit on the same knots (r0^2 = sigma^2 (1 - n_coef / n)), then lam is raised
+    until the fit misses the points by sigma RMS. Exact points give sigma ~ 0, the plain least
+    squares; quantised ones are smoothed by as much as their quantisation, no more.
+    """
+    from scipy.interpolate import BSpline
+    from scipy.linalg import solveh_banded
+    k = 5
+    state: dict = {}
+
+    def fit(u):
+        inner = np.linspace(u[0], u[-1], n_spans + 1)[1:-1]
+        t = np.concatenate([[u[0]] * (k + 1), inner, [u[-1]] * (k + 1)])
+        n_coef = len(t) - k - 1
+        B = BSpline.design_matrix(u, t, k).toarray()
+        w = np.ones(len(u))
+        w[[0, -1]] = 1e3
+        G = B.T @ (w[:, None] * B)
+        rhs = B.T @ (w[:, None] * points)
+        # the integral of the squared snap: 3-point Gauss on every knot span
+        edges = np.unique(t)
+        gx, gw = np.polynomial.legendre.leggauss(3)
+        mid, half = 0.5 * (edges[1:] + edges[:-1]), 0.5 * np.diff(edges)
+        xq = (mid[:, None] + half[:, None] * gx[None]).ravel()
+        wq = (half[:, None] * gw[None]).ravel()
+        D4 = BSpline(t, np.eye(n_coef), k).derivative(4)(xq)
+        Pm = D4.T @ (wq[:, None] * D4)
+        Pm *= np.trace(G) / max(np.trace(Pm), 1e-300)       # lam on a scale of 1
+
+        def solve(lam):
+            A = G + lam * Pm
+            ab = np.zeros((k + 1, n_coef))                   # upper banded form
+            for d in range(k + 1):
+                ab[k - d, d:] = np.diagonal(A, d)
+            c = solveh_banded(ab, rhs)
+            r = B @ c - points
+            return c, float(np.sqrt(np.mean(np.sum(r[1:-1] ** 2, axis=1))))
+
+        if "lam" not in state:                               # chosen on the first (chord) fit, then kept
+            _, r0 = solve(0.0)
+            sigma = r0 / math.sqrt(max(1.0 - n_coef / len(u), 1e-3))
+            lo, hi = -14.0, 2.0                              # log10 lam
+            if solve(10 ** lo)[1] >= sigma:
+                state["lam"] = 0.0
+            else:
+                for _ in range(40):
+                    m = 0.5 * (lo + hi)
+                    lo, hi = (m, hi) if solve(10 ** m)[1] < sigma else (lo, m)
+                state["lam"] = 10 ** lo
+            state["sigma"] = sigma
+        c, _ = solve(state["lam"])
+        return BSpline(t, c, k)
+    return fit
 
 
 def _speed_profile(sp, knots, speeds, a_max, a_tan, ds, sampled):

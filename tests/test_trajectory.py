@@ -229,3 +229,23 @@ def test_flown_reference_is_what_lies_between_take_off_and_landing():
     items[0] = local_item(0, Cmd.NAV_TAKEOFF, float("nan"), float("nan"), -2.0)
     ref = flown_reference(items, P, None, np.array([1.0, 1.0, 0.0]))
     assert ref.x_ref[0, 0:3] == pytest.approx([1.0, 1.0, 2.0], abs=1e-6)
+
+
+def test_dense_path_fit_smooths_the_wire_quantisation():
+    """The lemniscate file as the offboard process downloads it (MISSION_ITEM_INT: 0.1 mm): the
+    snap-penalised fit keeps the reference's angular accelerations near the curve's (the plain
+    least squares on the same knots gave 2.1 x), and stays on the curve."""
+    from scipy.spatial import cKDTree
+    from pymavlink.dialects.v20 import common as mav
+    from models.mission import item_from_message, item_to_message
+    from offboard.mission_ref import flown_reference
+    link = mav.MAVLink(None)
+    wire = [item_from_message(link.decode(bytearray(item_to_message(it, 1, 1).pack(link))))
+            for it in lemniscate_mission(P, 11.24)]
+    ref = flown_reference(wire, P, None, np.zeros(3))
+    par = lemniscate(P, 11.24)
+    wdot = lambda r: np.abs(np.gradient(r.x_ref[:, 10:13], r.t, axis=0)).max()
+    assert wdot(ref) < 1.5 * wdot(par)
+    curve = lemniscate_path(np.linspace(0.0, 60.0, 300001), 5.0, 2.5)[0]
+    assert cKDTree(curve).query(ref.x_ref[:, 0:3])[0].max() < 0.01
+    assert ref.speed.max() == pytest.approx(11.24, rel=0.03)
