@@ -408,6 +408,14 @@ class Home:
     alt: float   # m AMSL
 
 
+def as_downloaded(items: Sequence[MissionItem]) -> list[MissionItem]:
+    """The items as a mission download returns them: each packed into its MISSION_ITEM_INT
+    message and decoded again (local positions quantised to 0.1 mm, params float32)."""
+    from pymavlink.dialects.v20 import common as mav
+    link = mav.MAVLink(None)
+    return [item_from_message(link.decode(bytearray(item_to_message(it, 1, 1).pack(link)))) for it in items]
+
+
 def item_position_enu(item: MissionItem, home: Home) -> np.ndarray | None:
     """The item's position in the internal local ENU frame around home (m), or None if it has none.
 

@@ -236,13 +236,9 @@ def test_dense_path_fit_smooths_the_wire_quantisation():
     snap-penalised fit keeps the reference's angular accelerations near the curve's (the plain
     least squares on the same knots gave 2.1 x), and stays on the curve."""
     from scipy.spatial import cKDTree
-    from pymavlink.dialects.v20 import common as mav
-    from models.mission import item_from_message, item_to_message
+    from models.mission import as_downloaded
     from offboard.mission_ref import flown_reference
-    link = mav.MAVLink(None)
-    wire = [item_from_message(link.decode(bytearray(item_to_message(it, 1, 1).pack(link))))
-            for it in lemniscate_mission(P, 11.24)]
-    ref = flown_reference(wire, P, None, np.zeros(3))
+    ref = flown_reference(as_downloaded(lemniscate_mission(P, 11.24)), P, None, np.zeros(3))
     par = lemniscate(P, 11.24)
     wdot = lambda r: np.abs(np.gradient(r.x_ref[:, 10:13], r.t, axis=0)).max()
     assert wdot(ref) < 1.5 * wdot(par)

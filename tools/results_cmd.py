@@ -235,14 +235,11 @@ def reference_note(params_name: str, max_speed: float, backend: str = "processes
     logger.addHandler(keep)
     try:
         if backend == "processes":
-            from models.mission import item_from_message, item_to_message  # noqa: PLC0415
+            from models.mission import as_downloaded  # noqa: PLC0415
             from offboard.mission_ref import flown_reference, lemniscate_mission  # noqa: PLC0415
             items = lemniscate_mission(params, max_speed)
             # as the offboard process gets it: downloaded (MISSION_ITEM_INT), from its take-off point
-            from pymavlink.dialects.v20 import common as mav  # noqa: PLC0415
-            link = mav.MAVLink(None)
-            wire = [item_from_message(link.decode(bytearray(item_to_message(it, 1, 1).pack(link)))) for it in items]
-            ref = flown_reference(wire, params, None, np.zeros(3))
+            ref = flown_reference(as_downloaded(items), params, None, np.zeros(3))
             what = (f"the lemniscate at {max_speed:g} m/s as a mission of {len(items)} items "
                     "(`offboard.mission_ref.lemniscate_mission`), as the offboard process turns it into a "
                     "reference after the vehicle's take-off (`offboard.mission_ref.flown_reference`)")
