@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 import math
 
 import numpy as np
@@ -204,3 +205,23 @@ def test_results_page_describes_the_reference_each_backend_flies():
     assert "parametric" in harn and "mission" not in harn
     peak = float(proc.split("its peak speed ")[1].split(" m/s")[0])
     assert 5.8 <= peak <= 6.0 and "its peak speed 6.00 m/s" in harn
+
+
+def test_table_flies_a_settings_file(tmp_path, capsys):
+    """--settings reaches every flight's MPC (harness: another rate_lead changes the result) and a
+    broken file is refused before any flight."""
+    base = ["table", "--backend", "harness", "--max-speed", "3", "--seeds", "1", "--noise", "off",
+            "--controllers", "nominal", "--no-progress", "--json"]
+    default = (Path(__file__).resolve().parents[1] / "offboard" / "settings" / "default.toml").read_text()
+    node1 = tmp_path / "node1.toml"
+    node1.write_text(default.replace("rate_lead = 0.045", "rate_lead = 0.1"))
+    assert "rate_lead = 0.1" in node1.read_text()
+    rms = []
+    for extra in ([], ["--settings", str(node1)]):
+        assert main(base + extra) == 0
+        rms.append(json.loads(capsys.readouterr().out)["flights"][0]["rms_error"])
+    assert rms[0] != rms[1]
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mpc]\nrate_lead = 5.0\n")
+    assert main(base + ["--settings", str(bad)]) != 0
+    assert "rate_lead" in capsys.readouterr().err

@@ -321,7 +321,7 @@ def fly_spec(spec, offboard_port: int | None = None, gcs_port: int | None = None
     with tempfile.TemporaryDirectory(prefix="quadgp-fly-") as tmp:
         setup = FlightSetup(out=Path(opts.get("out", tmp)), max_speed=spec.max_speed, controller=spec.controller,
                             model=model, params=spec.params, noise=spec.noise, seed=spec.seed,
-                            offboard_port=offboard_port, gcs_port=gcs_port)
+                            settings=opts.get("settings"), offboard_port=offboard_port, gcs_port=gcs_port)
         summary = fly(setup, plot=None)
         f = load_flight_log(setup.out / "flight.npz")
         tr = load_truth(setup.out / "truth.npz")

@@ -50,7 +50,9 @@ class SweepReport:
 
     def markdown(self) -> str:
         n = len({r.spec.seed for r in self.results})
-        lines = [f"Tracking error against speed (noise {self.noise}, {n} seed(s), mean ± sd; backend `{self.backend}`).",
+        files = sorted({r.spec.option_dict.get("settings") for r in self.results} - {None})
+        where = f"backend `{self.backend}`" + ("; settings " + ", ".join(f"`{f}`" for f in files) if files else "")
+        lines = [f"Tracking error against speed (noise {self.noise}, {n} seed(s), mean ± sd; {where}).",
                  "", "| reference peak [m/s] | controller | peak reached [m/s] | RMS [mm] | mean Eucl. [mm] | failed |",
                  "|---|---|---|---|---|---|"]
         for v in self.speeds:

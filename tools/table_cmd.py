@@ -39,6 +39,9 @@ def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) ->
     g.add_argument("--seed-base", type=int, default=0, help="first seed")
     g.add_argument("--controllers", default=",".join(ex.CONTROLLERS),
                    help="comma-separated controllers")
+    g.add_argument("--settings", type=Path, default=None, metavar="FILE",
+                   help="offboard controller settings TOML for every flight, e.g. a copy of "
+                        "offboard/settings/default.toml with another rate_lead (default: that file)")
     e = parser.add_argument_group("execution")
     e.add_argument("--executor", choices=list(ex.EXECUTORS), default="local",
                    help="local: a process pool on this machine; ray: a Ray cluster")
@@ -68,11 +71,25 @@ def model_for(args: argparse.Namespace, noise: str) -> str | None:
 def build_specs(args: argparse.Namespace, speeds: Sequence[float], noises: Sequence[str]) -> list[ex.FlightSpec]:
     controllers = parse_list(args.controllers, ex.CONTROLLERS)
     seeds = range(args.seed_base, args.seed_base + args.seeds)
+    options = settings_options(getattr(args, "settings", None))
     specs: list[ex.FlightSpec] = []
     for noise in noises:
         specs += ex.specs_grid(controllers, speeds, [noise], seeds, model=model_for(args, noise),
-                               params=args.params, backend=args.backend)
+                               params=args.params, backend=args.backend, options=options)
     return specs
+
+
+def settings_options(path: Path | None) -> tuple:
+    """The FlightSpec options for a settings file, checked now (a bad file fails before any
+    flight, with the settings loader's message), as an absolute path (processes run elsewhere)."""
+    if path is None:
+        return ()
+    from offboard.mpc import MPCError, MPCSettings  # noqa: PLC0415
+    try:
+        MPCSettings.load(path)
+    except MPCError as exc:
+        raise ex.ExperimentError(f"--settings: {exc}") from exc
+    return ex.make_options(settings=str(Path(path).resolve()))
 
 
 def execute(args: argparse.Namespace, specs: Sequence[ex.FlightSpec], desc: str) -> list[ex.FlightResult]:
@@ -179,11 +196,16 @@ class TableReport:
         return "\n".join(banner + self._error_table() + [""] + self._timing_table() + [""] + self._check_lines()
                          + [""] + self._notes())
 
+    def _settings_note(self) -> str:
+        files = sorted({r.spec.option_dict.get("settings") for r in self.results} - {None})
+        return "; settings " + ", ".join(f"`{f}`" for f in files) if files else ""
+
     def _error_table(self) -> list[str]:
         n = len(self.seeds)
         spread = f"mean ± sd over {n} seeds" if n > 1 else "1 seed"
         lines = [
-            f"Tracking error on the lemniscate to {self.max_speed:g} m/s ({spread}; backend `{self.backend}`).",
+            f"Tracking error on the lemniscate to {self.max_speed:g} m/s ({spread}; backend `{self.backend}`"
+            f"{self._settings_note()}).",
             "",
             "| noise σ | controller | RMS [mm] (ours) | mean Eucl. [mm] (ours) | paper \"RMSE\" [mm] "
             "| %↓ RMS (ours) | %↓ mean Eucl. (ours) | %↓ (paper) | RMS xy [mm] | peak speed [m/s] | failed solves | failed flights |",
