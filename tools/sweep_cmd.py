@@ -16,7 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from tools import experiments as ex
-from tools.table_cmd import _json_default, add_flight_options, build_specs, execute, parse_list
+from tools.table_cmd import _json_default, add_flight_options, build_specs, execute, parse_list, settings_note
 
 DESCRIPTION = ("Reproduce Fig. 5 of Choo & Kayacan: fly the lemniscate at several peak speeds with "
                "each controller over several seeds, in parallel (local process pool or Ray), print "
@@ -50,8 +50,7 @@ class SweepReport:
 
     def markdown(self) -> str:
         n = len({r.spec.seed for r in self.results})
-        files = sorted({r.spec.option_dict.get("settings") for r in self.results} - {None})
-        where = f"backend `{self.backend}`" + ("; settings " + ", ".join(f"`{f}`" for f in files) if files else "")
+        where = f"backend `{self.backend}`{settings_note(self.results)}"
         lines = [f"Tracking error against speed (noise {self.noise}, {n} seed(s), mean ± sd; {where}).",
                  "", "| reference peak [m/s] | controller | peak reached [m/s] | RMS [mm] | mean Eucl. [mm] | failed |",
                  "|---|---|---|---|---|---|"]

@@ -79,6 +79,12 @@ def build_specs(args: argparse.Namespace, speeds: Sequence[float], noises: Seque
     return specs
 
 
+def settings_note(results: Sequence[ex.FlightResult]) -> str:
+    """'; settings `FILE`' for a report header when flights used --settings, else ''."""
+    files = sorted({r.spec.option_dict.get("settings") for r in results} - {None})
+    return "; settings " + ", ".join(f"`{f}`" for f in files) if files else ""
+
+
 def settings_options(path: Path | None) -> tuple:
     """The FlightSpec options for a settings file, checked now (a bad file fails before any
     flight, with the settings loader's message), as an absolute path (processes run elsewhere)."""
@@ -196,16 +202,12 @@ class TableReport:
         return "\n".join(banner + self._error_table() + [""] + self._timing_table() + [""] + self._check_lines()
                          + [""] + self._notes())
 
-    def _settings_note(self) -> str:
-        files = sorted({r.spec.option_dict.get("settings") for r in self.results} - {None})
-        return "; settings " + ", ".join(f"`{f}`" for f in files) if files else ""
-
     def _error_table(self) -> list[str]:
         n = len(self.seeds)
         spread = f"mean ± sd over {n} seeds" if n > 1 else "1 seed"
         lines = [
             f"Tracking error on the lemniscate to {self.max_speed:g} m/s ({spread}; backend `{self.backend}`"
-            f"{self._settings_note()}).",
+            f"{settings_note(self.results)}).",
             "",
             "| noise σ | controller | RMS [mm] (ours) | mean Eucl. [mm] (ours) | paper \"RMSE\" [mm] "
             "| %↓ RMS (ours) | %↓ mean Eucl. (ours) | %↓ (paper) | RMS xy [mm] | peak speed [m/s] | failed solves | failed flights |",
