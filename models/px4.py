@@ -1,0 +1,164 @@
+"""PX4's MAVLink vocabulary, in one place for both wings: flight modes and their custom_mode
+packing, the MAV_CMD numbers quadgp sends or handles, MAV_RESULT words, landed states.
+
+No pymavlink here: the numbers are the MAVLink common dialect's and PX4's (px4_custom_mode.h),
+written once, so the vehicle (sitl/) and the companion (offboard/) cannot spell them differently.
+pymavlink 2.4.50's bundled dialect lacks some newer names (MAV_RESULT_UNSUPPORTED_MAV_FRAME is 9
+in the current common.xml), which is one more reason not to look them up there.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+MAV_AUTOPILOT_PX4 = 12
+MAV_TYPE_QUADROTOR = 2
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+
+
+class Main(IntEnum):
+    """PX4 main modes (px4_custom_mode.h)."""
+    MANUAL = 1
+    ALTCTL = 2
+    POSCTL = 3
+    AUTO = 4
+    ACRO = 5
+    OFFBOARD = 6
+    STABILIZED = 7
+
+
+class AutoSub(IntEnum):
+    """PX4 AUTO sub modes."""
+    READY = 1
+    TAKEOFF = 2
+    LOITER = 3
+    MISSION = 4
+    RTL = 5
+    LAND = 6
+
+
+@dataclass(frozen=True)
+class Mode:
+    """A PX4 flight mode: main and sub mode, packed on the wire as main << 16 | sub << 24."""
+    main: int
+    sub: int = 0
+
+    @property
+    def custom_mode(self) -> int:
+        return pack(self.main, self.sub)
+
+    @property
+    def name(self) -> str:
+        return MODE_NAMES.get(self, f"main {self.main} sub {self.sub}")
+
+    @staticmethod
+    def of(custom_mode: int) -> "Mode":
+        return Mode(*unpack(custom_mode))
+
+
+def pack(main: int, sub: int = 0) -> int:
+    """PX4's custom_mode: main << 16 | sub << 24."""
+    return (int(main) << 16) | (int(sub) << 24)
+
+
+def unpack(custom_mode: int) -> tuple[int, int]:
+    """(main, sub) of a PX4 custom_mode."""
+    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
+
+
+TAKEOFF = Mode(Main.AUTO, AutoSub.TAKEOFF)
+HOLD = Mode(Main.AUTO, AutoSub.LOITER)
+MISSION = Mode(Main.AUTO, AutoSub.MISSION)
+RTL = Mode(Main.AUTO, AutoSub.RTL)
+LAND = Mode(Main.AUTO, AutoSub.LAND)
+OFFBOARD = Mode(Main.OFFBOARD)
+MANUAL_MAINS = (Main.MANUAL, Main.ALTCTL, Main.POSCTL, Main.ACRO, Main.STABILIZED)
+
+MODE_NAMES: dict[Mode, str] = {
+    TAKEOFF: "TAKEOFF", HOLD: "HOLD", MISSION: "MISSION", RTL: "RTL", LAND: "LAND", OFFBOARD: "OFFBOARD",
+    Mode(Main.POSCTL): "POSCTL", Mode(Main.ALTCTL): "ALTCTL", Mode(Main.STABILIZED): "STABILIZED",
+    Mode(Main.MANUAL): "MANUAL", Mode(Main.ACRO): "ACRO",
+}
+
+
+def mode_name(custom_mode: int | None) -> str:
+    """A custom_mode as PX4 names it ("unknown" for None)."""
+    if custom_mode is None:
+        return "unknown"
+    mode = Mode.of(custom_mode)
+    return MODE_NAMES.get(mode, f"custom_mode {int(custom_mode):#010x}")
+
+
+class Cmd(IntEnum):
+    """MAV_CMD numbers of the commands quadgp sends or handles (COMMAND_LONG / COMMAND_INT)."""
+    NAV_RETURN_TO_LAUNCH = 20
+    NAV_LAND = 21
+    NAV_TAKEOFF = 22
+    DO_SET_MODE = 176
+    DO_CHANGE_SPEED = 178
+    DO_REPOSITION = 192
+    DO_SET_MISSION_CURRENT = 224
+    PREFLIGHT_REBOOT_SHUTDOWN = 246
+    MISSION_START = 300
+    COMPONENT_ARM_DISARM = 400
+    SET_MESSAGE_INTERVAL = 511
+    REQUEST_MESSAGE = 512
+    REQUEST_AUTOPILOT_CAPABILITIES = 520
+
+
+ARM_FORCE_MAGIC = 21196      # COMPONENT_ARM_DISARM param2: skip the pre-arm checks (PX4)
+
+
+class Result(IntEnum):
+    """MAV_RESULT (COMMAND_ACK.result)."""
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+    CANCELLED = 6
+    COMMAND_LONG_ONLY = 7
+    COMMAND_INT_ONLY = 8
+    UNSUPPORTED_MAV_FRAME = 9
+
+
+RESULT_WORDS = {Result.ACCEPTED: "accepted", Result.TEMPORARILY_REJECTED: "temporarily rejected",
+                Result.DENIED: "denied", Result.UNSUPPORTED: "unsupported", Result.FAILED: "failed",
+                Result.IN_PROGRESS: "in progress", Result.CANCELLED: "cancelled",
+                Result.COMMAND_LONG_ONLY: "COMMAND_LONG only", Result.COMMAND_INT_ONLY: "COMMAND_INT only",
+                Result.UNSUPPORTED_MAV_FRAME: "unsupported frame"}
+
+
+def result_words(code: int) -> str:
+    """A MAV_RESULT as words, for messages to people."""
+    try:
+        return RESULT_WORDS[Result(int(code))]
+    except ValueError:
+        return f"unknown result {int(code)}"
+
+
+class LandedState(IntEnum):
+    """MAV_LANDED_STATE (EXTENDED_SYS_STATE.landed_state)."""
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Severity(IntEnum):
+    """MAV_SEVERITY (STATUSTEXT.severity)."""
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+    DEBUG = 7
+
+
+MSG_ID_HOME_POSITION = 242
+MSG_ID_AUTOPILOT_VERSION = 148
