@@ -2,8 +2,9 @@
 
 Inside quadgp: world ENU (z up), body FLU (x forward, z up), quaternion body-to-world (w, x, y, z).
 On the wire (PX4): world NED, body FRD, quaternion FRD-to-NED, thrust normalised 0..1.
-Only the two link modules (sitl/link.py, offboard/link.py) call these: the rest of the code never
-sees NED.
+Only the two link modules (sitl/link.py, offboard/link.py) and the mission-frame boundary
+(models.mission: item positions and headings, both directions) call these: the rest of the code
+never sees NED.
 """
 from __future__ import annotations
 
@@ -43,6 +44,17 @@ def q_enu_flu_to_ned_frd(q) -> np.ndarray:
 def q_ned_frd_to_enu_flu(q) -> np.ndarray:
     out = quat.q_mul(quat.q_mul(quat.q_conj(_Q_ENU_TO_NED), q), quat.q_conj(_Q_FLU_TO_FRD))
     return out if out[0] >= 0 else -out
+
+
+def heading_deg_to_yaw(heading_deg: float) -> float:
+    """A heading (deg, clockwise from north, as mission items and PX4 give it) as internal yaw
+    (rad, anticlockwise from east)."""
+    return math.pi / 2 - math.radians(heading_deg)
+
+
+def yaw_to_heading_deg(yaw: float) -> float:
+    """Internal yaw (rad, anticlockwise from east) as a heading in [0, 360) deg from north."""
+    return math.degrees(math.pi / 2 - yaw) % 360.0
 
 
 def thrust_to_normalized(thrust_n: float, max_collective_thrust: float) -> float:

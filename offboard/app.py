@@ -33,32 +33,22 @@ import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 
 import numpy as np
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 from models.params import VehicleParams, load_params
 
-from .estimator import EstimatorSettings, Outcome, StateEstimator
+from .estimator import Outcome, StateEstimator
 from .flightlog import FlightLog
 from .link import (LANDED_ON_GROUND, MODE_HOLD, MODE_OFFBOARD, LinkError, VehicleLink, mode_name)
+from .settings import OffboardError, choose_controller, load_residual, read_settings
 
-SETTINGS_DIR = Path(__file__).parent / "settings"
 DEFAULT_URL = "udpin:0.0.0.0:14540"
 
 MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF = 21, 22
 MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_REQUEST_MESSAGE = 176, 400, 512
 MAV_RESULT_ACCEPTED = 0
 MSG_HOME_POSITION = 242
-
-
-class OffboardError(RuntimeError):
-    """The flight cannot go on as asked; the message says what to do."""
 
 
 class FlightEnded(Exception):
@@ -68,55 +58,6 @@ class FlightEnded(Exception):
     def __init__(self, why: str, land: bool = True):
         super().__init__(why)
         self.land = land
-
-
-@dataclass(frozen=True)
-class OffboardSettings:
-    """[offboard] in the settings file: timeouts and the shape of the flight around the mission."""
-
-    link_timeout: float = 0.5          # s without telemetry: link lost, setpoints stop
-    heartbeat_timeout: float = 30.0    # wall s to wait for the vehicle's first HEARTBEAT
-    arm_timeout: float = 120.0         # wall s to wait for a ground station to arm (without --arm)
-    command_timeout: float = 0.5       # simulated s per COMMAND_LONG attempt
-    command_retries: int = 4
-    takeoff_timeout: float = 20.0      # simulated s for AUTO.TAKEOFF to reach the altitude
-    land_timeout: float = 40.0         # simulated s for LAND to end disarmed on the ground
-    climb_speed: float = 1.5           # m/s, peak speed of the leg to the reference start
-    hold_before: float = 1.0           # s hover at the reference start before it runs
-    hold_after: float = 2.0            # s hover at the reference end before HOLD
-    fallback_max: float = 0.2          # s on the shifted last good solution before HOLD
-    prestream: float = 0.2             # s of setpoints before asking for OFFBOARD
-    mission_timeout: float = 1.0       # wall s per mission-protocol step (5 retries)
-    keepalive: float = 0.5             # wall s between lockstep keep-alives while busy
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "OffboardSettings":
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise OffboardError(f"[offboard]: unknown keys {sorted(unknown)}; known: {sorted(names)}")
-        s = cls(**{k: (int(v) if k == "command_retries" else float(v)) for k, v in d.items()})
-        for f in fields(cls):
-            v = getattr(s, f.name)
-            if not (math.isfinite(v) and v > 0) and f.name not in ("prestream",):
-                raise OffboardError(f"[offboard] {f.name} must be a finite positive number, got {v}")
-        return s
-
-
-def read_settings(path: str | Path | None):
-    """(MPCSettings, EstimatorSettings, OffboardSettings) from one TOML file."""
-    from .mpc import MPCError, MPCSettings
-    path = Path(path) if path else SETTINGS_DIR / "default.toml"
-    if not path.is_file():
-        raise OffboardError(f"no settings file {path}; the bundled one is {SETTINGS_DIR / 'default.toml'}")
-    try:
-        data = tomllib.loads(path.read_text())
-        mpc = MPCSettings.load(path)
-        est = EstimatorSettings.from_dict(data.get("estimator", {}))
-        off = OffboardSettings.from_dict(data.get("offboard", {}))
-    except (tomllib.TOMLDecodeError, MPCError, ValueError, TypeError) as exc:
-        raise OffboardError(f"{path}: {exc}") from exc
-    return mpc, est, off
 
 
 @dataclass
@@ -135,29 +76,6 @@ class Options:
     quiet: bool = False
 
 
-def resolve_controller(controller: str, model: str | None) -> str:
-    """"auto": gp-ref when a GP model is at hand (--model, or the shipped default), else nominal."""
-    if controller != "auto":
-        return controller
-    from models import gp
-    return "gp-ref" if model or gp.default_model_path().is_file() else "nominal"
-
-
-def load_residual(controller: str, model: str | None):
-    """The residual model for the GP controllers: --model FILE, else the shipped default model."""
-    if controller == "nominal":
-        return None, None
-    from models import gp
-    path = Path(model) if model else gp.default_model_path()
-    if model is None and not path.is_file():
-        raise OffboardError(f"controller {controller!r} needs a GP model and none is shipped yet "
-                            f"({path} is missing): pass --model FILE (`quadgp train`) or use --controller nominal")
-    try:
-        return gp.load_model(path), str(path)
-    except gp.GPModelError as exc:
-        raise OffboardError(str(exc)) from exc
-
-
 @dataclass
 class _Good:
     """The last good MPC solution, for the fallback: states (N+1,13), inputs (N,4), at t_ref."""
@@ -169,14 +87,14 @@ class _Good:
 class OffboardProcess:
     def __init__(self, opts: Options):
         if opts.controller == "auto":
-            opts.controller = resolve_controller(opts.controller, opts.model)
+            opts.controller = choose_controller(opts.controller, opts.model).controller
             if opts.controller == "nominal" and not opts.quiet:
                 print("offboard: --controller auto: no GP model (none shipped, no --model): flying the nominal MPC",
                       file=sys.stderr)
         self.opts = opts
         self.params: VehicleParams = load_params(opts.params)
         self.mpc_settings, self.est_settings, self.s = read_settings(opts.settings)
-        self.residual, self.model_path = load_residual(opts.controller, opts.model)
+        self.residual, self.model_path = load_residual(opts.controller, opts.model, self.params)
         self.upload_items = None
         if opts.mission:            # read (and check) the file before talking to any vehicle
             from models.mission import MissionFileError, check_items, read_mission

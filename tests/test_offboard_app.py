@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from models.params import load_params
-from offboard.app import OffboardError, OffboardSettings, load_residual, read_settings
+from offboard.settings import DEFAULT_SETTINGS, OffboardError, OffboardSettings, load_residual, read_settings
 from offboard.flightplan import concat, flight_plan, transit
 from offboard.trajectory import lemniscate
 
@@ -20,7 +20,7 @@ def test_default_settings_have_all_sections():
 
 def test_bad_settings_say_what_is_wrong(tmp_path):
     f = tmp_path / "s.toml"
-    f.write_text((read_settings.__globals__["SETTINGS_DIR"] / "default.toml").read_text() + "\n[offboard.extra]\n")
+    f.write_text((DEFAULT_SETTINGS).read_text() + "\n[offboard.extra]\n")
     with pytest.raises(OffboardError, match="unknown keys"):
         read_settings(f)
     with pytest.raises(OffboardError, match="no settings file"):
@@ -72,7 +72,7 @@ def test_no_vehicle_is_a_clear_error_not_a_hang(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     settings = tmp_path / "s.toml"
-    base = (read_settings.__globals__["SETTINGS_DIR"] / "default.toml").read_text()
+    base = (DEFAULT_SETTINGS).read_text()
     settings.write_text(base.replace("heartbeat_timeout = 30.0", "heartbeat_timeout = 1.0"))
     out = subprocess.run([sys.executable, "-m", "offboard", "--connect", f"udpin:127.0.0.1:{port}",
                           "--controller", "nominal", "--settings", str(settings), "--log", str(tmp_path / "f.npz")],

@@ -1,0 +1,126 @@
+"""The offboard process's settings, read in one place: the settings TOML ([mpc], [estimator],
+[offboard]), the controller choice ("auto") and the residual model a controller flies with.
+
+Used by the process (offboard.app), the harness and the experiment layer (tools/), so that every
+flight of a controller is configured the same way.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+SETTINGS_DIR = Path(__file__).parent / "settings"
+DEFAULT_SETTINGS = SETTINGS_DIR / "default.toml"
+ANALYTIC_MODEL = "analytic"   # a "model" that is the parameter set's rotor-drag law, not a GP
+
+
+class OffboardError(RuntimeError):
+    """The flight cannot go on as asked; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class OffboardSettings:
+    """[offboard] in the settings file: timeouts and the shape of the flight around the mission."""
+
+    link_timeout: float = 0.5          # s without telemetry: link lost, setpoints stop
+    heartbeat_timeout: float = 30.0    # wall s to wait for the vehicle's first HEARTBEAT
+    arm_timeout: float = 120.0         # wall s to wait for a ground station to arm (without --arm)
+    command_timeout: float = 0.5       # simulated s per COMMAND_LONG attempt
+    command_retries: int = 4
+    takeoff_timeout: float = 20.0      # simulated s for AUTO.TAKEOFF to reach the altitude
+    land_timeout: float = 40.0         # simulated s for LAND to end disarmed on the ground
+    climb_speed: float = 1.5           # m/s, peak speed of the leg to the reference start
+    hold_before: float = 1.0           # s hover at the reference start before it runs
+    hold_after: float = 2.0            # s hover at the reference end before HOLD
+    fallback_max: float = 0.2          # s on the shifted last good solution before HOLD
+    prestream: float = 0.2             # s of setpoints before asking for OFFBOARD
+    mission_timeout: float = 1.0       # wall s per mission-protocol step (5 retries)
+    keepalive: float = 0.5             # wall s between lockstep keep-alives while busy
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "OffboardSettings":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise OffboardError(f"[offboard]: unknown keys {sorted(unknown)}; known: {sorted(names)}")
+        s = cls(**{k: (int(v) if k == "command_retries" else float(v)) for k, v in d.items()})
+        for f in fields(cls):
+            v = getattr(s, f.name)
+            if not (math.isfinite(v) and v > 0) and f.name not in ("prestream",):
+                raise OffboardError(f"[offboard] {f.name} must be a finite positive number, got {v}")
+        return s
+
+
+def read_settings(path: str | Path | None):
+    """(MPCSettings, EstimatorSettings, OffboardSettings) from one TOML file."""
+    from .estimator import EstimatorSettings
+    from .mpc import MPCError, MPCSettings
+    path = Path(path) if path else SETTINGS_DIR / "default.toml"
+    if not path.is_file():
+        raise OffboardError(f"no settings file {path}; the bundled one is {SETTINGS_DIR / 'default.toml'}")
+    try:
+        data = tomllib.loads(path.read_text())
+        mpc = MPCSettings.load(path)
+        est = EstimatorSettings.from_dict(data.get("estimator", {}))
+        off = OffboardSettings.from_dict(data.get("offboard", {}))
+    except (tomllib.TOMLDecodeError, MPCError, ValueError, TypeError) as exc:
+        raise OffboardError(f"{path}: {exc}") from exc
+    return mpc, est, off
+
+
+@dataclass(frozen=True)
+class ControllerChoice:
+    """What a flight flies: the controller and its GP model file (None for nominal or the drag
+    law), and a sentence saying why, for people."""
+    controller: str
+    model: str | None
+    note: str
+
+
+def choose_controller(controller: str = "auto", model: str | None = None) -> ControllerChoice:
+    """The one "auto" rule: gp-ref when a GP model is at hand (``model``, or the shipped default),
+    else nominal, and say so. An explicit controller keeps the model as given (None: the shipped
+    default for the GP controllers)."""
+    from models import gp
+    shipped = gp.default_model_path()
+    if controller == "auto":
+        if model:
+            return ControllerChoice("gp-ref", model, f"gp-ref with the model {model}")
+        if shipped.is_file():
+            return ControllerChoice("gp-ref", str(shipped), f"gp-ref with the shipped model {shipped.name}")
+        return ControllerChoice("nominal", None, "nominal (no GP model is shipped and none was given: pass "
+                                                 "--model FILE for gp-ref)")
+    if controller == "nominal":
+        return ControllerChoice("nominal", None, "nominal")
+    if model is None:
+        return ControllerChoice(controller, str(shipped), f"{controller} with the shipped model {shipped.name}")
+    return ControllerChoice(controller, model, f"{controller} with the model {model}")
+
+
+def load_residual(controller: str, model: str | None, params=None):
+    """The residual model of a controller: None for nominal; the parameter set's rotor-drag law
+    for ``model="analytic"`` (needs ``params``); else the GP file ``model``, or the shipped default.
+    Returns (residual, path or None)."""
+    if controller == "nominal":
+        return None, None
+    if model == ANALYTIC_MODEL:
+        if params is None:
+            raise OffboardError('model "analytic" needs the vehicle parameter set')
+        from models.residual import AnalyticDragResidual
+        return AnalyticDragResidual(params), None
+    from models import gp
+    path = Path(model) if model else gp.default_model_path()
+    if model is None and not path.is_file():
+        raise OffboardError(f"controller {controller!r} needs a GP model and none is shipped yet "
+                            f"({path} is missing): pass --model FILE (`quadgp train`) or use --controller nominal")
+    try:
+        return gp.load_model(path), str(path)
+    except gp.GPModelError as exc:
+        raise OffboardError(str(exc)) from exc
