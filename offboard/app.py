@@ -38,7 +38,7 @@ import numpy as np
 
 from models.params import VehicleParams, load_params
 
-from .estimator import Outcome, StateEstimator
+from .estimator import Outcome, build_estimator
 from .flightlog import FlightLog
 from .link import (LANDED_ON_GROUND, MODE_HOLD, MODE_OFFBOARD, LinkError, VehicleLink, mode_name)
 from .settings import OffboardError, choose_controller, load_residual, read_settings
@@ -107,11 +107,7 @@ class OffboardProcess:
                 raise OffboardError(f"{opts.mission}: the vehicle would reject it: {bad}")
         self.period = 1.0 / self.mpc_settings.rate
         # the same estimator for every controller (a fair comparison): the known drag law, not the GP
-        drag = None
-        if self.est_settings.drag_model == "analytic":
-            from models.residual import AnalyticDragResidual
-            drag = AnalyticDragResidual(self.params)
-        self.est = StateEstimator(self.params, self.est_settings, drag)
+        self.est = build_estimator(self.params, self.est_settings)
         self.log = FlightLog(horizon=self.mpc_settings.nodes, meta={
             "controller": opts.controller, "model": self.model_path, "settings": opts.settings or "default",
             "params": self.params.name, "dt": self.period, "horizon": self.mpc_settings.nodes,

@@ -340,3 +340,16 @@ def _blend(q_pred: np.ndarray, q_meas: np.ndarray, k: float) -> np.ndarray:
         q_meas = -q_meas
     q = quat.normalize((1 - k) * q_pred + k * q_meas)
     return q if q[0] >= 0 else -q
+
+
+def build_estimator(params: VehicleParams, settings: EstimatorSettings | None = None) -> StateEstimator:
+    """The offboard Kalman filter as the settings describe it, built in one place for the process,
+    the harness and data collection: ``drag_model = "analytic"`` puts the parameter set's known
+    rotor-drag law into the prediction (the same for every controller, never the GP)."""
+    settings = settings or EstimatorSettings()
+    drag = None
+    if settings.drag_model == "analytic":
+        from models.residual import AnalyticDragResidual
+        drag = AnalyticDragResidual(params)
+    return StateEstimator(params, settings, drag)
+

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from tools import experiments as ex
+from tools.evaluation import EvaluationError
 from tools.cli import main
 
 
@@ -26,7 +27,7 @@ def test_tracking_errors_true_rms_and_mean_euclidean():
 
 
 def test_tracking_errors_rejects_bad_shapes():
-    with pytest.raises(ex.ExperimentError, match=r"\(n,3\)"):
+    with pytest.raises(EvaluationError, match=r"\(n,3\)"):
         ex.tracking_errors(np.zeros((3, 2)), np.zeros((3, 2)))
 
 
