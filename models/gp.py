@@ -32,7 +32,7 @@ import hashlib
 import json
 import math
 import zipfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -351,28 +351,40 @@ def fit_summary(ax: AxisModel, v: np.ndarray, a: np.ndarray) -> dict:
     }
 
 
+@dataclass(eq=False)
 class GPResidual:
     """The flown model: three sparse GPs. Implements models.residual.ResidualModel.
 
     Arrays are padded to a common number M of inducing points; padded entries have alpha = 0
-    and Z = 0, so they add exactly zero to the mean (variance uses the per-axis count).
+    and Z = 0, so they add exactly zero to the mean (variance uses the per-axis count). Built
+    by keyword only (`from_axes` after training, `load_model` from a file): sixteen arrays of
+    like shapes must not be matched up by position.
     """
+    Z: np.ndarray                 # (3,M) inducing inputs
+    alpha: np.ndarray             # (3,M) A^-1 (mu_Z - m)
+    count: np.ndarray             # (3,) inducing points per axis
+    A_chol: np.ndarray            # (3,M,M) Cholesky factor of A = K_ZZ + D
+    lengthscale: np.ndarray       # (3,) hyperparameters l, sf2, sn2, m
+    signal_var: np.ndarray
+    noise_var: np.ndarray
+    mean: np.ndarray
+    dense_x: np.ndarray           # (3,Nd) the dense GP: inputs, targets, noise, alpha
+    dense_y: np.ndarray
+    dense_noise: np.ndarray
+    dense_alpha: np.ndarray
+    dense_count: np.ndarray       # (3,) dense points per axis
+    pseudo_targets: np.ndarray    # (3,M) dense posterior mean and variance at Z
+    pseudo_noise: np.ndarray
+    info: TrainInfo = field(default_factory=TrainInfo)
+    content_sha256: str = ""      # the file's content hash, when loaded from one
 
-    def __init__(self, Z: np.ndarray, alpha: np.ndarray, count: np.ndarray, A_chol: np.ndarray,
-                 lengthscale: np.ndarray, signal_var: np.ndarray, noise_var: np.ndarray, mean: np.ndarray,
-                 dense_x: np.ndarray, dense_y: np.ndarray, dense_noise: np.ndarray, dense_alpha: np.ndarray,
-                 dense_count: np.ndarray, pseudo_targets: np.ndarray, pseudo_noise: np.ndarray,
-                 info: TrainInfo | None = None):
-        self.Z, self.alpha, self.count, self.A_chol = Z, alpha, count.astype(int), A_chol
-        self.lengthscale, self.signal_var, self.noise_var, self.mean = lengthscale, signal_var, noise_var, mean
-        self.dense_x, self.dense_y, self.dense_noise = dense_x, dense_y, dense_noise
-        self.dense_alpha, self.dense_count = dense_alpha, dense_count.astype(int)
+    def __post_init__(self) -> None:
+        self.count = self.count.astype(int)
+        self.dense_count = self.dense_count.astype(int)
         self._dense_chol: dict[int, np.ndarray] = {}  # built when first needed (plots, checks)
-        self.pseudo_targets, self.pseudo_noise = pseudo_targets, pseudo_noise
-        self.info = info or TrainInfo()
         # precomputed for the single-point evaluator: one vectorised expression for 3 axes
-        self._nhl2 = (-0.5 / lengthscale**2)[:, None]        # (3,1)
-        self._w = signal_var[:, None] * alpha                # (3,M): sf2 folded into alpha
+        self._nhl2 = (-0.5 / self.lengthscale**2)[:, None]        # (3,1)
+        self._w = self.signal_var[:, None] * self.alpha            # (3,M): sf2 folded into alpha
 
     @classmethod
     def from_axes(cls, axes: list[AxisModel], info: TrainInfo | None = None) -> "GPResidual":
@@ -387,10 +399,13 @@ class GPResidual:
             tz[i, :m], nz[i, :m] = a.sparse.y, a.sparse.noise
             dx[i, :n], dy[i, :n], dn[i, :n], da[i, :n] = a.dense.x, a.dense.y, a.dense.noise, a.dense.alpha
         hs = [a.hyper for a in axes]
-        return cls(Z, alpha, np.array([len(a.Z) for a in axes]), A_chol,
-                   np.array([h.lengthscale for h in hs]), np.array([h.signal_var for h in hs]),
-                   np.array([h.noise_var for h in hs]), np.array([h.mean for h in hs]),
-                   dx, dy, dn, da, np.array([len(a.dense.x) for a in axes]), tz, nz, info)
+        return cls(Z=Z, alpha=alpha, count=np.array([len(a.Z) for a in axes]), A_chol=A_chol,
+                   lengthscale=np.array([h.lengthscale for h in hs]),
+                   signal_var=np.array([h.signal_var for h in hs]),
+                   noise_var=np.array([h.noise_var for h in hs]), mean=np.array([h.mean for h in hs]),
+                   dense_x=dx, dense_y=dy, dense_noise=dn, dense_alpha=da,
+                   dense_count=np.array([len(a.dense.x) for a in axes]),
+                   pseudo_targets=tz, pseudo_noise=nz, info=info or TrainInfo())
 
     # ---- the three evaluators (ResidualModel) ---------------------------------------------
     def predict(self, v_body: np.ndarray) -> np.ndarray:
@@ -468,6 +483,14 @@ class GPResidual:
             "dense_x": self.dense_x, "dense_y": self.dense_y, "dense_noise": self.dense_noise,
             "dense_alpha": self.dense_alpha, "dense_count": self.dense_count,
         }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], info: TrainInfo, content_sha256: str = "") -> "GPResidual":
+        """The inverse of `arrays` (file names: the prior mean is "prior_mean"; others, the
+        stored checks, are ignored)."""
+        names = [f.name for f in fields(cls) if f.name not in ("mean", "info", "content_sha256")]
+        return cls(**{n: arrays[n] for n in names}, mean=arrays["prior_mean"], info=info,
+                   content_sha256=content_sha256)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -554,11 +577,7 @@ def load_model(path: str | Path) -> GPResidual:
     stored_hash = meta.pop("content_sha256")
     known = {f for f in TrainInfo.__dataclass_fields__}
     info = TrainInfo(**{k: v for k, v in meta.items() if k in known})
-    model = GPResidual(data["Z"], data["alpha"], data["count"], data["A_chol"], data["lengthscale"],
-                       data["signal_var"], data["noise_var"], data["prior_mean"], data["dense_x"],
-                       data["dense_y"], data["dense_noise"], data["dense_alpha"], data["dense_count"],
-                       data["pseudo_targets"], data["pseudo_noise"], info)
-    model.content_sha256 = stored_hash
+    model = GPResidual.from_arrays(data, info, stored_hash)
     err_m = np.max(np.abs(model.predict_batch(data["check_v"]) - data["check_mean"]))
     err_v = np.max(np.abs(model.variance_batch(data["check_v"]) - data["check_var"]))
     if not (err_m <= CHECK_TOL and err_v <= CHECK_TOL):
