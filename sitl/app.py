@@ -23,12 +23,15 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from models import px4
+from models.mission import Home
 from models.params import ParamsError, available_params, load_params
+from models.px4 import LandedState, Severity
 
 from . import link as wire
 from .clock import LockstepClock, RealTimeClock
 from .commands import CommandHandler
-from .link import Endpoint, Home, LinkError, SetpointError, mavlink as mav
+from .link import Endpoint, LinkError, SetpointError, mavlink as mav
 from .mission_protocol import MissionServer
 from .parameters import ParameterError, ParameterProtocol, ParameterStore
 from .position_controller import PositionController
@@ -36,7 +39,7 @@ from .sensors import NoiseConfig
 from .simulator import FDMS, Simulator
 from .telemetry import Snapshot, StreamError, Telemetry, VehicleStatus
 from .truth_log import TruthLog
-from .vehicle import LAND, OFFBOARD, RTL, TAKEOFF, Vehicle, custom_mode
+from .vehicle import Vehicle
 
 SETTINGS_FILE = Path(__file__).with_name("settings.toml")
 DESCRIPTION = ("Run the simulated quadrotor as a PX4-like MAVLink 2 vehicle on UDP (system 1, component 1): "
@@ -162,6 +165,17 @@ def read_signing_key(path: str) -> bytes:
     return hashlib.sha256(text).digest()
 
 
+def landed_state(v: Vehicle) -> LandedState:
+    """EXTENDED_SYS_STATE.landed_state as PX4 reports it."""
+    if v.landed:
+        return LandedState.ON_GROUND
+    if v.mode == px4.TAKEOFF:
+        return LandedState.TAKEOFF
+    if v.mode == px4.LAND or v.nav.landing:
+        return LandedState.LANDING
+    return LandedState.IN_AIR
+
+
 # -- the process ------------------------------------------------------------------------------
 class Sitl:
     def __init__(self, args, cfg: Config):
@@ -202,7 +216,7 @@ class Sitl:
         self.missions = MissionServer(sysid=wire.SYSID, compid=wire.COMPID, clock=time.monotonic)
         self.vehicle = Vehicle(params, self.store, self.missions, cfg.home, PositionController(params))
         self.missions.on_change = self.vehicle.on_mission_changed
-        self.missions.on_set_current = self.vehicle.on_mission_set_current
+        self.missions.on_set_current = self.vehicle.nav.on_mission_set_current
         try:
             self.telemetry = Telemetry(self.links, cfg.streams, self.sensor_rate, cfg.home)
         except StreamError as exc:
@@ -246,30 +260,20 @@ class Sitl:
     # -- status -------------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:
         v = self.vehicle
-        state, mode = v.mission_state()
-        items = v.mission_items
+        state, mode = v.nav.mission_state()
+        items = v.nav.mission_items
         out = v.output
         status = VehicleStatus(
-            armed=v.armed, custom_mode=custom_mode(v.mode),
+            armed=v.armed, custom_mode=v.mode.custom_mode,
             system_status=(mav.MAV_STATE_CRITICAL if v.failsafe is not None
                            else mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY),
-            landed_state=self._landed_state(),
+            landed_state=landed_state(v),
             healthy=v.healthy,
             mission_seq=self.missions.current_seq, mission_total=len(items) if items else 65535,
             mission_state=state, mission_mode=mode,
             target=wire.attitude_target_fields(self.t_us, out.thrust, out.rates, self.params.max_collective_thrust),
         )
         return Snapshot(self.t_us, self.ws, status)
-
-    def _landed_state(self) -> int:
-        v = self.vehicle
-        if v.landed:
-            return mav.MAV_LANDED_STATE_ON_GROUND
-        if v.mode == TAKEOFF:
-            return mav.MAV_LANDED_STATE_TAKEOFF
-        if v.mode == LAND or (v.mode == RTL and v.rtl_phase == "land"):
-            return mav.MAV_LANDED_STATE_LANDING
-        return mav.MAV_LANDED_STATE_IN_AIR
 
     # -- messages -----------------------------------------------------------------------------
     def serve(self) -> None:
@@ -292,9 +296,9 @@ class Sitl:
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             self.commands.handle(msg, ep)
         elif kind == "SET_MODE":
-            if msg.target_system == wire.SYSID and msg.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            if msg.target_system == wire.SYSID and msg.base_mode & px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 # PX4 turns SET_MODE into DO_SET_MODE with main/sub unpacked from custom_mode
-                self.vehicle.set_mode((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
+                self.vehicle.set_mode(*px4.unpack(msg.custom_mode))
         elif kind == "TIMESYNC":
             self._timesync(msg, ep)
         elif kind == "PING":
@@ -315,7 +319,7 @@ class Sitl:
         self._notified[text] = self.t_us
         if len(self._notified) > 256:
             self._notified.clear()
-        self.vehicle._event(mav.MAV_SEVERITY_WARNING, text)
+        self.vehicle.event(Severity.WARNING, text)
 
     def _setpoint(self, msg, ep: Endpoint) -> None:
         if msg.target_system not in (wire.SYSID, 0) or msg.target_component not in (wire.COMPID, 0):
@@ -327,7 +331,7 @@ class Sitl:
             v.setpoint_rejected(str(exc))
         else:
             v.offboard_setpoint(sp)
-            if v.mode == OFFBOARD and v.armed:
+            if v.mode == px4.OFFBOARD and v.armed:
                 # applied at once: in lockstep it then acts from the sync instant on
                 self._apply(v.command_now())
         if ep is self.offboard:
@@ -347,10 +351,10 @@ class Sitl:
             self._bad_acks += 1
             return
         if self.clock.ack(t_us, self.t_us):
-            self._announce(mav.MAV_SEVERITY_INFO, "Lockstep: peer back, lockstep resumed")
+            self._announce(Severity.INFO, "Lockstep: peer back, lockstep resumed")
 
     def _announce(self, severity: int, text: str) -> None:
-        self.vehicle._event(severity, text)
+        self.vehicle.event(severity, text)
         self.flush_events()
 
     def flush_events(self) -> None:
@@ -361,13 +365,14 @@ class Sitl:
                 self.truth.event(e.t, e.text)
             self._log(f"[{e.t:9.3f}] {e.text}")
         v.events.clear()
-        for seq in v.reached:
+        reached = v.nav.reached
+        for seq in reached:
             self.telemetry.broadcast(lambda m, s=seq: m.mission_item_reached_encode(s))
-        if v.reached:
+        if reached:
             snap = self.snapshot()
             for ep in self.links:
                 self.telemetry.send(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT, snap)
-        v.reached.clear()
+        reached.clear()
 
     def _log(self, text: str) -> None:
         if not self.quiet:
@@ -397,13 +402,13 @@ class Sitl:
         self._last_emit_wall = time.monotonic()
         if self.truth is not None:
             v = self.vehicle
-            self.truth.tick(self.t_us / 1e6, self.sim.truth, out.thrust, out.rates, custom_mode(v.mode), v.armed)
+            self.truth.tick(self.t_us / 1e6, self.sim.truth, out.thrust, out.rates, v.mode.custom_mode, v.armed)
 
     def run(self) -> int:
         self._log(f"{self.params.name} ({self.args.fdm}), offboard {self.cfg.offboard}, gcs {self.cfg.gcs}, "
                   f"{'lockstep' if self.cfg.lockstep else f'real time x{self.cfg.speed:g}'}, seed {self.args.seed}: ready")
         if self.truth is not None:
-            self.truth.tick(0.0, self.sim.truth, 0.0, (0.0, 0.0, 0.0), custom_mode(self.vehicle.mode), False)
+            self.truth.tick(0.0, self.sim.truth, 0.0, (0.0, 0.0, 0.0), self.vehicle.mode.custom_mode, False)
         end_us = None if self.args.duration is None else int(self.args.duration * 1e6)
         socks = [ep.sock for ep in self.links]
         clock = self.clock
@@ -421,7 +426,7 @@ class Sitl:
             self.flush()
             if isinstance(clock, LockstepClock):
                 if clock.timed_out(self.t_us):
-                    self._announce(mav.MAV_SEVERITY_WARNING,
+                    self._announce(Severity.WARNING,
                                    f"Lockstep: no ack for {clock.timeout_s:g} s, running in real time")
                     continue
                 if clock.in_lockstep and time.monotonic() - self._last_emit_wall >= KEEPALIVE_WALL_S:

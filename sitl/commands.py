@@ -10,14 +10,12 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+from models.px4 import ARM_FORCE_MAGIC, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, Cmd, Result
+
 from . import link as wire
 from .link import Endpoint, mavlink as mav
 from .telemetry import Snapshot, Telemetry
-from .vehicle import ACCEPTED, DENIED, Vehicle
-
-FORCE_MAGIC = 21196             # MAV_CMD_COMPONENT_ARM_DISARM param2: skip the checks (PX4)
-UNSUPPORTED = mav.MAV_RESULT_UNSUPPORTED
-FAILED = mav.MAV_RESULT_FAILED
+from .vehicle import Vehicle
 
 
 @dataclass(frozen=True)
@@ -50,19 +48,19 @@ class CommandHandler:
         self.snapshot = snapshot
         self.sysid, self.compid = sysid, compid
         self._table = {
-            mav.MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,
-            mav.MAV_CMD_DO_SET_MODE: self._set_mode,
-            mav.MAV_CMD_NAV_TAKEOFF: lambda a, link: self.v.takeoff(a.p[6])[0],
-            mav.MAV_CMD_NAV_LAND: lambda a, link: self.v.land()[0],
-            mav.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda a, link: self.v.rtl()[0],
-            mav.MAV_CMD_MISSION_START: self._mission_start,
-            mav.MAV_CMD_DO_SET_MISSION_CURRENT: self._set_mission_current,
-            mav.MAV_CMD_REQUEST_MESSAGE: self._request_message,
-            mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._autopilot_capabilities,
-            mav.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_message_interval,
-            mav.MAV_CMD_GET_HOME_POSITION: self._get_home,
-            mav.MAV_CMD_DO_REPOSITION: self._reposition,
-            mav.MAV_CMD_DO_CHANGE_SPEED: lambda a, link: self.v.change_speed(a.p[1])[0],
+            Cmd.COMPONENT_ARM_DISARM: self._arm_disarm,
+            Cmd.DO_SET_MODE: self._set_mode,
+            Cmd.NAV_TAKEOFF: lambda a, link: self.v.takeoff(a.p[6])[0],
+            Cmd.NAV_LAND: lambda a, link: self.v.land()[0],
+            Cmd.NAV_RETURN_TO_LAUNCH: lambda a, link: self.v.rtl()[0],
+            Cmd.MISSION_START: self._mission_start,
+            Cmd.DO_SET_MISSION_CURRENT: self._set_mission_current,
+            Cmd.REQUEST_MESSAGE: self._request_message,
+            Cmd.REQUEST_AUTOPILOT_CAPABILITIES: self._autopilot_capabilities,
+            Cmd.SET_MESSAGE_INTERVAL: self._set_message_interval,
+            Cmd.GET_HOME_POSITION: self._get_home,
+            Cmd.DO_REPOSITION: self._reposition,
+            Cmd.DO_CHANGE_SPEED: lambda a, link: self.v.change_speed(a.p[1])[0],
         }
         self.followups: list[Callable[[], None]] = []
 
@@ -77,31 +75,31 @@ class CommandHandler:
         fn = self._table.get(a.command)
         self.followups = []
         if fn is None:
-            result = UNSUPPORTED
+            result = Result.UNSUPPORTED
         else:
             try:
                 result = fn(a, link)
             except (ValueError, TypeError, OverflowError):
                 # a parameter that cannot be interpreted (Inf where an int is due): refuse, keep going
-                result = DENIED
+                result = Result.DENIED
         link.send(link.mav.command_ack_encode(a.command, int(result), 0, 0, a.sender[0], a.sender[1]))
         for f in self.followups:
             f()
 
     # -- the commands --------------------------------------------------------------------------
     def _arm_disarm(self, a: CommandArgs, link) -> int:
-        force = int(a.p[1]) == FORCE_MAGIC if math.isfinite(a.p[1]) else False
+        force = int(a.p[1]) == ARM_FORCE_MAGIC if math.isfinite(a.p[1]) else False
         if a.p[0] == 1.0:
             return self.v.arm(force)[0]
         if a.p[0] == 0.0:
             return self.v.disarm(force)[0]
-        return DENIED   # PX4: "Unsupported ARM_DISARM param"
+        return Result.DENIED   # PX4: "Unsupported ARM_DISARM param"
 
     def _set_mode(self, a: CommandArgs, link) -> int:
         base = a.p[0]
         # Only the custom-mode flag matters; the SAFETY_ARMED bit senders set is ignored (PX4).
-        if not math.isfinite(base) or not int(base) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return DENIED
+        if not math.isfinite(base) or not int(base) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return Result.DENIED
         return self.v.set_mode(int(a.p[1]), int(a.p[2]) if math.isfinite(a.p[2]) else 0)[0]
 
     def _mission_start(self, a: CommandArgs, link) -> int:
@@ -113,22 +111,22 @@ class CommandHandler:
         if a.is_int:
             lat, lon = lat / 1e7, lon / 1e7
             if not math.isfinite(alt) or a.frame not in wire.GLOBAL_ALT_FRAMES:
-                return mav.MAV_RESULT_UNSUPPORTED_MAV_FRAME if math.isfinite(alt) else DENIED
+                return Result.UNSUPPORTED_MAV_FRAME if math.isfinite(alt) else Result.DENIED
         if any(math.isinf(v) for v in (lat, lon, alt)):
-            return DENIED
+            return Result.DENIED
         relative = a.is_int and a.frame in wire.RELATIVE_ALT_FRAMES
         target = wire.reposition_target_enu(lat, lon, alt, relative, self.v.home)
         return self.v.reposition(target, a.p[0])[0]
 
     def _set_mission_current(self, a: CommandArgs, link) -> int:
         if not math.isfinite(a.p[0]) or a.p[0] < 0:
-            return ACCEPTED if a.p[0] == -1 else DENIED    # -1: keep the current item
+            return Result.ACCEPTED if a.p[0] == -1 else Result.DENIED    # -1: keep the current item
         if not self.missions.set_current(int(a.p[0])):
-            return DENIED
-        self.v.on_mission_set_current(int(a.p[0]))
+            return Result.DENIED
+        self.v.nav.on_mission_set_current(int(a.p[0]))
         for ep in self.tel.links:       # PX4 broadcasts the new MISSION_CURRENT
             self._send_later(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT)
-        return ACCEPTED
+        return Result.ACCEPTED
 
     def _send_later(self, link: Endpoint, msg_id: int) -> None:
         self.followups.append(lambda: self.tel.send(link, msg_id, self.snapshot()))
@@ -136,21 +134,21 @@ class CommandHandler:
     def _request_message(self, a: CommandArgs, link) -> int:
         msg_id = int(a.p[0])
         if not self.tel.knows(msg_id):
-            return DENIED
+            return Result.DENIED
         self._send_later(link, msg_id)
-        return ACCEPTED
+        return Result.ACCEPTED
 
     def _autopilot_capabilities(self, a: CommandArgs, link) -> int:
         self._send_later(link, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
-        return ACCEPTED
+        return Result.ACCEPTED
 
     def _get_home(self, a: CommandArgs, link) -> int:
         self._send_later(link, mav.MAVLINK_MSG_ID_HOME_POSITION)
-        return ACCEPTED
+        return Result.ACCEPTED
 
     def _set_message_interval(self, a: CommandArgs, link) -> int:
         msg_id, interval = int(a.p[0]), a.p[1]
         if not self.tel.streamable(msg_id) or not math.isfinite(interval) or interval < -1:
-            return DENIED
+            return Result.DENIED
         self.tel.set_interval(link, msg_id, int(interval), self.snapshot().t_us)
-        return ACCEPTED
+        return Result.ACCEPTED

@@ -8,8 +8,9 @@ Sockets bind to loopback unless the connection string names another address.
 
 Every datagram is parsed on its own and every failure is caught and counted: a malformed packet
 can cost the SITL a few microseconds, never its loop. Inside sitl/ everything is ENU/FLU; the
-helpers at the bottom turn measurements into wire (NED/FRD) values and wire setpoints and mission
-positions back into internal ones.
+helpers at the bottom turn measurements into wire (NED/FRD) values and wire setpoints and
+DO_REPOSITION points back into internal ones (mission item positions and headings convert in
+models.mission and models.frames).
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (after MAVLI
 
 from models import frames  # noqa: E402
 from models import quaternion as quat  # noqa: E402
-from models.mission import Home, item_position_enu  # noqa: E402  (Home re-exported for sitl)
+from models.mission import Home  # noqa: E402
 
 SYSID, COMPID = 1, 1
 MAX_DATAGRAMS_PER_POLL = 256   # bound the work per loop so a flood cannot starve the simulation
@@ -321,13 +322,7 @@ def attitude_target_fields(t_us: int, thrust_n: float, rates_flu, max_collective
                 thrust=frames.thrust_to_normalized(thrust_n, max_collective_thrust))
 
 
-# Mission positions --------------------------------------------------------------------------
-def mission_position_enu(item, home: Home) -> np.ndarray | None:
-    """Where a positional mission item is, internal ENU about home (models.mission does the
-    geodesy through models.frames). NaN east/north = "where the vehicle is"; None = no position."""
-    return item_position_enu(item, home)
-
-
+# DO_REPOSITION ------------------------------------------------------------------------------
 GLOBAL_ALT_FRAMES = (0, 3, 5, 6)        # GLOBAL, GLOBAL_RELATIVE_ALT and their _INT variants
 RELATIVE_ALT_FRAMES = (3, 6)
 
@@ -339,12 +334,3 @@ def reposition_target_enu(lat: float, lon: float, alt: float, relative: bool, ho
         return np.array([math.nan, math.nan, up])
     e, n, _ = frames.geodetic_to_enu(lat, lon, home.alt, home.lat, home.lon, home.alt)
     return np.array([e, n, up])
-
-
-def yaw_ned_deg_to_enu(yaw_deg: float) -> float:
-    """A mission heading (deg, clockwise from north) as internal yaw (rad, anticlockwise from east)."""
-    return math.pi / 2 - math.radians(yaw_deg)
-
-
-def yaw_enu_to_ned_deg(yaw: float) -> float:
-    return (math.degrees(math.pi / 2 - yaw)) % 360.0

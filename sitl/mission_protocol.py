@@ -23,13 +23,14 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 from pymavlink.dialects.v20 import common as mav
 
-from models.mission import (MissionItem, MissionResult, MissionType, check_item, check_items,
+from models.mission import (MissionItem, MissionResult, MissionType, Rejection, check_item, check_items,
                             item_from_message, item_to_message)
+from models.px4 import Severity
 
 Reply = Callable[[object], None]
 log = logging.getLogger(__name__)
@@ -38,21 +39,105 @@ MISSION_PLANNER_COMPID = 190    # MAV_COMP_ID_MISSIONPLANNER: PX4 accepts it as 
 STORED_TYPES = (int(MissionType.MISSION), int(MissionType.FENCE), int(MissionType.RALLY))
 
 
-@dataclass
-class _Upload:
-    partner: tuple[int, int]
-    mission_type: int
-    count: int
-    reply: Reply
-    int_mode: bool = True          # request with MISSION_REQUEST_INT (else the float MISSION_REQUEST)
-    items: list[MissionItem] = field(default_factory=list)
-    last_request: float = 0.0
-    retries: int = 0
-    flipped: bool = False          # switched request variant once after a NACK
+class Outbox:
+    """Answers collected under the server's lock and sent after it (a reply may call back into us)."""
+
+    def __init__(self, statustext: bool = True):
+        self.statustext = statustext
+        self.queue: list[tuple[Reply, object]] = []
+
+    def send(self, reply: Reply, m) -> None:
+        self.queue.append((reply, m))
+
+    def ack(self, reply: Reply, partner: tuple[int, int], result: int, mission_type: int, reason: str = "") -> None:
+        if reason and result != MissionResult.ACCEPTED:
+            self.text(reply, reason)
+        self.send(reply, mav.MAVLink_mission_ack_message(partner[0], partner[1], int(result), int(mission_type)))
+
+    def text(self, reply: Reply, text: str) -> None:
+        if self.statustext:
+            data = ("Mission: " + text)[:50].encode("ascii", "replace")
+            self.send(reply, mav.MAVLink_statustext_message(Severity.WARNING, data))
+
+    def take(self) -> list[tuple[Reply, object]]:
+        out, self.queue = self.queue, []
+        return out
+
+
+class Upload:
+    """One partner's upload: request the items one by one, stage and check them. The server
+    commits the staged list once `complete`, and abandons the upload on a returned Rejection."""
+
+    def __init__(self, partner: tuple[int, int], mission_type: int, count: int, reply: Reply,
+                 out: Outbox, clock: Callable[[], float]):
+        self.partner, self.mission_type, self.count = partner, mission_type, count
+        self.reply = reply             # where requests go: the link the partner spoke on last
+        self.out, self.clock = out, clock
+        self.int_mode = True           # request with MISSION_REQUEST_INT (else the float MISSION_REQUEST)
+        self.items: list[MissionItem] = []
+        self.last_request = 0.0
+        self.retries = 0
+        self.flipped = False           # switched request variant once after a NACK
 
     @property
     def next_seq(self) -> int:
         return len(self.items)
+
+    @property
+    def complete(self) -> bool:
+        """Every item has arrived and the whole list passed the checks."""
+        return self.next_seq == self.count
+
+    def request_next(self) -> None:
+        cls = mav.MAVLink_mission_request_int_message if self.int_mode else mav.MAVLink_mission_request_message
+        self.out.send(self.reply, cls(self.partner[0], self.partner[1], self.next_seq, self.mission_type))
+        self.last_request = self.clock()
+
+    def on_item(self, msg, reply: Reply, mission_type: int) -> Rejection | None:
+        """Stage an item (mission_type: the item's own) and ask for the next one."""
+        self.reply = reply
+        seq = int(msg.seq)
+        if mission_type != self.mission_type:
+            return Rejection(MissionResult.ERROR, f"item type {mission_type}, upload type {self.mission_type}")
+        if seq < self.next_seq:
+            return None   # a duplicate (answer to a re-request that crossed the item): the request stands
+        if seq != self.next_seq:
+            return Rejection(MissionResult.INVALID_SEQUENCE, f"got item {seq}, expected {self.next_seq}")
+        self.int_mode = msg.get_type() == "MISSION_ITEM_INT"   # answer in the variant the partner speaks
+        try:
+            item = item_from_message(msg)
+        except ValueError as e:
+            return Rejection(e.args[1], e.args[0])
+        bad = check_item(item, self.mission_type)
+        if bad:
+            return bad
+        self.items.append(item)
+        self.retries = 0
+        if not self.complete:
+            self.request_next()
+            return None
+        return check_items(self.items, self.mission_type)
+
+    def on_nack(self, result: int, reply: Reply) -> bool:
+        """A MISSION_ACK from the partner mid-upload. True if it only does not speak this request
+        variant (MAVSDK NACKs the float MISSION_REQUEST): asked again in the other one, as PX4
+        does. False: the partner cancelled."""
+        if result != MissionResult.UNSUPPORTED or self.flipped:
+            return False
+        self.int_mode, self.flipped = not self.int_mode, True
+        self.reply = reply
+        self.request_next()
+        return True
+
+    def tick(self, item_timeout: float, max_retries: int) -> Rejection | None:
+        """Re-request a lost item; give up after max_retries."""
+        if self.clock() - self.last_request < item_timeout:
+            return None
+        if self.retries >= max_retries:
+            return Rejection(MissionResult.OPERATION_CANCELLED, f"upload abandoned waiting for item {self.next_seq}")
+        self.retries += 1
+        self.request_next()
+        return None
 
 
 @dataclass
@@ -84,14 +169,13 @@ class MissionServer:
         self.item_timeout = float(item_timeout)
         self.max_retries = int(max_retries)
         self.download_timeout = float(download_timeout)
-        self.statustext = statustext
         self._stores: dict[int, tuple[MissionItem, ...]] = {t: () for t in STORED_TYPES}
         self._current = 0
-        self._upload: _Upload | None = None
+        self._upload: Upload | None = None
         self._downloads: dict[tuple[int, int], _Download] = {}
         self._completed: _Completed | None = None
         self._lock = threading.RLock()   # the vehicle may read items() from another thread
-        self._outbox: list[tuple[Reply, object]] = []
+        self._out = Outbox(statustext)
         self._changed: list[int] = []
         self._current_set: list[int] = []
         self._handlers = {
@@ -150,8 +234,8 @@ class MissionServer:
                 self._upload = None                    # staged items dropped: stored mission intact
                 self._downloads.pop(self._partner(msg), None)
                 log.exception("mission protocol: %s failed", msg.get_type())
-                self._ack(reply, self._partner(msg), MissionResult.ERROR, self._mtype(msg),
-                          f"internal error: {type(e).__name__}")
+                self._out.ack(reply, self._partner(msg), MissionResult.ERROR, self._mtype(msg),
+                              f"internal error: {type(e).__name__}")
         self._flush()
         return True
 
@@ -172,7 +256,7 @@ class MissionServer:
     def _flush(self) -> None:
         """Send replies and fire callbacks outside the lock (they may call back into us)."""
         with self._lock:
-            out, self._outbox = self._outbox, []
+            out = self._out.take()
             changed, self._changed = self._changed, []
             current_set, self._current_set = self._current_set, []
         for reply, m in out:
@@ -183,19 +267,6 @@ class MissionServer:
         if self.on_set_current:
             for seq in current_set:
                 self.on_set_current(seq)
-
-    def _send(self, reply: Reply, m) -> None:
-        self._outbox.append((reply, m))
-
-    def _ack(self, reply: Reply, partner: tuple[int, int], result: int, mission_type: int, reason: str = "") -> None:
-        if reason and result != MissionResult.ACCEPTED:
-            self._text(reply, reason)
-        self._send(reply, mav.MAVLink_mission_ack_message(partner[0], partner[1], int(result), int(mission_type)))
-
-    def _text(self, reply: Reply, text: str) -> None:
-        if self.statustext:
-            data = ("Mission: " + text)[:50].encode("ascii", "replace")
-            self._send(reply, mav.MAVLink_statustext_message(mav.MAV_SEVERITY_WARNING, data))
 
     @staticmethod
     def _partner(msg) -> tuple[int, int]:
@@ -211,7 +282,7 @@ class MissionServer:
 
     def _deny(self, msg, reply: Reply) -> None:
         busy = self._upload.partner
-        self._ack(reply, self._partner(msg), MissionResult.DENIED, self._mtype(msg),
+        self._out.ack(reply, self._partner(msg), MissionResult.DENIED, self._mtype(msg),
                   f"busy with an upload from {busy[0]}/{busy[1]}")
 
     def _commit(self, mission_type: int, items: tuple[MissionItem, ...]) -> None:
@@ -230,26 +301,20 @@ class MissionServer:
         self._upload = None                    # a new count from the partner restarts its transfer
         self._downloads.pop(partner, None)
         if mtype not in STORED_TYPES:
-            return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
+            return self._out.ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
         if count > self.max_items:
-            return self._ack(reply, partner, MissionResult.NO_SPACE, mtype,
+            return self._out.ack(reply, partner, MissionResult.NO_SPACE, mtype,
                              f"{count} items, max {self.max_items}")
         if count == 0:
             self._clear(mtype)
-            return self._ack(reply, partner, MissionResult.ACCEPTED, mtype)
+            return self._out.ack(reply, partner, MissionResult.ACCEPTED, mtype)
         self._completed = None
-        self._upload = _Upload(partner, mtype, count, reply)
-        self._request_next()
+        self._upload = Upload(partner, mtype, count, reply, self._out, self.clock)
+        self._upload.request_next()
 
-    def _request_next(self) -> None:
-        up = self._upload
-        cls = mav.MAVLink_mission_request_int_message if up.int_mode else mav.MAVLink_mission_request_message
-        self._send(up.reply, cls(up.partner[0], up.partner[1], up.next_seq, up.mission_type))
-        up.last_request = self.clock()
-
-    def _abort_upload(self, result: int, reason: str) -> None:
+    def _abort_upload(self, bad: Rejection) -> None:
         up, self._upload = self._upload, None
-        self._ack(up.reply, up.partner, result, up.mission_type, reason)
+        self._out.ack(up.reply, up.partner, bad.result, up.mission_type, bad.reason)
 
     def _on_item(self, msg, reply: Reply) -> None:
         partner, up = self._partner(msg), self._upload
@@ -257,86 +322,62 @@ class MissionServer:
             return self._item_outside_upload(msg, reply)
         if up.partner != partner:
             return self._deny(msg, reply)
-        up.reply = reply
-        seq = int(msg.seq)
-        if self._mtype(msg) != up.mission_type:
-            return self._abort_upload(MissionResult.ERROR, f"item type {self._mtype(msg)}, upload type {up.mission_type}")
-        if seq < up.next_seq:
-            return   # a duplicate (answer to a re-request that crossed the item): the request stands
-        if seq != up.next_seq:
-            return self._abort_upload(MissionResult.INVALID_SEQUENCE, f"got item {seq}, expected {up.next_seq}")
-        up.int_mode = msg.get_type() == "MISSION_ITEM_INT"   # answer in the variant the partner speaks
-        try:
-            item = item_from_message(msg)
-        except ValueError as e:
-            return self._abort_upload(e.args[1], e.args[0])
-        bad = check_item(item, up.mission_type)
+        bad = up.on_item(msg, reply, self._mtype(msg))
         if bad:
-            return self._abort_upload(bad.result, bad.reason)
-        up.items.append(item)
-        up.retries = 0
-        if up.next_seq < up.count:
-            return self._request_next()
-        bad = check_items(up.items, up.mission_type)
-        if bad:
-            return self._abort_upload(bad.result, bad.reason)
-        self._upload = None
-        self._commit(up.mission_type, tuple(up.items))
-        self._completed = _Completed(partner, up.mission_type, item)
-        self._ack(reply, partner, MissionResult.ACCEPTED, up.mission_type)
+            return self._abort_upload(bad)
+        if up.complete:
+            self._upload = None
+            self._commit(up.mission_type, tuple(up.items))
+            self._completed = _Completed(partner, up.mission_type, up.items[-1])
+            self._out.ack(reply, partner, MissionResult.ACCEPTED, up.mission_type)
 
     def _item_outside_upload(self, msg, reply: Reply) -> None:
         partner, done = self._partner(msg), self._completed
         if done and done.partner == partner and done.mission_type == self._mtype(msg) and int(msg.seq) == done.last.seq:
             # Our ACK was lost and the partner re-sent the last item: ACK again, change nothing.
-            return self._ack(reply, partner, MissionResult.ACCEPTED, done.mission_type)
-        self._ack(reply, partner, MissionResult.ERROR, self._mtype(msg), "item without an upload (send MISSION_COUNT)")
+            return self._out.ack(reply, partner, MissionResult.ACCEPTED, done.mission_type)
+        self._out.ack(reply, partner, MissionResult.ERROR, self._mtype(msg), "item without an upload (send MISSION_COUNT)")
 
     def _tick_upload(self) -> None:
-        up = self._upload
-        if up is None or self.clock() - up.last_request < self.item_timeout:
-            return
-        if up.retries >= self.max_retries:
-            return self._abort_upload(MissionResult.OPERATION_CANCELLED,
-                                      f"upload abandoned waiting for item {up.next_seq}")
-        up.retries += 1
-        self._request_next()
+        bad = self._upload.tick(self.item_timeout, self.max_retries) if self._upload is not None else None
+        if bad:
+            self._abort_upload(bad)
 
     # --- download -----------------------------------------------------------------------------
 
     def _on_request_list(self, msg, reply: Reply) -> None:
         partner, mtype = self._partner(msg), self._mtype(msg)
         if mtype not in STORED_TYPES:
-            return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
+            return self._out.ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
         if self._upload is not None and self._upload.partner == partner:
             self._upload = None        # the partner gave up its own upload: old mission stays
         items = self._stores[mtype]
         self._downloads.pop(partner, None)
         if items:
             self._downloads[partner] = _Download(partner, mtype, items, self.clock())
-        self._send(reply, mav.MAVLink_mission_count_message(partner[0], partner[1], len(items), mtype))
+        self._out.send(reply, mav.MAVLink_mission_count_message(partner[0], partner[1], len(items), mtype))
 
     def _on_request(self, msg, reply: Reply) -> None:
         partner, mtype, seq = self._partner(msg), self._mtype(msg), int(msg.seq)
         if self._upload is not None and self._upload.partner == partner:
-            return self._ack(reply, partner, MissionResult.ERROR, mtype, "item request during your upload")
+            return self._out.ack(reply, partner, MissionResult.ERROR, mtype, "item request during your upload")
         if mtype not in STORED_TYPES:
-            return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
+            return self._out.ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
         down = self._downloads.get(partner)
         if down is not None and down.mission_type != mtype:
-            return self._ack(reply, partner, MissionResult.ERROR, mtype,
+            return self._out.ack(reply, partner, MissionResult.ERROR, mtype,
                              f"request for type {mtype} in a type-{down.mission_type} download")
         # Without a download (a GCS reading one item directly) serve from the store.
         items = down.items if down is not None else self._stores[mtype]
         if not 0 <= seq < len(items):
-            return self._ack(reply, partner, MissionResult.INVALID_SEQUENCE, mtype,
+            return self._out.ack(reply, partner, MissionResult.INVALID_SEQUENCE, mtype,
                              f"request for item {seq} of {len(items)}")
         if down is not None:
             down.last_activity = self.clock()
         item = items[seq]
         if mtype == MissionType.MISSION:
             item = item.with_seq(seq, current=int(seq == self._current))
-        self._send(reply, item_to_message(item, partner[0], partner[1],
+        self._out.send(reply, item_to_message(item, partner[0], partner[1],
                                           int_variant=msg.get_type() == "MISSION_REQUEST_INT"))
 
     def _tick_download(self) -> None:
@@ -360,31 +401,26 @@ class MissionServer:
         if self._busy_with_other(partner):
             return self._deny(msg, reply)
         if mtype not in STORED_TYPES and mtype != MissionType.ALL:
-            return self._ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
+            return self._out.ack(reply, partner, MissionResult.UNSUPPORTED, mtype, f"mission type {mtype} unsupported")
         self._upload = None                    # (its own: another's would have been denied)
         self._downloads.pop(partner, None)
         self._clear(mtype)
-        self._ack(reply, partner, MissionResult.ACCEPTED, mtype)
+        self._out.ack(reply, partner, MissionResult.ACCEPTED, mtype)
 
     def _on_ack(self, msg, reply: Reply) -> None:
         partner = self._partner(msg)
         if partner in self._downloads:
             del self._downloads[partner]   # end of a download (ACCEPTED) or the GCS cancelled it
         elif self._upload is not None and self._upload.partner == partner:
-            up = self._upload
-            if int(msg.type) == MissionResult.UNSUPPORTED and not up.flipped:
-                # The partner does not speak this request variant (MAVSDK NACKs the float
-                # MISSION_REQUEST): ask again in the other one, as PX4 does.
-                up.int_mode, up.flipped = not up.int_mode, True
-                up.reply = reply
-                return self._request_next()
+            if self._upload.on_nack(int(msg.type), reply):
+                return
             self._upload = None        # the GCS cancelled its upload: the stored mission stays
-            self._text(reply, f"upload cancelled by the ground station ({int(msg.type)})")
+            self._out.text(reply, f"upload cancelled by the ground station ({int(msg.type)})")
 
     def _on_set_current(self, msg, reply: Reply) -> None:
         seq = int(msg.seq)
         if not self.set_current(seq):
-            self._text(reply, f"set current {seq} out of range (0..{len(self._stores[0]) - 1})")
+            self._out.text(reply, f"set current {seq} out of range (0..{len(self._stores[0]) - 1})")
         else:
             self._current_set.append(seq)
-        self._send(reply, self.mission_current_message())
+        self._out.send(reply, self.mission_current_message())

@@ -13,11 +13,12 @@ import math
 import time
 from dataclasses import dataclass, field
 
-from .link import Endpoint, Home, WireState
+from models.mission import Home
+from models.px4 import MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED, MAV_TYPE_QUADROTOR
+
+from .link import Endpoint, WireState
 from .link import mavlink as mav
 
-MAV_TYPE_QUADROTOR = 2
-MAV_AUTOPILOT_PX4 = 12
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255   # reports itself as PX4 1.15.0 release
 CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -171,7 +172,7 @@ class Telemetry:
     @staticmethod
     def _heartbeat(m, s: Snapshot):
         st = s.status
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if st.armed else 0)
+        base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if st.armed else 0)
         return m.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, st.custom_mode, st.system_status, 3)
 
     @staticmethod

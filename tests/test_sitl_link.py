@@ -19,6 +19,7 @@ os.environ["MAVLINK20"] = "1"
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from models import px4
 from processes import REPO, MavPeer, free_udp_port, sitl_process
 from sitl.truth_log import load_truth_log
 
@@ -124,6 +125,12 @@ def test_commands_are_all_acked(vehicle):
                              -1, 1, 0, math.nan, 473977420, 85455940, 5.0)
     ack = gcs.wait("COMMAND_ACK", WAIT, cond=lambda m: m.command == mav.MAV_CMD_DO_REPOSITION)
     assert ack.result == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    # DO_REPOSITION as COMMAND_INT in a local frame: acked UNSUPPORTED_MAV_FRAME (9, a MAV_RESULT
+    # pymavlink 2.4.50 does not know), never left unanswered
+    gcs.drain()
+    gcs.mav.command_int_send(1, 1, mav.MAV_FRAME_LOCAL_NED, mav.MAV_CMD_DO_REPOSITION, 0, 0, 0, 0, 0, 0, 0, 0, 5)
+    ack = gcs.wait("COMMAND_ACK", WAIT, cond=lambda m: m.command == mav.MAV_CMD_DO_REPOSITION)
+    assert ack.result == px4.Result.UNSUPPORTED_MAV_FRAME == 9
     # legacy SET_MODE -> TAKEOFF shows in the heartbeat, then back to HOLD
     gcs.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, (4 << 16) | (2 << 24))
     gcs.wait("HEARTBEAT", WAIT, cond=lambda m: m.custom_mode == (4 << 16) | (2 << 24))

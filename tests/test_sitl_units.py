@@ -13,17 +13,18 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from models import frames
+from models import frames, px4
 from models import quaternion as quat
+from models.mission import Home
 from models.params import load_params
+from models.px4 import HOLD, LAND, OFFBOARD, RTL, TAKEOFF
 from sitl.clock import LockstepClock, RealTimeClock
 from sitl.link import Endpoint, LinkError, SetpointError, decode_attitude_target, parse_connection, wire_state
 from sitl.mission_protocol import MissionServer
 from sitl.parameters import MAV_PARAM_TYPE_INT32, ParameterError, ParameterStore
 from sitl.telemetry import StreamTable
-from sitl.vehicle import HOLD, LAND, OFFBOARD, TAKEOFF, Vehicle, custom_mode
-from sitl.link import Home
 from sitl.simulator import Simulator
+from sitl.vehicle import Vehicle
 
 
 class FakeWall:
@@ -35,9 +36,9 @@ class FakeWall:
 
 
 def test_custom_mode_encoding_matches_px4():
-    assert custom_mode(OFFBOARD) == 393216
-    assert custom_mode(HOLD) == 0x03040000
-    assert custom_mode((4, 4)) == 67371008
+    assert OFFBOARD.custom_mode == 393216
+    assert HOLD.custom_mode == 0x03040000
+    assert px4.Mode(4, 4).custom_mode == 67371008
 
 
 def test_parameters_int_bytewise_and_range():
@@ -247,7 +248,7 @@ def test_offboard_loss_action_follows_com_obl_rc_act(action, expect):
     _offboard_then_lose(r)
     assert r.v.mode == HOLD and "Failsafe: offboard signal lost, holding" in r.texts()
     r.step(0.6)
-    modes = {"hold": HOLD, "land": LAND, "rtl": (4, 5)}
+    modes = {"hold": HOLD, "land": LAND, "rtl": RTL}
     if expect == "disarm":
         assert not r.v.armed
     else:
@@ -258,7 +259,7 @@ def test_rtl_returns_home_and_lands():
     r = Rig(RTL_RETURN_ALT=4.0, MPC_XY_CRUISE=4.0)
     _airborne(r)
     from sitl.position_controller import Target
-    r.v.hold = Target(np.array([10.0, -6.0, 3.0]), 0.0)   # fly away in HOLD
+    r.v.nav.hold = Target(np.array([10.0, -6.0, 3.0]), 0.0)   # fly away in HOLD
     r.step(8.0)
     assert np.linalg.norm(r.sim.x[:2] - [10.0, -6.0]) < 0.5
     r.v.rtl()
@@ -310,7 +311,7 @@ def test_hold_stays_put_in_steady_wind():
     from sitl.wind import WindConfig
     r = Rig(wind=WindConfig(mean=(4.0, -2.0, 0.0)))
     _airborne(r)
-    target = r.v.hold.p.copy()
+    target = r.v.nav.hold.p.copy()
     r.step(10.0)
     assert np.linalg.norm(r.sim.x[:3] - target) < 0.1      # the integral takes the drag out
 
@@ -322,14 +323,14 @@ def test_truth_log_round_trip_across_blocks(tmp_path):
     n_ticks = 2 * BLOCK_ROWS + 11
     for k in range(n_ticks):
         truth = SimpleNamespace(x=np.full(13, float(k)), rotor_speed=np.full(4, -float(k)))
-        log.tick(k * 0.01, truth, 0.5 * k, (k, -k, 2 * k), custom_mode(OFFBOARD if k % 3 else HOLD), k % 2 == 0)
+        log.tick(k * 0.01, truth, 0.5 * k, (k, -k, 2 * k), (OFFBOARD if k % 3 else HOLD).custom_mode, k % 2 == 0)
     log.event(0.5, "Armed")
     d = load_truth_log(log.save({"seed": 3}))
     kept = np.arange(0, n_ticks, 2)
     assert len(d["t"]) == len(kept) == len(log)
     assert np.array_equal(d["x"][:, 5], kept.astype(float)) and np.array_equal(d["rotor_speed"][:, 0], -kept)
     assert np.array_equal(d["cmd_rates"][:, 2], 2.0 * kept) and d["armed"].all()
-    assert d["mode"].dtype == np.uint32 and d["mode"][1] == custom_mode(OFFBOARD)
+    assert d["mode"].dtype == np.uint32 and d["mode"][1] == OFFBOARD.custom_mode
     assert d["events"] == [{"t": 0.5, "text": "Armed"}] and d["meta"]["seed"] == 3
     with pytest.raises(ValueError):
         TruthLog(tmp_path / "t.csv")
