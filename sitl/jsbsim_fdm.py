@@ -20,7 +20,6 @@ backend), so both report the same heights.
 from __future__ import annotations
 
 import math
-import os
 import tempfile
 from pathlib import Path
 

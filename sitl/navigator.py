@@ -21,6 +21,7 @@ from models.mission import Cmd, Home, item_position_enu
 from .link import mavlink as mav
 from .parameters import ParameterStore
 from .position_controller import Limits, Target
+from .sensors import Measurement
 
 TAKEOFF_DONE_M = 0.15           # within this of the take-off altitude: take-off complete
 LAND_SPEED_NEAR_GROUND = 0.5    # m/s in the last metre
@@ -29,7 +30,7 @@ LAND_SPEED_NEAR_GROUND = 0.5    # m/s in the last metre
 class Flight(Protocol):
     """What the navigator reads of the commander, and the one thing it asks of it."""
     t_us: int
-    meas: object            # the latest measurement (p, v, q ENU/FLU)
+    meas: Measurement | None    # the latest measurement (ENU/FLU)
     mode: px4.Mode
     armed: bool
     landed: bool

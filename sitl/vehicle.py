@@ -25,6 +25,7 @@ from .link import RateSetpoint
 from .navigator import MissionRun, Navigator
 from .parameters import ParameterStore
 from .position_controller import PositionController, Target, yaw_of
+from .sensors import Measurement
 
 SUPPORTED_MODES = (TAKEOFF, HOLD, MISSION, RTL, LAND, OFFBOARD)
 MIN_TAKEOFF_ALT = 0.5           # m above home: lower take-off altitudes are "unset"
@@ -63,7 +64,7 @@ class Vehicle:
         self.home = home
         self.pc = controller or PositionController(params)
         self.t_us = 0
-        self.meas = None
+        self.meas: Measurement | None = None
         self.armed = False
         self.mode = HOLD
         self.land_detector = LandDetector()
