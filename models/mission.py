@@ -5,6 +5,13 @@ Shared by the vehicle (sitl/mission_protocol.py), the companion (offboard/) and 
 `MissionItem` mirrors MISSION_ITEM_INT: x, y are degE7 ints for global frames and metres (NED,
 as on the wire) for local frames. Files: QGC WPL 110 (`.waypoints`, `.txt`, one item per line)
 and QGC `.plan` JSON (mission, geoFence, rallyPoints). Nothing here needs a socket.
+
+The mission-frame boundary: items speak NED metres, lat/lon and headings clockwise from north;
+quadgp inside speaks ENU and yaw anticlockwise from east. The conversion happens here and only
+here, through ``models.frames``: `item_position_enu` and `item_yaw` (item -> ENU), `enu_item`
+(ENU point and yaw -> a local or global item). Their callers: the mission reference builder
+(offboard.reference.mission), the vehicle's mission execution (sitl/) and mission authoring
+(tools/). Everyone else works with ENU positions and yaw and never sees an item's frame.
 """
 from __future__ import annotations
 
@@ -399,7 +406,7 @@ def item_to_message(item: MissionItem, target_system: int, target_component: int
                                             item.current, item.autocontinue, *p, x, y, item.z, item.mission_type)
 
 
-# --- positions for the trajectory -------------------------------------------------------------
+# --- the mission-frame boundary: item <-> internal ENU ------------------------------------------
 
 @dataclass(frozen=True)
 class Home:
@@ -435,8 +442,28 @@ def item_position_enu(item: MissionItem, home: Home) -> np.ndarray | None:
     return frames.geodetic_to_enu(item.lat_deg, item.lon_deg, alt, home.lat, home.lon, home.alt)
 
 
-def mission_positions_enu(items: Iterable[MissionItem], home: Home) -> list[tuple[MissionItem, np.ndarray | None]]:
-    return [(it, item_position_enu(it, home)) for it in items]
+def item_yaw(item: MissionItem) -> float:
+    """The item's heading (param4, deg clockwise from north) as internal yaw (rad, anticlockwise
+    from east); NaN if it has none (PX4: NaN = "use the yaw mode")."""
+    return frames.heading_deg_to_yaw(item.param4) if math.isfinite(item.param4) else math.nan
+
+
+def enu_item(seq: int, command: int, p_enu, *, frame: int = Frame.LOCAL_NED, home: Home | None = None,
+             params=(0.0, 0.0, 0.0), yaw: float = math.nan) -> MissionItem:
+    """The item at internal ENU point p_enu (m about home) with heading ``yaw`` (rad, internal;
+    NaN: none), in a local (LOCAL_NED) or global frame (lat/lon about ``home``; the relative
+    frames take the height above home, the AMSL ones home.alt + up). ``params``: param1..3."""
+    p = [float(v) for v in p_enu]
+    prm = (*(float(v) for v in params), frames.yaw_to_heading_deg(yaw) if math.isfinite(yaw) else math.nan)
+    if frame == Frame.LOCAL_NED:
+        north, east, down = frames.enu_to_ned(p)
+        return local_item(seq, command, north, east, down, params=prm)
+    if frame not in GLOBAL_FRAMES:
+        raise ValueError(f"item {seq}: frame {frame} is neither local NED nor global")
+    if home is None:
+        raise ValueError(f"item {seq}: a global frame needs home")
+    lat, lon, alt = frames.enu_to_geodetic(p, home.lat, home.lon, home.alt)
+    return global_item(seq, command, lat, lon, p[2] if frame in RELATIVE_ALT_FRAMES else alt, params=prm, frame=frame)
 
 
 # --- files ------------------------------------------------------------------------------------

@@ -337,8 +337,8 @@ class OffboardProcess:
     def _mission_reference(self, items, home):
         """The mission as a reference (offboard.mission_ref.flown_reference: what lies between the
         vehicle's take-off and its landing) and the take-off altitude."""
-        from .mission_ref import flown_reference
-        from .trajectory import TrajectoryError
+        from .reference.mission import flown_reference
+        from .reference.trajectory import TrajectoryError
         try:
             ref = flown_reference(items, self.params, home, self.est.estimate()[0:3])
         except (TrajectoryError, ValueError) as exc:
@@ -390,7 +390,7 @@ class OffboardProcess:
         raise FlightEnded(f"take-off did not reach {altitude:.2f} m within {self.s.takeoff_timeout:g} s")
 
     def _prepare(self, mission_ref) -> None:
-        from .flightplan import flight_plan, yaw_of
+        from .reference.plan import flight_plan, yaw_of
         x = self.est.estimate()
         self.plan = flight_plan(self.params, mission_ref, x[0:3], yaw_of(x[3:7]), self.s.hold_before,
                                 self.s.hold_after, self.s.climb_speed)

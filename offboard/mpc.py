@@ -37,7 +37,7 @@ from models.residual import ResidualModel
 from .hpipm_direct import STATUS as HPIPM_STATUS
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
 from .ocp import ND, OCPLayout, build_qp_data, cache_dir, compile_function, hpipm_solver, residual_at
-from .trajectory import Reference
+from .reference.trajectory import Reference
 
 if sys.version_info >= (3, 11):
     import tomllib

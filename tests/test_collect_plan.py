@@ -9,7 +9,7 @@ import pytest
 
 from models.mission import read_mission
 from models.params import load_params
-from offboard.trajectory import from_mission
+from offboard.reference.mission import from_mission
 from tools.collect_cmd import FlightPlanItem, write_flight_mission
 
 

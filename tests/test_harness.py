@@ -12,7 +12,7 @@ from models.dynamics import NominalModel
 from models.params import load_params
 from models.residual import AnalyticDragResidual
 from offboard.mpc import MPC
-from offboard.trajectory import lemniscate
+from offboard.reference.trajectory import lemniscate
 from sitl.simulator import Simulator
 from tools.harness import fly
 
@@ -73,7 +73,7 @@ def test_noisy_lemniscate_with_the_kalman_filter():
 def test_mission_from_the_ground_to_the_ground():
     """A square mission (take-off, four waypoints, land) -> reference -> MPC on the truth simulator."""
     from models.mission import Cmd, local_item
-    from offboard.trajectory import from_mission
+    from offboard.reference.mission import from_mission
     items = [local_item(0, Cmd.NAV_TAKEOFF, 0, 0, -3), local_item(1, Cmd.NAV_WAYPOINT, 20, 0, -3),
              local_item(2, Cmd.NAV_WAYPOINT, 20, 20, -3), local_item(3, Cmd.NAV_WAYPOINT, 0, 20, -3),
              local_item(4, Cmd.NAV_WAYPOINT, 0, 0, -3), local_item(5, Cmd.NAV_LAND, 0, 0, 0)]

@@ -9,8 +9,8 @@ import pytest
 
 from models import frames
 from models.mission import (Cmd, Frame, Home, MissionFileError, MissionItem, MissionResult, check_item,
-                            check_items, global_item, item_from_message, item_position_enu, item_to_message,
-                            local_item, read_mission, read_mission_file, result_words, write_mission)
+                            check_items, enu_item, global_item, item_from_message, item_position_enu, item_to_message,
+                            item_yaw, local_item, read_mission, read_mission_file, result_words, write_mission)
 
 HOME = Home(47.397742, 8.545594, 488.0)
 
@@ -164,6 +164,27 @@ def test_list_checks():
 def test_result_words():
     assert result_words(4).startswith("MAV_MISSION_NO_SPACE (4)")
     assert "unknown" in result_words(99)
+
+
+def test_enu_item_is_the_counterpart_of_item_position_enu():
+    """Authoring (ENU point and yaw -> item) and reading (item -> ENU point and yaw) round-trip
+    through the one frame boundary, local and global."""
+    p = np.array([3.25, -12.5, 6.0])
+    loc = enu_item(0, Cmd.NAV_WAYPOINT, p, yaw=0.3, params=(1.5, 0.0, 0.0))
+    assert loc.frame == Frame.LOCAL_NED and (loc.x, loc.y, loc.z) == (-12.5, 3.25, -6.0)
+    assert loc.param1 == 1.5 and loc.param4 == pytest.approx(90.0 - math.degrees(0.3))
+    np.testing.assert_array_equal(item_position_enu(loc, HOME), p)
+    assert item_yaw(loc) == pytest.approx(0.3, abs=1e-12)
+    for frame in (Frame.GLOBAL_RELATIVE_ALT_INT, Frame.GLOBAL_INT):
+        glob = enu_item(1, Cmd.NAV_WAYPOINT, p, frame=frame, home=HOME)
+        assert glob.frame == frame and glob.is_global
+        np.testing.assert_allclose(item_position_enu(glob, HOME), p, atol=0.01)    # 1e-7 deg ~ 1 cm
+    nan_yaw = enu_item(2, Cmd.NAV_WAYPOINT, p)
+    assert math.isnan(nan_yaw.param4) and math.isnan(item_yaw(nan_yaw))
+    with pytest.raises(ValueError, match="needs home"):
+        enu_item(3, Cmd.NAV_WAYPOINT, p, frame=Frame.GLOBAL_INT)
+    with pytest.raises(ValueError, match="neither"):
+        enu_item(3, Cmd.NAV_WAYPOINT, p, frame=Frame.MISSION)
 
 
 def test_positions_enu():

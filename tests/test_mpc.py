@@ -6,7 +6,7 @@ from models.dynamics import NominalModel
 from models.params import load_params
 from models.residual import AnalyticDragResidual
 from offboard.mpc import MPC, MPCError, MPCSettings
-from offboard.trajectory import hover
+from offboard.reference.trajectory import hover
 from sitl.simulator import Simulator
 from tools.harness import fly
 
@@ -156,7 +156,7 @@ def test_vm_route_gives_the_same_command():
 def test_gp_ref_falls_back_while_off_the_reference_and_returns():
     """Start 1.5 m off a moving reference: the prediction-based corrections are used until the
     vehicle is back within gp_ref_deviation, then the precomputed table again."""
-    from offboard.trajectory import lemniscate
+    from offboard.reference.trajectory import lemniscate
     mpc = MPC(MODEL, controller="gp-ref", residual=AnalyticDragResidual(P))
     ref = lemniscate(P, 5.0)
     x0 = ref.x_ref[0].copy()

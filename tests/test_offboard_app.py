@@ -7,8 +7,8 @@ import pytest
 
 from models.params import load_params
 from offboard.settings import DEFAULT_SETTINGS, OffboardError, OffboardSettings, load_residual, read_settings
-from offboard.flightplan import concat, flight_plan, transit
-from offboard.trajectory import lemniscate
+from offboard.reference.plan import concat, flight_plan, transit
+from offboard.reference.trajectory import lemniscate
 
 PARAMS = load_params("hummingbird")
 
@@ -138,8 +138,8 @@ class _MPC:
 def _process(mpc):
     from offboard.app import OffboardProcess, Options
     from offboard.estimator import Odometry
-    from offboard.flightplan import FlightPlan
-    from offboard.trajectory import hover
+    from offboard.reference.plan import FlightPlan
+    from offboard.reference.trajectory import hover
     proc = OffboardProcess(Options(controller="nominal", quiet=True))
     proc.link, proc.mpc = _Link(), mpc
     ref = hover(PARAMS, (0, 0, 2), 5.0)

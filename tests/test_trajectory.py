@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from models.dynamics import NominalModel
+from models.lemniscate import lemniscate_path, smoothstep7
 from models.params import load_params
 from models.residual import AnalyticDragResidual, rotor_drag_rate
-from offboard.trajectory import Reference, TrajectoryError, hover, lemniscate, lemniscate_path
+from offboard.reference.trajectory import Reference, TrajectoryError, hover, lemniscate
 
 P = load_params("hummingbird")
 
@@ -51,6 +52,19 @@ def test_lemniscate_path_derivatives():
         assert np.abs(num - d[k])[3:-3].max() < 1e-3 * 2**k * 5
 
 
+def test_smoothstep7_rows_are_its_integral_and_derivatives():
+    """One smoothstep for the lemniscate's ramps and the transit legs: each row the derivative of
+    the one before, rest to rest exactly (S(1) = 1, the first three derivatives zero at both ends)."""
+    x = np.linspace(0.0, 1.0, 20001)
+    S = smoothstep7(x)
+    for k in range(1, 6):
+        num = np.gradient(S[k - 1], x)
+        assert np.abs(num - S[k])[2:-2].max() < 1e-5 * 10**k
+    ends = smoothstep7(np.array([0.0, 1.0]))
+    assert ends[1].tolist() == [0.0, 1.0] and not ends[2:5].any()
+    assert smoothstep7(np.array([-0.5, 1.5]))[1].tolist() == [0.0, 1.0]     # clipped outside [0, 1]
+
+
 def test_infeasible_reference_warns_and_clips(caplog):
     ref = lemniscate(P, 11.24)
     assert ref.u_ref.max() <= P.max_thrust and ref.u_ref.min() >= 0
@@ -89,8 +103,8 @@ def test_analytic_residual_is_the_rotor_drag_law():
 
 # Missions -> reference ------------------------------------------------------------------------
 from models.mission import Cmd, Home, local_item, read_mission, write_mission  # noqa: E402
-from offboard.mission_ref import lemniscate_mission  # noqa: E402
-from offboard.trajectory import from_mission  # noqa: E402
+from offboard.reference.mission import from_mission  # noqa: E402
+from tools.missions import lemniscate_mission  # noqa: E402
 
 
 @pytest.mark.parametrize("suffix,frame", [(".waypoints", "local"), (".plan", "local"), (".waypoints", "global")])
@@ -162,7 +176,7 @@ def test_mission_lemniscate_command(tmp_path, capsys):
 
 def test_mission_yaw_modes():
     from models import quaternion as quat
-    from offboard.mission_ref import MissionRefOptions
+    from offboard.reference.mission import MissionRefOptions
 
     def yaws(ref):
         return np.degrees([quat.to_euler(q)[2] for q in ref.x_ref[:, 3:7]])
@@ -185,7 +199,7 @@ def test_mission_yaw_modes():
 def test_lemniscate_mission_says_its_heading():
     """The file carries the held yaw as each waypoint's heading, so any yaw mode keeps it."""
     from models import quaternion as quat
-    from offboard.mission_ref import MissionRefOptions
+    from offboard.reference.mission import MissionRefOptions
     items = lemniscate_mission(P, 8.0)
     wps = [it for it in items if it.command == Cmd.NAV_WAYPOINT]
     assert all(it.param4 == 90.0 for it in wps)          # NED heading east = ENU yaw 0
@@ -217,7 +231,7 @@ def test_waypoint_mission_with_short_legs_honours_the_vehicle(caplog):
 
 def test_flown_reference_is_what_lies_between_take_off_and_landing():
     """The offboard process flies from the NAV_TAKEOFF point to the item before NAV_LAND."""
-    from offboard.mission_ref import flown_reference
+    from offboard.reference.mission import flown_reference
     items = [local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -2.0),
              local_item(1, Cmd.NAV_WAYPOINT, 6.0, 0.0, -2.0),
              local_item(2, Cmd.NAV_LAND, 6.0, 4.0, 0.0)]
@@ -237,7 +251,7 @@ def test_dense_path_fit_smooths_the_wire_quantisation():
     least squares on the same knots gave 2.1 x), and stays on the curve."""
     from scipy.spatial import cKDTree
     from models.mission import as_downloaded
-    from offboard.mission_ref import flown_reference
+    from offboard.reference.mission import flown_reference
     ref = flown_reference(as_downloaded(lemniscate_mission(P, 11.24)), P, None, np.zeros(3))
     par = lemniscate(P, 11.24)
     wdot = lambda r: np.abs(np.gradient(r.x_ref[:, 10:13], r.t, axis=0)).max()

@@ -87,7 +87,8 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
     from models.dynamics import NominalModel
     from models.params import load_params
     from offboard.mpc import MPC, MPCSettings
-    from offboard.trajectory import LemniscateSpec, lemniscate
+    from models.lemniscate import LemniscateSpec
+    from offboard.reference.trajectory import lemniscate
     from sitl.simulator import Simulator
     from tools.harness import fly, fly_together
 
@@ -150,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from offboard.mpc import MPCError
-    from offboard.trajectory import TrajectoryError
+    from offboard.reference.trajectory import TrajectoryError
     if args.speed <= 0 or args.duration <= 0:
         print("error: --speed and --duration must be positive", file=sys.stderr)
         return 2

@@ -81,7 +81,7 @@ def random_mission(params, n_waypoints: int, max_speed: float, seed: int):
     the data hold accelerations from rest as well as turns at speed."""
     import numpy as np
 
-    from models.mission import Cmd, Frame, MissionItem, local_item
+    from models.mission import Cmd, Frame, MissionItem, enu_item, local_item
 
     rng = np.random.default_rng(seed)
     p = np.array([0.0, 0.0, 2.5])
@@ -100,8 +100,7 @@ def random_mission(params, n_waypoints: int, max_speed: float, seed: int):
         items.append(MissionItem(len(items), int(Frame.MISSION), int(Cmd.DO_CHANGE_SPEED), param1=1.0,
                                  param2=speed, param3=-1.0, param4=0.0))
         hold = 0.5 if i % 3 == 2 else 0.0
-        # local NED: north = y (ENU), east = x, down = -z
-        items.append(local_item(len(items), Cmd.NAV_WAYPOINT, q[1], q[0], -q[2], params=(hold, 0.0, 0.0, math.nan)))
+        items.append(enu_item(len(items), Cmd.NAV_WAYPOINT, q, params=(hold, 0.0, 0.0)))
         p = q
     return items
 
@@ -109,7 +108,7 @@ def random_mission(params, n_waypoints: int, max_speed: float, seed: int):
 def write_flight_mission(item: FlightPlanItem, args, seed: int, path: Path) -> None:
     from models.mission import write_mission
     from models.params import load_params
-    from offboard.mission_ref import lemniscate_mission
+    from tools.missions import lemniscate_mission
 
     params = load_params(args.params)
     if item.kind == "lemniscate":
@@ -186,7 +185,8 @@ def fly_harness(item: FlightPlanItem, args, seed: int, flight: int, nominal):
     from models.dataset import samples_from_log
     from models.mission import Home
     from offboard.mpc import MPC
-    from offboard.trajectory import from_mission, lemniscate
+    from offboard.reference.mission import from_mission
+    from offboard.reference.trajectory import lemniscate
     from sitl.simulator import Simulator
     from tools import harness
 

@@ -231,7 +231,7 @@ def fly_harness(spec: FlightSpec) -> FlightResult:
     from models.dynamics import NominalModel  # noqa: PLC0415
     from models.params import load_params  # noqa: PLC0415
     from offboard.mpc import MPC  # noqa: PLC0415
-    from offboard.trajectory import lemniscate  # noqa: PLC0415
+    from offboard.reference.trajectory import lemniscate  # noqa: PLC0415
     from sitl.simulator import Simulator  # noqa: PLC0415
     from tools.harness import fly  # noqa: PLC0415
 

@@ -109,7 +109,7 @@ class Flight:
             except MissionFileError as exc:
                 raise FlyError(str(exc)) from exc
         else:
-            from offboard.mission_ref import lemniscate_mission
+            from tools.missions import lemniscate_mission
             items = lemniscate_mission(load_params(self.s.params), self.s.max_speed)
         write_mission(dst, items)
         return dst

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from offboard.mpc import MPC, Command
-from offboard.trajectory import Reference
+from offboard.reference.trajectory import Reference
 from sitl.simulator import Simulator
 
 

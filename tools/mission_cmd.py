@@ -28,7 +28,7 @@ ACTIONS: dict[str, tuple[str, str]] = {
     "download": (__name__, "download the vehicle's mission to a file (-o FILE.waypoints|.plan)"),
     "clear": (__name__, "clear the vehicle's mission (or fence, rally, all)"),
     "check": (__name__, "check a mission file offline with the vehicle's rules (no connection)"),
-    "lemniscate": ("tools.mission_lemniscate", "write the paper's lemniscate as a mission file (-o FILE.waypoints|.plan)"),
+    "lemniscate": ("tools.missions", "write the paper's lemniscate as a mission file (-o FILE.waypoints|.plan)"),
 }
 
 TYPES = {"mission": 0, "fence": 1, "rally": 2, "all": 255}

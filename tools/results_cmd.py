@@ -220,7 +220,7 @@ def reference_note(params_name: str, max_speed: float, backend: str = "processes
     offboard process turns it into a reference; for the harness the parametric curve."""
     import logging  # noqa: PLC0415
     from models.params import load_params  # noqa: PLC0415
-    from offboard.trajectory import lemniscate  # noqa: PLC0415
+    from offboard.reference.trajectory import lemniscate  # noqa: PLC0415
 
     class _Keep(logging.Handler):
         def __init__(self) -> None:
@@ -236,7 +236,8 @@ def reference_note(params_name: str, max_speed: float, backend: str = "processes
     try:
         if backend == "processes":
             from models.mission import as_downloaded  # noqa: PLC0415
-            from offboard.mission_ref import flown_reference, lemniscate_mission  # noqa: PLC0415
+            from offboard.reference.mission import flown_reference  # noqa: PLC0415
+            from tools.missions import lemniscate_mission  # noqa: PLC0415
             items = lemniscate_mission(params, max_speed)
             # as the offboard process gets it: downloaded (MISSION_ITEM_INT), from its take-off point
             ref = flown_reference(as_downloaded(items), params, None, np.zeros(3))

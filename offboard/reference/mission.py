@@ -1,4 +1,4 @@
-"""Mission items -> a smooth, time-parametrised reference (``offboard.trajectory.from_mission``).
+"""Mission items -> a smooth, time-parametrised reference (:func:`from_mission`).
 
 1. The items become *runs*: stretches of waypoints flown without stopping, the vehicle at rest
    at both ends (start, TAKEOFF, LAND, LOITER_TIME, a waypoint with a hold time, the end), and
@@ -16,10 +16,14 @@
 4. That profile, v(t), is smoothed in time with a C-infinity bump kernel (zero-padded: the
    vehicle is at rest before and after), so s(t) and its derivatives up to the 4th are smooth;
    the average never exceeds the largest commanded speed in the window.
-5. p(t) = P(s(t)) by the chain rule (``offboard.flatness.compose``), then differential flatness.
+5. p(t) = P(s(t)) by the chain rule (``offboard.reference.flatness.compose``), then differential
+   flatness.
 6. Sparse runs are checked against the vehicle (rotor thrusts in [0, T_max] with a margin, body
    rates) and slowed down locally where they fail, then rebuilt, until they pass
    (``from_mission``); a sampled curve keeps its commanded speeds (warned if infeasible).
+
+Positions and headings come through the mission-frame boundary (``models.mission``:
+``item_position_enu``, ``item_yaw``), so everything here is ENU.
 
 Yaw, as the items say: a waypoint's param4 (heading, NED degrees) is the yaw to have on arriving
 there; a NaN param4 means "the yaw mode" (PX4): ``yaw_mode="hold"`` keeps the current heading,
@@ -35,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import PchipInterpolator, make_interp_spline
 
-from models.mission import Cmd, Home, MissionItem, item_position_enu
+from models.mission import Cmd, Home, MissionItem, item_position_enu, item_yaw
 from models.params import VehicleParams
 
 from .flatness import FlatTrajectory, compose, flat_to_state
@@ -118,7 +122,7 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
             raise TrajectoryError(f"item {it.seq}: command {c} is not supported in a reference; "
                                   f"use NAV_WAYPOINT, NAV_TAKEOFF, NAV_LAND, NAV_LOITER_TIME, DO_CHANGE_SPEED")
         p = item_position_enu(it, home)
-        yaw = math.nan if not np.isfinite(it.param4) else math.pi / 2 - math.radians(it.param4)
+        yaw = item_yaw(it)
         if c == Cmd.NAV_TAKEOFF:
             base = np.zeros(3) if pos is None else pos
             target = np.array([base[0], base[1], p[2]]) if np.isnan(p[0]) else p
@@ -494,7 +498,7 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
     return ref
 
 
-# The lemniscate as a mission ------------------------------------------------------------------
+# What the offboard process flies ---------------------------------------------------------------
 def flown_reference(items: list[MissionItem], params: VehicleParams, home: Home | None,
                     here: np.ndarray, options: MissionRefOptions | None = None) -> Reference:
     """The part of a mission the offboard process flies, as a reference.
@@ -515,58 +519,3 @@ def flown_reference(items: list[MissionItem], params: VehicleParams, home: Home 
         start = np.where(np.isnan(pos), np.asarray(here, float), pos)     # lat = lon = 0: above where it is
         body = body[1:]
     return from_mission(body, params, home, start=start, options=options)
-
-
-def lemniscate_mission(params: VehicleParams, max_speed: float = 11.24, home: Home | None = None,
-                       frame: str = "local", points_per_lap: int = 128, takeoff: bool = True,
-                       **lemniscate_kw) -> list[MissionItem]:
-    """The paper's lemniscate as standard mission items: dense waypoints on the curve, with a
-    DO_CHANGE_SPEED before each carrying the average speed of the parametric reference over
-    that leg (so the speed profile, ramp included, travels with the file).
-
-    frame "local" (MAV_FRAME_LOCAL_NED, metres as floats, the default) keeps the points exact;
-    "global" (GLOBAL_RELATIVE_ALT_INT around ``home``) quantises them to 1e-7 deg (~1 cm), which
-    from_mission's least-squares path absorbs at the price of noisier body rates.
-    """
-    if frame not in ("local", "global"):
-        raise TrajectoryError(f"frame must be 'local' or 'global', got {frame!r}")
-    from models.mission import Frame, global_item, local_item
-    from models.frames import enu_to_geodetic
-    from .trajectory import LemniscateSpec, lemniscate_points
-
-    home = home or Home(47.397742, 8.545594, 488.0)
-    spec = LemniscateSpec(max_speed=max_speed, **lemniscate_kw)
-    th_end = spec.theta_end()
-    n = max(int(math.ceil(th_end / (2 * math.pi) * points_per_lap)), 2)
-    theta = np.linspace(0.0, th_end, n + 1)
-    pts = lemniscate_points(spec, theta)
-    # time at which the parametric curve passes each theta: invert theta(t) on a dense grid
-    from .trajectory import ramped_phase
-    tg = np.linspace(0.0, spec.duration - 2 * spec.pad, 200001)
-    th_t = ramped_phase(tg, spec.omega, spec.t_ramp, spec.t_hold)[0]
-    t_at = np.interp(theta, th_t, tg)
-    dense = lemniscate_points(spec, np.linspace(0.0, th_end, 200 * n + 1))
-    seg_len = np.linalg.norm(np.diff(dense, axis=0), axis=1).reshape(n, 200).sum(axis=1)
-    leg_speed = seg_len / np.diff(t_at)
-
-    heading = (90.0 - math.degrees(spec.yaw)) % 360.0      # the held ENU yaw as a NED heading
-    def wp(seq, cmd, p, prm=(0.0, 0.0, 0.0, heading)):
-        if frame == "local":
-            return local_item(seq, cmd, p[1], p[0], -p[2], params=prm)
-        lat, lon, alt = enu_to_geodetic(p, home.lat, home.lon, home.alt)
-        return global_item(seq, cmd, lat, lon, alt - home.alt, params=prm, frame=Frame.GLOBAL_RELATIVE_ALT_INT)
-
-    items: list[MissionItem] = []
-    if takeoff:
-        items.append(wp(0, Cmd.NAV_TAKEOFF, pts[0]))
-    else:
-        items.append(wp(0, Cmd.NAV_WAYPOINT, pts[0]))
-    last = None
-    for i in range(1, n + 1):
-        v = float(round(leg_speed[i - 1], 3))
-        if v != last:
-            items.append(MissionItem(len(items), int(Frame.MISSION), int(Cmd.DO_CHANGE_SPEED), param1=1.0,
-                                     param2=v, param3=-1.0, param4=0.0))
-            last = v
-        items.append(wp(len(items), Cmd.NAV_WAYPOINT, pts[i]))
-    return items

@@ -9,7 +9,7 @@ evaluated there only.
 
 Every leg goes through differential flatness, so the attitude, rates and rotor thrusts are
 consistent with the MPC's model. (The mission itself becomes a reference in
-``offboard.trajectory.from_mission``.)
+``offboard.reference.mission.from_mission``.)
 """
 from __future__ import annotations
 
@@ -19,15 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from models import quaternion as quat
+from models.lemniscate import smoothstep7
 from models.params import VehicleParams
 
 from .flatness import FlatTrajectory
 from .trajectory import Reference, Segment, TrajectoryError, hover, reference_from_flat
 
-# degree-7 smoothstep S(x) = 35x^4 - 84x^5 + 70x^6 - 20x^7 and its derivatives, highest first
-_S = np.polynomial.Polynomial([0, 0, 0, 0, 35, -84, 70, -20])
-_S_DERIVS = [_S.deriv(k) for k in range(5)]
-PEAK_RATE = float(_S_DERIVS[1](0.5))      # S'(1/2) = 35/16: peak speed / mean speed
+PEAK_RATE = float(smoothstep7(np.array([0.5]))[2, 0])      # S'(1/2) = 35/16: peak speed / mean speed
 
 
 @dataclass
@@ -54,8 +52,8 @@ def transit(params: VehicleParams, p0, p1, yaw0: float = 0.0, yaw1: float | None
     T = max(min_duration, PEAK_RATE * dist / peak_speed, abs(dyaw) / 0.5)
     T = math.ceil(T / dt - 1e-9) * dt
     t = np.arange(0.0, T + 0.5 * dt, dt)
-    x = t / T
-    s = np.stack([_S_DERIVS[k](x) / T**k for k in range(5)])           # (5, n): d^k s / dt^k
+    S = smoothstep7(t / T)
+    s = np.stack([S[k + 1] / T**k for k in range(5)])                  # (5, n): d^k s / dt^k
     p = np.zeros((5, t.size, 3))
     p[0] = p0 + s[0][:, None] * (p1 - p0)
     for k in range(1, 5):

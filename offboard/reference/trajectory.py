@@ -1,23 +1,26 @@
 """Reference trajectories: full state (p, q, v, w) and rotor thrusts on a uniform time grid.
 
-Builders:
-- :func:`lemniscate`: the paper's figure-eight, analytic in theta(t), theta_dot ramped with a C3
-  smoothstep from hover to the requested peak speed, held, and ramped back to rest.
-- :func:`from_mission`: a list of mission items (see ``offboard.mission_ref``) turned into a
-  smooth time-parametrised path (``offboard.mission_ref`` does the path and the speed profile).
+`Reference` is what the MPC tracks. Builders here:
+- :func:`lemniscate`: the paper's figure-eight, analytic in theta(t) (``models.lemniscate``),
+  theta_dot ramped with a C3 smoothstep from hover to the requested peak speed, held, and ramped
+  back to rest.
+- :func:`hover`: a constant hover.
+Mission items become a reference in ``offboard.reference.mission``; the whole flight (take-off
+leg, holds, mission) in ``offboard.reference.plan``.
 
-Both go through differential flatness (``offboard.flatness``), so the reference attitude, rates
-and rotor thrusts are consistent with the nominal model the MPC predicts with.
+All go through differential flatness (``offboard.reference.flatness``, via
+:func:`reference_from_flat`), so the reference attitude, rates and rotor thrusts are consistent
+with the nominal model the MPC predicts with.
 """
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from models.dynamics import NX
+from models.lemniscate import LemniscateSpec, lemniscate_path, ramped_phase
 from models.params import VehicleParams
 
 from .flatness import FlatTrajectory, compose, flat_to_state
@@ -112,93 +115,7 @@ def check_feasible(params: VehicleParams, u: np.ndarray, name: str, strict: bool
     return np.clip(u, 0.0, params.max_thrust)
 
 
-# Smooth ramps -----------------------------------------------------------------------------------
-def smoothstep7(x: np.ndarray) -> np.ndarray:
-    """Degree-7 smoothstep S with S(0)=0, S(1)=1 and S', S'', S''' zero at both ends (C3)."""
-    x = np.clip(x, 0.0, 1.0)
-    return x**4 * (35 - 84 * x + 70 * x**2 - 20 * x**3)
-
-
-def _smoothstep7_derivs(x: np.ndarray) -> np.ndarray:
-    """[integral_0^x S, S, S', S'', S'''] at x in [0, 1]."""
-    x = np.clip(x, 0.0, 1.0)
-    return np.stack([
-        7 * x**5 - 14 * x**6 + 10 * x**7 - 2.5 * x**8,
-        x**4 * (35 - 84 * x + 70 * x**2 - 20 * x**3),
-        140 * x**3 * (1 - x) ** 3,
-        420 * x**2 * (1 - x) ** 2 * (1 - 2 * x),
-        840 * x * (1 - x) * (5 * x**2 - 5 * x + 1),
-    ])
-
-
-def ramped_phase(t: np.ndarray, omega: float, t_ramp: float, t_hold: float) -> np.ndarray:
-    """theta and its derivatives 1..4 for theta_dot ramped 0 -> omega -> 0 (C3 ramps).
-
-    Ramp up over [0, t_ramp], hold until t_ramp + t_hold, ramp down over the next t_ramp.
-    Returns (5, n).
-    """
-    out = np.zeros((5, t.size))
-    up = _smoothstep7_derivs(t / t_ramp)
-    t2 = t - (t_ramp + t_hold)
-    down = _smoothstep7_derivs(t2 / t_ramp)
-    hold_theta = omega * (np.clip(t - t_ramp, 0.0, t_hold))
-    # theta = ramp-up area + hold + ramp-down area (mirror of the ramp-up: omega (x - int S))
-    x2 = np.clip(t2 / t_ramp, 0.0, 1.0)
-    out[0] = omega * t_ramp * up[0] + hold_theta + omega * t_ramp * (x2 - down[0])
-    out[1] = omega * (up[1] - down[1])
-    for k in (2, 3, 4):
-        out[k] = omega / t_ramp ** (k - 1) * (up[k] - down[k])
-    return out
-
-
-# The paper's lemniscate -----------------------------------------------------------------------
-@dataclass(frozen=True)
-class LemniscateSpec:
-    max_speed: float = 11.24        # peak speed at the crossing, m/s
-    radius: float = 5.0             # r, m
-    altitude: float = 2.5           # z, m
-    accel: float = 2.5              # tangential acceleration scale of the ramps, m/s^2
-    laps_at_peak: float = 1.0       # laps flown at the peak theta_dot (>= 0.5 to cross the peak)
-    pad: float = 1.0                # hover before and after, s
-    yaw: float = 0.0                # held yaw, rad
-
-    @property
-    def omega(self) -> float:
-        # |v| = r theta_dot sqrt(sin^2 theta + cos^2 2theta), largest (sqrt 2) at the crossing
-        return self.max_speed / (math.sqrt(2.0) * self.radius)
-
-    @property
-    def t_ramp(self) -> float:
-        return self.max_speed / self.accel
-
-    @property
-    def t_hold(self) -> float:
-        return self.laps_at_peak * 2 * math.pi / self.omega
-
-    @property
-    def duration(self) -> float:
-        return 2 * self.pad + 2 * self.t_ramp + self.t_hold
-
-    def theta_end(self) -> float:
-        return self.omega * (self.t_ramp + self.t_hold)
-
-
-def lemniscate_path(theta: np.ndarray, radius: float, altitude: float) -> np.ndarray:
-    """x = r cos th - r, y = r sin th cos th, z = altitude, and d^k/dth^k for k=0..4: (5, n, 3)."""
-    r = radius
-    out = np.zeros((5, theta.size, 3))
-    for k in range(5):
-        out[k, :, 0] = r * np.cos(theta + k * math.pi / 2)
-        out[k, :, 1] = 0.5 * r * 2**k * np.sin(2 * theta + k * math.pi / 2)
-    out[0, :, 0] -= r
-    out[0, :, 2] = altitude
-    return out
-
-
-def lemniscate_points(spec: LemniscateSpec, theta: np.ndarray) -> np.ndarray:
-    return lemniscate_path(theta, spec.radius, spec.altitude)[0]
-
-
+# The paper's lemniscate (the curve and its phase: models.lemniscate) -------------------------
 def lemniscate(params: VehicleParams, max_speed: float = 11.24, radius: float = 5.0, altitude: float = 2.5,
                accel: float = 2.5, laps_at_peak: float = 1.0, pad: float = 1.0, dt: float = 0.01) -> Reference:
     """The paper's lemniscate reference, from hover to ``max_speed`` at the crossing and back to rest."""
@@ -215,12 +132,6 @@ def lemniscate(params: VehicleParams, max_speed: float = 11.24, radius: float = 
     segs = [Segment("pad", 0.0, pad), Segment("run", pad, spec.duration - pad, "lemniscate"),
             Segment("pad", spec.duration - pad, spec.duration)]
     return reference_from_flat(params, FlatTrajectory(t, p, yaw), f"lemniscate {max_speed:g} m/s", segs)
-
-
-def from_mission(items, params: VehicleParams, home=None, start=None, options=None, **kw) -> Reference:
-    """A reference from mission items (see ``offboard.mission_ref`` for how)."""
-    from .mission_ref import from_mission as _from_mission
-    return _from_mission(items, params, home, start, options, **kw)
 
 
 def hover(params: VehicleParams, position=(0.0, 0.0, 2.5), duration: float = 5.0, yaw: float = 0.0,
