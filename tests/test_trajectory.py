@@ -8,7 +8,7 @@ from models.dynamics import NominalModel
 from models.lemniscate import lemniscate_path, smoothstep7
 from models.params import load_params
 from models.residual import AnalyticDragResidual, rotor_drag_rate
-from offboard.reference.trajectory import Reference, TrajectoryError, hover, lemniscate
+from offboard.reference.trajectory import Reference, TrajectoryError, lemniscate
 
 P = load_params("hummingbird")
 
