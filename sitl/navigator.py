@@ -15,8 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from models import px4
-from models.frames import heading_deg_to_yaw
-from models.mission import Cmd, Home, item_position_enu
+from models.mission import Cmd, Home, item_position_enu, item_yaw
 
 from .link import mavlink as mav
 from .parameters import ParameterStore
@@ -231,9 +230,9 @@ class Navigator:
         run.target = pos
 
     def _yaw_for(self, item) -> float:
-        y = float(item.param4)
-        if item.command in (Cmd.NAV_WAYPOINT, Cmd.NAV_TAKEOFF, Cmd.NAV_LAND) and math.isfinite(y):
-            return heading_deg_to_yaw(y)
+        yaw = item_yaw(item)
+        if item.command in (Cmd.NAV_WAYPOINT, Cmd.NAV_TAKEOFF, Cmd.NAV_LAND) and math.isfinite(yaw):
+            return yaw
         return self.flight.here().yaw
 
     def _advance(self, seq: int) -> None:
