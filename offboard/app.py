@@ -30,25 +30,22 @@ import json
 import math
 import signal
 import sys
-import threading
 import time
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from models import px4
 from models.params import VehicleParams, load_params
 
-from .estimator import Outcome, build_estimator
+from .companion import Companion, HoldRequired
+from .estimator import build_estimator
 from .flightlog import FlightLog
-from .link import (LANDED_ON_GROUND, MODE_HOLD, MODE_OFFBOARD, LinkError, VehicleLink, mode_name)
+from .link import LinkError, VehicleLink
+from .session import Session
 from .settings import OffboardError, choose_controller, load_residual, read_settings
 
 DEFAULT_URL = "udpin:0.0.0.0:14540"
-
-MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF = 21, 22
-MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_REQUEST_MESSAGE = 176, 400, 512
-MAV_RESULT_ACCEPTED = 0
-MSG_HOME_POSITION = 242
 
 
 class FlightEnded(Exception):
@@ -76,15 +73,9 @@ class Options:
     quiet: bool = False
 
 
-@dataclass
-class _Good:
-    """The last good MPC solution, for the fallback: states (N+1,13), inputs (N,4), at t_ref."""
-    t_ref: float
-    X: np.ndarray
-    U: np.ndarray
-
-
 class OffboardProcess:
+    """The flight sequence; the turns and commands are the session's, the 50 Hz step the companion's."""
+
     def __init__(self, opts: Options):
         if opts.controller == "auto":
             opts.controller = choose_controller(opts.controller, opts.model).controller
@@ -95,16 +86,7 @@ class OffboardProcess:
         self.params: VehicleParams = load_params(opts.params)
         self.mpc_settings, self.est_settings, self.s = read_settings(opts.settings)
         self.residual, self.model_path = load_residual(opts.controller, opts.model, self.params)
-        self.upload_items = None
-        if opts.mission:            # read (and check) the file before talking to any vehicle
-            from models.mission import MissionFileError, check_items, read_mission
-            try:
-                self.upload_items = read_mission(opts.mission)
-            except MissionFileError as exc:
-                raise OffboardError(str(exc)) from exc
-            bad = check_items(self.upload_items, 0)
-            if bad is not None:
-                raise OffboardError(f"{opts.mission}: the vehicle would reject it: {bad}")
+        self.upload_items = _read_upload(opts.mission) if opts.mission else None   # before any vehicle
         self.period = 1.0 / self.mpc_settings.rate
         # the same estimator for every controller (a fair comparison): the known drag law, not the GP
         self.est = build_estimator(self.params, self.est_settings)
@@ -112,128 +94,21 @@ class OffboardProcess:
             "controller": opts.controller, "model": self.model_path, "settings": opts.settings or "default",
             "params": self.params.name, "dt": self.period, "horizon": self.mpc_settings.nodes,
             "drop_telemetry": opts.drop_telemetry, "seed": opts.seed})
-        self.link: VehicleLink | None = None
+        self.session = Session(self.s, self.log, self.est, opts.quiet)
         self.mpc = None
+        self.companion: Companion | None = None
         self.plan = None
-        self.t = 0.0                     # simulated time of the current tick
         self.t_start: float | None = None   # simulated time at which the flight reference started
-        self._good: _Good | None = None
-        self._fallback_steps = 0
-        self._fallback_since: float | None = None
         self._offboard_seen = False
-        self._streaming = False
-        self._wall0: float | None = None
-        self._hold_requested = False
 
-    # -- messages ------------------------------------------------------------------------------
-    def say(self, text: str) -> None:
-        if not self.opts.quiet:
-            print(f"offboard: {text}", file=sys.stderr, flush=True)
+    @property
+    def t(self) -> float:
+        """Simulated time of the current tick."""
+        return self.session.t
 
-    def event(self, text: str, t: float | None = None) -> None:
-        t = self.t if t is None else t
-        self.log.event(t, text)
-        self.say(f"[{t:8.3f}] {text}" if t is not None and math.isfinite(t) else text)
-
-    # -- ticks ---------------------------------------------------------------------------------
-    def _ingest(self, odos) -> None:
-        """Feed the estimator every packet (in arrival order; it sorts them out by time) and log them."""
-        for o in self.link.take_dropped():
-            self.log.measurement(o.t, _x13(o), "dropped")
-        for o in odos:
-            out = self.est.update(o)
-            self.log.measurement(o.t, _x13(o), out.value)
-            if out is Outcome.RESTARTED:
-                self.event(f"estimator restarted at a packet of t={o.t:.3f} (long gap or a run of outliers)")
-
-    # Lockstep turns (docs/interfaces.md): when a tick's telemetry has arrived the SITL is frozen
-    # and the turn is ours: everything we send lands at that instant; the turn ends with exactly
-    # one ack (a setpoint or a TIMESYNC), after which the SITL runs to the next tick. Every flight
-    # step below starts owning the turn and ends owning the next one, so every message lands at a
-    # simulated instant that does not depend on wall-clock timing: same seed, same flight.
-    def _wait_tick(self) -> None:
-        """Wait for the next tick (the turn is ours again); feed the estimator what came in."""
-        tick_us, odos = self.link.wait_tick(self.s.link_timeout)
-        self.t = tick_us * 1e-6
-        self._ingest(odos)
-        self.link.heartbeat_if_due(tick_us)
-
-    def idle_tick(self, pace_wall: bool = False) -> None:
-        """End this turn without a setpoint (the vehicle flies itself): TIMESYNC acknowledges the
-        time; then wait for the next tick."""
-        st = self.link.status
-        if st.applied is not None:          # what the vehicle's own controller commands
-            self.est.set_input(*st.applied, known=False, on_ground=st.landed_state == LANDED_ON_GROUND)
-        if pace_wall:
-            self._pace()
-        self.link.send_timesync_ack(self.link.tick_us)
-        self._wait_tick()
-
-    def _pace(self) -> None:
-        """Keep simulated time at wall-clock speed (while a human is in the loop)."""
-        now = time.monotonic()
-        if self._wall0 is None:
-            self._wall0 = now - self.t
-        lead = self.t - (now - self._wall0)
-        if lead > 0:
-            time.sleep(min(lead, 0.1))
-        elif lead < -0.5:
-            self._wall0 = now - self.t
-
-    def _keepalive_hook(self):
-        """MissionClient's wait hook: the transfer happens inside our turn (the SITL frozen, still
-        serving the mission protocol); keep-alives stop its lockstep timeout meanwhile."""
-        last = [time.monotonic()]
-
-        def hook() -> None:
-            now = time.monotonic()
-            if now - last[0] >= self.s.keepalive:
-                last[0] = now
-                self.link.send_keepalive()     # the last acked time: no advance
-        return hook
-
-    def busy(self, work, what: str):
-        """Run work() in a thread while the main thread keeps a lockstep SITL frozen and alive."""
-        result: dict = {}
-
-        def target():
-            try:
-                result["value"] = work()
-            except BaseException as exc:  # noqa: BLE001 -- handed back to the main thread
-                result["error"] = exc
-
-        th = threading.Thread(target=target, name=what, daemon=True)
-        t0 = time.monotonic()
-        th.start()
-        while th.is_alive():
-            th.join(self.s.keepalive)
-            self.link.poll()
-            self.link.send_keepalive()   # the last acked time: no advance
-        if "error" in result:
-            raise result["error"]
-        self.say(f"{what}: {time.monotonic() - t0:.1f} s")
-        return result.get("value")
-
-    # -- commands ------------------------------------------------------------------------------
-    def command(self, cmd: int, *params: float, what: str, accept_only: bool = True) -> int:
-        """COMMAND_LONG with retries on simulated-time timeouts; idle ticks while waiting."""
-        st = self.link.status
-        for attempt in range(self.s.command_retries):
-            self.link.send_command(cmd, *params)
-            t_end = self.t + self.s.command_timeout
-            while self.t < t_end:
-                self.idle_tick()
-                if cmd in st.acks:
-                    result = st.acks[cmd][0]
-                    if accept_only and result != MAV_RESULT_ACCEPTED:
-                        raise OffboardError(f"{what}: the vehicle answered MAV_RESULT {result} "
-                                            f"({_result_words(result)}); see its STATUSTEXT above")
-                    return result
-        raise OffboardError(f"{what}: no COMMAND_ACK from the vehicle after {self.s.command_retries} tries")
-
-    def set_mode(self, custom_mode: int, what: str) -> None:
-        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-        self.command(MAV_CMD_DO_SET_MODE, 1, main, sub, what=what)
+    @property
+    def link(self) -> VehicleLink | None:
+        return self.session.link
 
     # -- the flight ----------------------------------------------------------------------------
     def run(self) -> int:
@@ -241,59 +116,44 @@ class OffboardProcess:
         code = 2
         try:
             try:
-                self.link = VehicleLink(o.connect, max_collective_thrust=self.params.max_collective_thrust,
-                                        period=self.period, tlog=o.tlog, drop_telemetry=o.drop_telemetry,
-                                        seed=o.seed, on_text=lambda t, text: self.event(text, t))
+                self.session.link = VehicleLink(
+                    o.connect, max_collective_thrust=self.params.max_collective_thrust, period=self.period,
+                    tlog=o.tlog, drop_telemetry=o.drop_telemetry, seed=o.seed,
+                    on_text=lambda t, text: self.session.event(text, t))
             except (LinkError, ValueError, OSError) as exc:
                 raise OffboardError(f"cannot open the link: {exc}") from exc
-            self.say(f"listening on {o.connect}; controller {o.controller}"
-                     + (f", model {self.model_path}" if self.model_path else ""))
+            self.session.say(f"listening on {o.connect}; controller {o.controller}"
+                             + (f", model {self.model_path}" if self.model_path else ""))
             code = self._fly()
         except KeyboardInterrupt:
             code = self._interrupted()
         except LinkError as exc:
-            self.event(f"link lost: {exc}; setpoints stopped, the vehicle's failsafe takes over")
+            self.session.event(f"link lost: {exc}; setpoints stopped, the vehicle's failsafe takes over")
             code = 3
         except FlightEnded as exc:
-            self.event(f"flight ended early: {exc}")
+            self.session.event(f"flight ended early: {exc}")
             code = 1
             if exc.land and self.link.status.armed:
                 code = self._land_after_abort()
         except OffboardError as exc:
-            self.event(f"error: {exc}")
+            self.session.event(f"error: {exc}")
             code = 2
         finally:
             self._finish(code)
         return code
 
     def _fly(self) -> int:
-        self._wait_vehicle()
-        self.mpc = self.busy(self._build_mpc, "MPC built")
-        items = self._mission()
-        home = self._home()
+        self.session.wait_vehicle(self.opts.connect)
+        self.mpc = self.session.busy(self._build_mpc, "MPC built")
+        self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)
+        items = self.session.mission(self.upload_items, self.opts.mission)
+        home = self.session.home()
         mission_ref, takeoff_alt = self._mission_reference(items, home)
         self._arm()
         self._takeoff(takeoff_alt)
         self._prepare(mission_ref)
         self._track()
         return self._land()
-
-    def _wait_vehicle(self) -> None:
-        """HEARTBEAT and the first tick, without acknowledging anything: the turn is then ours (a
-        lockstep SITL stays frozen at its first sync instant and repeats its HEARTBEAT meanwhile)."""
-        end = time.monotonic() + self.s.heartbeat_timeout
-        st = self.link.status
-        ticked = False
-        while st.heartbeat_wall is None or not ticked:
-            if not ticked and self.link.try_tick() is not None:
-                ticked = True
-                self.t = self.link.tick_us * 1e-6
-            self._ingest(self.link.take_odometry())
-            if time.monotonic() > end:
-                raise OffboardError(f"no HEARTBEAT and telemetry from the vehicle on {self.opts.connect} within "
-                                    f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
-            self.link.conn.select(0.05)
-        self.event(f"vehicle found: mode {st.mode}, {'armed' if st.armed else 'disarmed'}")
 
     def _build_mpc(self):
         from models.dynamics import NominalModel
@@ -302,37 +162,6 @@ class OffboardProcess:
             return MPC(NominalModel(self.params), self.mpc_settings, self.opts.controller, self.residual)
         except MPCError as exc:
             raise OffboardError(str(exc)) from exc
-
-    def _home(self):
-        from models.mission import Home
-        st = self.link.status
-        if st.home is None:
-            self.link.send_command(MAV_CMD_REQUEST_MESSAGE, MSG_HOME_POSITION)
-            t_end = self.t + 3.0
-            while st.home is None and self.t < t_end:
-                self.idle_tick()
-        if st.home is None:
-            raise OffboardError("the vehicle sent no HOME_POSITION (asked with REQUEST_MESSAGE): cannot place a "
-                                "global mission")
-        return Home(*st.home)
-
-    def _mission(self):
-        from .mission_client import MissionClient, MissionError
-        client = MissionClient(self.link.mission_connection(), target_system=1, target_component=1,
-                               timeout=self.s.mission_timeout, on_wait=self._keepalive_hook(),
-                               on_message=lambda m: None)
-        try:
-            if self.upload_items is not None:
-                client.upload(self.upload_items)
-                self.event(f"mission {self.opts.mission} uploaded ({len(self.upload_items)} items)")
-            items = client.download()
-        except MissionError as exc:
-            raise OffboardError(f"mission transfer failed: {exc}") from exc
-        if not items:
-            raise OffboardError("the vehicle stores no mission: upload one (--mission FILE or `quadgp mission "
-                                "upload`)")
-        self.event(f"mission downloaded: {len(items)} items")
-        return items
 
     def _mission_reference(self, items, home):
         """The mission as a reference (offboard.mission_ref.flown_reference: what lies between the
@@ -347,45 +176,45 @@ class OffboardProcess:
         if takeoff_alt < 0.5:
             raise OffboardError(f"the mission reference starts {takeoff_alt:.2f} m above home: give a NAV_TAKEOFF "
                                 "or a first waypoint at least 0.5 m up")
-        self.event(f"reference {ref.name!r}: {ref.duration:.1f} s, peak speed {ref.speed.max():.2f} m/s, "
+        self.session.event(f"reference {ref.name!r}: {ref.duration:.1f} s, peak speed {ref.speed.max():.2f} m/s, "
                    f"starting at {np.round(ref.x_ref[0, 0:3], 2).tolist()}")
         return ref, takeoff_alt
 
     def _arm(self) -> None:
         st = self.link.status
         if st.armed:
-            self.event("vehicle already armed")
+            self.session.event("vehicle already armed")
             return
         if self.opts.arm:
-            self.command(MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
+            self.session.command(px4.Cmd.COMPONENT_ARM_DISARM, 1, what="arming")
         else:
-            self.say("waiting for a ground station to arm the vehicle ...")
+            self.session.say("waiting for a ground station to arm the vehicle ...")
             end = time.monotonic() + self.s.arm_timeout
             while not st.armed:
-                self.idle_tick(pace_wall=True)
+                self.session.idle_tick(pace_wall=True)
                 if time.monotonic() > end:
                     raise OffboardError(f"not armed within {self.s.arm_timeout:g} s: arm from a ground station "
                                         "or pass --arm")
         t_end = self.t + 2.0
         while not st.armed and self.t < t_end:      # the ack comes before the next HEARTBEAT
-            self.idle_tick()
-        self.event("armed")
+            self.session.idle_tick()
+        self.session.event("armed")
 
     def _takeoff(self, altitude: float) -> None:
         """The vehicle's AUTO.TAKEOFF to the altitude where the reference starts (above home)."""
         home_alt = self.link.status.home[2]
-        self.command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, home_alt + altitude,
+        self.session.command(px4.Cmd.NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, home_alt + altitude,
                      what="take-off")
-        self.event(f"taking off to {altitude:.2f} m")
+        self.session.event(f"taking off to {altitude:.2f} m")
         t_end = self.t + self.s.takeoff_timeout
         settled = 0.0
         while self.t < t_end:
-            self.idle_tick()
+            self.session.idle_tick()
             x = self.est.estimate()
             close = abs(x[2] - altitude) < 0.15 and np.linalg.norm(x[7:10]) < 0.2
             settled = settled + self.period if close else 0.0
             if settled >= 0.5:
-                self.event(f"take-off done at z={x[2]:.2f} m")
+                self.session.event(f"take-off done at z={x[2]:.2f} m")
                 return
         raise FlightEnded(f"take-off did not reach {altitude:.2f} m within {self.s.takeoff_timeout:g} s")
 
@@ -394,7 +223,9 @@ class OffboardProcess:
         x = self.est.estimate()
         self.plan = flight_plan(self.params, mission_ref, x[0:3], yaw_of(x[3:7]), self.s.hold_before,
                                 self.s.hold_after, self.s.climb_speed)
-        self.busy(lambda: self.mpc.prepare(self.plan.reference), "reference prepared (gp-ref table)")
+        self.session.busy(lambda: self.mpc.prepare(self.plan.reference), "reference prepared (gp-ref table)")
+        ref = self.plan.reference
+        self.log.set_reference(ref.t, ref.x_ref, ref.u_ref)      # the replay prepares the same reference
         self.log.meta.update({"ref_name": self.plan.name, "ref_duration": self.plan.duration,
                               "plan_duration": self.plan.reference.duration,
                               "precompute_time": getattr(self.mpc, "precompute_time", None),
@@ -412,142 +243,111 @@ class OffboardProcess:
             k += 1
             if self.t_start is None:
                 # pre-stream at the start of the reference, then ask for OFFBOARD (resend on timeout)
-                ack = st.acks.get(MAV_CMD_DO_SET_MODE)
+                ack = st.acks.get(px4.Cmd.DO_SET_MODE)
                 if ack is not None and mode_sent_t is not None:
-                    if ack[0] != MAV_RESULT_ACCEPTED:
-                        raise FlightEnded(f"OFFBOARD rejected (MAV_RESULT {ack[0]}: {_result_words(ack[0])})")
+                    if ack[0] != px4.Result.ACCEPTED:
+                        raise FlightEnded(f"OFFBOARD rejected (MAV_RESULT {ack[0]}: {px4.result_words(ack[0])})")
                     self.t_start = self.t
                     self.log.meta["t_start"] = self.t_start
                     self.log.meta["ref_t0"] = self.t_start + self.plan.t0
-                    self.event("OFFBOARD: flying the reference")
+                    self.session.event("OFFBOARD: flying the reference")
                 elif k > n_pre and (mode_sent_t is None or self.t - mode_sent_t > self.s.command_timeout):
                     if tries >= self.s.command_retries:
                         raise FlightEnded("OFFBOARD was not accepted; the vehicle stays in its mode")
-                    self.link.send_command(MAV_CMD_DO_SET_MODE, 1, 6, 0)
+                    self.session.send_mode(px4.OFFBOARD)
                     mode_sent_t, tries = self.t, tries + 1
             t_ref = 0.0 if self.t_start is None else self.t - self.t_start
             self._check_mode()
             self.control_step(t_ref, "track" if self.t_start is not None else "ground")
-            self._wait_tick()
+            self.session.wait_tick()
             if self.t_start is not None and t_ref >= ref_T:
                 return
 
     def _check_mode(self) -> None:
         st = self.link.status
-        if st.custom_mode == MODE_OFFBOARD:
+        if st.custom_mode == px4.OFFBOARD.custom_mode:
             self._offboard_seen = True
         elif self._offboard_seen:
             raise FlightEnded(f"the vehicle left OFFBOARD (now {st.mode}); setpoints stopped, it flies itself",
                               land=False)
 
     def control_step(self, t_ref: float, phase: str) -> None:
-        """Estimate, correct, solve, send: the one thing done at 50 Hz."""
+        """The companion's step, sent as this turn's ack and logged; HOLD when it gives up."""
         t0 = time.perf_counter()
-        x = self.est.estimate(self.t)
-        cmd = self.mpc.step(x, t_ref)
-        thrust, rates, fb = cmd.thrust_collective, cmd.body_rates, 0
-        ok = cmd.ok and math.isfinite(thrust) and bool(np.all(np.isfinite(rates)))   # never send NaN
-        if ok:
-            Xp, Up = self.mpc.predicted()
-            self._good = _Good(t_ref, Xp, Up)
-            if self._fallback_since is not None:
-                self.event(f"solver recovered after {self._fallback_steps} fallback steps")
-            self._fallback_since, self._fallback_steps = None, 0
-        else:
-            thrust, rates, fb = self._fallback(t_ref, cmd.status if not cmd.ok else "non-finite command")
-        self.link.send_rates(self.t, thrust, rates)        # the lockstep ack: last message of the step
+        on_ground = self.link.status.landed_state == px4.LandedState.ON_GROUND
+        try:
+            step = self.companion.step(self.t, t_ref, on_ground)
+        except HoldRequired as exc:
+            self._request_hold(exc.why)
+            raise FlightEnded(str(exc)) from exc
+        self.link.send_rates(self.t, step.thrust, step.rates)   # the lockstep ack: last message of the step
         step_time = time.perf_counter() - t0
-        self._streaming = True
-        self.est.set_input(thrust, rates, on_ground=self.link.status.landed_state == LANDED_ON_GROUND)
-        self.log.step(self.t, phase, self.plan.reference.states_at(t_ref)[0], x, thrust, rates, ok, fb,
-                      cmd.d, cmd.solve_time, step_time)
-
-    def _fallback(self, t_ref: float, why: str):
-        """The shifted last good solution for at most fallback_max s, then HOLD (FlightEnded)."""
-        g = self._good
-        if self._fallback_since is None:
-            self._fallback_since = t_ref
-            self.event(f"solve failed ({why}): flying the shifted last good solution")
-        self._fallback_steps += 1
-        if g is None or t_ref - self._fallback_since > self.s.fallback_max or t_ref - g.t_ref >= self.mpc.settings.horizon:
-            self._request_hold(f"solver failing for {t_ref - self._fallback_since:.2f} s ({why})")
-            raise FlightEnded(f"no good solution for {self.s.fallback_max:g} s; HOLD requested, landing")
-        f = (t_ref - g.t_ref) / self.mpc.dt
-        i = min(int(f), g.U.shape[0] - 1)
-        thrust = float(g.U[i].sum())
-        j = min(int(f) + 1, g.X.shape[0] - 1)           # rates at the next node, as MPC.step does
-        rates = g.X[j, 10:13]
-        if not (math.isfinite(thrust) and np.all(np.isfinite(rates))):
-            self._request_hold("the last good solution is not finite")
-            raise FlightEnded("no finite fallback; HOLD requested")
-        return thrust, rates, self._fallback_steps
+        cmd = step.command
+        self.log.step(self.t, phase, self.plan.reference.states_at(t_ref)[0], step.x_est, step.thrust, step.rates,
+                      step.ok, step.fallback, cmd.d, cmd.solve_time, step_time, t_ref=t_ref, on_ground=on_ground)
 
     def _request_hold(self, why: str) -> None:
         """Ask for HOLD with this tick's message (no setpoint follows): the vehicle hovers itself."""
-        self.event(f"requesting HOLD: {why}")
-        self.link.send_command(MAV_CMD_DO_SET_MODE, 1, 4, 3)
-        self.link.send_timesync_ack(self.link.tick_us)     # this turn's ack: no setpoint
-        self._streaming = False
-        self._hold_requested = True
-        self._wait_tick()                                   # the next turn, for what follows
+        self.session.event(f"requesting HOLD: {why}")
+        self.session.send_mode(px4.HOLD)
+        self.session.end_turn_without_setpoint()            # the next turn, for what follows
 
     # -- the end ---------------------------------------------------------------------------------
     def _land(self) -> int:
         """HOLD (the vehicle's own position hold at the end point), then LAND, then wait disarmed."""
         st = self.link.status
         # keep streaming until the vehicle confirms HOLD, so it is never without a controller
-        self.link.send_command(MAV_CMD_DO_SET_MODE, 1, 4, 3)
+        self.session.send_mode(px4.HOLD)
         t_end = self.t + self.s.command_timeout * self.s.command_retries
-        while MAV_CMD_DO_SET_MODE not in st.acks or st.acks[MAV_CMD_DO_SET_MODE][0] != MAV_RESULT_ACCEPTED:
+        while px4.Cmd.DO_SET_MODE not in st.acks or st.acks[px4.Cmd.DO_SET_MODE][0] != px4.Result.ACCEPTED:
             if self.t > t_end:
                 raise FlightEnded("HOLD was not accepted at the end of the reference")
             self.control_step(self.plan.reference.duration, "hold")
-            self._wait_tick()
-        self._streaming = False
-        self.event("HOLD: reference done, landing")
+            self.session.wait_tick()
+        self.session.event("HOLD: reference done, landing")
         return self._land_and_wait()
 
     def _land_and_wait(self) -> int:
         st = self.link.status
-        self.command(MAV_CMD_NAV_LAND, what="landing")
+        self.session.command(px4.Cmd.NAV_LAND, what="landing")
         t_end = self.t + self.s.land_timeout
         while self.t < t_end:
-            self.idle_tick()
-            if not st.armed and st.landed_state in (None, LANDED_ON_GROUND):
-                self.event("landed and disarmed")
+            self.session.idle_tick()
+            if not st.armed and st.landed_state in (None, px4.LandedState.ON_GROUND):
+                self.session.event("landed and disarmed")
                 return 0
-        self.event(f"landing not confirmed within {self.s.land_timeout:g} s (mode {st.mode}, "
+        self.session.event(f"landing not confirmed within {self.s.land_timeout:g} s (mode {st.mode}, "
                    f"{'armed' if st.armed else 'disarmed'})")
         return 1
 
     def _land_after_abort(self) -> int:
         """After an early end: HOLD confirmed, then LAND (a careful companion brings it down)."""
         try:
-            if self.link.status.custom_mode != MODE_HOLD:
-                self.set_mode(MODE_HOLD, "HOLD")
+            if self.link.status.custom_mode != px4.HOLD.custom_mode:
+                self.session.set_mode(px4.HOLD, "HOLD")
             self._land_and_wait()
         except KeyboardInterrupt:
             return self._interrupted()
         except (OffboardError, LinkError) as exc:
-            self.event(f"could not land after the early end ({exc}); the vehicle's failsafe acts")
+            self.session.event(f"could not land after the early end ({exc}); the vehicle's failsafe acts")
         return 1
 
     def _interrupted(self) -> int:
         """Ctrl-C: in the air, the vehicle must be left hovering in HOLD, never falling."""
         st = self.link.status if self.link else None
         if st is None or not st.armed:
-            self.event("interrupted (vehicle disarmed)")
+            self.session.event("interrupted (vehicle disarmed)")
             return 130
-        self.event("interrupted: requesting HOLD")
+        self.session.event("interrupted: requesting HOLD")
         try:
-            self.set_mode(MODE_HOLD, "HOLD after Ctrl-C")
-            self.event("HOLD accepted: the vehicle hovers on its own")
+            self.session.set_mode(px4.HOLD, "HOLD after Ctrl-C")
+            self.session.event("HOLD accepted: the vehicle hovers on its own")
         except (OffboardError, LinkError, KeyboardInterrupt) as exc:
-            self.event(f"HOLD not confirmed ({exc}); the vehicle's offboard failsafe will act")
+            self.session.event(f"HOLD not confirmed ({exc}); the vehicle's offboard failsafe will act")
         return 130
 
     def _finish(self, code: int) -> None:
-        self.log.meta.update({"exit_code": code, "mode": mode_name(self.link.status.custom_mode) if self.link else None,
+        self.log.meta.update({"exit_code": code, "mode": px4.mode_name(self.link.status.custom_mode) if self.link else None,
                               "link": asdict(self.link.status) if self.link else None,
                               "estimator": asdict(self.est.stats),
                               "solver_failures": getattr(self.mpc, "failures", None),
@@ -556,13 +356,22 @@ class OffboardProcess:
             self.link.close()
         if self.opts.log:
             path = self.log.save(self.opts.log)
-            self.say(f"flight log {path} ({self.log.n_steps} control steps)")
+            self.session.say(f"flight log {path} ({self.log.n_steps} control steps)")
         summary = {"exit_code": code, "log": self.opts.log, "tlog": self.opts.tlog, **_step_stats(self.log)}
         print(json.dumps(summary), flush=True)
 
 
-def _x13(o) -> np.ndarray:
-    return np.concatenate([o.p, o.q, o.v, o.w])
+def _read_upload(path: str):
+    """The mission file's items, checked as the vehicle would check them (OffboardError if not)."""
+    from models.mission import MissionFileError, check_items, read_mission
+    try:
+        items = read_mission(path)
+    except MissionFileError as exc:
+        raise OffboardError(str(exc)) from exc
+    bad = check_items(items, 0)
+    if bad is not None:
+        raise OffboardError(f"{path}: the vehicle would reject it: {bad}")
+    return items
 
 
 def _step_stats(log: FlightLog) -> dict:
@@ -573,11 +382,6 @@ def _step_stats(log: FlightLog) -> dict:
         return {"steps": int(a["t"].size)}
     return {"steps": int(a["t"].size), "step_time_median": float(np.median(st)),
             "step_time_p95": float(np.percentile(st, 95)), "fallback_steps": int(np.sum(a["fallback"][track] > 0))}
-
-
-def _result_words(code: int) -> str:
-    return {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed",
-            5: "in progress"}.get(int(code), "unknown")
 
 
 # -- command line ------------------------------------------------------------------------------

@@ -342,6 +342,43 @@ def _blend(q_pred: np.ndarray, q_meas: np.ndarray, k: float) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+class LatestMeasurement:
+    """No filter: the newest measurement is the estimate (the harness's default flights). The same
+    interface as :class:`StateEstimator`, so a companion flies either; the input is not used."""
+
+    def __init__(self) -> None:
+        self.stats = EstimatorStats()
+        self._t: float | None = None
+        self._x: np.ndarray | None = None
+
+    @property
+    def initialised(self) -> bool:
+        return self._t is not None
+
+    @property
+    def t(self) -> float | None:
+        return self._t
+
+    def set_input(self, thrust_collective: float, body_rates, known: bool = True,
+                  on_ground: bool = False) -> None:
+        """Nothing to predict with: the input is ignored."""
+
+    def update(self, m: Odometry) -> Outcome:
+        first = self._t is None
+        if not first and m.t <= self._t:
+            self.stats.stale += 1
+            return Outcome.STALE
+        self._t, self._x = float(m.t), np.concatenate([m.p, m.q, m.v, m.w])
+        self.stats.accepted += 1
+        return Outcome.INITIALISED if first else Outcome.ACCEPTED
+
+    def estimate(self, t: float | None = None) -> np.ndarray:
+        """The newest measurement's x13 (whatever t: no prediction)."""
+        if self._x is None:
+            raise RuntimeError("estimator has no measurement yet: wait for telemetry before asking")
+        return self._x.copy()
+
+
 def build_estimator(params: VehicleParams, settings: EstimatorSettings | None = None) -> StateEstimator:
     """The offboard Kalman filter as the settings describe it, built in one place for the process,
     the harness and data collection: ``drag_model = "analytic"`` puts the parameter set's known

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 # phase codes of the control steps (array `phase`)
 PHASES = {"ground": 0, "takeoff": 1, "track": 2, "hold": 3, "land": 4, "fallback_hold": 5}
@@ -38,16 +38,28 @@ class FlightLog:
 
     def __post_init__(self) -> None:
         self._steps: dict[str, list] = {k: [] for k in ("t", "phase", "x_ref", "x_est", "cmd_thrust", "cmd_rates",
-                                                         "cmd_ok", "fallback", "d", "solve_time", "step_time")}
+                                                         "cmd_ok", "fallback", "d", "solve_time", "step_time",
+                                                         "t_ref", "on_ground", "seq")}
         self._meas_t: list[float] = []
         self._meas: list[np.ndarray] = []
         self._meas_outcome: list[int] = []
+        self._meas_seq: list[int] = []
+        self._input: dict[str, list] = {k: [] for k in ("t", "thrust", "rates", "known", "on_ground", "seq")}
+        self._seq = 0                      # one counter over steps, measurements and inputs: their order
+        self.reference: dict[str, np.ndarray] = {}
         self.events: list[dict] = []
 
     # -- recording (cheap: list appends) -------------------------------------------------------
+    def _next(self) -> int:
+        self._seq += 1
+        return self._seq
+
     def step(self, t: float, phase: str, x_ref, x_est, thrust: float, rates, ok: bool, fallback: int,
-             d, solve_time: float, step_time: float) -> None:
+             d, solve_time: float, step_time: float, t_ref: float = math.nan, on_ground: bool = False) -> None:
         s = self._steps
+        s["seq"].append(self._next())
+        s["t_ref"].append(t_ref)
+        s["on_ground"].append(bool(on_ground))
         s["t"].append(t)
         s["phase"].append(PHASES[phase])
         s["x_ref"].append(np.asarray(x_ref, dtype=float))
@@ -68,9 +80,25 @@ class FlightLog:
         return out
 
     def measurement(self, t: float, x13, outcome: str) -> None:
+        self._meas_seq.append(self._next())
         self._meas_t.append(t)
         self._meas.append(np.asarray(x13, dtype=float))
         self._meas_outcome.append(OUTCOMES[outcome])
+
+    def estimator_input(self, t: float, thrust: float, rates, known: bool, on_ground: bool) -> None:
+        """An input given to the estimator outside a control step (the vehicle's own command)."""
+        s = self._input
+        s["seq"].append(self._next())
+        s["t"].append(t)
+        s["thrust"].append(float(thrust))
+        s["rates"].append(np.asarray(rates, dtype=float))
+        s["known"].append(bool(known))
+        s["on_ground"].append(bool(on_ground))
+
+    def set_reference(self, t, x_ref, u_ref) -> None:
+        """The flight plan's reference as the MPC was prepared with it (rebuilds it exactly)."""
+        self.reference = {"ref_t": np.asarray(t, dtype=float), "ref_x": np.asarray(x_ref, dtype=float),
+                          "ref_u": np.asarray(u_ref, dtype=float)}
 
     def event(self, t: float | None, text: str) -> None:
         self.events.append({"t": None if t is None or not math.isfinite(t) else float(t), "text": str(text)})
@@ -94,6 +122,17 @@ class FlightLog:
             "d": np.asarray(s["d"], dtype=float).reshape(n, self.horizon, 3),
             "solve_time": np.asarray(s["solve_time"], dtype=float),
             "step_time": np.asarray(s["step_time"], dtype=float),
+            "t_ref": np.asarray(s["t_ref"], dtype=float),
+            "on_ground": np.asarray(s["on_ground"], dtype=bool),
+            "seq": np.asarray(s["seq"], dtype=np.int64),
+            "meas_seq": np.asarray(self._meas_seq, dtype=np.int64),
+            "input_t": np.asarray(self._input["t"], dtype=float),
+            "input_thrust": np.asarray(self._input["thrust"], dtype=float),
+            "input_rates": np.asarray(self._input["rates"], dtype=float).reshape(-1, 3),
+            "input_known": np.asarray(self._input["known"], dtype=bool),
+            "input_on_ground": np.asarray(self._input["on_ground"], dtype=bool),
+            "input_seq": np.asarray(self._input["seq"], dtype=np.int64),
+            **self.reference,
             "meas_t": np.asarray(self._meas_t, dtype=float),
             "meas": np.asarray(self._meas, dtype=float).reshape(len(self._meas_t), 13),
             "meas_outcome": np.asarray(self._meas_outcome, dtype=np.int8),

@@ -31,6 +31,7 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil is imported: MAVLink 2
 from pymavlink import mavutil  # noqa: E402
 
 from models import frames  # noqa: E402
+from models import px4  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 
 from .estimator import Odometry  # noqa: E402
@@ -41,23 +42,8 @@ VEHICLE_SYSID, VEHICLE_COMPID = 1, 1
 OWN_SYSID, OWN_COMPID = 1, 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
 MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD = 1, 12
 
-# PX4 custom modes (main << 16 | sub << 24)
-MODE_OFFBOARD = 6 << 16
-MODE_HOLD = (4 << 16) | (3 << 24)
-MODE_LAND = (4 << 16) | (6 << 24)
-MODE_MISSION = (4 << 16) | (4 << 24)
-MODE_NAMES = {MODE_OFFBOARD: "OFFBOARD", MODE_HOLD: "HOLD", MODE_LAND: "LAND", MODE_MISSION: "MISSION",
-              (4 << 16) | (2 << 24): "TAKEOFF", (4 << 16) | (5 << 24): "RTL", 3 << 16: "POSCTL",
-              2 << 16: "ALTCTL", 7 << 16: "STABILIZED", 1 << 16: "MANUAL", 5 << 16: "ACRO"}
-LANDED_ON_GROUND = 1
 MISSION_TRANSFER = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUNT",
                     "MISSION_ITEM_INT", "MISSION_ITEM")
-
-
-def mode_name(custom_mode: int | None) -> str:
-    if custom_mode is None:
-        return "unknown"
-    return MODE_NAMES.get(int(custom_mode), f"custom_mode {int(custom_mode):#010x}")
 
 
 class LinkError(RuntimeError):
@@ -85,7 +71,7 @@ class VehicleStatus:
 
     @property
     def mode(self) -> str:
-        return mode_name(self.custom_mode)
+        return px4.mode_name(self.custom_mode)
 
 
 def decode_odometry(msg) -> Odometry | None:
@@ -269,10 +255,10 @@ class VehicleLink:
             return odo
         if mtype == "HEARTBEAT":
             st.heartbeat_wall = time.monotonic()
-            st.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            st.armed = bool(msg.base_mode & px4.MAV_MODE_FLAG_SAFETY_ARMED)
+            if msg.base_mode & px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 if st.custom_mode != msg.custom_mode and st.custom_mode is not None:
-                    self._note(st.t, f"vehicle mode {mode_name(msg.custom_mode)}")
+                    self._note(st.t, f"vehicle mode {px4.mode_name(msg.custom_mode)}")
                 st.custom_mode = int(msg.custom_mode)
         elif mtype in MISSION_TRANSFER:
             self._mission_queue.append(msg)
@@ -360,11 +346,6 @@ class VehicleLink:
     @property
     def tick_us(self) -> int:
         return self._tick_us
-
-    def telemetry_age(self) -> float:
-        """Wall seconds since the last telemetry packet (inf before the first)."""
-        w = self.status.telemetry_wall
-        return math.inf if w is None else time.monotonic() - w
 
     def close(self) -> None:
         try:

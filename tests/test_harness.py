@@ -58,11 +58,10 @@ def test_gp_ref_uses_the_reference_table_on_track(at_8):
 
 def test_noisy_lemniscate_with_the_kalman_filter():
     """The paper's noise (7 mm, 0.4 deg, ...): the offboard Kalman filter in the loop beats raw measurements."""
-    from tools.harness import KalmanEstimate
+    from offboard.estimator import build_estimator
     ref = lemniscate(P, 5.0)
     raw = fly(MPC(MODEL), ref, Simulator(P, noise="paper", seed=1))
-    kf = fly(MPC(MODEL), ref, Simulator(P, noise="paper", seed=1),
-             estimator=KalmanEstimate(P, ref.x_ref[0], residual=RES))
+    kf = fly(MPC(MODEL), ref, Simulator(P, noise="paper", seed=1), estimator=build_estimator(P))
     for r in (raw, kf):
         assert r.failures == 0 and r.finite
         assert r.rms_error < 0.15

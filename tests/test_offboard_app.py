@@ -137,11 +137,13 @@ class _MPC:
 
 def _process(mpc):
     from offboard.app import OffboardProcess, Options
+    from offboard.companion import Companion
     from offboard.estimator import Odometry
     from offboard.flightplan import FlightPlan
     from offboard.trajectory import hover
     proc = OffboardProcess(Options(controller="nominal", quiet=True))
-    proc.link, proc.mpc = _Link(), mpc
+    proc.session.link, proc.mpc = _Link(), mpc
+    proc.companion = Companion(mpc, proc.est, proc.s.fallback_max, on_event=proc.session.event)
     ref = hover(PARAMS, (0, 0, 2), 5.0)
     proc.plan = FlightPlan(ref, 0.0, 5.0, "hover")
     proc.est.update(Odometry(0.0, np.array([0, 0, 2.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)))
@@ -153,7 +155,7 @@ def test_failed_solves_fly_the_shifted_solution_then_hold():
     proc = _process(_MPC(fail_from=3))
     with pytest.raises(FlightEnded, match="HOLD requested"):
         for k in range(100):
-            proc.t = 0.02 * k
+            proc.session.t = 0.02 * k
             proc.link.tick_us = int(round(proc.t * 1e6))
             proc.control_step(proc.t, "track")
     sent = proc.link.sent
@@ -175,7 +177,7 @@ def test_failed_solves_fly_the_shifted_solution_then_hold():
 def test_solver_recovers_within_the_bound():
     proc = _process(_MPC(fail_from=3, recover_at=6))
     for k in range(20):
-        proc.t = 0.02 * k
+        proc.session.t = 0.02 * k
         proc.control_step(proc.t, "track")
     log = proc.log.arrays()
     assert log["fallback"].tolist()[:8] == [0, 0, 0, 1, 2, 3, 0, 0]
@@ -199,10 +201,11 @@ def test_keepalives_before_the_first_ack_do_not_advance_lockstep_time():
     lets the SITL run on one period, so the arming instant depended on how long the build took in
     wall time (>= one keep-alive interval or not), and replays of a seed differed by a 20 ms step."""
     import time
-    from types import SimpleNamespace
 
-    from offboard.app import OffboardProcess
+    from offboard.estimator import LatestMeasurement
+    from offboard.flightlog import FlightLog
     from offboard.link import VehicleLink
+    from offboard.session import Session
     from tests.processes import free_udp_port, sitl_process
 
     port = free_udp_port()
@@ -214,10 +217,11 @@ def test_keepalives_before_the_first_ack_do_not_advance_lockstep_time():
                 assert time.monotonic() < end, "no telemetry from the SITL"
                 link.conn.select(0.05)
             assert link.tick_us == 20_000
-            # the main thread of OffboardProcess.busy, around a "build" that takes 3 keep-alive intervals
-            proc = SimpleNamespace(link=link, s=OffboardSettings(keepalive=0.1), say=lambda text: None)
-            OffboardProcess.busy(proc, lambda: time.sleep(0.35), "build")
-            hook = OffboardProcess._keepalive_hook(proc)      # the mission transfer's keep-alives
+            # the main thread of Session.busy, around a "build" that takes 3 keep-alive intervals
+            session = Session(OffboardSettings(keepalive=0.1), FlightLog(), LatestMeasurement(), quiet=True)
+            session.link = link
+            session.busy(lambda: time.sleep(0.35), "build")
+            hook = session.keepalive_hook()      # the mission transfer's keep-alives
             end = time.monotonic() + 0.35
             while time.monotonic() < end:
                 hook()

@@ -23,10 +23,28 @@ def test_round_trip(tmp_path):
     assert d["cmd_ok"].tolist() == [True, False] and d["fallback"].tolist() == [0, 2]
     assert d["meas_outcome"].tolist() == [1, 2]
     assert d["events"] == [{"t": 1.0, "text": "mode OFFBOARD"}]
-    assert d["meta"]["controller"] == "gp-ref" and d["meta"]["schema"] == 1
+    assert d["meta"]["controller"] == "gp-ref" and d["meta"]["schema"] == 2
     # plain data only: no pickles needed to read it
     with np.load(path, allow_pickle=False) as z:
         assert json.loads(str(z["meta"]))["ref_t0"] == 3.0
+
+
+def test_the_estimator_inputs_are_logged_in_order(tmp_path):
+    """What the replay needs (tests/test_companion_replay.py): steps, measurements and the idle
+    ticks' inputs on one sequence, each step's t_ref and on_ground, the reference arrays."""
+    log = FlightLog(horizon=2)
+    x = np.arange(13.0)
+    log.measurement(0.01, x, "initialised")
+    log.estimator_input(0.02, 0.5, [0.0, 0.1, 0.0], known=False, on_ground=True)
+    log.measurement(0.02, x, "accepted")
+    log.step(0.02, "ground", x, x, 7.0, [0, 0, 0], True, 0, None, 0.0, 0.0, t_ref=0.0, on_ground=True)
+    log.set_reference(np.array([0.0, 0.02]), np.zeros((2, 13)), np.ones((2, 4)))
+    d = load_flight_log(log.save(tmp_path / "f.npz"))
+    assert d["meas_seq"].tolist() == [1, 3] and d["input_seq"].tolist() == [2] and d["seq"].tolist() == [4]
+    assert d["input_rates"].tolist() == [[0.0, 0.1, 0.0]] and d["input_thrust"].tolist() == [0.5]
+    assert d["input_known"].tolist() == [False] and d["input_on_ground"].tolist() == [True]
+    assert d["t_ref"].tolist() == [0.0] and d["on_ground"].tolist() == [True]
+    assert d["ref_t"].shape == (2,) and d["ref_x"].shape == (2, 13) and d["ref_u"].shape == (2, 4)
 
 
 def test_empty_log_saves(tmp_path):

@@ -11,7 +11,8 @@ from pymavlink import mavutil
 from models import frames
 from models import quaternion as quat
 from models.params import load_params
-from offboard.link import MODE_OFFBOARD, VehicleLink, decode_odometry
+from models import px4
+from offboard.link import VehicleLink, decode_odometry
 
 PARAMS = load_params("hummingbird")
 
@@ -83,7 +84,7 @@ def test_odometry_frames_round_trip(pair, child):
 
 def test_pacing_waits_for_the_next_tick_and_setpoint_reaches_vehicle(pair):
     link, veh, _ = pair
-    veh.heartbeat(armed=True, mode=MODE_OFFBOARD)
+    veh.heartbeat(armed=True, mode=px4.OFFBOARD.custom_mode)
     veh.odometry(20_000)
     link.wait_heartbeat(2.0)
     assert link.wait_tick(1.0)[0] == 20_000

@@ -181,10 +181,9 @@ def fly_once(mission: Path, flog: Path, truth: Path, args, seed: int, controller
 def fly_harness(item: FlightPlanItem, args, seed: int, flight: int, nominal):
     """The same simulator, Kalman filter and MPC without the links; starts hovering at the
     reference's start (no take-off). Samples as from the processes, labels from the filter."""
-    import numpy as np
-
     from models.dataset import samples_from_log
     from models.mission import Home
+    from offboard.estimator import build_estimator
     from offboard.mpc import MPC
     from offboard.trajectory import from_mission, lemniscate
     from sitl.simulator import Simulator
@@ -197,21 +196,9 @@ def fly_harness(item: FlightPlanItem, args, seed: int, flight: int, nominal):
         items = [it for it in random_mission(params, args.random_waypoints, item.speed, seed) if it.seq > 0]
         ref = from_mission(items, params, Home(0.0, 0.0, 0.0), start=[0.0, 0.0, 2.5])
 
-    class Recording(harness.KalmanEstimate):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            self.log = []
-
-        def __call__(self, measurements):
-            x = super().__call__(measurements)
-            self.log.append(np.array(x))
-            return x
-
-    est = Recording(params, ref.x_ref[0])
     sim = Simulator(params, noise=args.noise, seed=seed)
-    res = harness.fly(MPC(nominal, controller="nominal"), ref, sim, estimator=est)
-    x_est = np.array(est.log[: len(res.t)])  # log[k] is the estimate the MPC got at step k
-    return samples_from_log(nominal, res.t, x_est, res.rotors, x_true=res.x_true, valid=res.ok, flight=flight)
+    res = harness.fly(MPC(nominal, controller="nominal"), ref, sim, estimator=build_estimator(params))
+    return samples_from_log(nominal, res.t, res.x_est, res.rotors, x_true=res.x_true, valid=res.ok, flight=flight)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,11 +1,12 @@
-"""In-process closed loop: the SITL physics against the MPC, without MAVLink.
+"""In-process closed loop: the SITL physics against the offboard companion, without MAVLink.
 
-The same pieces the two processes run (``sitl.simulator.Simulator`` and ``offboard.mpc.MPC``),
-composed in one loop that reads like the paper's block diagram:
+The same pieces the two processes run (``sitl.simulator.Simulator`` and the offboard process's
+control step, ``offboard.companion.Companion`` around ``offboard.mpc.MPC``), composed in one
+loop that reads like the paper's block diagram:
 
-    u = mpc.step(x_est, t)          # MPC -> collective thrust + body rates
+    u = companion.step(t, t)        # estimate -> MPC -> collective thrust + body rates (fallback)
     y = sim.advance(dt)             # rate controller, motors, drag, sensors
-    x_est = estimator(y)            # the latest measurement, or the offboard Kalman filter
+    companion.measure(y)            # the newest measurement, or the offboard Kalman filter
 
 For fast tests and benchmarks. Noise on/off and seeds come from the simulator's NoiseConfig.
 """
@@ -15,43 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from offboard.companion import Companion, HoldRequired
+from offboard.estimator import LatestMeasurement, Odometry
 from offboard.mpc import MPC, Command
+from offboard.settings import OffboardSettings
 from offboard.trajectory import Reference
 from sitl.simulator import Simulator
-
-
-class LatestMeasurement:
-    """Pass-through estimator: the newest measurement of the span (no filtering)."""
-
-    def __init__(self, x0: np.ndarray):
-        self.x = np.array(x0, dtype=float)
-
-    def __call__(self, measurements) -> np.ndarray:
-        if measurements:
-            self.x = np.array(measurements[-1].x, dtype=float)
-        return self.x
-
-
-class KalmanEstimate:
-    """The offboard process's Kalman filter (offboard.estimator) in the harness: fed every
-    measurement as ODOMETRY would carry it, and every command the MPC sends."""
-
-    def __init__(self, params, x0: np.ndarray, settings=None, residual=None):
-        from offboard.estimator import StateEstimator
-        self.filter = StateEstimator(params, settings, residual)
-        self.x = np.array(x0, dtype=float)
-
-    def command(self, cmd: Command) -> None:
-        if cmd.ok:
-            self.filter.set_input(cmd.thrust_collective, cmd.body_rates)
-
-    def __call__(self, measurements) -> np.ndarray:
-        from offboard.estimator import Odometry
-        for m in measurements:
-            self.filter.update(Odometry(t=m.t, p=m.p, q=m.q, v=m.v, w=m.w))
-        if self.filter.initialised:
-            self.x = self.filter.estimate()
-        return self.x
+from tools.evaluation import tracking_errors
 
 
 @dataclass
@@ -67,27 +38,35 @@ class FlightResult:
     solve_time: np.ndarray        # (n,) controller step wall time, s
     ok: np.ndarray                # (n,) bool
     d: np.ndarray                 # (n,N,3) corrections used
+    x_est: np.ndarray             # (n,13) the estimate the MPC was given
+    fallback: np.ndarray          # (n,) fallback steps in a row (0: the MPC's own solution)
     d_source: list[str] = field(default_factory=list)
     deviation_steps: int = 0      # gp-ref steps that took d_1.. from the predicted trajectory
     route: str = ""
+    hold: str | None = None       # why the companion gave up (HOLD) and the flight ended early
 
     @property
     def position_error(self) -> np.ndarray:
         return np.linalg.norm(self.x_true[:, 0:3] - self.x_ref[:, 0:3], axis=1)
 
     @property
+    def errors(self) -> dict[str, float]:
+        """tools.evaluation.tracking_errors of the true position against the reference."""
+        return tracking_errors(self.x_true[:, 0:3], self.x_ref[:, 0:3])
+
+    @property
     def rms_error(self) -> float:
         """True root-mean-square of the Euclidean position error, m."""
-        return float(np.sqrt(np.mean(self.position_error**2)))
+        return self.errors["rms"]
 
     @property
     def mean_error(self) -> float:
         """Mean Euclidean position error (data_driven_mpc's 'RMSE'), m."""
-        return float(np.mean(self.position_error))
+        return self.errors["mean"]
 
     @property
     def max_error(self) -> float:
-        return float(np.max(self.position_error))
+        return self.errors["max"]
 
     @property
     def failures(self) -> int:
@@ -105,15 +84,19 @@ class FlightResult:
 
 
 def fly(mpc: MPC, reference: Reference, sim: Simulator, estimator=None, duration: float | None = None,
-        x0: np.ndarray | None = None) -> FlightResult:
+        x0: np.ndarray | None = None, fallback_max: float | None = None) -> FlightResult:
     """Fly ``reference`` with ``mpc`` on ``sim`` from x0 (default: the reference's start, airborne).
 
-    ``estimator``: a callable measurements -> x13 (with an optional ``command(cmd)`` method that
-    sees every command sent); default :class:`LatestMeasurement`, or :class:`KalmanEstimate`.
+    ``estimator``: what the companion estimates with (``update``, ``estimate``, ``set_input``):
+    default offboard.estimator.LatestMeasurement (no filter), or ``build_estimator(params)``, the
+    offboard Kalman filter. It is given the start state as its first measurement (t = 0).
+    ``fallback_max``: as the offboard process's [offboard] setting (default its default); when the
+    companion gives up the flight ends there (``hold`` says why).
     """
-    flight = _Flight(mpc, reference, sim, estimator, duration, x0)
+    flight = _Flight(mpc, reference, sim, estimator, duration, x0, fallback_max)
     for k in range(flight.n):
-        flight.step(k)
+        if not flight.step(k):
+            break
     return flight.result()
 
 
@@ -122,60 +105,82 @@ def fly_together(mpcs: list[MPC], reference: Reference, sims: list[Simulator],
     """Several controllers on the same reference, one control step of each in turn (the order
     rotating every step): on a shared machine a load burst then hits all of them alike, which
     makes their timings comparable. Each has its own simulator; the flights do not interact."""
-    flights = [_Flight(m, reference, s, None, duration, None) for m, s in zip(mpcs, sims)]
+    flights = [_Flight(m, reference, s, None, duration, None, None) for m, s in zip(mpcs, sims)]
     n = flights[0].n
     for k in range(n):
         for j in range(len(flights)):
-            flights[(j + k) % len(flights)].step(k)
+            f = flights[(j + k) % len(flights)]
+            if f.hold is None:
+                f.step(k)
     return [f.result() for f in flights]
 
 
-class _Flight:
-    """One closed loop: MPC -> vehicle -> estimator, a control period at a time."""
+def build_companion(mpc: MPC, reference: Reference, estimator=None, fallback_max: float | None = None) -> Companion:
+    """The companion the harness flies: ``mpc`` prepared on ``reference`` (the gp-ref table),
+    ``estimator`` (default LatestMeasurement), the fallback bound (default the [offboard] one).
+    The replay of a process flight builds its companion here too (tests/test_companion_replay.py)."""
+    mpc.prepare(reference)
+    return Companion(mpc, estimator if estimator is not None else LatestMeasurement(),
+                     OffboardSettings().fallback_max if fallback_max is None else fallback_max)
 
-    def __init__(self, mpc: MPC, reference: Reference, sim: Simulator, estimator, duration, x0):
+
+class _Flight:
+    """One closed loop: companion (estimator + MPC) -> vehicle, a control period at a time."""
+
+    def __init__(self, mpc: MPC, reference: Reference, sim: Simulator, estimator, duration, x0, fallback_max):
         self.mpc, self.reference, self.sim = mpc, reference, sim
         self.dt = 1.0 / mpc.settings.rate
-        mpc.prepare(reference)
+        self.companion = build_companion(mpc, reference, estimator, fallback_max)
         sim.reset(reference.x_ref[0] if x0 is None else np.asarray(x0, float))
-        self.est = estimator or LatestMeasurement(sim.x)
+        x = sim.x                                            # the start state: the first measurement
+        self.companion.measure(Odometry(t=sim.t, p=x[0:3], q=x[3:7], v=x[7:10], w=x[10:13]))
         self.n = int(round((reference.duration if duration is None else duration) / self.dt))
         self.rec = _Recorder(self.n, mpc.N)
-        self.x_est = self.est([])
+        self.hold: str | None = None
 
-    def step(self, k: int) -> None:
+    def step(self, k: int) -> bool:
+        """Control step k; False once the companion gave up (HOLD: the flight ends there)."""
         t = k * self.dt
-        cmd = self.mpc.step(self.x_est, t)                   # MPC
-        self.rec.add(k, t, self.sim.x, cmd)
-        if cmd.ok:                                           # a failed solve is recorded, and the
-            self.sim.set_rate_command(cmd.thrust_collective, cmd.body_rates)   # last good command held
-            if hasattr(self.est, "command"):
-                self.est.command(cmd)
-        y = self.sim.advance(self.dt)                        # vehicle
-        self.x_est = self.est(y)                             # estimator
+        try:
+            s = self.companion.step(t, t)                    # estimate -> MPC -> command
+        except HoldRequired as exc:
+            self.hold = exc.why
+            return False
+        self.rec.add(k, t, self.sim.x, s)
+        self.sim.set_rate_command(s.thrust, s.rates)
+        for m in self.sim.advance(self.dt):                  # vehicle
+            self.companion.measure(m)                        # estimator
+        return True
 
     def result(self) -> FlightResult:
         rec, mpc = self.rec, self.mpc
-        return FlightResult(controller=mpc.controller, reference_name=self.reference.name, t=rec.t,
-                            x_true=rec.x, x_ref=self.reference.states_at(rec.t), thrust=rec.thrust,
-                            rates=rec.rates, rotors=rec.rotors, solve_time=rec.solve, ok=rec.ok, d=rec.d,
-                            d_source=rec.src, deviation_steps=mpc.deviation_steps, route=mpc.route)
+        n = rec.k
+        return FlightResult(controller=mpc.controller, reference_name=self.reference.name, t=rec.t[:n],
+                            x_true=rec.x[:n], x_ref=self.reference.states_at(rec.t[:n]), thrust=rec.thrust[:n],
+                            rates=rec.rates[:n], rotors=rec.rotors[:n], solve_time=rec.solve[:n], ok=rec.ok[:n],
+                            d=rec.d[:n], x_est=rec.x_est[:n], fallback=rec.fallback[:n], d_source=rec.src,
+                            deviation_steps=mpc.deviation_steps, route=mpc.route, hold=self.hold)
 
 
 class _Recorder:
     def __init__(self, n: int, N: int):
+        self.k = 0                      # steps recorded
         self.t = np.zeros(n)
         self.x = np.zeros((n, 13))
+        self.x_est = np.zeros((n, 13))
         self.thrust = np.zeros(n)
         self.rates = np.zeros((n, 3))
         self.rotors = np.zeros((n, 4))
         self.solve = np.zeros(n)
         self.ok = np.zeros(n, bool)
+        self.fallback = np.zeros(n, int)
         self.d = np.zeros((n, N, 3))
         self.src: list[str] = []
 
-    def add(self, k: int, t: float, x: np.ndarray, cmd: Command) -> None:
-        self.t[k], self.x[k] = t, x
-        self.thrust[k], self.rates[k], self.rotors[k] = cmd.thrust_collective, cmd.body_rates, cmd.rotor_thrusts
-        self.solve[k], self.ok[k], self.d[k] = cmd.solve_time, cmd.ok, cmd.d
+    def add(self, k: int, t: float, x: np.ndarray, s) -> None:
+        cmd: Command = s.command
+        self.t[k], self.x[k], self.x_est[k] = t, x, s.x_est
+        self.thrust[k], self.rates[k], self.rotors[k] = s.thrust, s.rates, cmd.rotor_thrusts
+        self.solve[k], self.ok[k], self.d[k], self.fallback[k] = cmd.solve_time, s.ok, cmd.d, s.fallback
         self.src.append(cmd.d_source)
+        self.k = k + 1

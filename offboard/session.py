@@ -1,0 +1,211 @@
+"""The offboard process's conversation with the vehicle: lockstep turns, commands, messages.
+
+Lockstep turns (docs/interfaces.md "Lockstep"): when a tick's telemetry has arrived the SITL is
+frozen and the turn is ours: everything we send lands at that instant; the turn ends with exactly
+one ack (a setpoint or a TIMESYNC), after which the SITL runs to the next tick. Every flight step
+of offboard.app starts owning the turn and ends owning the next one, so every message lands at a
+simulated instant that does not depend on wall-clock timing: same seed, same flight.
+
+What the estimator is told here (every measurement, the vehicle's own input on idle ticks) is
+also written to the flight log in the order it happened, so a flight can be replayed exactly
+(docs/logs.md, tests/test_companion_replay.py).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+
+from models import px4
+
+from .estimator import Outcome
+from .flightlog import FlightLog
+from .link import VehicleLink
+from .settings import OffboardError, OffboardSettings
+
+
+class Session:
+    """Turns, commands and events of one flight. ``link`` is set once it is open."""
+
+    def __init__(self, settings: OffboardSettings, log: FlightLog, estimator, quiet: bool = False):
+        self.s = settings
+        self.log = log
+        self.est = estimator
+        self.quiet = quiet
+        self.link: VehicleLink | None = None
+        self.t = 0.0                     # simulated time of the current tick
+        self._wall0: float | None = None
+
+    # -- messages ------------------------------------------------------------------------------
+    def say(self, text: str) -> None:
+        if not self.quiet:
+            print(f"offboard: {text}", file=sys.stderr, flush=True)
+
+    def event(self, text: str, t: float | None = None) -> None:
+        t = self.t if t is None else t
+        self.log.event(t, text)
+        self.say(f"[{t:8.3f}] {text}" if t is not None and math.isfinite(t) else text)
+
+    # -- ticks ---------------------------------------------------------------------------------
+    def ingest(self, odos) -> None:
+        """Feed the estimator every packet (in arrival order; it sorts them out by time) and log them."""
+        for o in self.link.take_dropped():
+            self.log.measurement(o.t, _x13(o), "dropped")
+        for o in odos:
+            out = self.est.update(o)
+            self.log.measurement(o.t, _x13(o), out.value)
+            if out is Outcome.RESTARTED:
+                self.event(f"estimator restarted at a packet of t={o.t:.3f} (long gap or a run of outliers)")
+
+    def wait_tick(self) -> None:
+        """Wait for the next tick (the turn is ours again); feed the estimator what came in."""
+        tick_us, odos = self.link.wait_tick(self.s.link_timeout)
+        self.t = tick_us * 1e-6
+        self.ingest(odos)
+        self.link.heartbeat_if_due(tick_us)
+
+    def idle_tick(self, pace_wall: bool = False) -> None:
+        """End this turn without a setpoint (the vehicle flies itself): TIMESYNC acknowledges the
+        time; then wait for the next tick."""
+        st = self.link.status
+        if st.applied is not None:          # what the vehicle's own controller commands
+            on_ground = st.landed_state == px4.LandedState.ON_GROUND
+            self.est.set_input(*st.applied, known=False, on_ground=on_ground)
+            self.log.estimator_input(self.t, st.applied[0], st.applied[1], known=False, on_ground=on_ground)
+        if pace_wall:
+            self._pace()
+        self.link.send_timesync_ack(self.link.tick_us)
+        self.wait_tick()
+
+    def end_turn_without_setpoint(self) -> None:
+        """This turn's ack is a TIMESYNC (no setpoint follows); then the next turn."""
+        self.link.send_timesync_ack(self.link.tick_us)
+        self.wait_tick()
+
+    def _pace(self) -> None:
+        """Keep simulated time at wall-clock speed (while a human is in the loop)."""
+        now = time.monotonic()
+        if self._wall0 is None:
+            self._wall0 = now - self.t
+        lead = self.t - (now - self._wall0)
+        if lead > 0:
+            time.sleep(min(lead, 0.1))
+        elif lead < -0.5:
+            self._wall0 = now - self.t
+
+    def keepalive_hook(self):
+        """MissionClient's wait hook: the transfer happens inside our turn (the SITL frozen, still
+        serving the mission protocol); keep-alives stop its lockstep timeout meanwhile."""
+        last = [time.monotonic()]
+
+        def hook() -> None:
+            now = time.monotonic()
+            if now - last[0] >= self.s.keepalive:
+                last[0] = now
+                self.link.send_keepalive()     # the last acked time: no advance
+        return hook
+
+    def busy(self, work, what: str):
+        """Run work() in a thread while the main thread keeps a lockstep SITL frozen and alive."""
+        result: dict = {}
+
+        def target():
+            try:
+                result["value"] = work()
+            except BaseException as exc:  # noqa: BLE001 -- handed back to the main thread
+                result["error"] = exc
+
+        th = threading.Thread(target=target, name=what, daemon=True)
+        t0 = time.monotonic()
+        th.start()
+        while th.is_alive():
+            th.join(self.s.keepalive)
+            self.link.poll()
+            self.link.send_keepalive()   # the last acked time: no advance
+        if "error" in result:
+            raise result["error"]
+        self.say(f"{what}: {time.monotonic() - t0:.1f} s")
+        return result.get("value")
+
+    # -- before flight ---------------------------------------------------------------------------
+    def wait_vehicle(self, connect: str) -> None:
+        """HEARTBEAT and the first tick, without acknowledging anything: the turn is then ours (a
+        lockstep SITL stays frozen at its first sync instant and repeats its HEARTBEAT meanwhile)."""
+        end = time.monotonic() + self.s.heartbeat_timeout
+        st = self.link.status
+        ticked = False
+        while st.heartbeat_wall is None or not ticked:
+            if not ticked and self.link.try_tick() is not None:
+                ticked = True
+                self.t = self.link.tick_us * 1e-6
+            self.ingest(self.link.take_odometry())
+            if time.monotonic() > end:
+                raise OffboardError(f"no HEARTBEAT and telemetry from the vehicle on {connect} within "
+                                    f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
+            self.link.conn.select(0.05)
+        self.event(f"vehicle found: mode {st.mode}, {'armed' if st.armed else 'disarmed'}")
+
+    def home(self):
+        """The vehicle's home (asked for with REQUEST_MESSAGE if it has not sent it yet)."""
+        from models.mission import Home
+        st = self.link.status
+        if st.home is None:
+            self.link.send_command(px4.Cmd.REQUEST_MESSAGE, px4.MSG_ID_HOME_POSITION)
+            t_end = self.t + 3.0
+            while st.home is None and self.t < t_end:
+                self.idle_tick()
+        if st.home is None:
+            raise OffboardError("the vehicle sent no HOME_POSITION (asked with REQUEST_MESSAGE): cannot place a "
+                                "global mission")
+        return Home(*st.home)
+
+    def mission(self, upload_items, label: str | None):
+        """Upload ``upload_items`` (from the file ``label``) if given, then the vehicle's mission items."""
+        from .mission_client import MissionClient, MissionError
+        client = MissionClient(self.link.mission_connection(), target_system=1, target_component=1,
+                               timeout=self.s.mission_timeout, on_wait=self.keepalive_hook(),
+                               on_message=lambda m: None)
+        try:
+            if upload_items is not None:
+                client.upload(upload_items)
+                self.event(f"mission {label} uploaded ({len(upload_items)} items)")
+            items = client.download()
+        except MissionError as exc:
+            raise OffboardError(f"mission transfer failed: {exc}") from exc
+        if not items:
+            raise OffboardError("the vehicle stores no mission: upload one (--mission FILE or `quadgp mission "
+                                "upload`)")
+        self.event(f"mission downloaded: {len(items)} items")
+        return items
+
+    # -- commands ------------------------------------------------------------------------------
+    def command(self, cmd: int, *params: float, what: str, accept_only: bool = True) -> int:
+        """COMMAND_LONG with retries on simulated-time timeouts; idle ticks while waiting."""
+        st = self.link.status
+        for attempt in range(self.s.command_retries):
+            self.link.send_command(cmd, *params)
+            t_end = self.t + self.s.command_timeout
+            while self.t < t_end:
+                self.idle_tick()
+                if cmd in st.acks:
+                    result = st.acks[cmd][0]
+                    if accept_only and result != px4.Result.ACCEPTED:
+                        raise OffboardError(f"{what}: the vehicle answered MAV_RESULT {result} "
+                                            f"({px4.result_words(result)}); see its STATUSTEXT above")
+                    return result
+        raise OffboardError(f"{what}: no COMMAND_ACK from the vehicle after {self.s.command_retries} tries")
+
+    def send_mode(self, mode: px4.Mode) -> None:
+        """DO_SET_MODE without waiting for its answer (it comes in st.acks)."""
+        self.link.send_command(px4.Cmd.DO_SET_MODE, px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub)
+
+    def set_mode(self, mode: px4.Mode, what: str) -> None:
+        """DO_SET_MODE, retried until the vehicle accepts it (OffboardError otherwise)."""
+        self.command(px4.Cmd.DO_SET_MODE, px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub, what=what)
+
+
+def _x13(o) -> np.ndarray:
+    return np.concatenate([o.p, o.q, o.v, o.w])
