@@ -1,0 +1,84 @@
+"""The offboard process and the harness fly the same control step: a proof by replay.
+
+A short lockstep flight of the real processes (``python -m sitl --lockstep`` and ``python -m
+offboard --log``, through tools.fly_cmd as `quadgp fly` runs them: a 3 m/s lemniscate mission,
+gp-ref with the shipped GP model when there is one). Its flight log holds what the process's
+estimator was given, in order (every decoded ODOMETRY, the vehicle's own input on idle ticks, each
+control step's time, t_ref and on_ground) and the reference the MPC was prepared with. Replaying
+that through a companion built as the harness builds it (tools.harness.build_companion, the
+offboard Kalman filter from offboard.estimator.build_estimator) must give the commands the process
+sent, to the float32 of the wire (SET_ATTITUDE_TARGET carries float32 normalised thrust and FRD
+rates).
+"""
+import numpy as np
+import pytest
+
+from models import frames
+from models.dynamics import NominalModel
+from models.gp import default_model_path
+from models.params import load_params
+from offboard.estimator import Odometry, Outcome, build_estimator
+from offboard.flightlog import OUTCOMES, load_flight_log
+from offboard.mpc import MPC
+from offboard.settings import load_residual, read_settings
+from offboard.trajectory import Reference
+from tools.fly_cmd import FlightSetup, fly
+from tools.harness import build_companion
+
+pytestmark = pytest.mark.timeout(300)
+
+OUTCOME_OF = {v: k for k, v in OUTCOMES.items()}
+
+
+def _replay(log: dict):
+    """Every control step of the flight log, recomputed: (thrust (n,), rates (n,3), x_est (n,13))."""
+    meta = log["meta"]
+    params = load_params(meta["params"])
+    mpc_settings, est_settings, offboard = read_settings(None if meta["settings"] == "default" else meta["settings"])
+    residual, _ = load_residual(meta["controller"], meta["model"], params)
+    mpc = MPC(NominalModel(params), mpc_settings, meta["controller"], residual)
+    ref = Reference(t=log["ref_t"], x_ref=log["ref_x"], u_ref=log["ref_u"], name=meta["ref_name"])
+    companion = build_companion(mpc, ref, build_estimator(params, est_settings), offboard.fallback_max)
+    # the three records on their one sequence: what the estimator was told, in the order it was told
+    order = sorted([(s, "meas", i) for i, s in enumerate(log["meas_seq"])]
+                   + [(s, "input", i) for i, s in enumerate(log["input_seq"])]
+                   + [(s, "step", i) for i, s in enumerate(log["seq"])])
+    n = log["t"].size
+    thrust, rates, x_est = np.full(n, np.nan), np.full((n, 3), np.nan), np.full((n, 13), np.nan)
+    for _, kind, i in order:
+        if kind == "meas":
+            outcome = OUTCOME_OF[int(log["meas_outcome"][i])]
+            if outcome == "dropped":            # --drop-telemetry: never reached the estimator
+                continue
+            x = log["meas"][i]
+            got = companion.measure(Odometry(t=log["meas_t"][i], p=x[0:3], q=x[3:7], v=x[7:10], w=x[10:13]))
+            assert got is Outcome(outcome), f"measurement {i}: {got} in the replay, {outcome} in the flight"
+        elif kind == "input":
+            companion.est.set_input(log["input_thrust"][i], log["input_rates"][i], known=bool(log["input_known"][i]),
+                                    on_ground=bool(log["input_on_ground"][i]))
+        else:
+            s = companion.step(log["t"][i], log["t_ref"][i], bool(log["on_ground"][i]))
+            thrust[i], rates[i], x_est[i] = s.thrust, s.rates, s.x_est
+    return thrust, rates, x_est, params
+
+
+def _wire(thrust, rates, params):
+    """What SET_ATTITUDE_TARGET carries: float32 normalised thrust and FRD body rates."""
+    t = np.array([min(1.0, max(0.0, frames.thrust_to_normalized(f, params.max_collective_thrust))) for f in thrust])
+    r = np.array([frames.flu_to_frd(w) for w in rates])
+    return t.astype(np.float32), r.astype(np.float32)
+
+
+def test_the_harness_companion_replays_a_process_flight(tmp_path):
+    controller = "gp-ref" if default_model_path().is_file() else "nominal"
+    summary = fly(FlightSetup(out=tmp_path / "flight", max_speed=3.0, controller=controller, seed=1, timeout=240.0),
+                  plot=None)
+    assert summary["offboard_exit_code"] == 0, summary
+    log = load_flight_log(tmp_path / "flight" / "flight.npz")
+    assert log["meta"]["controller"] == controller and log["t"].size > 500
+    thrust, rates, x_est, params = _replay(log)
+    np.testing.assert_array_equal(x_est, log["x_est"])              # the same estimates, exactly
+    sent_thrust, sent_rates = _wire(log["cmd_thrust"], log["cmd_rates"], params)
+    replay_thrust, replay_rates = _wire(thrust, rates, params)
+    np.testing.assert_array_equal(replay_thrust, sent_thrust)
+    np.testing.assert_array_equal(replay_rates, sent_rates)
