@@ -12,7 +12,9 @@ The flight, as a companion computer flies it:
    stream, switch to OFFBOARD, fly it;
 6. switch to HOLD, then LAND, and wait until the vehicle has landed and disarmed.
 
-The control step is lean: estimate, correct, solve, send. Everything else happens before flight.
+The control step is lean: estimate, correct, solve, send (offboard.companion, the step the
+in-process harness flies too). Everything else happens before flight. The lockstep turns, command
+retries and messages are offboard.session's; this module holds the CLI and the flight sequence.
 
 Robustness: a failed or non-finite solve never reaches the vehicle; the shifted last good
 solution is flown for at most ``fallback_max`` s, then HOLD is requested and the flight ends with
@@ -177,7 +179,7 @@ class OffboardProcess:
             raise OffboardError(f"the mission reference starts {takeoff_alt:.2f} m above home: give a NAV_TAKEOFF "
                                 "or a first waypoint at least 0.5 m up")
         self.session.event(f"reference {ref.name!r}: {ref.duration:.1f} s, peak speed {ref.speed.max():.2f} m/s, "
-                   f"starting at {np.round(ref.x_ref[0, 0:3], 2).tolist()}")
+                           f"starting at {np.round(ref.x_ref[0, 0:3], 2).tolist()}")
         return ref, takeoff_alt
 
     def _arm(self) -> None:
@@ -204,7 +206,7 @@ class OffboardProcess:
         """The vehicle's AUTO.TAKEOFF to the altitude where the reference starts (above home)."""
         home_alt = self.link.status.home[2]
         self.session.command(px4.Cmd.NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, home_alt + altitude,
-                     what="take-off")
+                             what="take-off")
         self.session.event(f"taking off to {altitude:.2f} m")
         t_end = self.t + self.s.takeoff_timeout
         settled = 0.0
@@ -317,7 +319,7 @@ class OffboardProcess:
                 self.session.event("landed and disarmed")
                 return 0
         self.session.event(f"landing not confirmed within {self.s.land_timeout:g} s (mode {st.mode}, "
-                   f"{'armed' if st.armed else 'disarmed'})")
+                           f"{'armed' if st.armed else 'disarmed'})")
         return 1
 
     def _land_after_abort(self) -> int:
@@ -347,7 +349,8 @@ class OffboardProcess:
         return 130
 
     def _finish(self, code: int) -> None:
-        self.log.meta.update({"exit_code": code, "mode": px4.mode_name(self.link.status.custom_mode) if self.link else None,
+        link = self.link
+        self.log.meta.update({"exit_code": code, "mode": px4.mode_name(link.status.custom_mode) if link else None,
                               "link": asdict(self.link.status) if self.link else None,
                               "estimator": asdict(self.est.stats),
                               "solver_failures": getattr(self.mpc, "failures", None),

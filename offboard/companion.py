@@ -100,7 +100,8 @@ class Companion:
             self._fallback_since = t_ref
             self._on_event(f"solve failed ({why}): flying the shifted last good solution", t)
         self._fallback_steps += 1
-        if g is None or t_ref - self._fallback_since > self.fallback_max or t_ref - g.t_ref >= self.mpc.settings.horizon:
+        stale = g is None or t_ref - g.t_ref >= self.mpc.settings.horizon    # nothing left to shift
+        if stale or t_ref - self._fallback_since > self.fallback_max:
             raise HoldRequired(f"solver failing for {t_ref - self._fallback_since:.2f} s ({why})",
                                f"no good solution for {self.fallback_max:g} s; HOLD requested, landing")
         f = (t_ref - g.t_ref) / self.mpc.dt

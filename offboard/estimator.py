@@ -15,6 +15,9 @@ Three small filters, each matched to what is known about its part of the state:
 * attitude: propagated with the estimated rates and pulled towards the measured attitude with a
   fixed gain (a complementary filter), renormalised.
 
+``LatestMeasurement`` has the same interface without a filter (the newest measurement): the
+harness's default flights.
+
 Packets are ordered by their own timestamps (ODOMETRY.time_usec, simulated time): a packet not
 newer than the last one used is stale (duplicate or out of order) and is dropped; a gap simply
 means a longer prediction; a gap longer than ``max_gap`` restarts the filter from the next packet.
