@@ -36,7 +36,7 @@ class FlightResult:
     rates: np.ndarray             # (n,3) commanded body rates, rad/s
     rotors: np.ndarray            # (n,4) MPC rotor thrusts, N
     solve_time: np.ndarray        # (n,) controller step wall time, s
-    ok: np.ndarray                # (n,) bool
+    ok: np.ndarray                # (n,) bool: the MPC's own finite solution (else a fallback was sent)
     d: np.ndarray                 # (n,N,3) corrections used
     x_est: np.ndarray             # (n,13) the estimate the MPC was given
     fallback: np.ndarray          # (n,) fallback steps in a row (0: the MPC's own solution)
