@@ -1,4 +1,5 @@
-"""Helpers for tests that run real processes: free UDP ports and a `python -m sitl` that always dies.
+"""Helpers for tests that run real processes: a `python -m sitl` that always dies (tools.processes
+launches it; free ports come from tools.processes.free_udp_port), MAVLink peers, a lockstep driver.
 
     with sitl_process(offboard_port=p1, gcs_port=p2, lockstep=True, seed=3) as proc:
         ...
@@ -12,40 +13,12 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import socket
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def sitl_command(**options) -> list[str]:
-    cmd = [sys.executable, "-m", "sitl"]
-    for key in ("offboard_port", "gcs_port"):
-        port = options.pop(key, None)
-        if port is not None:
-            cmd += [f"--{key[:-5]}", f"udpout:127.0.0.1:{port}"]
-    for key, value in options.items():
-        flag = "--" + key.replace("_", "-")
-        if value is True:
-            cmd.append(flag)
-        elif value is False or value is None:
-            continue
-        elif isinstance(value, (list, tuple)):
-            cmd += [f"{flag}={v}" for v in value]
-        else:
-            cmd.append(f"{flag}={value}")     # "=" so that values like "-33.9,151.2,58" stay values
-    return cmd
+from tools.processes import sitl_command, start_process, stop_process
 
 
 class SitlProcess:
@@ -68,24 +41,14 @@ class SitlProcess:
 
     def terminate(self, timeout: float = 5.0) -> int | None:
         """SIGTERM, wait up to timeout, then SIGKILL. Returns the exit code."""
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(5)
-        return self.popen.returncode
+        return stop_process(self.popen, timeout)
 
 
 @contextlib.contextmanager
 def sitl_process(**options):
     fd, path = tempfile.mkstemp(prefix="sitl-", suffix=".stderr")
-    env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
-    with os.fdopen(fd, "wb") as err:
-        popen = subprocess.Popen(sitl_command(**options), cwd=REPO, env=env,
-                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
-    proc = SitlProcess(popen, Path(path))
+    os.close(fd)
+    proc = SitlProcess(start_process(sitl_command(**options), Path(path)), Path(path))
     try:
         yield proc
     finally:

@@ -39,9 +39,11 @@ def test_spec_validates_with_a_clear_message():
 
 
 def test_failed_flight_is_reported_not_raised(monkeypatch):
-    monkeypatch.setitem(ex.BACKENDS, "harness", "tools.experiments:no_such_function")
+    def crashing(spec):
+        raise RuntimeError("no_such_flight")
+    monkeypatch.setitem(ex.BACKENDS, "harness", crashing)
     res = ex.run_flight(ex.FlightSpec(controller="nominal", max_speed=3.0, backend="harness"))
-    assert not res.ok and "no_such_function" in res.error
+    assert not res.ok and "no_such_flight" in res.error
     assert math.isnan(res.rms_error)
 
 
@@ -163,15 +165,6 @@ def test_sweep_ray_executor_equals_local_harness_flights(capsys):
         assert f["peak_speed"] > 0.9 * f["spec"]["max_speed"]           # it really flew the speed
 
 
-def _processes_available() -> bool:
-    try:
-        import tools.fly_cmd  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _processes_available(), reason="needs tools/fly_cmd.py (quadgp fly)")
 def test_table_through_real_processes_same_numbers_on_ray(capsys):
     """`quadgp table` flies real SITL + offboard processes; one lockstep flight run by the local
     executor and again as a Ray task gives the same numbers (the determinism the executors rely on)."""

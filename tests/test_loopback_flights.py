@@ -1,6 +1,6 @@
 """Loopback flights: the real SITL and offboard processes on 127.0.0.1, lockstep, free ports.
 
-Each flight runs through ``tools.fly_cmd.Flight`` (what `quadgp fly` runs) and is judged against
+Each flight runs through ``tools.fly_cmd`` (what `quadgp fly` runs: tools.processes.ProcessPair) and is judged against
 the SITL's ground-truth log. Every wait is bounded; the processes are always stopped.
 
 Bounds, and why they are what they are (documented, not tuned to pass):
@@ -12,7 +12,6 @@ Bounds, and why they are what they are (documented, not tuned to pass):
 - 20 % telemetry loss: the flight completes and its RMS error stays within 1.5 x the no-loss
   flight's plus 1 cm (the filter bridges the gaps with its model; it must not fall apart).
 """
-import json
 import math
 import signal
 import time
@@ -22,7 +21,8 @@ import numpy as np
 import pytest
 
 from models.mission import Cmd, Frame, MissionItem, local_item, write_mission
-from tools.fly_cmd import Flight, FlightSetup, evaluate, fly, load_truth
+from sitl.truth_log import load_truth_log
+from tools.fly_cmd import FlightSetup, fly, open_flight
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -89,7 +89,7 @@ def test_hover(tmp_path):
     assert s["rms_error"] < 0.05
     assert s["peak_speed"] < 0.5
     assert s["fallback_steps"] == 0 and s["solver_failures"] == 0
-    _upright_and_down(load_truth(tmp_path / "hover" / "truth.npz"))
+    _upright_and_down(load_truth_log(tmp_path / "hover" / "truth.npz"))
 
 
 def test_waypoint_mission_uploaded_and_flown(tmp_path):
@@ -106,7 +106,7 @@ def test_waypoint_mission_uploaded_and_flown(tmp_path):
     assert s["offboard_exit_code"] == 0, s["events"]
     assert any("uploaded" in e for e in s["events"]) and any("downloaded" in e for e in s["events"])
     assert s["rms_error"] < 0.05
-    truth = load_truth(tmp_path / "wp" / "truth.npz")
+    truth = load_truth_log(tmp_path / "wp" / "truth.npz")
     for w in wps:    # flown to completion: it passed every waypoint
         d = np.min(np.linalg.norm(truth["x"][:, 0:3] - np.array(w), axis=1))
         assert d < 0.15, f"never came within 15 cm of waypoint {w} (closest {d:.2f} m)"
@@ -120,7 +120,7 @@ def test_lemniscate_nominal(lemniscate_flights, tmp_path):
     assert s["peak_speed"] > 0.9 * LEM_SPEED
     assert s["fallback_steps"] == 0
     assert Path(s["plot"]).stat().st_size > 10_000
-    _upright_and_down(load_truth(Path(s["out"]) / "truth.npz"))
+    _upright_and_down(load_truth_log(Path(s["out"]) / "truth.npz"))
 
 
 def test_lemniscate_gp_ref_beats_nominal(lemniscate_flights):
@@ -158,9 +158,10 @@ def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
     setup = _setup(tmp_path, "kill", max_speed=3.0, controller="nominal",
                    sitl_args=["--param", "COM_OBL_RC_ACT=4", "--param", "COM_FAIL_ACT_T=1",
                               "--lockstep-timeout", "1"])
-    with Flight(setup) as flight:
+    flight, _ = open_flight(setup)
+    with flight:
         flight.start()
-        log = flight.paths["offboard_log"]
+        log = flight.paths.offboard_log
         end = time.monotonic() + 120
         while "flying the reference" not in log.read_text(errors="replace"):
             assert flight.offboard.poll() is None, log.read_text()
@@ -171,13 +172,13 @@ def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
         flight.offboard.wait(10)
         # the SITL now runs in real time: wait (bounded) until its truth says landed and disarmed
         end = time.monotonic() + 60
-        sitl_log = flight.paths["sitl_log"]
+        sitl_log = flight.paths.sitl_log
         while "Disarmed" not in sitl_log.read_text(errors="replace"):
             assert flight.sitl.poll() is None, sitl_log.read_text()
             assert time.monotonic() < end, sitl_log.read_text()[-2000:]
             time.sleep(0.2)
-    truth = load_truth(flight.paths["truth"])
-    text = " ".join(e["text"] for e in json.loads(str(np.load(flight.paths["truth"])["events"])))
+    truth = load_truth_log(flight.paths.truth)
+    text = " ".join(e["text"] for e in truth["events"])
     assert "offboard signal lost" in text.lower(), text       # the vehicle's failsafe, not a command
     assert "failsafe: landing" in text.lower(), text
     _upright_and_down(truth)
@@ -186,7 +187,7 @@ def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
 
 
 def _until_flying(flight, timeout=120.0) -> None:
-    log = flight.paths["offboard_log"]
+    log = flight.paths.offboard_log
     end = time.monotonic() + timeout
     while "flying the reference" not in log.read_text(errors="replace"):
         assert flight.offboard.poll() is None, log.read_text()
@@ -196,7 +197,8 @@ def _until_flying(flight, timeout=120.0) -> None:
 
 def test_ctrl_c_leaves_the_vehicle_hovering_in_hold(tmp_path):
     setup = _setup(tmp_path, "sigint", max_speed=3.0, controller="nominal", sitl_args=["--lockstep-timeout", "1"])
-    with Flight(setup) as flight:
+    flight, _ = open_flight(setup)
+    with flight:
         flight.start()
         _until_flying(flight)
         time.sleep(1.0)
@@ -205,8 +207,8 @@ def test_ctrl_c_leaves_the_vehicle_hovering_in_hold(tmp_path):
         # the SITL runs on by itself (real time after the lockstep timeout); on a loaded machine it
         # may fall behind real time, so give the HOLD brake from 3 m/s several seconds to settle
         time.sleep(6.0)
-    assert "HOLD accepted" in flight.paths["offboard_log"].read_text()
-    truth = load_truth(flight.paths["truth"])
+    assert "HOLD accepted" in flight.paths.offboard_log.read_text()
+    truth = load_truth_log(flight.paths.truth)
     assert truth["mode"][-1] == (4 << 16) | (3 << 24), hex(int(truth["mode"][-1]))    # AUTO.LOITER (HOLD)
     assert truth["armed"][-1] and truth["x"][-1, 2] > 1.0                             # in the air, not falling
     assert np.linalg.norm(truth["x"][-1, 7:10]) < 0.5
@@ -214,7 +216,8 @@ def test_ctrl_c_leaves_the_vehicle_hovering_in_hold(tmp_path):
 
 def test_lost_link_stops_setpoints_and_is_reported(tmp_path):
     setup = _setup(tmp_path, "linkloss", max_speed=3.0, controller="nominal")
-    with Flight(setup) as flight:
+    flight, _ = open_flight(setup)
+    with flight:
         flight.start()
         _until_flying(flight)
         time.sleep(0.5)
@@ -222,16 +225,17 @@ def test_lost_link_stops_setpoints_and_is_reported(tmp_path):
         t_kill = time.monotonic()
         assert flight.offboard.wait(30) == 3
         assert time.monotonic() - t_kill < 10.0
-    text = flight.paths["offboard_log"].read_text()
+    text = flight.paths.offboard_log.read_text()
     assert "link lost" in text and "setpoints stopped" in text
     from offboard.flightlog import load_flight_log
-    f = load_flight_log(flight.paths["log"])
+    f = load_flight_log(flight.paths.log)
     assert f["meta"]["exit_code"] == 3 and any("link lost" in e["text"] for e in f["events"])
 
 
 def test_waits_for_a_ground_station_to_arm(tmp_path):
     """Without --arm the process waits (in wall-clock pace) until a ground station arms."""
-    from processes import MavPeer, free_udp_port
+    from processes import MavPeer
+    from tools.processes import free_udp_port
     gcs_port = free_udp_port()
     mission = _mission(tmp_path / "hover.waypoints", [
         local_item(0, Cmd.NAV_TAKEOFF, 0.0, 0.0, -1.5),
@@ -240,9 +244,10 @@ def test_waits_for_a_ground_station_to_arm(tmp_path):
     setup = _setup(tmp_path, "gcs", mission=mission, controller="nominal", arm=False, gcs_port=gcs_port)
     gcs = MavPeer(gcs_port)
     try:
-        with Flight(setup) as flight:
+        flight, _ = open_flight(setup)
+        with flight:
             flight.start()
-            log = flight.paths["offboard_log"]
+            log = flight.paths.offboard_log
             end = time.monotonic() + 120
             while "waiting for a ground station" not in log.read_text(errors="replace"):
                 gcs.drain()
@@ -255,7 +260,7 @@ def test_waits_for_a_ground_station_to_arm(tmp_path):
             assert flight.wait(180) == 0, log.read_text()[-2000:]
     finally:
         gcs.close()
-    assert "landed and disarmed" in flight.paths["offboard_log"].read_text()
+    assert "landed and disarmed" in flight.paths.offboard_log.read_text()
 
 
 def test_hover_in_real_time(tmp_path):
@@ -268,7 +273,7 @@ def test_hover_in_real_time(tmp_path):
     s = fly(_setup(tmp_path, "rt", mission=mission, controller="nominal", lockstep=False), plot=None)
     assert s["offboard_exit_code"] == 0, s["events"]
     assert s["rms_error"] < 0.05
-    _upright_and_down(load_truth(tmp_path / "rt" / "truth.npz"))
+    _upright_and_down(load_truth_log(tmp_path / "rt" / "truth.npz"))
 
 
 def test_lockstep_flights_repeat_exactly(tmp_path):
@@ -283,6 +288,6 @@ def test_lockstep_flights_repeat_exactly(tmp_path):
     a, b = (np.load(Path(r["out"]) / "flight.npz") for r in runs)
     for key in ("t", "x_est", "cmd_thrust", "cmd_rates", "x_ref"):
         assert np.array_equal(a[key], b[key]), key
-    ta, tb = (load_truth(Path(r["out"]) / "truth.npz") for r in runs)
+    ta, tb = (load_truth_log(Path(r["out"]) / "truth.npz") for r in runs)
     n = min(len(ta["t"]), len(tb["t"]))
     assert np.array_equal(ta["x"][:n], tb["x"][:n])

@@ -203,7 +203,8 @@ def test_keepalives_before_the_first_ack_do_not_advance_lockstep_time():
 
     from offboard.app import OffboardProcess
     from offboard.link import VehicleLink
-    from tests.processes import free_udp_port, sitl_process
+    from tests.processes import sitl_process
+    from tools.processes import free_udp_port
 
     port = free_udp_port()
     link = VehicleLink(f"udpin:127.0.0.1:{port}", max_collective_thrust=load_params("hummingbird").max_collective_thrust)

@@ -28,7 +28,8 @@ from pymavlink import mavutil
 
 from models.mission import Cmd, Frame, MissionItem, global_item, read_mission, write_mission
 from offboard.mission_client import MissionClient
-from processes import free_udp_port, sitl_process
+from processes import sitl_process
+from tools.processes import free_udp_port
 
 MAVPROXY = shutil.which("mavproxy.py")
 

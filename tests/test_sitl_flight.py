@@ -23,7 +23,8 @@ from models import frames
 from models.mission import Cmd, global_item, local_item
 from models.params import load_params
 from offboard.mission_client import MissionClient
-from processes import LockstepDriver, MavPeer, free_udp_port, sitl_process
+from processes import LockstepDriver, MavPeer, sitl_process
+from tools.processes import free_udp_port
 from sitl.truth_log import load_truth_log
 
 HOLD = (4 << 16) | (3 << 24)

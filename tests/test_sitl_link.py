@@ -19,7 +19,8 @@ os.environ["MAVLINK20"] = "1"
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from processes import REPO, MavPeer, free_udp_port, sitl_process
+from processes import MavPeer, sitl_process
+from tools.processes import REPO, free_udp_port
 from sitl.truth_log import load_truth_log
 
 WAIT = 10.0

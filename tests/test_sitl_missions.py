@@ -18,7 +18,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from models.mission import MissionItem, MissionResult, item_to_message, read_mission, write_mission
 from offboard.mission_client import MissionClient, MissionRejected
-from processes import free_udp_port, sitl_process
+from processes import sitl_process
+from tools.processes import free_udp_port
 from test_mission_protocol import REJECTIONS, bad_item, fence, mission_global, mission_local, rally
 from tools.cli import main
 

@@ -19,7 +19,8 @@ os.environ["MAVLINK20"] = "1"
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from processes import MavPeer, free_udp_port, sitl_process
+from processes import MavPeer, sitl_process
+from tools.processes import free_udp_port
 
 PACKETS_PER_LINK = 6000
 

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from dataclasses import asdict, dataclass
+
+from tools.report import machine
 
 DESCRIPTION = (
     "Benchmarks. `physics`: steps per second of the SITL physics + rate controller at the physics "
@@ -114,12 +114,6 @@ def _backend_only(sim, steps: int, repeats: int) -> float:
     return best
 
 
-def _machine() -> dict:
-    return {"python": platform.python_version(), "machine": platform.machine(),
-            "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-            "load_average_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
-
-
 def run(args: argparse.Namespace) -> int:
     if args.target == "mpc":
         from tools.bench_mpc import run as run_mpc
@@ -138,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.json:
         print(json.dumps({"target": "physics", "results": [asdict(r) for r in results],
-                          "machine": _machine()}, indent=2))
+                          "machine": machine()}, indent=2))
         return 0
     print(f"physics + rate controller, {results[0].params}, {results[0].physics_rate_hz} Hz physics, "
           f"{results[0].rate_ctrl_rate_hz} Hz rate loop, drag {'on' if results[0].drag else 'off'}, "
@@ -150,6 +144,6 @@ def run(args: argparse.Namespace) -> int:
               f"{r.steps_per_s_wall:>15,.0f} {r.realtime_factor_wall:>12.1f} {r.backend_only_steps_per_s_cpu:>15,.0f}")
     print("engine alone: the backend's step only (rigid body + ground), without the shared motors, drag, "
           "rate controller and sensors")
-    m = _machine()
+    m = machine()
     print(f"machine: {m['cpus']} cpus, load average {m['load_average_1min']} (wall numbers share the machine)")
     return 0

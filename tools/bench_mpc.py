@@ -160,8 +160,8 @@ def run(args: argparse.Namespace) -> int:
     except (MPCError, TrajectoryError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from tools.bench import _machine
-    res["machine"] = _machine()
+    from tools.report import machine
+    res["machine"] = machine()
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

@@ -3,8 +3,8 @@ write the GP training data (eq. 8 labels from the offboard estimate, the SITL's 
 
 Each flight is two real processes, as on a vehicle and its companion computer: `python -m sitl
 --lockstep --truth-log ...` and `python -m offboard --controller nominal --mission ... --arm
---log ...`, on free UDP ports. Lockstep makes a flight a function of its seed. For quick
-development `--backend harness` flies the same simulator, Kalman filter and MPC in this process
+--log ...`, on free UDP ports (tools.processes, one folder per flight). Lockstep makes a flight
+a function of its seed. For quick development `--backend harness` flies the same simulator, Kalman filter and MPC in this process
 (tools.harness: no MAVLink, no take-off; the MPC's own node-0 rotor thrusts for the labels). Flights are flown
 from a plan (default: the paper's lemniscate ramped up to 11.24 m/s at the crossing, i.e. about
 8 m/s along each axis, and back to rest, alternating with random point-to-point flights as
@@ -14,15 +14,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from tools.processes import FlightPaths, PairSetup, ProcessPair
 
 DESCRIPTION = __doc__.split("\n\n")[0].split(": ", 1)[1].replace("\n", " ")
 DEFAULT_PLAN = "lemniscate:11.24,random,lemniscate:8,random,lemniscate:5,random"
@@ -66,7 +64,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML path)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first flight (flight i uses seed + i)")
     p.add_argument("--keep-logs", metavar="DIR", default=None,
-                   help="keep each flight's mission, flight log and truth log here (default: a temp dir)")
+                   help="keep each flight's folder (mission, flight log, truth log, process logs) here "
+                        "(default: a temp dir)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall seconds allowed per flight")
     p.add_argument("--backend", choices=("processes", "harness"), default="processes",
                    help="the real SITL + offboard processes, or the in-process harness (development)")
@@ -124,55 +123,20 @@ def write_flight_mission(item: FlightPlanItem, args, seed: int, path: Path) -> N
 # --------------------------------------------------------------------------------------------
 # one flight through the two processes
 # --------------------------------------------------------------------------------------------
-def _free_udp_ports(n: int) -> list[int]:
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-
-
-def fly_once(mission: Path, flog: Path, truth: Path, args, seed: int, controller: str = "nominal",
-             model: str | None = None) -> None:
-    """Fly one mission (collection: the nominal controller); RuntimeError with the processes' words."""
-    p_off, p_gcs = _free_udp_ports(2)
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    sitl_err = flog.with_suffix(".sitl.txt")
-    off_err = flog.with_suffix(".offboard.txt")
-    sitl_cmd = [sys.executable, "-m", "sitl", "--lockstep", "--noise", args.noise, "--seed", str(seed),
-                "--vehicle", args.params, "--offboard", f"udpout:127.0.0.1:{p_off}",
-                "--gcs", f"udpout:127.0.0.1:{p_gcs}", "--truth-log", str(truth), "--quiet"]
-    off_cmd = [sys.executable, "-m", "offboard", "--connect", f"udpin:127.0.0.1:{p_off}", "--mission", str(mission),
-               "--controller", controller, "--params", args.params, "--arm", "--log", str(flog), "--quiet"]
-    if model is not None:
-        off_cmd += ["--model", str(model)]
-    with open(sitl_err, "w") as se, open(off_err, "w") as oe:
-        sitl = subprocess.Popen(sitl_cmd, stdout=se, stderr=subprocess.STDOUT, env=env)
-        try:
-            off = subprocess.run(off_cmd, stdout=oe, stderr=subprocess.STDOUT, env=env, timeout=args.timeout)
-        except subprocess.TimeoutExpired:
-            raise RuntimeError(f"the flight took longer than {args.timeout:g} s wall; see {off_err}") from None
-        finally:
-            _stop(sitl)  # the SITL writes its truth log on SIGTERM
-    if off.returncode != 0:
-        tail = off_err.read_text(errors="replace").strip().splitlines()[-5:]
-        raise RuntimeError(f"offboard process exited {off.returncode}: " + " | ".join(tail))
-    if not truth.is_file():
-        raise RuntimeError(f"the SITL wrote no truth log; see {sitl_err}")
+def fly_once(item: FlightPlanItem, args, seed: int, out: Path) -> FlightPaths:
+    """Fly one plan item with the nominal controller, its files in the folder out; RuntimeError
+    (tools.processes.ProcessError included) with the processes' words."""
+    pair = ProcessPair(PairSetup(out=out, controller="nominal", params=args.params, noise=args.noise, seed=seed))
+    write_flight_mission(item, args, seed, pair.paths.mission)
+    with pair:
+        pair.start()
+        code = pair.wait(args.timeout)
+    if code != 0:
+        tail = pair.paths.offboard_log.read_text(errors="replace").strip().splitlines()[-5:]
+        raise RuntimeError(f"offboard process exited {code}: " + " | ".join(tail))
+    if not pair.paths.truth.is_file():
+        raise RuntimeError(f"the SITL wrote no truth log; see {pair.paths.sitl_log}")
+    return pair.paths
 
 
 # --------------------------------------------------------------------------------------------
@@ -247,17 +211,13 @@ def run(args: argparse.Namespace) -> int:
             if n >= args.samples:
                 break
             item, seed = plan[i % len(plan)], args.seed + i
-            stem = logdir / f"flight{i:03d}_{item.kind}"
-            mission = stem.with_suffix(".waypoints")
-            flog, truth = Path(f"{stem}_log.npz"), Path(f"{stem}_truth.npz")
             bar.set_postfix_str(f"flight {i}: {item.kind} {item.speed:g} m/s")
             try:
                 if args.backend == "harness":
                     ds = fly_harness(item, args, seed, i, nominal)
                 else:
-                    write_flight_mission(item, args, seed, mission)
-                    fly_once(mission, flog, truth, args, seed)
-                    ds = dataset_from_logs(nominal, load_flight_log(flog), load_truth_log(truth), flight=i)
+                    paths = fly_once(item, args, seed, logdir / f"flight{i:03d}_{item.kind}")
+                    ds = dataset_from_logs(nominal, load_flight_log(paths.log), load_truth_log(paths.truth), flight=i)
             except (RuntimeError, FlightLogError, ValueError, OSError) as exc:
                 print(f"\nerror: flight {i} ({item.kind} {item.speed:g} m/s, seed {seed}) failed: {exc}",
                       file=sys.stderr)

@@ -23,13 +23,14 @@ uzh-rpg/data_driven_mpc prints as "RMSE".
 """
 from __future__ import annotations
 
-import importlib
 import math
 import os
 import socket
+import tempfile
 import time
 import traceback
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
@@ -38,11 +39,6 @@ from tools.evaluation import solve_time_stats, tracking_errors
 
 CONTROLLERS = ("nominal", "gp-full", "gp-ref")
 NOISE_LEVELS = ("off", "paper")
-BACKENDS: dict[str, str] = {
-    "processes": "tools.experiments:fly_processes",
-    "harness": "tools.experiments:fly_harness",
-    "synthetic": "tools.experiments:fly_synthetic",
-}
 EXECUTORS = ("local", "ray")
 
 # The paper's Table I (Choo & Kayacan), printed beside ours, never substituted.
@@ -180,11 +176,6 @@ def result_from_arrays(spec: FlightSpec, t: np.ndarray, p: np.ndarray, p_ref: np
 # --------------------------------------------------------------------------------------------
 # Backends: FlightSpec -> FlightResult
 # --------------------------------------------------------------------------------------------
-def _import(dotted: str) -> Callable[..., Any]:
-    module, _, name = dotted.partition(":")
-    return getattr(importlib.import_module(module), name)
-
-
 def fly_synthetic(spec: FlightSpec) -> FlightResult:
     """NO PHYSICS. Seeded random numbers shaped like a result, to check executors and clusters."""
     seed = [spec.seed, CONTROLLERS.index(spec.controller), NOISE_LEVELS.index(spec.noise),
@@ -199,30 +190,7 @@ def fly_synthetic(spec: FlightSpec) -> FlightResult:
     return result_from_arrays(spec, t, p, p_ref, v, times, synthetic=True)
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-ANALYTIC_MODEL = "analytic"   # FlightSpec.model for the rotor-drag law instead of a GP (harness only)
 TRAJECTORY_OPTIONS = ("radius", "altitude", "accel", "laps_at_peak", "pad")
-
-
-def load_residual(spec: FlightSpec):
-    """The residual model of a spec: None for nominal, the drag law for "analytic", else a GP file."""
-    if spec.controller == "nominal":
-        return None
-    from models import gp  # noqa: PLC0415
-    if spec.model == ANALYTIC_MODEL:
-        from models.params import load_params  # noqa: PLC0415
-        from models.residual import AnalyticDragResidual  # noqa: PLC0415
-        return AnalyticDragResidual(load_params(spec.params))
-    path = spec.model or gp.default_model_path()
-    if not os.path.isfile(path):
-        raise ExperimentError(f"{spec.controller} needs a GP model and {path} does not exist: train one "
-                              "(`quadgp collect`, `quadgp train`) and pass --model FILE")
-    return gp.load_model(path)
 
 
 def fly_harness(spec: FlightSpec) -> FlightResult:
@@ -231,14 +199,15 @@ def fly_harness(spec: FlightSpec) -> FlightResult:
     from models.dynamics import NominalModel  # noqa: PLC0415
     from models.params import load_params  # noqa: PLC0415
     from offboard.mpc import MPC  # noqa: PLC0415
+    from offboard.settings import load_residual  # noqa: PLC0415
     from offboard.trajectory import lemniscate  # noqa: PLC0415
     from sitl.simulator import Simulator  # noqa: PLC0415
     from tools.harness import fly  # noqa: PLC0415
 
     params = load_params(spec.params)
     opts = spec.option_dict
-    mpc = MPC(NominalModel(params), settings=opts.get("settings"), controller=spec.controller,
-              residual=load_residual(spec))
+    residual, _ = load_residual(spec.controller, spec.model, params)
+    mpc = MPC(NominalModel(params), settings=opts.get("settings"), controller=spec.controller, residual=residual)
     ref = lemniscate(params, spec.max_speed, **{k: opts[k] for k in TRAJECTORY_OPTIONS if k in opts})
     r = fly(mpc, ref, Simulator(params, noise=spec.noise, seed=spec.seed))
     return result_from_arrays(spec, r.t, r.x_true[:, 0:3], r.x_ref[:, 0:3], r.x_true[:, 7:10], r.solve_time,
@@ -246,25 +215,25 @@ def fly_harness(spec: FlightSpec) -> FlightResult:
 
 
 def fly_processes(spec: FlightSpec) -> FlightResult:
-    """One flight through real SITL and offboard processes (tools.fly_cmd), on free UDP ports."""
-    try:
-        fly_cmd = importlib.import_module("tools.fly_cmd")
-    except ImportError as exc:
-        raise ExperimentError("the processes backend needs tools/fly_cmd.py (`quadgp fly`); "
-                              f"it is not importable here ({exc}). Use --backend harness.") from exc
-    ports = {"offboard_port": _free_udp_port(), "gcs_port": _free_udp_port()}
-    return _adapt(spec, fly_cmd.fly_spec(spec, **ports))
+    """One flight through real SITL and offboard processes (`quadgp fly`'s flight and evaluation),
+    on free UDP ports, in a temporary folder."""
+    from tools.fly_cmd import FlightSetup, fly_evaluated  # noqa: PLC0415
+    with tempfile.TemporaryDirectory(prefix="quadgp-fly-") as tmp:
+        setup = FlightSetup(out=Path(tmp), max_speed=spec.max_speed, controller=spec.controller, model=spec.model,
+                            params=spec.params, noise=spec.noise, seed=spec.seed,
+                            settings=spec.option_dict.get("settings"))
+        ev, summary = fly_evaluated(setup)
+    return result_from_arrays(spec, ev.t, ev.p, ev.p_ref, ev.v, ev.solve_times, solver_failures=ev.solver_failures,
+                              step_time_median_ms=summary["step_time_ms"]["median"],
+                              step_time_p95_ms=summary["step_time_ms"]["p95"])
 
 
-def _adapt(spec: FlightSpec, out: Any) -> FlightResult:
-    """Accept a FlightResult, or a mapping with the time series, from a flight function."""
-    if isinstance(out, FlightResult):
-        return out
-    if isinstance(out, dict) and {"t", "p", "p_ref", "v", "solve_times"} <= set(out):
-        rest = {k: v for k, v in out.items() if k not in ("t", "p", "p_ref", "v", "solve_times")}
-        return result_from_arrays(spec, out["t"], out["p"], out["p_ref"], out["v"], out["solve_times"], **rest)
-    raise ExperimentError(f"flight function returned {type(out).__name__}; expected a FlightResult "
-                          "or a dict with t, p, p_ref, v, solve_times")
+# The backends by name: how one flight is flown (FlightSpec.backend).
+BACKENDS: dict[str, Callable[[FlightSpec], FlightResult]] = {
+    "processes": fly_processes,
+    "harness": fly_harness,
+    "synthetic": fly_synthetic,
+}
 
 
 def _limit_threads() -> None:
@@ -284,7 +253,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     _limit_threads()
     t0 = time.perf_counter()
     try:
-        res = _import(BACKENDS[spec.backend])(spec)
+        res = BACKENDS[spec.backend](spec)
     except Exception as exc:  # a crashed flight must not end a sweep; it is reported instead
         res = FlightResult(spec=spec, error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}")
     res.wall_time = time.perf_counter() - t0
@@ -465,6 +434,3 @@ def specs_grid(controllers: Sequence[str], speeds: Sequence[float], noises: Sequ
     return [FlightSpec(controller=c, max_speed=float(v), noise=n, seed=int(s), **common)
             for n in noises for v in speeds for s in seeds for c in controllers]
 
-
-def with_backend(specs: Sequence[FlightSpec], backend: str) -> list[FlightSpec]:
-    return [replace(s, backend=backend) for s in specs]

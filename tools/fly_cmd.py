@@ -1,9 +1,10 @@
 """`quadgp fly`: one flight end to end, through the real SITL and offboard processes.
 
-Starts an offboard process (listening first, so no telemetry is lost) and a SITL process in
-lockstep on free local UDP ports, uploads the mission (default: the paper's lemniscate at
+Starts an offboard process and a SITL process in lockstep on free local UDP ports
+(tools.processes), uploads the mission (default: the paper's lemniscate at
 ``--max-speed``, as standard mission items), flies it, stops both processes (the SITL writes its
-ground-truth log when stopped) and prints a summary evaluated against the SITL's ground truth:
+ground-truth log when stopped) and prints a summary evaluated against the SITL's ground truth
+(tools.evaluation.evaluate_flight, which the experiments' processes backend reads too):
 
 - tracking error over the mission reference's window ``[ref_t0, ref_t0 + ref_duration]`` of the
   flight log (take-off, holds and landing excluded), at the 50 Hz control instants, as RMS
@@ -17,42 +18,22 @@ Files land in ``--out`` (mission, flight log, tlog, truth log, process logs, sum
 from __future__ import annotations
 
 import json
-import math
-import os
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+from offboard.settings import ControllerChoice, choose_controller
+from tools.evaluation import EvaluatedFlight, EvaluationError, evaluate_flight
+from tools.processes import FlightPaths, PairSetup, ProcessError, ProcessPair
 
 DESCRIPTION = ("Fly one mission through real SITL and offboard processes (lockstep): default the paper's "
                "lemniscate at --max-speed; print RMS/mean error against the SITL's ground truth, peak speed, "
                "solve and control-step times; write a plot.")
-REPO = Path(__file__).resolve().parents[1]
 
 
 class FlyError(RuntimeError):
     """The flight could not be run or evaluated; the message says what to do."""
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def default_controller() -> tuple[str, str | None, str]:
-    """gp-ref with the shipped GP model when there is one; else nominal, and say so."""
-    from models import gp
-    path = gp.default_model_path()
-    if path.is_file():
-        return "gp-ref", str(path), f"gp-ref with the shipped model {path.name}"
-    return "nominal", None, "nominal (no GP model is shipped yet: pass --model FILE for gp-ref)"
 
 
 @dataclass
@@ -76,196 +57,32 @@ class FlightSetup:
     arm: bool = True                     # False: the offboard process waits for a ground station to arm
 
 
-class Flight:
-    """The two processes of one flight; a context manager that always stops them."""
-
-    def __init__(self, setup: FlightSetup):
-        self.s = setup
-        self.out = Path(setup.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.offboard: subprocess.Popen | None = None
-        self.sitl: subprocess.Popen | None = None
-        self.controller, self.model, self.controller_note = self._controller()
-        self.paths = {k: self.out / v for k, v in dict(
-            mission="mission.waypoints", log="flight.npz", tlog="flight.tlog", truth="truth.npz",
-            sitl_log="sitl.log", offboard_log="offboard.log", offboard_out="offboard.out").items()}
-        self.wall = 0.0
-
-    def _controller(self):
-        s = self.s
-        if s.controller == "auto":
-            if s.model:
-                return "gp-ref", s.model, "gp-ref"
-            return default_controller()
-        return s.controller, s.model, s.controller
-
-    def write_mission(self) -> Path:
-        from models.mission import MissionFileError, read_mission, write_mission
-        from models.params import load_params
-        dst = self.paths["mission"]
-        if self.s.mission is not None:
-            try:
-                items = read_mission(self.s.mission)
-            except MissionFileError as exc:
-                raise FlyError(str(exc)) from exc
-        else:
-            from offboard.mission_ref import lemniscate_mission
-            items = lemniscate_mission(load_params(self.s.params), self.s.max_speed)
-        write_mission(dst, items)
-        return dst
-
-    def _env(self) -> dict:
-        return dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-
-    def start(self) -> None:
-        s = self.s
-        p_off = s.offboard_port or free_udp_port()
-        p_gcs = s.gcs_port or free_udp_port()
-        mission = self.write_mission()
-        off = [sys.executable, "-m", "offboard", "--connect", f"udpin:127.0.0.1:{p_off}", "--mission", str(mission),
-               "--controller", self.controller, "--params", s.params, "--log", str(self.paths["log"]),
-               "--tlog", str(self.paths["tlog"]), "--seed", str(s.seed)]
-        if s.arm:
-            off.append("--arm")
-        if self.model:
-            off += ["--model", self.model]
-        if s.settings:
-            off += ["--settings", s.settings]
-        if s.drop_telemetry:
-            off += ["--drop-telemetry", str(s.drop_telemetry)]
-        off += s.offboard_args
-        sitl = [sys.executable, "-m", "sitl", "--offboard", f"udpout:127.0.0.1:{p_off}", "--gcs",
-                f"udpout:127.0.0.1:{p_gcs}", "--vehicle", s.params, "--noise", s.noise, "--seed", str(s.seed),
-                "--truth-log", str(self.paths["truth"])]
-        if s.lockstep:
-            sitl.append("--lockstep")
-        sitl += s.sitl_args
-        self.t_start = time.monotonic()
-        # the offboard process first: it binds its port before the SITL sends the first packet
-        with open(self.paths["offboard_log"], "wb") as err, open(self.paths["offboard_out"], "wb") as out:
-            self.offboard = subprocess.Popen(off, cwd=REPO, env=self._env(), stdin=subprocess.DEVNULL,
-                                             stdout=out, stderr=err)
-        self._wait_for_text(self.paths["offboard_log"], "listening on", 120.0, self.offboard, "offboard")
-        with open(self.paths["sitl_log"], "wb") as err:
-            self.sitl = subprocess.Popen(sitl, cwd=REPO, env=self._env(), stdin=subprocess.DEVNULL,
-                                         stdout=subprocess.DEVNULL, stderr=err)
-
-    def _wait_for_text(self, path: Path, text: str, timeout: float, proc, name: str) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if text in path.read_text(errors="replace"):
-                return
-            if proc.poll() is not None:
-                raise FlyError(f"the {name} process exited with code {proc.returncode} before it was ready:\n"
-                               + path.read_text(errors="replace")[-2000:])
-            time.sleep(0.05)
-        raise FlyError(f"the {name} process was not ready within {timeout:g} s (see {path})")
-
-    def wait(self, timeout: float | None = None) -> int:
-        """Wait for the offboard process to end its flight; its exit code."""
-        timeout = self.s.timeout if timeout is None else timeout
+def write_flight_mission(setup: FlightSetup, dst: Path) -> None:
+    """The setup's mission file, or the lemniscate at its max_speed, as standard mission items at dst."""
+    from models.mission import MissionFileError, read_mission, write_mission
+    from models.params import load_params
+    if setup.mission is not None:
         try:
-            return self.offboard.wait(timeout)
-        except subprocess.TimeoutExpired as exc:
-            raise FlyError(f"the flight did not end within {timeout:g} s wall; see {self.paths['offboard_log']} "
-                           f"and {self.paths['sitl_log']}") from exc
-
-    def stop(self) -> None:
-        """SIGTERM both (the SITL writes its truth log on the way out), then SIGKILL what lingers."""
-        for proc in (self.offboard, self.sitl):
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in (self.offboard, self.sitl):
-            if proc is None:
-                continue
-            try:
-                proc.wait(15.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5.0)
-        self.wall = time.monotonic() - getattr(self, "t_start", time.monotonic())
-
-    def __enter__(self) -> "Flight":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
+            items = read_mission(setup.mission)
+        except MissionFileError as exc:
+            raise FlyError(str(exc)) from exc
+    else:
+        from offboard.mission_ref import lemniscate_mission
+        items = lemniscate_mission(load_params(setup.params), setup.max_speed)
+    write_mission(dst, items)
 
 
-# -- evaluation ----------------------------------------------------------------------------------
-def load_truth(path: Path) -> dict:
-    if not Path(path).is_file():
-        raise FlyError(f"no truth log at {path}: the SITL did not write one (see its log)")
-    with np.load(path, allow_pickle=False) as z:
-        d = {k: z[k] for k in z.files}
-    for k in ("t", "x"):
-        if k not in d:
-            raise FlyError(f"{path}: not a SITL truth log (no {k!r})")
-    return d
-
-
-def _at(t_truth: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Index of the truth row at each time (the nearest; both logs share simulated time)."""
-    i = np.clip(np.searchsorted(t_truth, t), 1, len(t_truth) - 1)
-    return np.where(np.abs(t_truth[i - 1] - t) <= np.abs(t_truth[i] - t), i - 1, i)
-
-
-def _rms(e: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else math.nan
-
-
-def _stats(x: np.ndarray, scale: float = 1e3) -> dict:
-    if len(x) == 0:
-        return {"median": math.nan, "p95": math.nan, "max": math.nan}
-    return {"median": float(np.median(x)) * scale, "p95": float(np.percentile(x, 95)) * scale,
-            "max": float(np.max(x)) * scale}
-
-
-def evaluate(flight_log: Path, truth_log: Path) -> dict:
-    """The summary numbers (see the module docstring); times in ms, errors in m."""
-    from offboard.flightlog import load_flight_log
-    f = load_flight_log(flight_log)
-    tr = load_truth(truth_log)
-    meta = f["meta"]
-    t0, dur = meta.get("ref_t0"), meta.get("ref_duration")
-    if t0 is None or dur is None or len(f["t"]) == 0:
-        raise FlyError(f"{flight_log}: the reference was never flown (no ref_t0); see the offboard log")
-    t = f["t"]
-    win = (t >= t0 - 1e-9) & (t <= t0 + dur + 1e-9)
-    tt, xt = tr["t"], tr["x"]
-    k = _at(tt, t[win])
-    if np.max(np.abs(tt[k] - t[win]), initial=0.0) > 0.011:
-        raise FlyError("flight and truth logs do not share times (more than one truth sample apart)")
-    e = xt[k, 0:3] - f["x_ref"][win, 0:3]
-    track = f["phase"] == 2
-    # estimator against truth vs the raw measurements against truth (tracking window, every packet)
-    mt, meas = f["meas_t"], f["meas"]
-    mwin = (mt >= t0) & (mt <= t0 + dur) & (f["meas_outcome"] != 6)
-    km = _at(tt, mt[mwin])
-    exact = np.abs(tt[km] - mt[mwin]) < 1e-6
-    raw_p = meas[mwin][exact, 0:3] - xt[km[exact], 0:3]
-    raw_v = meas[mwin][exact, 7:10] - xt[km[exact], 7:10]
-    est_p = f["x_est"][win, 0:3] - xt[k, 0:3]
-    est_v = f["x_est"][win, 7:10] - xt[k, 7:10]
-    events = [e_["text"] for e_ in f["events"]]
-    return {
-        "rms_error": _rms(e),
-        "mean_error": float(np.mean(np.linalg.norm(e, axis=1))) if len(e) else math.nan,
-        "max_error": float(np.max(np.linalg.norm(e, axis=1))) if len(e) else math.nan,
-        "window": [float(t0), float(t0 + dur)],
-        "peak_speed": float(np.max(np.linalg.norm(xt[k, 7:10], axis=1))) if len(k) else math.nan,
-        "reference_peak_speed": float(np.max(np.linalg.norm(f["x_ref"][win, 7:10], axis=1))) if win.any() else math.nan,
-        "solve_time_ms": _stats(f["solve_time"][track]),
-        "step_time_ms": _stats(f["step_time"][track]),
-        "control_steps": int(track.sum()),
-        "fallback_steps": int(np.sum(f["fallback"][track] > 0)),
-        "solver_failures": int(np.sum(~f["cmd_ok"][track])),
-        "estimator": {"position_rms": _rms(est_p), "velocity_rms": _rms(est_v),
-                      "raw_position_rms": _rms(raw_p), "raw_velocity_rms": _rms(raw_v)},
-        "controller": meta.get("controller"), "model": meta.get("model"),
-        "offboard_exit_code": meta.get("exit_code"), "events": events,
-        "truth_events": json.loads(str(tr["events"])) if "events" in tr else [],
-    }
+def open_flight(setup: FlightSetup) -> tuple[ProcessPair, ControllerChoice]:
+    """The process pair of a setup, its mission written, not yet started (use it as a context
+    manager: it always stops both processes), and the controller the "auto" rule chose."""
+    choice = choose_controller(setup.controller, setup.model)
+    pair = ProcessPair(PairSetup(
+        out=Path(setup.out), controller=choice.controller, model=choice.model, settings=setup.settings,
+        params=setup.params, noise=setup.noise, seed=setup.seed, lockstep=setup.lockstep, arm=setup.arm,
+        drop_telemetry=setup.drop_telemetry, sitl_args=list(setup.sitl_args),
+        offboard_args=list(setup.offboard_args), offboard_port=setup.offboard_port, gcs_port=setup.gcs_port))
+    write_flight_mission(setup, pair.paths.mission)
+    return pair, choice
 
 
 def print_summary(summary: dict) -> None:
@@ -286,53 +103,35 @@ def print_summary(summary: dict) -> None:
     print("\n".join(lines))
 
 
+def fly_evaluated(setup: FlightSetup) -> tuple[EvaluatedFlight, dict]:
+    """Run one flight and evaluate it: the evaluation and the summary `quadgp fly` prints."""
+    pair, choice = open_flight(setup)
+    with pair:
+        pair.start()
+        code = pair.wait(setup.timeout)
+    try:
+        evaluated = evaluate_flight(pair.paths.log, pair.paths.truth, pair.paths.offboard_out)
+    except EvaluationError as exc:
+        tail = pair.paths.offboard_log.read_text(errors="replace")[-1500:]
+        raise FlyError(f"{exc}\noffboard exit code {code}; the end of its log:\n{tail}") from exc
+    summary = evaluated.summary()
+    summary.update(wall_time=pair.wall, out=str(pair.out), controller_note=choice.note,
+                   max_speed=setup.max_speed if setup.mission is None else None,
+                   mission=str(setup.mission) if setup.mission else f"lemniscate {setup.max_speed:g} m/s")
+    return evaluated, summary
+
+
 def fly(setup: FlightSetup, plot: str | None = "") -> dict:
     """Run one flight and return its summary (also written to OUT/summary.json)."""
-    with Flight(setup) as flight:
-        flight.start()
-        code = flight.wait()
-    try:
-        summary = evaluate(flight.paths["log"], flight.paths["truth"])
-    except FlyError as exc:
-        tail = flight.paths["offboard_log"].read_text(errors="replace")[-1500:]
-        raise FlyError(f"{exc}\noffboard exit code {code}; the end of its log:\n{tail}") from exc
-    summary.update(offboard_exit_code=code, wall_time=flight.wall, out=str(flight.out),
-                   controller_note=flight.controller_note, max_speed=setup.max_speed if setup.mission is None else None,
-                   mission=str(setup.mission) if setup.mission else f"lemniscate {setup.max_speed:g} m/s")
+    _, summary = fly_evaluated(setup)
+    paths = FlightPaths.of(Path(summary["out"]))
     if plot is not None:
         from tools.plot_flight import plot_flight
-        target = Path(plot) if plot else flight.out / "flight.png"
-        plot_flight(flight.paths["log"], flight.paths["truth"], target)
+        target = Path(plot) if plot else Path(summary["out"]) / "flight.png"
+        plot_flight(paths.log, paths.truth, target)
         summary["plot"] = str(target)
-    (flight.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    (Path(summary["out"]) / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     return summary
-
-
-# -- tools.experiments backend ("processes") -------------------------------------------------
-def fly_spec(spec, offboard_port: int | None = None, gcs_port: int | None = None) -> dict:
-    """One FlightSpec through the processes: the time series tools.experiments wants."""
-    from offboard.flightlog import load_flight_log
-    opts = spec.option_dict
-    model = spec.model
-    if spec.controller != "nominal" and model is None:
-        _, model, _ = default_controller()
-        if model is None:
-            raise FlyError(f"{spec.controller} needs a GP model and none is shipped: give FlightSpec.model")
-    with tempfile.TemporaryDirectory(prefix="quadgp-fly-") as tmp:
-        setup = FlightSetup(out=Path(opts.get("out", tmp)), max_speed=spec.max_speed, controller=spec.controller,
-                            model=model, params=spec.params, noise=spec.noise, seed=spec.seed,
-                            settings=opts.get("settings"), offboard_port=offboard_port, gcs_port=gcs_port)
-        summary = fly(setup, plot=None)
-        f = load_flight_log(setup.out / "flight.npz")
-        tr = load_truth(setup.out / "truth.npz")
-        t0, t1 = summary["window"]
-        win = (f["t"] >= t0 - 1e-9) & (f["t"] <= t1 + 1e-9)
-        k = _at(tr["t"], f["t"][win])
-        track = f["phase"] == 2
-        return {"t": f["t"][win], "p": tr["x"][k, 0:3], "p_ref": f["x_ref"][win, 0:3], "v": tr["x"][k, 7:10],
-                "solve_times": list(f["solve_time"][track]), "solver_failures": summary["solver_failures"],
-                "step_time_median_ms": summary["step_time_ms"]["median"],
-                "step_time_p95_ms": summary["step_time_ms"]["p95"]}
 
 
 # -- command line ------------------------------------------------------------------------------
@@ -369,7 +168,7 @@ def run(args) -> int:
                         drop_telemetry=args.drop_telemetry, sitl_args=list(args.sitl_arg), timeout=args.timeout)
     try:
         summary = fly(setup, plot=None if args.no_plot else args.plot)
-    except FlyError as exc:
+    except (FlyError, ProcessError) as exc:
         print(f"quadgp fly: {exc}", file=sys.stderr)
         return 1
     if args.json:

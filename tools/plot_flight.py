@@ -26,12 +26,13 @@ def plot_flight(log_path, truth_path, out) -> Path:
     import matplotlib.pyplot as plt
 
     from offboard.flightlog import load_flight_log
+    from sitl.truth_log import load_truth_log
     f = load_flight_log(log_path)
     t, ref = f["t"], f["x_ref"][:, 0:3]
     flown, label = f["x_est"][:, 0:3], "estimate"
     if truth_path is not None:
-        with np.load(truth_path, allow_pickle=False) as z:
-            tt, xt = z["t"], z["x"]
+        truth = load_truth_log(truth_path)
+        tt, xt = truth["t"], truth["x"]
         i = np.clip(np.searchsorted(tt, t), 0, len(tt) - 1)
         flown, label = xt[i, 0:3], "flown (truth)"
     meta = f["meta"]

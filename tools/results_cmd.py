@@ -21,8 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from offboard.settings import ANALYTIC_MODEL
 from tools import experiments as ex
 from tools import sweep_cmd, table_cmd
+from tools.report import json_default
 
 DESCRIPTION = ("Regenerate the results page (docs/results.md) and its figures: Table I, Fig. 4, "
                "Fig. 5 and a flight plot, all measured in this run.")
@@ -196,7 +198,7 @@ def gp_figure(args: argparse.Namespace, path: Path) -> tuple[Path | None, str]:
 
 def model_note(model: str | None) -> str:
     """Where the GP model of the flights came from, from its own metadata."""
-    if model == ex.ANALYTIC_MODEL:
+    if model == ANALYTIC_MODEL:
         return ("`analytic`: the rotor-drag law (models.residual.AnalyticDragResidual), **not a learned GP**; "
                 "a development stand-in")
     try:
@@ -375,7 +377,7 @@ def run(args: argparse.Namespace) -> int:
     except ex.ExperimentError as exc:
         print(f"quadgp results: {exc}", file=sys.stderr)
         return 2
-    (args.out_dir / "results_sweep.json").write_text(json.dumps(sweep.to_dict(), indent=1, default=table_cmd._json_default))
+    (args.out_dir / "results_sweep.json").write_text(json.dumps(sweep.to_dict(), indent=1, default=json_default))
     figs = {"fig5": sweep.plot(args.out_dir / "fig5_sweep.png"),
             "flight": flight_plot(table.results, "paper", 0, args.out_dir / "flight.png")}
     figs["fig4"], gp_note = gp_figure(args, args.out_dir / "fig4_gp.png")

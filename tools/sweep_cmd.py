@@ -11,12 +11,13 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from tools import experiments as ex
-from tools.table_cmd import _json_default, add_flight_options, build_specs, execute, parse_list, settings_note
+from tools.report import json_default
+from tools.table_cmd import add_flight_options, build_specs, execute, parse_list, settings_note
 
 DESCRIPTION = ("Reproduce Fig. 5 of Choo & Kayacan: fly the lemniscate at several peak speeds with "
                "each controller over several seeds, in parallel (local process pool or Ray), print "
@@ -125,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         report.plot(Path(args.plot))
     if args.json:
-        print(json.dumps(report.to_dict(), indent=1, default=_json_default))
+        print(json.dumps(report.to_dict(), indent=1, default=json_default))
     else:
         print(report.markdown())
         if args.plot:

@@ -15,6 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from tools import experiments as ex
+from tools.report import json_default
 
 DESCRIPTION = ("Reproduce Table I of Choo & Kayacan: fly the lemniscate to --max-speed with the "
                "nominal, gp-full and gp-ref MPC, noise off and on, over several seeds, and print "
@@ -306,15 +307,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"quadgp table: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(report.to_dict(), indent=1, default=_json_default))
+        print(json.dumps(report.to_dict(), indent=1, default=json_default))
     else:
         print(report.markdown())
     return 0 if all(r.ok for r in report.results) else 1
 
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
