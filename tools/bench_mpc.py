@@ -59,7 +59,8 @@ class ControllerTiming:
 def make_residual(name: str, params, seed: int = 0):
     """(residual model, description)."""
     from models.residual import AnalyticDragResidual
-    if name == "analytic":
+    from offboard.settings import ANALYTIC_MODEL
+    if name == ANALYTIC_MODEL:
         return AnalyticDragResidual(params), "analytic drag law (models.residual.AnalyticDragResidual)"
     from models import gp
     if name == "auto":

@@ -4,11 +4,11 @@ write the GP training data (eq. 8 labels from the offboard estimate, the SITL's 
 Each flight is two real processes, as on a vehicle and its companion computer: `python -m sitl
 --lockstep --truth-log ...` and `python -m offboard --controller nominal --mission ... --arm
 --log ...`, on free UDP ports (tools.processes, one folder per flight). Lockstep makes a flight
-a function of its seed. For quick development `--backend harness` flies the same simulator, Kalman filter and MPC in this process
-(tools.harness: no MAVLink, no take-off; the MPC's own node-0 rotor thrusts for the labels). Flights are flown
-from a plan (default: the paper's lemniscate ramped up to 11.24 m/s at the crossing, i.e. about
-8 m/s along each axis, and back to rest, alternating with random point-to-point flights as
-uzh-rpg/data_driven_mpc collects) until the data set holds `--samples` samples.
+a function of its seed. For quick development `--backend harness` flies the same simulator,
+Kalman filter and MPC in this process (tools.harness: no MAVLink, no take-off; the MPC's own
+node-0 rotor thrusts for the labels). Flights are flown from a plan (default: the paper's
+lemniscate ramped up to 11.24 m/s at the crossing, i.e. about 8 m/s along each axis, and back to
+rest, alternating with random point-to-point flights as uzh-rpg/data_driven_mpc collects) until the data set holds `--samples` samples.
 """
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from offboard.settings import ControllerChoice, choose_controller
@@ -37,24 +37,14 @@ class FlyError(RuntimeError):
 
 
 @dataclass
-class FlightSetup:
-    out: Path
+class FlightSetup(PairSetup):
+    """A flight as `quadgp fly` takes it: the pair's setup with the "auto" controller rule
+    (offboard.settings.choose_controller), the mission and a wall-clock limit."""
+
+    controller: str = "auto"
     mission: Path | None = None          # None: the lemniscate at max_speed
     max_speed: float = 8.0
-    controller: str = "auto"
-    model: str | None = None
-    settings: str | None = None
-    params: str = "hummingbird"
-    noise: str = "paper"
-    seed: int = 0
-    lockstep: bool = True
-    drop_telemetry: float = 0.0
-    sitl_args: list[str] = field(default_factory=list)
-    offboard_args: list[str] = field(default_factory=list)
-    offboard_port: int | None = None
-    gcs_port: int | None = None
     timeout: float = 600.0               # wall s for the whole flight
-    arm: bool = True                     # False: the offboard process waits for a ground station to arm
 
 
 def write_flight_mission(setup: FlightSetup, dst: Path) -> None:
@@ -76,11 +66,8 @@ def open_flight(setup: FlightSetup) -> tuple[ProcessPair, ControllerChoice]:
     """The process pair of a setup, its mission written, not yet started (use it as a context
     manager: it always stops both processes), and the controller the "auto" rule chose."""
     choice = choose_controller(setup.controller, setup.model)
-    pair = ProcessPair(PairSetup(
-        out=Path(setup.out), controller=choice.controller, model=choice.model, settings=setup.settings,
-        params=setup.params, noise=setup.noise, seed=setup.seed, lockstep=setup.lockstep, arm=setup.arm,
-        drop_telemetry=setup.drop_telemetry, sitl_args=list(setup.sitl_args),
-        offboard_args=list(setup.offboard_args), offboard_port=setup.offboard_port, gcs_port=setup.gcs_port))
+    pair_fields = {f.name: getattr(setup, f.name) for f in fields(PairSetup)}
+    pair = ProcessPair(PairSetup(**{**pair_fields, "controller": choice.controller, "model": choice.model}))
     write_flight_mission(setup, pair.paths.mission)
     return pair, choice
 

@@ -6,9 +6,11 @@ log, tlog, truth log, the two processes' stderr (``offboard.log``, ``sitl.log``)
 process's stdout (``offboard.out``: its one-line JSON summary, read by tools.evaluation).
 
 Start order: the offboard process first, and the SITL only once the offboard says it is
-listening. In lockstep the order would not matter (the SITL waits at its first sync instant and
-repeats it once a wall second until a peer acks), but a SITL in real time runs on from its first
-tick, so only this order loses no telemetry in both clocks.
+listening. The other order loses what the SITL sends before its peer listens: in lockstep it
+runs to its first sync instant at once and then waits (repeating that instant once a wall
+second), so the first ODOMETRY packets go nowhere and the filter starts from a later one (which
+ones depends on wall-clock timing); in real time the loss goes on for as long as the offboard
+process takes to start.
 """
 from __future__ import annotations
 
@@ -109,7 +111,7 @@ class PairSetup:
     """What the two processes of one flight are started with."""
 
     out: Path                            # the flight's own folder (created)
-    controller: str                      # an explicit controller (offboard.settings.choose_controller)
+    controller: str = "nominal"          # an explicit one (offboard.settings.choose_controller settles "auto")
     model: str | None = None
     settings: str | None = None
     params: str = "hummingbird"
