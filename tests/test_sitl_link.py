@@ -20,7 +20,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from models import px4
-from processes import REPO, MavPeer, free_udp_port, sitl_process
+from processes import MavPeer, sitl_process
+from tools.processes import REPO, free_udp_port
 from sitl.truth_log import load_truth_log
 
 WAIT = 10.0

@@ -59,7 +59,8 @@ class ControllerTiming:
 def make_residual(name: str, params, seed: int = 0):
     """(residual model, description)."""
     from models.residual import AnalyticDragResidual
-    if name == "analytic":
+    from offboard.settings import ANALYTIC_MODEL
+    if name == ANALYTIC_MODEL:
         return AnalyticDragResidual(params), "analytic drag law (models.residual.AnalyticDragResidual)"
     from models import gp
     if name == "auto":
@@ -161,8 +162,8 @@ def run(args: argparse.Namespace) -> int:
     except (MPCError, TrajectoryError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from tools.bench import _machine
-    res["machine"] = _machine()
+    from tools.report import machine
+    res["machine"] = machine()
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

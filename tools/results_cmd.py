@@ -21,8 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from offboard.settings import ANALYTIC_MODEL
 from tools import experiments as ex
 from tools import sweep_cmd, table_cmd
+from tools.report import json_default
 
 DESCRIPTION = ("Regenerate the results page (docs/results.md) and its figures: Table I, Fig. 4, "
                "Fig. 5 and a flight plot, all measured in this run.")
@@ -196,7 +198,7 @@ def gp_figure(args: argparse.Namespace, path: Path) -> tuple[Path | None, str]:
 
 def model_note(model: str | None) -> str:
     """Where the GP model of the flights came from, from its own metadata."""
-    if model == ex.ANALYTIC_MODEL:
+    if model == ANALYTIC_MODEL:
         return ("`analytic`: the rotor-drag law (models.residual.AnalyticDragResidual), **not a learned GP**; "
                 "a development stand-in")
     try:
@@ -231,7 +233,7 @@ def reference_note(params_name: str, max_speed: float, backend: str = "processes
             self.messages.append(record.getMessage())
 
     params = load_params(params_name)
-    keep, logger = _Keep(), logging.getLogger("offboard")      # offboard.trajectory, offboard.mission_ref
+    keep, logger = _Keep(), logging.getLogger("offboard")      # offboard.reference.trajectory, offboard.reference.mission
     logger.addHandler(keep)
     try:
         if backend == "processes":
@@ -242,11 +244,11 @@ def reference_note(params_name: str, max_speed: float, backend: str = "processes
             # as the offboard process gets it: downloaded (MISSION_ITEM_INT), from its take-off point
             ref = flown_reference(as_downloaded(items), params, None, np.zeros(3))
             what = (f"the lemniscate at {max_speed:g} m/s as a mission of {len(items)} items "
-                    "(`offboard.mission_ref.lemniscate_mission`), as the offboard process turns it into a "
-                    "reference after the vehicle's take-off (`offboard.mission_ref.flown_reference`)")
+                    "(`tools.missions.lemniscate_mission`), as the offboard process turns it into a "
+                    "reference after the vehicle's take-off (`offboard.reference.mission.flown_reference`)")
         else:
             ref = lemniscate(params, max_speed)
-            what = f"the parametric lemniscate at {max_speed:g} m/s (`offboard.trajectory.lemniscate`)"
+            what = f"the parametric lemniscate at {max_speed:g} m/s (`offboard.reference.trajectory.lemniscate`)"
     finally:
         logger.removeHandler(keep)
     v = float(np.max(np.linalg.norm(ref.x_ref[:, 7:10], axis=1)))
@@ -271,7 +273,7 @@ METHOD = """\
 ## How it was measured
 
 - **Flights.** The paper's lemniscate x = 5 cos(th) - 5, y = 5 sin(th) cos(th), z = 2.5 m, ramped
-  from hover to the peak speed at the crossing and back to rest (`offboard.trajectory.lemniscate`).
+  from hover to the peak speed at the crossing and back to rest (`offboard.reference.trajectory.lemniscate`).
   Backend `processes`: a SITL process and an offboard process per flight, in lockstep over MAVLink
   on free local UDP ports (`quadgp fly`). The curve travels as a mission (dense waypoints, each leg's
   speed in a DO_CHANGE_SPEED), which the offboard process turns back into a reference (see below for
@@ -376,7 +378,7 @@ def run(args: argparse.Namespace) -> int:
     except ex.ExperimentError as exc:
         print(f"quadgp results: {exc}", file=sys.stderr)
         return 2
-    (args.out_dir / "results_sweep.json").write_text(json.dumps(sweep.to_dict(), indent=1, default=table_cmd._json_default))
+    (args.out_dir / "results_sweep.json").write_text(json.dumps(sweep.to_dict(), indent=1, default=json_default))
     figs = {"fig5": sweep.plot(args.out_dir / "fig5_sweep.png"),
             "flight": flight_plot(table.results, "paper", 0, args.out_dir / "flight.png")}
     figs["fig4"], gp_note = gp_figure(args, args.out_dir / "fig4_gp.png")
