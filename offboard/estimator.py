@@ -126,7 +126,25 @@ def _axis_matrices(dt: float, qa: float, qb: float) -> tuple[np.ndarray, np.ndar
     return F, B, Qa + Qb
 
 
-class StateEstimator:
+class Estimator:
+    """What a companion needs of an estimator: ``update(odometry)`` for every packet,
+    ``set_input(...)`` for every command, ``estimate(t)`` for the state; ``t`` is the simulated
+    time of the last packet used. :class:`StateEstimator` (the Kalman filter) and
+    :class:`LatestMeasurement` (no filter) are the two."""
+
+    _t: float | None = None
+
+    @property
+    def initialised(self) -> bool:
+        return self._t is not None
+
+    @property
+    def t(self) -> float | None:
+        """Simulated time of the last packet used."""
+        return self._t
+
+
+class StateEstimator(Estimator):
     """Kalman filter giving the MPC its 13-state estimate from ODOMETRY packets.
 
     Call ``set_input(t, thrust, rates)`` whenever a command is sent, ``update(odometry)`` for every
@@ -154,15 +172,6 @@ class StateEstimator:
         self._cache: dict = {}
 
     # ---------------------------------------------------------------------------------------
-    @property
-    def initialised(self) -> bool:
-        return self._t is not None
-
-    @property
-    def t(self) -> float | None:
-        """Simulated time of the last packet used."""
-        return self._t
-
     def set_input(self, thrust_collective: float, body_rates, known: bool = True,
                   on_ground: bool = False) -> None:
         """The command in force from now on (N, rad/s FLU): drives the predictions.
@@ -345,7 +354,7 @@ def _blend(q_pred: np.ndarray, q_meas: np.ndarray, k: float) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-class LatestMeasurement:
+class LatestMeasurement(Estimator):
     """No filter: the newest measurement is the estimate (the harness's default flights). The same
     interface as :class:`StateEstimator`, so a companion flies either; the input is not used."""
 
@@ -353,14 +362,6 @@ class LatestMeasurement:
         self.stats = EstimatorStats()
         self._t: float | None = None
         self._x: np.ndarray | None = None
-
-    @property
-    def initialised(self) -> bool:
-        return self._t is not None
-
-    @property
-    def t(self) -> float | None:
-        return self._t
 
     def set_input(self, thrust_collective: float, body_rates, known: bool = True,
                   on_ground: bool = False) -> None:
