@@ -292,7 +292,7 @@ class OffboardProcess:
             if time.monotonic() > end:
                 raise OffboardError(f"no HEARTBEAT and telemetry from the vehicle on {self.opts.connect} within "
                                     f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
-            self.link.conn.select(0.05)
+            self.link.select(0.05)
         self.event(f"vehicle found: mode {st.mode}, {'armed' if st.armed else 'disarmed'}")
 
     def _build_mpc(self):

@@ -1,8 +1,13 @@
 """The offboard process's MAVLink link to the vehicle: the only offboard module that sees NED/FRD.
 
 What it does:
-- listens (default ``udpin:0.0.0.0:14540``, PX4's offboard API convention) and answers the peer
-  that talks to it; system 1, component 191 (onboard computer), MAVLink 2;
+- listens (default ``udpin:0.0.0.0:14540``, PX4's offboard API convention; ``udpout:HOST:PORT``
+  sends to a vehicle that listens) as system 1, component 191 (onboard computer), MAVLink 2, on
+  a plain UDP socket with pymavlink's encoder and parser;
+- binds to *its* vehicle: the address of the first HEARTBEAT from system 1, component 1 (with
+  ``udpout:``, only from HOST:PORT) is the only address it sends to and reads from, for the life
+  of the link; every other sender's datagrams are counted (``VehicleStatus.strangers``) and
+  dropped unread. Nothing is sent before the vehicle is found;
 - decodes ODOMETRY into :class:`offboard.estimator.Odometry` (ENU/FLU; velocity from a BODY_FRD
   or LOCAL_NED child frame), tracks the vehicle's HEARTBEAT (armed, mode), EXTENDED_SYS_STATE
   (landed state), STATUSTEXT and COMMAND_ACK;
@@ -18,8 +23,11 @@ What it does:
 """
 from __future__ import annotations
 
+import ipaddress
 import math
 import os
+import select
+import socket
 import struct
 import time
 from collections import deque
@@ -27,19 +35,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil is imported: MAVLink 2 framing
-from pymavlink import mavutil  # noqa: E402
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from models import frames  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 
 from .estimator import Odometry  # noqa: E402
 
-mavlink = mavutil.mavlink
 
 VEHICLE_SYSID, VEHICLE_COMPID = 1, 1
 OWN_SYSID, OWN_COMPID = 1, 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
 MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD = 1, 12
+MAX_DATAGRAMS_PER_POLL = 4096   # a flood of strangers must not keep poll() from returning
 
 # PX4 custom modes (main << 16 | sub << 24)
 MODE_OFFBOARD = 6 << 16
@@ -77,6 +85,7 @@ class VehicleStatus:
     telemetry_wall: float | None = None     # wall time of the newest telemetry
     sim_now_us: int | None = None           # the vehicle's clock from a TIMESYNC reply
     bad_packets: int = 0
+    strangers: int = 0                      # datagrams from any address but the vehicle's: dropped
     dropped: int = 0
     odometry: int = 0
     acks: dict = field(default_factory=dict)   # command id -> (result, wall time)
@@ -104,6 +113,36 @@ def decode_odometry(msg) -> Odometry | None:
     return Odometry(t=msg.time_usec * 1e-6, p=p, q=q, v=np.asarray(v, dtype=float), w=w)
 
 
+def _parse_url(url: str) -> tuple[str, str, int]:
+    """``udpin:HOST:PORT`` (or ``udp:``) listens there; ``udpout:HOST:PORT`` sends to a vehicle
+    listening there. (mode, host, port); LinkError for anything else."""
+    parts = url.strip().split(":")
+    if len(parts) == 3 and parts[0] in ("udpin", "udp", "udpout"):
+        try:
+            port = int(parts[2])
+        except ValueError:
+            port = -1
+        if 0 <= port < 65536 and (port or parts[0] != "udpout"):
+            return ("udpout" if parts[0] == "udpout" else "udpin"), parts[1] or "0.0.0.0", port
+    raise LinkError(f"connection {url!r}: use udpin:HOST:PORT (listen there, as for PX4's offboard port "
+                    f"14540) or udpout:HOST:PORT (send to a vehicle listening there)")
+
+
+def _is_vehicle_heartbeat(msg) -> bool:
+    return (msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == VEHICLE_SYSID
+            and msg.get_srcComponent() == VEHICLE_COMPID)
+
+
+class _Sender:
+    """The file object pymavlink's encoder writes packed frames to."""
+
+    def __init__(self, link: "VehicleLink"):
+        self._link = link
+
+    def write(self, buf: bytes) -> None:
+        self._link._send(buf)
+
+
 class VehicleLink:
     """One MAVLink connection to the vehicle. See the module docstring."""
 
@@ -112,12 +151,25 @@ class VehicleLink:
                  seed: int = 0, on_text=None):
         if not 0.0 <= drop_telemetry < 1.0:
             raise ValueError(f"drop_telemetry must be in [0, 1), got {drop_telemetry}")
+        mode, host, port = _parse_url(url)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        # udpout: the vehicle listens at HOST:PORT, and only that address may be the vehicle
+        self._expected: tuple[str, int] | None = None
         try:
-            self.conn = mavutil.mavlink_connection(url, source_system=OWN_SYSID, source_component=OWN_COMPID,
-                                                   robust_parsing=True, autoreconnect=False)
+            if mode == "udpin":
+                self.sock.bind((host, port))
+            else:
+                self._expected = (socket.gethostbyname(host), port)
+                # loopback stays loopback: an ephemeral port open to the network is nobody's wish
+                self.sock.bind(("127.0.0.1" if ipaddress.ip_address(self._expected[0]).is_loopback else "0.0.0.0", 0))
         except OSError as exc:
+            self.sock.close()
             raise LinkError(f"cannot open {url!r}: {exc}; check the connection string (udpin:HOST:PORT) and that "
                             "no other process holds that port") from exc
+        self.vehicle_address: tuple[str, int] | None = None      # the vehicle's address, once it is found
+        self.mav = mavlink.MAVLink(_Sender(self), srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
+        self.mav.robust_parsing = True
         self.url = url
         self.max_collective_thrust = float(max_collective_thrust)
         self.period_us = int(round(period * 1e6))
@@ -138,7 +190,7 @@ class VehicleLink:
         self._tlog = None
         if tlog:
             self._tlog = open(tlog, "wb")
-            self.conn.mav.set_send_callback(self._log_sent)
+            self.mav.set_send_callback(self._log_sent)
 
     # -- output ------------------------------------------------------------------------------
     def _log(self, msg, sent: bool) -> None:
@@ -158,30 +210,30 @@ class VehicleLink:
         r = frames.flu_to_frd(rates_flu)
         thrust = min(1.0, max(0.0, frames.thrust_to_normalized(thrust_n, self.max_collective_thrust)))
         self._acked_us = max(self._acked_us, self._t_ms(t) * 1000)
-        self.conn.mav.set_attitude_target_send(
+        self.mav.set_attitude_target_send(
             self._t_ms(t), VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0],
             float(r[0]), float(r[1]), float(r[2]), thrust)
 
     def send_timesync_ack(self, t_us: int) -> None:
         """TIMESYNC with tc1 = 0: acknowledges simulated time t_us (docs/interfaces.md)."""
         self._acked_us = max(self._acked_us, int(t_us))
-        self.conn.mav.timesync_send(0, int(t_us) * 1000)
+        self.mav.timesync_send(0, int(t_us) * 1000)
 
     def send_keepalive(self) -> None:
         """A lockstep keep-alive: TIMESYNC repeating the time last acknowledged, so the SITL stays
         frozen (its lockstep timeout restarts). Not the current tick: before our first ack the SITL
         waits at t = P with t_ack = 0, and an ack of P would let it run on by one period, at a
         moment set by wall-clock time (how long the MPC build took) instead of simulated time."""
-        self.conn.mav.timesync_send(0, self._acked_us * 1000)
+        self.mav.timesync_send(0, self._acked_us * 1000)
 
     def send_command(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
         self.status.acks.pop(command, None)
-        self.conn.mav.command_long_send(VEHICLE_SYSID, VEHICLE_COMPID, command, 0, *p[:7])
+        self.mav.command_long_send(VEHICLE_SYSID, VEHICLE_COMPID, command, 0, *p[:7])
 
     def send_heartbeat(self) -> None:
-        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                     mavlink.MAV_STATE_ACTIVE)
+        self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                mavlink.MAV_STATE_ACTIVE)
 
     def heartbeat_if_due(self, t_us: int) -> None:
         """Our HEARTBEAT at 1 Hz simulated time (a companion's proof of life to the vehicle)."""
@@ -194,7 +246,7 @@ class VehicleLink:
         """Read everything waiting; decoded ODOMETRY packets (dropped ones left out) queue up until
         :meth:`take_odometry` or :meth:`wait_tick` hands them out."""
         errors = 0
-        while True:
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
                 msgs = self._recv_datagram()
             except (OSError, struct.error, ValueError, TypeError, IndexError) as exc:
@@ -215,24 +267,55 @@ class VehicleLink:
                     self._pending.append(odo)
 
     def _recv_datagram(self) -> list | None:
-        """All messages of one datagram (None when nothing is waiting). A UDP datagram carries
-        whole packets, so a partial packet left at its end is garbage: it is dropped instead of
-        being glued to the next datagram (which would corrupt a good packet)."""
-        data = self.conn.recv()
-        if not data:
+        """The vehicle's messages of one datagram (None when nothing is waiting). A UDP datagram
+        carries whole packets, so a partial packet left at its end is garbage: it is dropped
+        instead of being glued to the next datagram (which would corrupt a good packet).
+
+        Another sender's datagram is a stranger's: counted and dropped unread. Until the vehicle
+        is found, a datagram counts only if it holds the vehicle's HEARTBEAT; its address is then
+        the vehicle's (udpout: only the configured address may be)."""
+        try:
+            data, sender = self.sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
             return None
-        msgs = self.conn.mav.parse_buffer(data) or []
-        for m in msgs:
-            self.conn.post_message(m)
-            if self._tlog is not None and m.get_type() != "BAD_DATA":
-                self._log(m, sent=False)
-        if self.conn.mav.buf_len() > 0:
+        allowed = self.vehicle_address or self._expected
+        if allowed is not None and sender != allowed:
+            self.status.strangers += 1
+            return []
+        msgs = self.mav.parse_buffer(data) or []
+        if self.mav.buf_len() > 0:
             self.status.bad_packets += 1
             self._reset_parser()
+        if self.vehicle_address is None:
+            if not any(_is_vehicle_heartbeat(m) for m in msgs):
+                self.status.strangers += 1
+                return []
+            self.vehicle_address = sender
+            self._note(self.status.t, f"vehicle at {sender[0]}:{sender[1]}")
+        if self._tlog is not None:
+            for m in msgs:
+                if m.get_type() != "BAD_DATA":
+                    self._log(m, sent=False)
         return msgs
 
+    def _send(self, buf: bytes) -> None:
+        """Every encoded message leaves here: to the vehicle, and only to it (nobody before it is found)."""
+        if self.vehicle_address is None:
+            return
+        try:
+            self.sock.sendto(buf, self.vehicle_address)
+        except OSError:
+            pass   # the vehicle gone (ICMP port unreachable) or a full buffer: its silence tells
+
+    def select(self, timeout: float) -> None:
+        """Wait up to timeout wall seconds for a datagram to read."""
+        try:
+            select.select([self.sock], [], [], max(0.0, timeout))
+        except InterruptedError:
+            pass
+
     def _reset_parser(self) -> None:
-        mav = self.conn.mav
+        mav = self.mav
         mav.buf, mav.buf_index = bytearray(), 0
         mav.expected_length = mavlink.HEADER_LEN_V1 + 2
         mav.have_prefix_error = False
@@ -307,7 +390,7 @@ class VehicleLink:
             if time.monotonic() > end:
                 raise LinkError(f"no HEARTBEAT from the vehicle (system 1, component 1) on {self.url} within "
                                 f"{timeout:.0f} s: is the SITL running and sending to this port?")
-            self.conn.select(0.05)
+            self.select(0.05)
 
     def try_tick(self) -> int | None:
         """Non-blocking: the new tick (us) if the telemetry has reached last tick + period, else None."""
@@ -344,7 +427,7 @@ class VehicleLink:
                 # the vehicle's clock is ahead of what we acknowledged: let it run to there
                 self.send_timesync_ack(st.sim_now_us)
                 st.sim_now_us = None
-            self.conn.select(0.02)
+            self.select(0.02)
 
     def take_odometry(self) -> list[Odometry]:
         got, self._pending = self._pending, []
@@ -368,7 +451,7 @@ class VehicleLink:
 
     def close(self) -> None:
         try:
-            self.conn.close()
+            self.sock.close()
         finally:
             if self._tlog is not None:
                 self._tlog.close()
@@ -382,12 +465,12 @@ class MissionConnection:
 
     def __init__(self, link: VehicleLink):
         self.link = link
-        self.mav = link.conn.mav
+        self.mav = link.mav
 
     def recv_match(self, blocking: bool = False, timeout: float | None = None, **_):
         q = self.link._mission_queue
         self.link.poll()
         if not q and blocking:
-            self.link.conn.select(timeout or 0.0)
+            self.link.select(timeout or 0.0)
             self.link.poll()
         return q.popleft() if q else None

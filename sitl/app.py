@@ -70,6 +70,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("links (pymavlink connection strings: udpout:HOST:PORT or udpin:HOST:PORT)")
     g.add_argument("--offboard", default=None, help="offboard/API link (default udpout:127.0.0.1:14540)")
     g.add_argument("--gcs", default=None, help="ground-station link (default udpout:127.0.0.1:14550)")
+    g.add_argument("--partner-timeout", type=float, default=None, metavar="S",
+                   help="wall seconds of silence after which a link's partner loses it (default 5; docs/sitl.md)")
     g.add_argument("--signing-key", metavar="FILE", default=None,
                    help="accept only MAVLink 2 messages signed with this key (HEARTBEAT excepted); "
                         "FILE holds 64 hex digits, 32 raw bytes, or a passphrase (key = SHA-256 of it, as MAVProxy)")
@@ -97,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 class Config:
     offboard: str
     gcs: str
+    partner_timeout_s: float
     home: Home
     speed: float
     lockstep: bool
@@ -132,6 +135,8 @@ def load_config(args) -> Config:
         return Config(
             offboard=args.offboard or s["links"]["offboard"],
             gcs=args.gcs or s["links"]["gcs"],
+            partner_timeout_s=float(args.partner_timeout if args.partner_timeout is not None
+                                    else s["links"]["partner_timeout_s"]),
             home=home,
             speed=float(args.speed if args.speed is not None else c["speed"]),
             lockstep=bool(args.lockstep),
@@ -194,8 +199,8 @@ class Sitl:
         self._init_parameters(args)
         key = read_signing_key(args.signing_key) if args.signing_key else None
         try:
-            self.offboard = Endpoint("offboard", cfg.offboard, key)
-            self.gcs = Endpoint("gcs", cfg.gcs, key)
+            self.offboard = Endpoint("offboard", cfg.offboard, key, cfg.partner_timeout_s)
+            self.gcs = Endpoint("gcs", cfg.gcs, key, cfg.partner_timeout_s)
         except LinkError as exc:
             raise SitlError(str(exc)) from exc
         self.links = [self.offboard, self.gcs]
@@ -280,6 +285,8 @@ class Sitl:
                 except Exception as exc:  # noqa: BLE001  -- one bad message must not end the vehicle
                     ep.stats.extra["handler_errors"] = ep.stats.extra.get("handler_errors", 0) + 1
                     self._log(f"error handling {msg.get_type()}: {exc!r}")
+            for severity, text in ep.take_notes():   # a partner bound, a stranger ignored
+                self.vehicle._event(severity, text)
         self.missions.tick()
         self.flush_events()
 
@@ -451,7 +458,9 @@ class Sitl:
             s = ep.stats
             parts.append(f"{ep.name}: {s.messages} msgs, {s.bad} bad, {s.unknown} unknown, "
                          f"{s.rejected_unsigned} unsigned/badly signed dropped, "
-                         f"{s.extra.get('handler_errors', 0)} handler errors")
+                         f"{s.extra.get('handler_errors', 0)} handler errors, "
+                         f"{s.strangers} stranger datagrams and {s.unclaimed} unclaimed msgs dropped, "
+                         f"partner {'%s:%d' % ep.partner if ep.partner else 'none'}")
         return "; ".join(parts)
 
     def close(self) -> None:

@@ -1,10 +1,16 @@
 """The SITL's MAVLink endpoints, and the one place in sitl/ where frames convert (via models.frames).
 
-An endpoint is a UDP socket with its own MAVLink 2 encoder/parser (sequence numbers, signing):
-- ``udpout:HOST:PORT`` sends to HOST:PORT unsolicited and answers whoever talks back (the
-  destination follows the sender of the latest valid message), as PX4 SITL does;
-- ``udpin:HOST:PORT`` (or ``udp:``) binds HOST:PORT and replies to the latest sender.
-Sockets bind to loopback unless the connection string names another address.
+An endpoint is a UDP socket with its own MAVLink 2 encoder/parser (sequence numbers, signing),
+bound to one partner (docs/sitl.md "Links and partners"):
+- ``udpout:HOST:PORT`` sends to HOST:PORT unsolicited, as PX4 SITL does, and its partner is
+  whoever answers *from* HOST:PORT; datagrams from any other address are strangers;
+- ``udpin:HOST:PORT`` (or ``udp:``) binds HOST:PORT; its partner is the first address that
+  claims the link, and replies go there.
+A datagram claims the link when it holds a MAVLink message with a plausible partner identity
+(:meth:`Endpoint.claims`); the lock holds until the partner has been silent for
+``partner_timeout`` wall seconds. While it holds, other addresses' datagrams are counted and
+dropped unread: never parsed, never answered. Sockets bind to loopback unless the connection
+string names another address.
 
 Every datagram is parsed on its own and every failure is caught and counted: a malformed packet
 can cost the SITL a few microseconds, never its loop. Inside sitl/ everything is ENU/FLU; the
@@ -26,12 +32,20 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (after MAVLINK20)
 
 from models import frames  # noqa: E402
+from models.px4 import Severity  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 from models.mission import Home, item_position_enu  # noqa: E402  (Home re-exported for sitl)
 
 SYSID, COMPID = 1, 1
 MAX_DATAGRAMS_PER_POLL = 256   # bound the work per loop so a flood cannot starve the simulation
 MAX_DATAGRAM = 1200            # bytes of frames per UDP datagram (below any loopback/LAN MTU)
+PARTNER_TIMEOUT_S = 5.0        # default silence (wall s) after which a partner's lock lapses
+AUTOPILOT_COMPID = 1           # MAV_COMP_ID_AUTOPILOT1: a vehicle, never a ground station or companion
+# HEARTBEAT types that may claim each link: the ground station's link takes a ground station; the
+# offboard (API) link also a companion computer (MAVSDK on it says GCS, quadgp's offboard process
+# and MAVSDK's companion mode say ONBOARD_CONTROLLER)
+PARTNER_TYPES = {"gcs": (mavlink.MAV_TYPE_GCS,),
+                 "offboard": (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER)}
 
 
 class LinkError(ValueError):
@@ -88,28 +102,40 @@ class LinkStats:
     unknown: int = 0        # valid framing, message id this dialect does not know
     rejected_unsigned: int = 0
     send_errors: int = 0
+    strangers: int = 0      # datagrams from an address that is not (and may not become) the partner
+    unclaimed: int = 0      # valid messages of datagrams that did not claim a free link: dropped
     extra: dict = field(default_factory=dict)
 
 
 class Endpoint:
-    def __init__(self, name: str, connection: str, signing_key: bytes | None = None):
+    def __init__(self, name: str, connection: str, signing_key: bytes | None = None,
+                 partner_timeout: float = PARTNER_TIMEOUT_S, clock=time.monotonic):
         self.name = name
         self.address = parse_connection(connection)
         a = self.address
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
+        # udpout: the configured destination, the only address a partner may answer from
+        self.configured: tuple[str, int] | None = None
         try:
             if a.mode == "udpin":
                 self.sock.bind((a.host, a.port))
-                self.destination: tuple[str, int] | None = None
             else:
                 # "bound to loopback unless the user asks otherwise": a non-loopback destination is
                 # the user asking for the network
                 self.sock.bind(("127.0.0.1" if _is_loopback(a.host) else "0.0.0.0", 0))
-                self.destination = (socket.gethostbyname(a.host), a.port)
+                self.configured = (socket.gethostbyname(a.host), a.port)
         except OSError as exc:
             self.sock.close()
             raise LinkError(f"{name} link {connection!r}: {exc}; pick another port or address") from exc
+        self.destination: tuple[str, int] | None = self.configured   # udpin: nobody until claimed
+        self.partner: tuple[str, int] | None = None
+        self.partner_id: tuple[int, int] | None = None      # (system, component) that claimed it
+        self.partner_timeout = float(partner_timeout)
+        self._clock = clock
+        self._heard = -math.inf                 # wall time of the partner's latest valid message
+        self._stranger_told = False
+        self.notes: list[tuple[int, str]] = []  # (severity, text) for the vehicle to announce
         self._out: list[bytes] = []
         self._out_len = 0
         self.mav = mavlink.MAVLink(_Writer(self), srcSystem=SYSID, srcComponent=COMPID)
@@ -171,7 +197,7 @@ class Endpoint:
         self.mav.send(msg)
 
     def poll(self) -> list:
-        """Read the pending datagrams; return the valid, known messages in arrival order."""
+        """Read the pending datagrams; return the partner's valid, known messages in arrival order."""
         out = []
         for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
@@ -183,12 +209,68 @@ class Endpoint:
                 self.stats.send_errors += 1
                 continue
             self.stats.datagrams += 1
+            bound = self.bound()
+            stranger = sender != self.partner if bound else not self._may_claim(sender)
+            if stranger:
+                # a stranger: counted, never parsed (so it costs no parser state and commands
+                # nothing) and never answered
+                self.stats.strangers += 1
+                self._tell_stranger(sender)
+                continue
             msgs = self._parse(data)
+            if not bound:
+                if not any(self.claims(m) for m in msgs):
+                    self.stats.unclaimed += len(msgs)
+                    continue
+                self._bind(sender, msgs)
             if msgs:
-                # answer whoever talks back (PX4 SITL behaviour)
-                self.destination = sender
+                self._heard = self._clock()
                 out.extend(msgs)
         return out
+
+    # -- the partner -------------------------------------------------------------------------
+    def bound(self) -> bool:
+        """True while a partner holds the link (it spoke within partner_timeout)."""
+        return self.partner is not None and self._clock() - self._heard < self.partner_timeout
+
+    def _may_claim(self, sender: tuple[str, int]) -> bool:
+        # udpout: the user named the partner's address; udpin: whoever claims first
+        return self.configured is None or sender == self.configured
+
+    def claims(self, msg) -> bool:
+        """Whether a message may bind a free link to its sender: a plausible partner identity.
+        A vehicle's autopilot component (another vehicle, or our own frames looped back) is
+        nobody's partner; with signing, only a signed message counts (HEARTBEAT is accepted
+        unsigned, but it commands nothing and must not win a link either); a HEARTBEAT claims
+        only with a partner type for this link; any other message claims if it is for us (its
+        target system is ours or broadcast, or it names no target, as TIMESYNC)."""
+        if msg.get_srcComponent() == AUTOPILOT_COMPID:
+            return False
+        if self.signed and not getattr(msg, "_signed", False):
+            return False
+        if msg.get_type() == "HEARTBEAT":
+            return msg.type in PARTNER_TYPES.get(self.name, PARTNER_TYPES["gcs"])
+        return getattr(msg, "target_system", 0) in (0, SYSID)
+
+    def _bind(self, sender: tuple[str, int], msgs: list) -> None:
+        first = next(m for m in msgs if self.claims(m))
+        ident = (first.get_srcSystem(), first.get_srcComponent())
+        if sender != self.partner or ident != self.partner_id:
+            # STATUSTEXT holds 50 characters: "offboard link: partner 127.0.0.1:14540 (1/191)"
+            self.notes.append((Severity.INFO, f"{self.name} link: partner {sender[0]}:{sender[1]} "
+                                              f"({ident[0]}/{ident[1]})"))
+        self.partner, self.partner_id, self.destination = sender, ident, sender
+        self._stranger_told = False
+
+    def _tell_stranger(self, sender: tuple[str, int]) -> None:
+        if self._stranger_told:
+            return
+        self._stranger_told = True    # once per partner: a flood must not become a STATUSTEXT flood
+        self.notes.append((Severity.WARNING, f"{self.name} link: ignored stranger {sender[0]}:{sender[1]}"))
+
+    def take_notes(self) -> list[tuple[int, str]]:
+        got, self.notes = self.notes, []
+        return got
 
     def _parse(self, data: bytes) -> list:
         mav = self.mav

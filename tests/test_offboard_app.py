@@ -212,7 +212,7 @@ def test_keepalives_before_the_first_ack_do_not_advance_lockstep_time():
             end = time.monotonic() + 20.0
             while link.try_tick() is None:
                 assert time.monotonic() < end, "no telemetry from the SITL"
-                link.conn.select(0.05)
+                link.select(0.05)
             assert link.tick_us == 20_000
             # the main thread of OffboardProcess.busy, around a "build" that takes 3 keep-alive intervals
             proc = SimpleNamespace(link=link, s=OffboardSettings(keepalive=0.1), say=lambda text: None)
@@ -223,7 +223,7 @@ def test_keepalives_before_the_first_ack_do_not_advance_lockstep_time():
                 hook()
                 link.poll()
                 time.sleep(0.02)
-            link.conn.select(0.3)
+            link.select(0.3)
             link.poll()
             assert link.status.t_us == 20_000, "a keep-alive let the SITL run on"
     finally:

@@ -121,11 +121,10 @@ def test_silence_is_a_link_error_and_timesync_keepalive_is_sent(pair):
 def test_malformed_packets_and_bad_values_do_not_crash(pair):
     link, veh, _ = pair
     veh.heartbeat()
-    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     port = int(link.url.rsplit(":", 1)[1])
+    raw = veh.conn.port            # from the vehicle's own address: a stranger's would be dropped unread
     raw.sendto(b"\xfd\x09garbage-not-mavlink\x00\xff" * 3, ("127.0.0.1", port))
     raw.sendto(b"", ("127.0.0.1", port))
-    raw.close()
     veh.odometry(20_000, p=(float("nan"), 0.0, 0.0))
     link.wait_heartbeat(2.0)
     tick, odos = link.wait_tick(1.0)
