@@ -182,3 +182,82 @@ def test_tlog_holds_both_directions(pair):
     out = subprocess.run(cmd + ["--types", "SET_ATTITUDE_TARGET", str(path)], capture_output=True, text=True,
                          timeout=60, env=dict(os.environ, MAVLINK20="1"))
     assert out.returncode == 0 and "SET_ATTITUDE_TARGET" in out.stdout, out.stderr
+
+
+def _stranger(sysid: int, compid: int):
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.setblocking(False)
+    return s, mavutil.mavlink.MAVLink(None, sysid, compid)
+
+
+def _received(sock) -> int:
+    n = 0
+    while True:
+        try:
+            sock.recvfrom(65535)
+        except BlockingIOError:
+            return n
+        n += 1
+
+
+def test_binds_to_its_vehicle_and_sends_only_there(pair):
+    """Other senders, even one posing as system 1 component 1 once the vehicle is found, are
+    counted and ignored, and never hear a word from the link."""
+    link, veh, _ = pair
+    mv = mavutil.mavlink
+    port = int(link.url.rsplit(":", 1)[1])
+    other, other_enc = _stranger(200, 1)
+    spoof, spoof_enc = _stranger(1, 1)
+    try:
+        other.sendto(mv.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(other_enc), ("127.0.0.1", port))
+        link.poll()
+        assert link.vehicle_address is None and link.status.heartbeat_wall is None and link.status.strangers == 1
+        link.send_heartbeat()                        # nobody to send to yet: nothing leaves
+        veh.heartbeat()
+        link.wait_heartbeat(2.0)
+        assert link.vehicle_address[1] == veh.conn.port.getsockname()[1]
+        armed = mv.MAVLink_heartbeat_message(2, 12, mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 128, MODE_OFFBOARD, 4, 3)
+        for _ in range(5):
+            spoof.sendto(armed.pack(spoof_enc), ("127.0.0.1", port))
+        veh.odometry(20_000)
+        tick, _odos = link.wait_tick(1.0)
+        assert tick == 20_000 and not link.status.armed and link.status.strangers == 6
+        link.send_heartbeat()
+        link.send_rates(0.02, 5.0, [0.0, 0.0, 0.0])
+        assert {m.get_type() for m in veh.received(["HEARTBEAT", "SET_ATTITUDE_TARGET"])} == {
+            "HEARTBEAT", "SET_ATTITUDE_TARGET"}
+        assert _received(other) == 0 and _received(spoof) == 0
+    finally:
+        other.close()
+        spoof.close()
+
+
+def test_udpout_takes_its_vehicle_only_from_the_configured_address():
+    mv = mavutil.mavlink
+    vehicle, venc = _stranger(1, 1)
+    spoof, senc = _stranger(1, 1)
+    link = VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", max_collective_thrust=PARAMS.max_collective_thrust)
+    here = link.sock.getsockname()
+    try:
+        hb = mv.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)
+        spoof.sendto(hb.pack(senc), here)
+        link.poll()
+        assert link.vehicle_address is None and link.status.strangers == 1
+        vehicle.sendto(hb.pack(venc), here)
+        link.wait_heartbeat(2.0)
+        assert link.vehicle_address == vehicle.getsockname()
+        link.send_heartbeat()
+        time.sleep(0.05)
+        assert _received(vehicle) == 1 and _received(spoof) == 0
+    finally:
+        vehicle.close()
+        spoof.close()
+        link.close()
+
+
+def test_connection_strings_other_than_udp_are_refused():
+    from offboard.link import LinkError
+    for url in ("tcp:127.0.0.1:5760", "udpout:127.0.0.1:0", "udpin:127.0.0.1:x", "/dev/ttyUSB0"):
+        with pytest.raises(LinkError, match="udpin:HOST:PORT"):
+            VehicleLink(url, max_collective_thrust=PARAMS.max_collective_thrust)

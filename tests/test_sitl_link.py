@@ -249,3 +249,141 @@ def test_clean_shutdown_writes_truth_log(tmp_path, sig):
     assert n > 100 and d["x"].shape == (n, 13) and d["rotor_speed"].shape == (n, 4)
     assert d["cmd_rates"].shape == (n, 3) and d["mode"].shape == (n,) and d["armed"].shape == (n,)
     assert list(d["t"][:3]) == pytest.approx([0.0, 0.01, 0.02])
+
+
+# -- one partner per link (in-process endpoints, docs/sitl.md "Links and partners") ------------
+
+class _Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _peer(sysid: int = 255, compid: int = 190, key: bytes | None = None):
+    """A socket on 127.0.0.1 and a MAVLink encoder speaking as sysid/compid (signed with key)."""
+    import socket as _socket
+    s = _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(0.2)
+    enc = mav.MAVLink(None, sysid, compid)
+    if key is not None:
+        # MAVLink signing timestamps: 10 us units since 2015-01-01 (an older one reads as a replay)
+        enc.signing.secret_key, enc.signing.sign_outgoing = key, True
+        enc.signing.timestamp = int((time.time() - 1420070400) * 100000)
+    return s, enc
+
+
+def _say(peer, to, *msgs) -> None:
+    s, enc = peer
+    s.sendto(b"".join(m.pack(enc) for m in msgs), to)
+
+
+def _got(sock) -> int:
+    """Datagrams waiting at sock (read and counted)."""
+    import socket as _socket
+    n = 0
+    sock.setblocking(False)
+    while True:
+        try:
+            sock.recvfrom(65535)
+        except (BlockingIOError, _socket.error):
+            return n
+        n += 1
+
+
+def _poll(ep, want: int = 0, timeout: float = 1.0) -> list:
+    end = time.monotonic() + timeout
+    out = ep.poll()
+    while len(out) < want and time.monotonic() < end:
+        time.sleep(0.01)
+        out += ep.poll()
+    time.sleep(0.02)
+    return out + ep.poll()
+
+
+GCS_HB = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+VEHICLE_HB = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, 0, 3)
+
+
+def test_udpin_link_binds_the_first_plausible_partner_and_drops_strangers():
+    from sitl.link import Endpoint
+    clock = _Clock()
+    ep = Endpoint("gcs", "udpin:127.0.0.1:0", partner_timeout=5.0, clock=clock)
+    here = ep.sock.getsockname()
+    stranger, partner, vehicle42 = _peer(200, 190), _peer(255, 190), _peer(42, 1)
+    try:
+        # no plausible identity: another vehicle's HEARTBEAT, a command for system 42, junk
+        _say(vehicle42, here, VEHICLE_HB)
+        _say(stranger, here, mav.MAVLink_command_long_message(42, 1, 400, 0, 1, 21196, 0, 0, 0, 0, 0))
+        stranger[0].sendto(b"\xfd\x09junk" * 5, here)
+        assert _poll(ep) == [] and ep.partner is None and ep.destination is None
+        assert ep.stats.unclaimed == 2 and ep.stats.bad >= 1
+        # a ground station's HEARTBEAT binds the link to its address
+        _say(partner, here, GCS_HB)
+        assert [m.get_type() for m in _poll(ep, 1)] == ["HEARTBEAT"]
+        assert ep.partner == partner[0].getsockname() == ep.destination and ep.partner_id == (255, 190)
+        # now even a plausible stranger is dropped unread, and told about once
+        for _ in range(3):
+            _say(stranger, here, GCS_HB, mav.MAVLink_command_long_message(1, 1, 400, 0, 1, 21196, 0, 0, 0, 0, 0))
+        assert _poll(ep) == [] and ep.stats.strangers == 3
+        notes = ep.take_notes()
+        assert [n[1] for n in notes if "ignored" in n[1]] == [f"gcs link: ignored stranger 127.0.0.1:{stranger[0].getsockname()[1]}"]
+        ep.send(ep.mav.heartbeat_encode(2, 12, 0, 0, 3))
+        ep.flush()
+        time.sleep(0.05)
+        assert _got(partner[0]) == 1 and _got(stranger[0]) == 0
+        # the partner's silence ends the lock: then the next plausible claimant gets the link
+        clock.t += 4.9
+        _say(stranger, here, GCS_HB)
+        assert _poll(ep) == [] and ep.partner == partner[0].getsockname()
+        clock.t += 0.2
+        _say(stranger, here, GCS_HB)
+        assert len(_poll(ep, 1)) == 1 and ep.destination == stranger[0].getsockname()
+    finally:
+        for s, _ in (stranger, partner, vehicle42):
+            s.close()
+        ep.close()
+
+
+def test_udpout_link_takes_its_partner_only_from_the_configured_address():
+    from sitl.link import Endpoint
+    clock = _Clock()
+    companion, stranger = _peer(1, 191), _peer(1, 191)     # the stranger even poses as the companion
+    ep = Endpoint("offboard", f"udpout:127.0.0.1:{companion[0].getsockname()[1]}", partner_timeout=5.0, clock=clock)
+    here = ep.sock.getsockname()
+    try:
+        hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 4)
+        _say(stranger, here, hb, mav.MAVLink_timesync_message(0, 5))
+        assert _poll(ep) == [] and ep.partner is None and ep.stats.strangers == 1
+        ep.send(ep.mav.heartbeat_encode(2, 12, 0, 0, 3))    # unsolicited, to the configured address (PX4)
+        ep.flush()
+        time.sleep(0.05)
+        assert _got(companion[0]) == 1 and _got(stranger[0]) == 0
+        _say(companion, here, mav.MAVLink_timesync_message(0, 7))    # TIMESYNC names no target: it claims
+        assert [m.get_type() for m in _poll(ep, 1)] == ["TIMESYNC"] and ep.partner == companion[0].getsockname()
+        clock.t += 60.0                                         # silent for long: still only that address
+        _say(stranger, here, hb)
+        assert _poll(ep) == [] and ep.destination == companion[0].getsockname() and ep.stats.strangers == 2
+    finally:
+        companion[0].close()
+        stranger[0].close()
+        ep.close()
+
+
+def test_with_signing_an_unsigned_heartbeat_does_not_win_a_link():
+    from sitl.link import Endpoint
+    key = bytes(range(32))
+    ep = Endpoint("gcs", "udpin:127.0.0.1:0", signing_key=key)
+    here = ep.sock.getsockname()
+    plain, signed = _peer(255, 190), _peer(254, 190, key)
+    try:
+        _say(plain, here, GCS_HB)
+        assert _poll(ep) == [] and ep.partner is None       # accepted by the parser, but it claims nothing
+        _say(signed, here, GCS_HB)
+        assert len(_poll(ep, 1)) == 1 and ep.partner == signed[0].getsockname()
+    finally:
+        plain[0].close()
+        signed[0].close()
+        ep.close()
