@@ -48,6 +48,8 @@ VEHICLE_SYSID, VEHICLE_COMPID = 1, 1
 OWN_SYSID, OWN_COMPID = 1, 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
 MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD = 1, 12
 MAX_DATAGRAMS_PER_POLL = 4096   # a flood of strangers must not keep poll() from returning
+RECEIVE_BUFFER = 4 << 20        # bytes asked of the kernel (capped at net.core.rmem_max): room for a
+                                # stranger's flood, so that the vehicle's datagrams behind it survive
 
 # PX4 custom modes (main << 16 | sub << 24)
 MODE_OFFBOARD = 6 << 16
@@ -154,6 +156,7 @@ class VehicleLink:
         mode, host, port = _parse_url(url)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
         # udpout: the vehicle listens at HOST:PORT, and only that address may be the vehicle
         self._expected: tuple[str, int] | None = None
         try:

@@ -39,6 +39,8 @@ from models.mission import Home, item_position_enu  # noqa: E402  (Home re-expor
 SYSID, COMPID = 1, 1
 MAX_DATAGRAMS_PER_POLL = 256   # bound the work per loop so a flood cannot starve the simulation
 MAX_DATAGRAM = 1200            # bytes of frames per UDP datagram (below any loopback/LAN MTU)
+RECEIVE_BUFFER = 4 << 20       # bytes asked of the kernel (capped at net.core.rmem_max): room for a
+                               # stranger's flood, so that the partner's datagrams behind it survive
 PARTNER_TIMEOUT_S = 5.0        # default silence (wall s) after which a partner's lock lapses
 AUTOPILOT_COMPID = 1           # MAV_COMP_ID_AUTOPILOT1: a vehicle, never a ground station or companion
 # HEARTBEAT types that may claim each link: the ground station's link takes a ground station; the
@@ -115,6 +117,7 @@ class Endpoint:
         a = self.address
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
         # udpout: the configured destination, the only address a partner may answer from
         self.configured: tuple[str, int] | None = None
         try:
