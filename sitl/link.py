@@ -65,8 +65,8 @@ def parse_connection(text: str) -> Address:
     """pymavlink-style ``udpout:HOST:PORT`` / ``udpin:HOST:PORT`` / ``udp:HOST:PORT``."""
     parts = text.strip().split(":")
     if len(parts) != 3 or parts[0] not in ("udpout", "udpin", "udp"):
-        raise LinkError(f"connection {text!r}: use udpout:HOST:PORT (send there, answer whoever "
-                        f"talks back) or udpin:HOST:PORT (listen there)")
+        raise LinkError(f"connection {text!r}: use udpout:HOST:PORT (send there; the partner "
+                        f"answers from there) or udpin:HOST:PORT (listen there)")
     mode, host, port_text = parts
     try:
         port = int(port_text)
