@@ -285,8 +285,12 @@ class Sitl:
                 except Exception as exc:  # noqa: BLE001  -- one bad message must not end the vehicle
                     ep.stats.extra["handler_errors"] = ep.stats.extra.get("handler_errors", 0) + 1
                     self._log(f"error handling {msg.get_type()}: {exc!r}")
-            for severity, text in ep.take_notes():   # a partner bound, a stranger ignored
-                self.vehicle._event(severity, text)
+            for severity, text in ep.take_notes():
+                # a partner bound, a stranger ignored: news about the network, not the flight, so
+                # a STATUSTEXT and the log line but no truth-log event (lockstep logs must not
+                # depend on when, in wall time, a client spoke)
+                self.telemetry.statustext(severity, text)
+                self._log(text)
         self.missions.tick()
         self.flush_events()
 
