@@ -6,7 +6,7 @@ What it does:
   a plain UDP socket with pymavlink's encoder and parser;
 - binds to *its* vehicle: the address of the first HEARTBEAT from system 1, component 1 (with
   ``udpout:``, only from HOST:PORT) is the only address it sends to and reads from, for the life
-  of the link; every other sender's datagrams are counted (``VehicleStatus.strangers``) and
+  of the link; every other sender's datagrams are counted (``VehicleSocket.strangers``) and
   dropped unread. Nothing is sent before the vehicle is found;
 - decodes ODOMETRY into :class:`offboard.estimator.Odometry` (ENU/FLU; velocity from a BODY_FRD
   or LOCAL_NED child frame), tracks the vehicle's HEARTBEAT (armed, mode), EXTENDED_SYS_STATE
@@ -87,7 +87,6 @@ class VehicleStatus:
     telemetry_wall: float | None = None     # wall time of the newest telemetry
     sim_now_us: int | None = None           # the vehicle's clock from a TIMESYNC reply
     bad_packets: int = 0
-    strangers: int = 0                      # datagrams from any address but the vehicle's: dropped
     dropped: int = 0
     odometry: int = 0
     acks: dict = field(default_factory=dict)   # command id -> (result, wall time)
@@ -135,24 +134,13 @@ def _is_vehicle_heartbeat(msg) -> bool:
             and msg.get_srcComponent() == VEHICLE_COMPID)
 
 
-class _Sender:
-    """The file object pymavlink's encoder writes packed frames to."""
+class VehicleSocket:
+    """A UDP socket bound to one vehicle, with pymavlink's MAVLink 2 encoder and parser (``mav``;
+    this object is the encoder's file). The vehicle is the sender of the first datagram holding a
+    HEARTBEAT from system 1 component 1 (``udpout:``: only from the configured address); from
+    then on it is the only address read from and sent to. Nothing is sent before it is found."""
 
-    def __init__(self, link: "VehicleLink"):
-        self._link = link
-
-    def write(self, buf: bytes) -> None:
-        self._link._send(buf)
-
-
-class VehicleLink:
-    """One MAVLink connection to the vehicle. See the module docstring."""
-
-    def __init__(self, url: str = "udpin:0.0.0.0:14540", *, max_collective_thrust: float,
-                 period: float = 0.02, tlog: str | None = None, drop_telemetry: float = 0.0,
-                 seed: int = 0, on_text=None):
-        if not 0.0 <= drop_telemetry < 1.0:
-            raise ValueError(f"drop_telemetry must be in [0, 1), got {drop_telemetry}")
+    def __init__(self, url: str):
         mode, host, port = _parse_url(url)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
@@ -170,9 +158,66 @@ class VehicleLink:
             self.sock.close()
             raise LinkError(f"cannot open {url!r}: {exc}; check the connection string (udpin:HOST:PORT) and that "
                             "no other process holds that port") from exc
-        self.vehicle_address: tuple[str, int] | None = None      # the vehicle's address, once it is found
-        self.mav = mavlink.MAVLink(_Sender(self), srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
+        self.vehicle_address: tuple[str, int] | None = None
+        self.strangers = 0          # datagrams from any address but the vehicle's: dropped unread
+        self.mav = mavlink.MAVLink(self, srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
         self.mav.robust_parsing = True
+
+    def recv(self) -> list | None:
+        """The messages of the next datagram from the vehicle ([] for a stranger's, None when
+        nothing is waiting). A partial frame at the end stays in the parser (``mav.buf_len()``)."""
+        try:
+            data, sender = self.sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
+            return None
+        allowed = self.vehicle_address or self._expected
+        if allowed is not None and sender != allowed:
+            self.strangers += 1
+            return []
+        msgs = self.mav.parse_buffer(data) or []
+        if self.vehicle_address is None:
+            if not any(_is_vehicle_heartbeat(m) for m in msgs):
+                self.strangers += 1
+                return []
+            self.vehicle_address = sender
+        return msgs
+
+    def write(self, buf: bytes) -> None:
+        """Every encoded message leaves here: to the vehicle, and only to it."""
+        if self.vehicle_address is None:
+            return
+        try:
+            self.sock.sendto(buf, self.vehicle_address)
+        except OSError:
+            pass   # the vehicle gone (ICMP port unreachable) or a full buffer: its silence tells
+
+    def select(self, timeout: float) -> None:
+        """Wait up to timeout wall seconds for a datagram to read."""
+        try:
+            select.select([self.sock], [], [], max(0.0, timeout))
+        except InterruptedError:
+            pass
+
+    def reset_parser(self) -> None:
+        mav = self.mav
+        mav.buf, mav.buf_index = bytearray(), 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class VehicleLink:
+    """One MAVLink connection to the vehicle. See the module docstring."""
+
+    def __init__(self, url: str = "udpin:0.0.0.0:14540", *, max_collective_thrust: float,
+                 period: float = 0.02, tlog: str | None = None, drop_telemetry: float = 0.0,
+                 seed: int = 0, on_text=None):
+        if not 0.0 <= drop_telemetry < 1.0:
+            raise ValueError(f"drop_telemetry must be in [0, 1), got {drop_telemetry}")
+        self.udp = VehicleSocket(url)
+        self.mav = self.udp.mav
         self.url = url
         self.max_collective_thrust = float(max_collective_thrust)
         self.period_us = int(round(period * 1e6))
@@ -255,7 +300,7 @@ class VehicleLink:
             except (OSError, struct.error, ValueError, TypeError, IndexError) as exc:
                 # a malformed datagram must not take the process down: count it and go on
                 self.status.bad_packets += 1
-                self._reset_parser()
+                self.udp.reset_parser()
                 errors += 1
                 if errors == 1:
                     self._note(self.status.t, f"bad MAVLink data ignored: {exc}")
@@ -270,58 +315,28 @@ class VehicleLink:
                     self._pending.append(odo)
 
     def _recv_datagram(self) -> list | None:
-        """The vehicle's messages of one datagram (None when nothing is waiting). A UDP datagram
-        carries whole packets, so a partial packet left at its end is garbage: it is dropped
-        instead of being glued to the next datagram (which would corrupt a good packet).
-
-        Another sender's datagram is a stranger's: counted and dropped unread. Until the vehicle
-        is found, a datagram counts only if it holds the vehicle's HEARTBEAT; its address is then
-        the vehicle's (udpout: only the configured address may be)."""
-        try:
-            data, sender = self.sock.recvfrom(65535)
-        except (BlockingIOError, InterruptedError):
+        """The vehicle's messages of one datagram (None when nothing is waiting; a stranger's
+        datagram gives none). A UDP datagram carries whole packets, so a partial packet left at
+        its end is garbage: it is dropped instead of being glued to the next datagram (which
+        would corrupt a good packet)."""
+        found = self.udp.vehicle_address
+        msgs = self.udp.recv()
+        if msgs is None:
             return None
-        allowed = self.vehicle_address or self._expected
-        if allowed is not None and sender != allowed:
-            self.status.strangers += 1
-            return []
-        msgs = self.mav.parse_buffer(data) or []
         if self.mav.buf_len() > 0:
             self.status.bad_packets += 1
-            self._reset_parser()
-        if self.vehicle_address is None:
-            if not any(_is_vehicle_heartbeat(m) for m in msgs):
-                self.status.strangers += 1
-                return []
-            self.vehicle_address = sender
-            self._note(self.status.t, f"vehicle at {sender[0]}:{sender[1]}")
+            self.udp.reset_parser()
+        if found is None and self.udp.vehicle_address is not None:
+            host, port = self.udp.vehicle_address
+            self._note(self.status.t, f"vehicle at {host}:{port}")
         if self._tlog is not None:
             for m in msgs:
                 if m.get_type() != "BAD_DATA":
                     self._log(m, sent=False)
         return msgs
 
-    def _send(self, buf: bytes) -> None:
-        """Every encoded message leaves here: to the vehicle, and only to it (nobody before it is found)."""
-        if self.vehicle_address is None:
-            return
-        try:
-            self.sock.sendto(buf, self.vehicle_address)
-        except OSError:
-            pass   # the vehicle gone (ICMP port unreachable) or a full buffer: its silence tells
-
     def select(self, timeout: float) -> None:
-        """Wait up to timeout wall seconds for a datagram to read."""
-        try:
-            select.select([self.sock], [], [], max(0.0, timeout))
-        except InterruptedError:
-            pass
-
-    def _reset_parser(self) -> None:
-        mav = self.mav
-        mav.buf, mav.buf_index = bytearray(), 0
-        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-        mav.have_prefix_error = False
+        self.udp.select(timeout)
 
     def _handle(self, msg) -> Odometry | None:
         mtype = msg.get_type()
@@ -454,7 +469,7 @@ class VehicleLink:
 
     def close(self) -> None:
         try:
-            self.sock.close()
+            self.udp.close()
         finally:
             if self._tlog is not None:
                 self._tlog.close()

@@ -32,9 +32,9 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (after MAVLINK20)
 
 from models import frames  # noqa: E402
-from models.px4 import Severity  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 from models.mission import Home, item_position_enu  # noqa: E402  (Home re-exported for sitl)
+from models.px4 import Severity  # noqa: E402
 
 SYSID, COMPID = 1, 1
 MAX_DATAGRAMS_PER_POLL = 256   # bound the work per loop so a flood cannot starve the simulation
@@ -259,11 +259,13 @@ class Endpoint:
         first = next(m for m in msgs if self.claims(m))
         ident = (first.get_srcSystem(), first.get_srcComponent())
         if sender != self.partner or ident != self.partner_id:
-            # STATUSTEXT holds 50 characters: "offboard link: partner 127.0.0.1:14540 (1/191)"
+            # a new partner (not the same one speaking again after a pause): say so, and tell
+            # about the next stranger again. STATUSTEXT holds 50 characters:
+            # "offboard link: partner 127.0.0.1:14540 (1/191)"
             self.notes.append((Severity.INFO, f"{self.name} link: partner {sender[0]}:{sender[1]} "
                                               f"({ident[0]}/{ident[1]})"))
+            self._stranger_told = False
         self.partner, self.partner_id, self.destination = sender, ident, sender
-        self._stranger_told = False
 
     def _tell_stranger(self, sender: tuple[str, int]) -> None:
         if self._stranger_told:

@@ -310,7 +310,7 @@ def test_a_stranger_speaking_first_does_not_capture_the_links():
             link = VehicleLink(f"udpin:127.0.0.1:{po}",
                                max_collective_thrust=load_params("hummingbird").max_collective_thrust)
             link.wait_heartbeat(10.0)
-            assert link.vehicle_address in targets
+            assert link.udp.vehicle_address in targets
             link.send_command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
             end = time.monotonic() + 10.0
             while mav.MAV_CMD_REQUEST_MESSAGE not in link.status.acks:

@@ -212,17 +212,17 @@ def test_binds_to_its_vehicle_and_sends_only_there(pair):
     try:
         other.sendto(mv.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(other_enc), ("127.0.0.1", port))
         link.poll()
-        assert link.vehicle_address is None and link.status.heartbeat_wall is None and link.status.strangers == 1
+        assert link.udp.vehicle_address is None and link.status.heartbeat_wall is None and link.udp.strangers == 1
         link.send_heartbeat()                        # nobody to send to yet: nothing leaves
         veh.heartbeat()
         link.wait_heartbeat(2.0)
-        assert link.vehicle_address[1] == veh.conn.port.getsockname()[1]
+        assert link.udp.vehicle_address[1] == veh.conn.port.getsockname()[1]
         armed = mv.MAVLink_heartbeat_message(2, 12, mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 128, MODE_OFFBOARD, 4, 3)
         for _ in range(5):
             spoof.sendto(armed.pack(spoof_enc), ("127.0.0.1", port))
         veh.odometry(20_000)
         tick, _odos = link.wait_tick(1.0)
-        assert tick == 20_000 and not link.status.armed and link.status.strangers == 6
+        assert tick == 20_000 and not link.status.armed and link.udp.strangers == 6
         link.send_heartbeat()
         link.send_rates(0.02, 5.0, [0.0, 0.0, 0.0])
         assert {m.get_type() for m in veh.received(["HEARTBEAT", "SET_ATTITUDE_TARGET"])} == {
@@ -238,15 +238,15 @@ def test_udpout_takes_its_vehicle_only_from_the_configured_address():
     vehicle, venc = _stranger(1, 1)
     spoof, senc = _stranger(1, 1)
     link = VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", max_collective_thrust=PARAMS.max_collective_thrust)
-    here = link.sock.getsockname()
+    here = link.udp.sock.getsockname()
     try:
         hb = mv.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)
         spoof.sendto(hb.pack(senc), here)
         link.poll()
-        assert link.vehicle_address is None and link.status.strangers == 1
+        assert link.udp.vehicle_address is None and link.udp.strangers == 1
         vehicle.sendto(hb.pack(venc), here)
         link.wait_heartbeat(2.0)
-        assert link.vehicle_address == vehicle.getsockname()
+        assert link.udp.vehicle_address == vehicle.getsockname()
         link.send_heartbeat()
         time.sleep(0.05)
         assert _received(vehicle) == 1 and _received(spoof) == 0
