@@ -132,11 +132,14 @@ def load_config(args) -> Config:
         if not (-90 <= home.lat <= 90 and -180 <= home.lon <= 180):
             raise SitlError(f"home {home}: latitude must be in -90..90 and longitude in -180..180")
         c = s["clock"]
+        partner_timeout = float(args.partner_timeout if args.partner_timeout is not None
+                                else s["links"]["partner_timeout_s"])
+        if not partner_timeout > 0:
+            raise SitlError(f"partner timeout {partner_timeout:g} s: give a positive number of seconds")
         return Config(
             offboard=args.offboard or s["links"]["offboard"],
             gcs=args.gcs or s["links"]["gcs"],
-            partner_timeout_s=float(args.partner_timeout if args.partner_timeout is not None
-                                    else s["links"]["partner_timeout_s"]),
+            partner_timeout_s=partner_timeout,
             home=home,
             speed=float(args.speed if args.speed is not None else c["speed"]),
             lockstep=bool(args.lockstep),

@@ -224,11 +224,14 @@ def test_help_lists_every_option():
                          text=True, timeout=60)
     assert out.returncode == 0
     for opt in ("--vehicle", "--fdm", "--noise", "--home", "--offboard", "--gcs", "--speed", "--lockstep",
-                "--lockstep-timeout", "--seed", "--truth-log", "--signing-key", "--param"):
+                "--lockstep-timeout", "--seed", "--truth-log", "--signing-key", "--param", "--partner-timeout"):
         assert opt in out.stdout
     bad = subprocess.run([sys.executable, "-m", "sitl", "--gcs", "tcp:1.2.3.4:5"], cwd=REPO, capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 2 and "udpout:HOST:PORT" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "sitl", "--partner-timeout", "0"], cwd=REPO, capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "partner timeout" in bad.stderr
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
