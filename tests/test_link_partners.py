@@ -76,7 +76,7 @@ def sitl_sockets(pid: int, timeout: float = 20.0) -> list[tuple[str, int]]:
     raise AssertionError(f"the SITL (pid {pid}) opened no two UDP sockets within {timeout} s")
 
 
-def _valid(rng: random.Random) -> list[bytes]:
+def _valid() -> list[bytes]:
     """Valid frames of every identity a stranger may pose as, for the vehicle and for the companion."""
     def enc(sysid, compid):
         return mav.MAVLink(None, sysid, compid)
@@ -113,7 +113,7 @@ def datagram_pool(seed: int, n: int = 2000) -> list[bytes]:
     """Valid foreign frames (alone and several per datagram) and junk: random bytes, truncated
     frames, bad CRCs, unknown message ids."""
     rng = random.Random(seed)
-    valid = _valid(rng)
+    valid = _valid()
     pool = []
     for i in range(n):
         kind = i % 6
