@@ -145,7 +145,7 @@ class Session:
             if time.monotonic() > end:
                 raise OffboardError(f"no HEARTBEAT and telemetry from the vehicle on {connect} within "
                                     f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
-            self.link.conn.select(0.05)
+            self.link.select(0.05)
         self.event(f"vehicle found: mode {st.mode}, {'armed' if st.armed else 'disarmed'}")
 
     def home(self):
