@@ -35,8 +35,10 @@ from pymavlink.dialects.v20 import common as mav
 
 from offboard.link import VehicleLink
 from models.params import load_params
-from processes import MavPeer, free_udp_port, sitl_process
-from tools.fly_cmd import Flight, FlightSetup, evaluate
+from processes import MavPeer, sitl_process
+from tools.processes import free_udp_port
+from tools.evaluation import evaluate_flight
+from tools.fly_cmd import FlightSetup, open_flight
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -215,23 +217,24 @@ def fly(tmp: Path, name: str, lockstep: bool, spray: bool) -> dict:
     setup = FlightSetup(out=tmp / name, max_speed=SPEED, controller="nominal", seed=1, lockstep=lockstep,
                         offboard_port=p_off, timeout=240.0)
     stranger = Stranger(seed=7) if spray else None
-    with Flight(setup) as flight:
+    flight, _ = open_flight(setup)
+    with flight:
         flight.start()
         if stranger is not None:
             # from the moment the companion has its vehicle: before that a stranger posing as the
             # vehicle would win a udpin link, as it would with PX4 and MAVSDK (docs/offboard.md)
-            _wait_text(flight.paths["offboard_log"], "vehicle found", flight.offboard)
+            _wait_text(flight.paths.offboard_log, "vehicle found", flight.offboard)
             targets = sitl_sockets(flight.sitl.pid) + [("127.0.0.1", p_off)]
             # paced to last about the flight (lockstep flies faster than real time)
             stranger.start(targets, SPRAY_PER_PORT, pause=0.008 if lockstep else 0.04)
         try:
-            code = flight.wait()
+            code = flight.wait(setup.timeout)
         finally:
             if stranger is not None:
                 stranger.stop()
-    s = evaluate(flight.paths["log"], flight.paths["truth"])
+    s = evaluate_flight(flight.paths.log, flight.paths.truth, flight.paths.offboard_out).summary()
     s["offboard_exit_code"] = code
-    s["sitl_log"] = flight.paths["sitl_log"].read_text(errors="replace")
+    s["sitl_log"] = flight.paths.sitl_log.read_text(errors="replace")
     if stranger is not None:
         s["stranger_sent"], s["stranger_received"] = stranger.sent, stranger.received
     return s

@@ -26,7 +26,9 @@ from tools.evaluation import tracking_errors
 
 
 @dataclass
-class FlightResult:
+class HarnessFlight:
+    """One in-process flight's time series (the harness's record). Its error metrics come from
+    tools.evaluation; the experiment layer turns it into its FlightResult."""
     controller: str
     reference_name: str
     t: np.ndarray                 # (n,) control instants, s
@@ -84,7 +86,7 @@ class FlightResult:
 
 
 def fly(mpc: MPC, reference: Reference, sim: Simulator, estimator=None, duration: float | None = None,
-        x0: np.ndarray | None = None, fallback_max: float | None = None) -> FlightResult:
+        x0: np.ndarray | None = None, fallback_max: float | None = None) -> HarnessFlight:
     """Fly ``reference`` with ``mpc`` on ``sim`` from x0 (default: the reference's start, airborne).
 
     ``estimator``: what the companion estimates with (``update``, ``estimate``, ``set_input``):
@@ -101,7 +103,7 @@ def fly(mpc: MPC, reference: Reference, sim: Simulator, estimator=None, duration
 
 
 def fly_together(mpcs: list[MPC], reference: Reference, sims: list[Simulator],
-                 duration: float | None = None) -> list[FlightResult]:
+                 duration: float | None = None) -> list[HarnessFlight]:
     """Several controllers on the same reference, one control step of each in turn (the order
     rotating every step): on a shared machine a load burst then hits all of them alike, which
     makes their timings comparable. Each has its own simulator; the flights do not interact."""
@@ -152,10 +154,10 @@ class _Flight:
             self.companion.measure(m)                        # estimator
         return True
 
-    def result(self) -> FlightResult:
+    def result(self) -> HarnessFlight:
         rec, mpc = self.rec, self.mpc
         n = rec.k
-        return FlightResult(controller=mpc.controller, reference_name=self.reference.name, t=rec.t[:n],
+        return HarnessFlight(controller=mpc.controller, reference_name=self.reference.name, t=rec.t[:n],
                             x_true=rec.x[:n], x_ref=self.reference.states_at(rec.t[:n]), thrust=rec.thrust[:n],
                             rates=rec.rates[:n], rotors=rec.rotors[:n], solve_time=rec.solve[:n], ok=rec.ok[:n],
                             d=rec.d[:n], x_est=rec.x_est[:n], fallback=rec.fallback[:n], d_source=rec.src,
