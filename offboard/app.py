@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from models import px4
-from models.params import VehicleParams, load_params
+from models.params import ParamsError, VehicleParams, load_params
 
 from .companion import Companion, HoldRequired
 from .estimator import build_estimator
@@ -73,21 +73,27 @@ class Options:
     drop_telemetry: float = 0.0
     seed: int = 0
     quiet: bool = False
+    allow_model_mismatch: bool = False
 
 
 class OffboardProcess:
     """The flight sequence; the turns and commands are the session's, the 50 Hz step the companion's."""
 
     def __init__(self, opts: Options):
+        try:
+            self.params: VehicleParams = load_params(opts.params)
+        except ParamsError as exc:
+            raise OffboardError(str(exc)) from exc
         if opts.controller == "auto":
-            opts.controller = choose_controller(opts.controller, opts.model).controller
+            choice = choose_controller(opts.controller, opts.model, self.params.name)
+            opts.controller = choice.controller
             if opts.controller == "nominal" and not opts.quiet:
-                print("offboard: --controller auto: no GP model (none shipped, no --model): flying the nominal MPC",
-                      file=sys.stderr)
+                print(f"offboard: --controller auto: {choice.note}", file=sys.stderr)
         self.opts = opts
-        self.params: VehicleParams = load_params(opts.params)
         self.mpc_settings, self.est_settings, self.s = read_settings(opts.settings)
-        self.residual, self.model_path = load_residual(opts.controller, opts.model, self.params)
+        self.residual, self.model_path = load_residual(
+            opts.controller, opts.model, self.params, allow_other_vehicle=opts.allow_model_mismatch,
+            warn=None if opts.quiet else lambda text: print(f"offboard: {text}", file=sys.stderr))
         self.upload_items = _read_upload(opts.mission) if opts.mission else None   # before any vehicle
         self.period = 1.0 / self.mpc_settings.rate
         # the same estimator for every controller (a fair comparison): the known drag law, not the GP
@@ -401,6 +407,9 @@ def configure(p) -> None:
                    help="MPC corrections: none, GP at every node, or GP precomputed along the reference (the paper); "
                         "auto: gp-ref with the GP model (--model or the shipped one), nominal without one")
     p.add_argument("--model", metavar="FILE", default=None, help="GP model file (default: the shipped model)")
+    p.add_argument("--allow-model-mismatch", action="store_true",
+                   help="fly a GP model trained for another parameter set than --params (refused otherwise; "
+                        "a warning is printed)")
     p.add_argument("--settings", metavar="FILE", default=None,
                    help="settings TOML ([mpc], [estimator], [offboard]); default offboard/settings/default.toml")
     p.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML path)")

@@ -84,19 +84,26 @@ class ControllerChoice:
     note: str
 
 
-def choose_controller(controller: str = "auto", model: str | None = None) -> ControllerChoice:
-    """The one "auto" rule: gp-ref when a GP model is at hand (``model``, or the shipped default),
-    else nominal, and say so. An explicit controller keeps the model as given (None: the shipped
-    default for the GP controllers)."""
+def choose_controller(controller: str = "auto", model: str | None = None,
+                      vehicle: str | None = None) -> ControllerChoice:
+    """The one "auto" rule: gp-ref when a GP model is at hand (``model``, or the shipped default
+    if it was trained for ``vehicle``, the parameter set's name), else nominal, and say so. An
+    explicit controller keeps the model as given (None: the shipped default for the GP
+    controllers; :func:`load_residual` then checks that it fits the vehicle)."""
     from models import gp
     shipped = gp.default_model_path()
     if controller == "auto":
         if model:
             return ControllerChoice("gp-ref", model, f"gp-ref with the model {model}")
-        if shipped.is_file():
-            return ControllerChoice("gp-ref", str(shipped), f"gp-ref with the shipped model {shipped.name}")
-        return ControllerChoice("nominal", None, "nominal (no GP model is shipped and none was given: pass "
-                                                 "--model FILE for gp-ref)")
+        if not shipped.is_file():
+            return ControllerChoice("nominal", None, "nominal (no GP model is shipped and none was given: pass "
+                                                     "--model FILE for gp-ref)")
+        trained_for = model_vehicle(shipped)
+        if vehicle is not None and trained_for != vehicle:
+            return ControllerChoice("nominal", None, f"nominal (the shipped GP model is for the {trained_for!r} "
+                                                     f"parameter set, this vehicle is {vehicle!r}: collect and "
+                                                     "train one for it and pass --model FILE for gp-ref)")
+        return ControllerChoice("gp-ref", str(shipped), f"gp-ref with the shipped model {shipped.name}")
     if controller == "nominal":
         return ControllerChoice("nominal", None, "nominal")
     if model is None:
@@ -104,10 +111,23 @@ def choose_controller(controller: str = "auto", model: str | None = None) -> Con
     return ControllerChoice(controller, model, f"{controller} with the model {model}")
 
 
-def load_residual(controller: str, model: str | None, params=None):
+def model_vehicle(path: str | Path) -> str:
+    """The parameter set a GP model file was trained for (its metadata's ``params``)."""
+    from models import gp
+    try:
+        return gp.load_model(path).info.params
+    except gp.GPModelError as exc:
+        raise OffboardError(str(exc)) from exc
+
+
+def load_residual(controller: str, model: str | None, params=None, allow_other_vehicle: bool = False,
+                  warn=None):
     """The residual model of a controller: None for nominal; the parameter set's rotor-drag law
     for ``model="analytic"`` (needs ``params``); else the GP file ``model``, or the shipped default.
-    Returns (residual, path or None)."""
+    Returns (residual, path or None).
+
+    A GP trained for another parameter set than ``params`` is refused (a GP learns one vehicle's
+    residual dynamics), unless ``allow_other_vehicle``: then ``warn(message)`` is called."""
     if controller == "nominal":
         return None, None
     if model == ANALYTIC_MODEL:
@@ -121,6 +141,17 @@ def load_residual(controller: str, model: str | None, params=None):
         raise OffboardError(f"controller {controller!r} needs a GP model and none is shipped yet "
                             f"({path} is missing): pass --model FILE (`quadgp train`) or use --controller nominal")
     try:
-        return gp.load_model(path), str(path)
+        residual = gp.load_model(path)
     except gp.GPModelError as exc:
         raise OffboardError(str(exc)) from exc
+    trained_for = residual.info.params
+    if params is not None and trained_for != params.name:
+        what = (f"the GP model {path} was trained for the {trained_for!r} parameter set, and this flight flies "
+                f"{params.name!r}")
+        if not allow_other_vehicle:
+            raise OffboardError(f"{what}: collect and train a model for this vehicle (`quadgp collect --params "
+                                f"{params.name}`, `quadgp train`), fly --controller nominal, or pass "
+                                "--allow-model-mismatch to fly it anyway")
+        if warn is not None:
+            warn(f"warning: {what} (--allow-model-mismatch): its corrections are another vehicle's")
+    return residual, str(path)

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from models.params import load_params
-from offboard.settings import DEFAULT_SETTINGS, OffboardError, OffboardSettings, load_residual, read_settings
+from models import gp
+from offboard.settings import (DEFAULT_SETTINGS, OffboardError, OffboardSettings, choose_controller, load_residual,
+                               read_settings)
 from offboard.reference.plan import concat, flight_plan, transit
 from offboard.reference.trajectory import lemniscate
 
@@ -33,6 +35,49 @@ def test_missing_model_file_is_a_clear_error(tmp_path):
     with pytest.raises(OffboardError, match="does not exist"):
         load_residual("gp-ref", str(tmp_path / "none.npz"))
     assert load_residual("nominal", None) == (None, None)
+
+
+needs_shipped_model = pytest.mark.skipif(not gp.default_model_path().is_file(), reason="no shipped GP model")
+
+
+@needs_shipped_model
+def test_a_model_for_another_vehicle_is_refused_unless_asked_for():
+    other = load_params("torrente")
+    assert gp.load_model(gp.default_model_path()).info.params == "hummingbird"
+    with pytest.raises(OffboardError, match="trained for the 'hummingbird' parameter set.*--allow-model-mismatch"):
+        load_residual("gp-ref", None, other)
+    said = []
+    residual, path = load_residual("gp-ref", None, other, allow_other_vehicle=True, warn=said.append)
+    assert residual is not None and path and len(said) == 1 and "another vehicle" in said[0]
+    assert load_residual("gp-ref", None, PARAMS, warn=said.append)[0] is not None and len(said) == 1
+    # "auto" picks nominal for a vehicle the shipped model was not trained for, and says why
+    auto = choose_controller("auto", None, "torrente")
+    assert auto.controller == "nominal" and "'hummingbird'" in auto.note
+    assert choose_controller("auto", None, "hummingbird").controller == "gp-ref"
+
+
+@needs_shipped_model
+def test_offboard_refuses_a_mismatched_model_before_any_vehicle():
+    out = subprocess.run([sys.executable, "-m", "offboard", "--params", "torrente", "--controller", "gp-ref",
+                          "--connect", "udpin:127.0.0.1:9"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--allow-model-mismatch" in out.stderr, out.stderr
+
+
+@needs_shipped_model
+def test_fly_refuses_a_mismatched_model_before_starting_anything(tmp_path):
+    from tools.fly_cmd import FlightSetup, FlyError, open_flight
+    with pytest.raises(FlyError, match="--allow-model-mismatch"):
+        open_flight(FlightSetup(out=tmp_path / "f", params="torrente", controller="gp-ref"))
+    assert not (tmp_path / "f").exists()
+    _, choice = open_flight(FlightSetup(out=tmp_path / "g", params="torrente", controller="gp-ref",
+                                        offboard_args=["--allow-model-mismatch"]))
+    assert "warning" in choice.note and "'hummingbird'" in choice.note
+
+
+def test_a_missing_parameter_set_is_a_setup_error():
+    out = subprocess.run([sys.executable, "-m", "offboard", "--params", "no-such-vehicle", "--connect",
+                          "udpin:127.0.0.1:9"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "no vehicle parameter file" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_transit_is_rest_to_rest_and_feasible():

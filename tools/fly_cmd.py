@@ -20,10 +20,10 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
-from offboard.settings import ControllerChoice, choose_controller
+from offboard.settings import ControllerChoice, OffboardError, choose_controller, load_residual
 from tools.evaluation import EvaluatedFlight, EvaluationError, evaluate_flight
 from tools.processes import FlightPaths, PairSetup, ProcessError, ProcessPair
 
@@ -65,7 +65,23 @@ def write_flight_mission(setup: FlightSetup, dst: Path) -> None:
 def open_flight(setup: FlightSetup) -> tuple[ProcessPair, ControllerChoice]:
     """The process pair of a setup, its mission written, not yet started (use it as a context
     manager: it always stops both processes), and the controller the "auto" rule chose."""
-    choice = choose_controller(setup.controller, setup.model)
+    from models.params import ParamsError, load_params
+    try:
+        params = load_params(setup.params)
+    except ParamsError as exc:
+        raise FlyError(str(exc)) from exc
+    choice = choose_controller(setup.controller, setup.model, params.name)
+    if choice.model is not None:
+        # the offboard process refuses a GP of another vehicle (or warns when allowed): say so
+        # here, before any process starts, and in the summary
+        said: list[str] = []
+        try:
+            load_residual(choice.controller, choice.model, params,
+                          allow_other_vehicle="--allow-model-mismatch" in setup.offboard_args, warn=said.append)
+        except OffboardError as exc:
+            raise FlyError(str(exc)) from exc
+        if said:
+            choice = replace(choice, note=f"{choice.note}; {said[0]}")
     pair_fields = {f.name: getattr(setup, f.name) for f in fields(PairSetup)}
     pair = ProcessPair(PairSetup(**{**pair_fields, "controller": choice.controller, "model": choice.model}))
     write_flight_mission(setup, pair.paths.mission)
@@ -129,6 +145,8 @@ def configure(p) -> None:
                    help="auto: gp-ref with the shipped (or --model) GP model, nominal when there is none")
     p.add_argument("--model", metavar="FILE", default=None, help="GP model file for the gp controllers")
     p.add_argument("--settings", metavar="FILE", default=None, help="offboard settings TOML")
+    p.add_argument("--allow-model-mismatch", action="store_true",
+                   help="fly a GP model trained for another parameter set than --params (a warning is printed)")
     p.add_argument("--params", default="hummingbird", help="vehicle parameter set")
     p.add_argument("--noise", choices=("paper", "off"), default="paper", help="SITL measurement noise")
     p.add_argument("--seed", type=int, default=0, help="seed of the SITL noise (and of --drop-telemetry)")
@@ -152,7 +170,8 @@ def run(args) -> int:
     setup = FlightSetup(out=out, mission=Path(args.mission) if args.mission else None, max_speed=args.max_speed,
                         controller=args.controller, model=args.model, settings=args.settings, params=args.params,
                         noise=args.noise, seed=args.seed, lockstep=not args.real_time,
-                        drop_telemetry=args.drop_telemetry, sitl_args=list(args.sitl_arg), timeout=args.timeout)
+                        drop_telemetry=args.drop_telemetry, sitl_args=list(args.sitl_arg), timeout=args.timeout,
+                        offboard_args=["--allow-model-mismatch"] if args.allow_model_mismatch else [])
     try:
         summary = fly(setup, plot=None if args.no_plot else args.plot)
     except (FlyError, ProcessError) as exc:
