@@ -26,6 +26,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from . import frames
+from .px4 import Cmd, cmd_name
 
 
 # --- MAVLink enums used here (values from common.xml) ----------------------------------------
@@ -102,38 +103,95 @@ RELATIVE_ALT_FRAMES = frozenset({Frame.GLOBAL_RELATIVE_ALT, Frame.GLOBAL_RELATIV
 AMSL_FRAMES = frozenset({Frame.GLOBAL, Frame.GLOBAL_INT})
 
 
-class Cmd(IntEnum):
-    NAV_WAYPOINT = 16
-    NAV_LOITER_TIME = 19
-    NAV_RETURN_TO_LAUNCH = 20
-    NAV_LAND = 21
-    NAV_TAKEOFF = 22
-    DO_CHANGE_SPEED = 178
-    NAV_FENCE_RETURN_POINT = 5000
-    NAV_FENCE_POLYGON_VERTEX_INCLUSION = 5001
-    NAV_FENCE_POLYGON_VERTEX_EXCLUSION = 5002
-    NAV_FENCE_CIRCLE_INCLUSION = 5003
-    NAV_FENCE_CIRCLE_EXCLUSION = 5004
-    NAV_RALLY_POINT = 5100
+# --- the mission command set ------------------------------------------------------------------
+#
+# What PX4's mission protocol stores for a multicopter (mavlink_mission.cpp
+# parse_mavlink_mission_item), sorted by what quadgp does with each. docs/missions.md has the
+# table beside PX4's behaviour.
 
+# Flown: the vehicle's MISSION mode (sitl/navigator.py) and the offboard reference
+# (offboard/reference/mission.py) act on these.
+NAV_CMDS = frozenset({
+    Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_UNLIM, Cmd.NAV_LOITER_TURNS, Cmd.NAV_LOITER_TIME,
+    Cmd.NAV_RETURN_TO_LAUNCH, Cmd.NAV_LAND, Cmd.NAV_TAKEOFF, Cmd.NAV_LOITER_TO_ALT, Cmd.NAV_DELAY,
+    Cmd.CONDITION_DELAY, Cmd.CONDITION_YAW, Cmd.DO_JUMP, Cmd.DO_CHANGE_SPEED, Cmd.DO_SET_ROI_LOCATION,
+    Cmd.DO_SET_ROI_NONE, Cmd.DO_SET_ROI, Cmd.NAV_ROI,
+})
+# Payload: accepted, stored, reported when their turn comes (STATUSTEXT and the message a camera,
+# gimbal or actuator manager would get), not flown.
+PAYLOAD_CMDS = frozenset({
+    Cmd.IMAGE_START_CAPTURE, Cmd.IMAGE_STOP_CAPTURE, Cmd.VIDEO_START_CAPTURE, Cmd.VIDEO_STOP_CAPTURE,
+    Cmd.DO_CONTROL_VIDEO, Cmd.DO_DIGICAM_CONTROL, Cmd.DO_TRIGGER_CONTROL, Cmd.DO_MOUNT_CONFIGURE,
+    Cmd.DO_MOUNT_CONTROL, Cmd.DO_SET_CAM_TRIGG_DIST, Cmd.DO_SET_CAM_TRIGG_INTERVAL, Cmd.OBLIQUE_SURVEY,
+    Cmd.SET_CAMERA_MODE, Cmd.SET_CAMERA_ZOOM, Cmd.SET_CAMERA_FOCUS, Cmd.SET_CAMERA_SOURCE,
+    Cmd.DO_GIMBAL_MANAGER_PITCHYAW, Cmd.DO_GIMBAL_MANAGER_CONFIGURE, Cmd.DO_SET_SERVO, Cmd.DO_SET_ACTUATOR,
+    Cmd.DO_GRIPPER, Cmd.DO_WINCH,
+})
+# Markers PX4 stores that change nothing a quadgp multicopter flies: accepted, stored and reported
+# at their turn as "no effect" (never silently dropped).
+INERT_CMDS = frozenset({Cmd.DO_LAND_START, Cmd.CONDITION_DISTANCE, Cmd.DO_SET_ROI_WPNEXT_OFFSET, Cmd.CONDITION_GATE})
+PASSED_ON_CMDS = PAYLOAD_CMDS | INERT_CMDS
+# Commands that carry a position (x, y, z) in a global (or local NED) frame. DO_SET_ROI / NAV_ROI
+# carry one in a global frame (ROI mode LOCATION) and none in MAV_FRAME_MISSION (ROI mode NONE).
+POSITIONAL_CMDS = frozenset({
+    Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_UNLIM, Cmd.NAV_LOITER_TURNS, Cmd.NAV_LOITER_TIME, Cmd.NAV_LAND,
+    Cmd.NAV_TAKEOFF, Cmd.NAV_LOITER_TO_ALT, Cmd.DO_SET_ROI_LOCATION, Cmd.DO_SET_ROI, Cmd.NAV_ROI,
+    Cmd.CONDITION_GATE,
+})
+# Positional commands the vehicle flies to (the others' positions are points to look at or markers).
+FLY_TO_CMDS = frozenset({Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_UNLIM, Cmd.NAV_LOITER_TURNS, Cmd.NAV_LOITER_TIME,
+                         Cmd.NAV_LAND, Cmd.NAV_TAKEOFF, Cmd.NAV_LOITER_TO_ALT})
+ROI_CMDS = frozenset({Cmd.DO_SET_ROI_LOCATION, Cmd.DO_SET_ROI_NONE, Cmd.DO_SET_ROI, Cmd.NAV_ROI})
+MISSION_CMDS = NAV_CMDS | PASSED_ON_CMDS
+# Refused, with the reason the STATUSTEXT carries. PX4 refuses 82 (not in its parser); the VTOL
+# items a multicopter cannot fly; DO_SET_HOME because quadgp's local frame is fixed at home.
+REFUSED_CMDS: dict[int, str] = {
+    Cmd.NAV_SPLINE_WAYPOINT: "spline waypoints are not supported (PX4 refuses command 82): use NAV_WAYPOINT (16)",
+    Cmd.NAV_VTOL_TAKEOFF: "VTOL take-off on a multicopter: use NAV_TAKEOFF (22)",
+    Cmd.NAV_VTOL_LAND: "VTOL landing on a multicopter: use NAV_LAND (21)",
+    Cmd.DO_VTOL_TRANSITION: "VTOL transition on a multicopter: it has no fixed-wing mode",
+    Cmd.DO_SET_HOME: "DO_SET_HOME in a mission is not supported: quadgp's local frame stays at the home it armed at",
+}
 
-# Which commands each mission type accepts, and whether they carry a position.
-POSITIONAL_MISSION_CMDS = frozenset({Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME, Cmd.NAV_LAND, Cmd.NAV_TAKEOFF})
-NON_POSITIONAL_MISSION_CMDS = frozenset({Cmd.NAV_RETURN_TO_LAUNCH, Cmd.DO_CHANGE_SPEED})
+MAV_ROI_NONE, MAV_ROI_WPNEXT, MAV_ROI_WPINDEX, MAV_ROI_LOCATION, MAV_ROI_TARGET = 0, 1, 2, 3, 4   # MAV_ROI
+
 FENCE_CMDS = frozenset({Cmd.NAV_FENCE_RETURN_POINT, Cmd.NAV_FENCE_POLYGON_VERTEX_INCLUSION,
                         Cmd.NAV_FENCE_POLYGON_VERTEX_EXCLUSION, Cmd.NAV_FENCE_CIRCLE_INCLUSION,
                         Cmd.NAV_FENCE_CIRCLE_EXCLUSION})
 RALLY_CMDS = frozenset({Cmd.NAV_RALLY_POINT})
 SUPPORTED_CMDS = {
-    MissionType.MISSION: POSITIONAL_MISSION_CMDS | NON_POSITIONAL_MISSION_CMDS,
+    MissionType.MISSION: MISSION_CMDS,
     MissionType.FENCE: FENCE_CMDS,
     MissionType.RALLY: RALLY_CMDS,
 }
-# Frames the vehicle flies: global relative altitude (the INT one and the float variant's) and
-# local NED. Fence and rally items may also be AMSL global (MAVSDK sends fences in GLOBAL):
-# their altitude is not used. Non-positional items only in MAV_FRAME_MISSION, as PX4.
-MISSION_POSITION_FRAMES = frozenset({Frame.GLOBAL_RELATIVE_ALT, Frame.GLOBAL_RELATIVE_ALT_INT, Frame.LOCAL_NED})
-GEO_POSITION_FRAMES = MISSION_POSITION_FRAMES | AMSL_FRAMES
+# Frames: positional mission items in the four global frames PX4 takes (0 and 5 AMSL, 3 and 6
+# relative to home) and, a quadgp extension PX4 does not have, local NED (1: metres about home).
+# Non-positional items only in MAV_FRAME_MISSION (2), as PX4. Terrain frames are refused: the
+# vehicle has no terrain data. Fence and rally items: the global frames.
+TERRAIN_FRAMES = frozenset({10, 11})
+MISSION_POSITION_FRAMES = frozenset({Frame.GLOBAL, Frame.GLOBAL_RELATIVE_ALT, Frame.GLOBAL_INT,
+                                     Frame.GLOBAL_RELATIVE_ALT_INT, Frame.LOCAL_NED})
+GEO_POSITION_FRAMES = frozenset({Frame.GLOBAL, Frame.GLOBAL_RELATIVE_ALT, Frame.GLOBAL_INT,
+                                 Frame.GLOBAL_RELATIVE_ALT_INT, Frame.LOCAL_NED})
+
+
+def is_positional(item: "MissionItem") -> bool:
+    """Whether the item carries a position: a positional command in a global or local frame
+    (DO_SET_ROI in MAV_FRAME_MISSION is ROI_NONE and has none)."""
+    return item.command in POSITIONAL_CMDS and item.frame != Frame.MISSION
+
+
+def roi_kind(item: "MissionItem") -> str | None:
+    """For an ROI item: "location" (look at the item's position) or "none" (stop looking);
+    None for any other command. Deprecated DO_SET_ROI / NAV_ROI map onto the two by param1."""
+    if item.command == Cmd.DO_SET_ROI_LOCATION:
+        return "location"
+    if item.command == Cmd.DO_SET_ROI_NONE:
+        return "none"
+    if item.command in (Cmd.DO_SET_ROI, Cmd.NAV_ROI):
+        return "location" if is_positional(item) and int(item.param1) == MAV_ROI_LOCATION else "none"
+    return None
+
 
 MAX_LOCAL_DISTANCE = 100_000.0   # m; beyond this a local position is a typo, not a mission
 MAX_ALTITUDE = 10_000.0          # m above home
@@ -249,27 +307,79 @@ def _height(item: MissionItem) -> float:
     return -item.z if item.frame in LOCAL_FRAMES else item.z
 
 
+def _nan_or(v, ok) -> bool:
+    return isinstance(v, float) and math.isnan(v) or (_finite(v) and ok(v))
+
+
+def _integer(v) -> bool:
+    return _finite(v) and float(v).is_integer()
+
+
+# Per command: (param index 1..4, predicate, what the value must be). A param not listed must be
+# finite or NaN (NaN = "unset" on the wire); infinities are refused for every command.
+_PARAM_RULES: dict[int, tuple[tuple[int, Callable, str], ...]] = {
+    Cmd.NAV_WAYPOINT: ((1, lambda v: _finite(v) and v >= 0, "hold time (s) must be >= 0"),
+                       (2, lambda v: _nan_or(v, lambda x: x >= 0), "acceptance radius (m) must be >= 0 or NaN")),
+    Cmd.NAV_LOITER_TURNS: ((1, lambda v: _finite(v) and v > 0, "number of turns must be > 0"),),
+    Cmd.NAV_LOITER_TIME: ((1, lambda v: _finite(v) and v >= 0, "loiter time (s) must be >= 0"),),
+    Cmd.NAV_LOITER_TO_ALT: ((1, lambda v: _nan_or(v, lambda x: x in (0, 1)), "heading required must be 0 or 1"),),
+    Cmd.NAV_DELAY: ((1, lambda v: _finite(v) and (v >= 0 or v == -1), "delay (s) must be >= 0 (or -1: wait for the time of day in param2..4)"),),
+    Cmd.CONDITION_DELAY: ((1, lambda v: _finite(v) and v >= 0, "delay (s) must be >= 0"),),
+    Cmd.CONDITION_YAW: ((1, lambda v: _finite(v) and -360 <= v <= 360, "angle (deg) must be in -360..360"),
+                        (2, lambda v: _nan_or(v, lambda x: x >= 0), "yaw rate (deg/s) must be >= 0 (0: default)"),
+                        (3, lambda v: _nan_or(v, lambda x: x in (-1, 0, 1)), "direction must be -1, 0 or 1"),
+                        (4, lambda v: _nan_or(v, lambda x: x in (0, 1)), "relative must be 0 (absolute) or 1 (relative)")),
+    Cmd.DO_JUMP: ((1, lambda v: _integer(v) and v >= 0, "jump target must be an item number >= 0"),
+                  (2, lambda v: _integer(v) and 0 <= v <= 65535, "repeat count must be an integer 0..65535 (PX4 has no endless jump)")),
+    Cmd.DO_CHANGE_SPEED: ((1, lambda v: _finite(v) and v in (0, 1, 2, 3), "speed type must be 0..3"),
+                          (2, lambda v: _finite(v) and (v > 0 or v in (-1, -2)), "speed (m/s) must be > 0 (or -1 no change, -2 default)")),
+    Cmd.DO_SET_CAM_TRIGG_DIST: ((1, lambda v: _finite(v) and v >= 0, "trigger distance (m) must be >= 0 (0 stops)"),),
+    Cmd.DO_SET_CAM_TRIGG_INTERVAL: ((1, lambda v: _nan_or(v, lambda x: x >= 0 or x == -1), "trigger cycle (ms) must be >= 0 (-1: unchanged)"),),
+    Cmd.IMAGE_START_CAPTURE: ((2, lambda v: _nan_or(v, lambda x: x >= 0), "interval (s) must be >= 0"),
+                              (3, lambda v: _nan_or(v, lambda x: x >= 0 and float(x).is_integer()), "image count must be an integer >= 0")),
+    Cmd.DO_SET_SERVO: ((1, lambda v: _integer(v) and v >= 1, "servo instance must be an integer >= 1"),
+                       (2, lambda v: _finite(v) and v >= 0, "PWM (us) must be >= 0")),
+    Cmd.DO_SET_ACTUATOR: tuple((k, lambda v: _nan_or(v, lambda x: -1 <= x <= 1), f"actuator {k} must be in -1..1 or NaN")
+                               for k in (1, 2, 3, 4)),
+}
+
+
+def _check_nav_delay_time(item: MissionItem) -> Rejection | None:
+    if item.command != Cmd.NAV_DELAY or item.param1 != -1:
+        return None
+    for k, (v, hi, name) in enumerate(((item.param2, 23, "hour"), (item.param3, 59, "minute"), (item.param4, 59, "second"))):
+        if not (_integer(v) and 0 <= v <= hi):
+            return Rejection(MissionResult(MissionResult.INVALID_PARAM2 + k), f"item {item.seq}: NAV_DELAY {name} {v} must be 0..{hi}")
+    return None
+
+
 def _check_mission_params(item: MissionItem) -> Rejection | None:
-    c, p1, p2 = item.command, item.param1, item.param2
-    bad = MissionResult
-    if c in (Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME) and not (_finite(p1) and p1 >= 0):
-        return Rejection(bad.INVALID_PARAM1, f"item {item.seq}: hold/loiter time {p1} s must be >= 0")
-    if c == Cmd.NAV_WAYPOINT and not (math.isnan(p2) or p2 >= 0):
-        return Rejection(bad.INVALID_PARAM2, f"item {item.seq}: acceptance radius {p2} m must be >= 0")
-    if c == Cmd.DO_CHANGE_SPEED:
-        if not (_finite(p1) and p1 in (0, 1, 2, 3)):
-            return Rejection(bad.INVALID_PARAM1, f"item {item.seq}: speed type {p1} must be 0..3")
-        if not (_finite(p2) and (p2 > 0 or p2 in (-1, -2))):
-            return Rejection(bad.INVALID_PARAM2, f"item {item.seq}: speed {p2} m/s must be > 0 (or -1, -2)")
-    if not (math.isnan(item.param4) or _finite(item.param4)):
-        return Rejection(bad.INVALID_PARAM4, f"item {item.seq}: yaw {item.param4} must be finite or NaN")
-    if c in POSITIONAL_MISSION_CMDS and c != Cmd.NAV_LAND:
+    c = item.command
+    for k, ok, what in _PARAM_RULES.get(c, ()):
+        v = item.params[k - 1]
+        if not ok(v):
+            return Rejection(MissionResult(MissionResult.INVALID_PARAM1 + k - 1),
+                             f"item {item.seq}: {cmd_name(c)} param{k} = {v}: {what}")
+    bad = _check_nav_delay_time(item)
+    if bad:
+        return bad
+    for k, v in enumerate(item.params, start=1):
+        if not (math.isnan(v) or _finite(v)):
+            return Rejection(MissionResult(MissionResult.INVALID_PARAM1 + k - 1), f"item {item.seq}: param{k} {v} must be finite or NaN")
+    if c in (Cmd.DO_SET_ROI, Cmd.NAV_ROI):
+        mode = item.param1
+        want = (MAV_ROI_LOCATION, MAV_ROI_NONE) if is_positional(item) else (MAV_ROI_NONE,)
+        if not (_finite(mode) and mode in want):
+            return Rejection(MissionResult.INVALID_PARAM1, f"item {item.seq}: {cmd_name(c)} ROI mode {mode} not supported "
+                             f"(use {' or '.join(str(w) for w in want)}; or DO_SET_ROI_LOCATION 195 / DO_SET_ROI_NONE 197)")
+    if is_positional(item) and c != Cmd.NAV_LAND:
         if not _finite(item.z) or abs(item.z) > MAX_ALTITUDE:
-            return Rejection(bad.INVALID_PARAM7, f"item {item.seq}: altitude {item.z} m not finite or too large")
-        if item.frame in MISSION_POSITION_FRAMES and _height(item) < 0:
-            return Rejection(bad.INVALID_PARAM7, f"item {item.seq}: altitude {_height(item)} m is below home")
-        if c == Cmd.NAV_TAKEOFF and _height(item) <= 0:
-            return Rejection(bad.INVALID_PARAM7, f"item {item.seq}: take-off altitude must be above home")
+            return Rejection(MissionResult.INVALID_PARAM7, f"item {item.seq}: altitude {item.z} m not finite or too large")
+        relative = item.frame in RELATIVE_ALT_FRAMES or item.frame == Frame.LOCAL_NED
+        if relative and c in FLY_TO_CMDS and _height(item) < 0:
+            return Rejection(MissionResult.INVALID_PARAM7, f"item {item.seq}: altitude {_height(item)} m is below home")
+        if relative and c == Cmd.NAV_TAKEOFF and _height(item) <= 0:
+            return Rejection(MissionResult.INVALID_PARAM7, f"item {item.seq}: take-off altitude must be above home")
     return None
 
 
@@ -284,10 +394,30 @@ def _check_fence_params(item: MissionItem) -> Rejection | None:
     return None
 
 
+def _check_mission_frame(item: MissionItem) -> Rejection | None:
+    """Mission items: the frame against the command, as PX4's parser pairs them."""
+    c, f = item.command, item.frame
+    if f in TERRAIN_FRAMES:
+        return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: frame {f} (terrain altitude) not supported: "
+                         "the vehicle has no terrain data; use frame 3/6 (relative to home) or 0/5 (AMSL)")
+    if c in (Cmd.DO_SET_ROI, Cmd.NAV_ROI) and f == Frame.MISSION:
+        return None
+    if c in POSITIONAL_CMDS:
+        if f not in MISSION_POSITION_FRAMES:
+            return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: {cmd_name(c)} in frame {f} not supported "
+                             f"(use {sorted(int(x) for x in MISSION_POSITION_FRAMES)})")
+        return _check_position(item)
+    if f != Frame.MISSION:
+        return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: {cmd_name(c)} has no position and needs "
+                         f"MAV_FRAME_MISSION (2), got frame {f}")
+    return None
+
+
 def check_item(item: MissionItem, mission_type: int | None = None) -> Rejection | None:
     """Whether the vehicle can store this item; None if it can.
 
     mission_type is the type of the transfer it arrived in (defaults to the item's own).
+    List-level checks (DO_JUMP targets, fence polygons) are in check_items.
     """
     mtype = item.mission_type if mission_type is None else mission_type
     if item.mission_type != mtype:
@@ -295,20 +425,26 @@ def check_item(item: MissionItem, mission_type: int | None = None) -> Rejection 
     if mtype not in SUPPORTED_CMDS:
         return Rejection(MissionResult.UNSUPPORTED, f"mission type {mtype} is not supported (0 mission, 1 fence, 2 rally)")
     if item.command not in SUPPORTED_CMDS[MissionType(mtype)]:
-        return Rejection(MissionResult.UNSUPPORTED, f"item {item.seq}: command {item.command} not supported in mission type {mtype}")
+        if mtype == MissionType.MISSION and item.command in REFUSED_CMDS:
+            why = REFUSED_CMDS[item.command]
+        elif mtype == MissionType.MISSION and item.command in FENCE_CMDS | RALLY_CMDS:
+            why = "a fence/rally command belongs in a fence (1) or rally (2) upload"
+        elif mtype == MissionType.MISSION:
+            why = "not a mission command PX4 accepts for a multicopter (see docs/missions.md)"
+        else:
+            why = f"not supported in mission type {mtype}"
+        return Rejection(MissionResult.UNSUPPORTED, f"item {item.seq}: {cmd_name(item.command)}: {why}")
     if item.autocontinue not in (0, 1):
         return Rejection(MissionResult.INVALID, f"item {item.seq}: autocontinue must be 0 or 1")
-    if item.command in NON_POSITIONAL_MISSION_CMDS:
-        if item.frame != Frame.MISSION:
-            return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: command {item.command} needs MAV_FRAME_MISSION (2), got frame {item.frame}")
+    if mtype == MissionType.MISSION:
+        bad = _check_mission_frame(item)
+    elif item.frame not in GEO_POSITION_FRAMES:
+        bad = Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: frame {item.frame} not supported "
+                        f"(use {sorted(int(f) for f in GEO_POSITION_FRAMES)})")
     else:
-        allowed = MISSION_POSITION_FRAMES if mtype == MissionType.MISSION else GEO_POSITION_FRAMES
-        if item.frame not in allowed:
-            return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: frame {item.frame} not supported "
-                             f"(use {sorted(int(f) for f in allowed)})")
         bad = _check_position(item)
-        if bad:
-            return bad
+    if bad:
+        return bad
     for i, p in enumerate(item.params):
         if isinstance(p, float) and math.isinf(p):
             return Rejection(MissionResult(MissionResult.INVALID_PARAM1 + i), f"item {item.seq}: param{i + 1} is infinite")
@@ -320,15 +456,33 @@ def check_item(item: MissionItem, mission_type: int | None = None) -> Rejection 
 
 
 def check_items(items: Sequence[MissionItem], mission_type: int) -> Rejection | None:
-    """Whole-list checks on top of check_item: seq 0..n-1 and complete fence polygons."""
+    """Whole-list checks on top of check_item: seq 0..n-1, DO_JUMP targets inside the mission
+    and not the jump itself, complete fence polygons."""
     for i, it in enumerate(items):
         if it.seq != i:
             return Rejection(MissionResult.INVALID_SEQUENCE, f"item at position {i} has seq {it.seq}")
         bad = check_item(it, mission_type)
         if bad:
             return bad
+    if mission_type == MissionType.MISSION:
+        return _check_jumps(items)
     if mission_type == MissionType.FENCE:
         return _check_polygons(items)
+    return None
+
+
+def _check_jumps(items: Sequence[MissionItem]) -> Rejection | None:
+    for it in items:
+        if it.command != Cmd.DO_JUMP:
+            continue
+        target = int(it.param1)
+        if target >= len(items):
+            return Rejection(MissionResult.INVALID_PARAM1, f"item {it.seq}: DO_JUMP target {target} is outside the mission "
+                             f"(items 0..{len(items) - 1})")
+        if target == it.seq:
+            return Rejection(MissionResult.INVALID_PARAM1, f"item {it.seq}: DO_JUMP jumps to itself")
+        if items[target].command == Cmd.DO_JUMP:
+            return Rejection(MissionResult.INVALID_PARAM1, f"item {it.seq}: DO_JUMP target {target} is another DO_JUMP")
     return None
 
 
@@ -426,11 +580,13 @@ def as_downloaded(items: Sequence[MissionItem]) -> list[MissionItem]:
 def item_position_enu(item: MissionItem, home: Home) -> np.ndarray | None:
     """The item's position in the internal local ENU frame around home (m), or None if it has none.
 
-    Relative-altitude frames give height above home; AMSL frames are taken relative to home.alt.
+    Every positional command (``is_positional``: the fly-to commands, LOITER_TO_ALT, the ROI
+    location, ...) in frames 0/5 (AMSL: taken relative to home.alt), 3/6 (height above home) and
+    1 (local NED about home). Lat/lon go through PX4's projection (models.frames).
     A global NAV_TAKEOFF or NAV_LAND at lat = lon = 0 means "where the vehicle is" (the
     ArduPilot/MAVProxy convention): east and north are NaN then, for the caller to fill in.
     """
-    if item.command in NON_POSITIONAL_MISSION_CMDS or item.frame == Frame.MISSION:
+    if not is_positional(item):
         return None
     if item.frame == Frame.LOCAL_NED:
         return frames.ned_to_enu([float(item.x), float(item.y), float(item.z)])
@@ -770,7 +926,7 @@ def _fence_to_plan(items: Sequence[MissionItem]) -> dict:
 
 def _default_home(mission: Sequence[MissionItem]) -> list[float]:
     for it in mission:
-        if it.frame in GLOBAL_FRAMES and it.command in POSITIONAL_MISSION_CMDS and (it.x or it.y):
+        if it.frame in GLOBAL_FRAMES and it.command in FLY_TO_CMDS and (it.x or it.y):
             return [it.x / 1e7, it.y / 1e7, 0.0]
     return [0.0, 0.0, 0.0]
 

@@ -1,5 +1,5 @@
 """PX4's MAVLink vocabulary, in one place for both wings: flight modes and their custom_mode
-packing, the MAV_CMD numbers quadgp sends or handles, MAV_RESULT words, landed states.
+packing, every MAV_CMD number quadgp knows (commands and mission items), MAV_RESULT words, landed states.
 
 No pymavlink here: the numbers are the MAVLink common dialect's and PX4's (px4_custom_mode.h),
 written once, so the vehicle (sitl/) and the companion (offboard/) cannot spell them differently.
@@ -91,21 +91,81 @@ def mode_name(custom_mode: int | None) -> str:
 
 
 class Cmd(IntEnum):
-    """MAV_CMD numbers of the commands quadgp sends or handles (COMMAND_LONG / COMMAND_INT)."""
+    """MAV_CMD numbers (common.xml), the one spelling in quadgp: the commands quadgp sends or
+    handles (COMMAND_LONG / COMMAND_INT) and every mission, fence and rally item command it
+    knows (accepted or refused: models.mission says which)."""
+    NAV_WAYPOINT = 16
+    NAV_LOITER_UNLIM = 17
+    NAV_LOITER_TURNS = 18
+    NAV_LOITER_TIME = 19
     NAV_RETURN_TO_LAUNCH = 20
     NAV_LAND = 21
     NAV_TAKEOFF = 22
+    NAV_LOITER_TO_ALT = 31
+    NAV_ROI = 80                          # deprecated alias of DO_SET_ROI
+    NAV_SPLINE_WAYPOINT = 82
+    NAV_VTOL_TAKEOFF = 84
+    NAV_VTOL_LAND = 85
+    NAV_DELAY = 93
+    CONDITION_DELAY = 112
+    CONDITION_DISTANCE = 114
+    CONDITION_YAW = 115
     DO_SET_MODE = 176
+    DO_JUMP = 177
     DO_CHANGE_SPEED = 178
+    DO_SET_HOME = 179
+    DO_SET_SERVO = 183
+    DO_SET_ACTUATOR = 187
+    DO_LAND_START = 189
     DO_REPOSITION = 192
+    DO_SET_ROI_LOCATION = 195
+    DO_SET_ROI_WPNEXT_OFFSET = 196
+    DO_SET_ROI_NONE = 197
+    DO_CONTROL_VIDEO = 200
+    DO_SET_ROI = 201                      # deprecated: param1 MAV_ROI mode
+    DO_DIGICAM_CONTROL = 203
+    DO_MOUNT_CONFIGURE = 204
+    DO_MOUNT_CONTROL = 205
+    DO_SET_CAM_TRIGG_DIST = 206
+    DO_GRIPPER = 211
+    DO_SET_CAM_TRIGG_INTERVAL = 214
     DO_SET_MISSION_CURRENT = 224
     PREFLIGHT_REBOOT_SHUTDOWN = 246
+    OBLIQUE_SURVEY = 260
     MISSION_START = 300
     COMPONENT_ARM_DISARM = 400
+    GET_HOME_POSITION = 410
     SET_MESSAGE_INTERVAL = 511
     REQUEST_MESSAGE = 512
-    GET_HOME_POSITION = 410
     REQUEST_AUTOPILOT_CAPABILITIES = 520
+    SET_CAMERA_MODE = 530
+    SET_CAMERA_ZOOM = 531
+    SET_CAMERA_FOCUS = 532
+    SET_CAMERA_SOURCE = 534
+    DO_GIMBAL_MANAGER_PITCHYAW = 1000
+    DO_GIMBAL_MANAGER_CONFIGURE = 1001
+    IMAGE_START_CAPTURE = 2000
+    IMAGE_STOP_CAPTURE = 2001
+    DO_TRIGGER_CONTROL = 2003
+    VIDEO_START_CAPTURE = 2500
+    VIDEO_STOP_CAPTURE = 2501
+    DO_VTOL_TRANSITION = 3000
+    CONDITION_GATE = 4501
+    NAV_FENCE_RETURN_POINT = 5000
+    NAV_FENCE_POLYGON_VERTEX_INCLUSION = 5001
+    NAV_FENCE_POLYGON_VERTEX_EXCLUSION = 5002
+    NAV_FENCE_CIRCLE_INCLUSION = 5003
+    NAV_FENCE_CIRCLE_EXCLUSION = 5004
+    NAV_RALLY_POINT = 5100
+    DO_WINCH = 42600
+
+
+def cmd_name(command: int) -> str:
+    """A MAV_CMD number as its name ("NAV_WAYPOINT (16)"), or "command N" if quadgp has no name."""
+    try:
+        return f"{Cmd(int(command)).name} ({int(command)})"
+    except ValueError:
+        return f"command {int(command)}"
 
 
 ARM_FORCE_MAGIC = 21196      # COMPONENT_ARM_DISARM param2: skip the pre-arm checks (PX4)

@@ -15,7 +15,8 @@ from typing import Protocol
 import numpy as np
 
 from models import px4
-from models.mission import Cmd, Home, item_position_enu, item_yaw
+from models.px4 import Cmd
+from models.mission import Home, item_position_enu, item_yaw
 
 from .link import mavlink as mav
 from .parameters import ParameterStore

@@ -71,7 +71,8 @@ def test_noisy_lemniscate_with_the_kalman_filter():
 
 def test_mission_from_the_ground_to_the_ground():
     """A square mission (take-off, four waypoints, land) -> reference -> MPC on the truth simulator."""
-    from models.mission import Cmd, local_item
+    from models.px4 import Cmd
+    from models.mission import local_item
     from offboard.reference.mission import from_mission
     items = [local_item(0, Cmd.NAV_TAKEOFF, 0, 0, -3), local_item(1, Cmd.NAV_WAYPOINT, 20, 0, -3),
              local_item(2, Cmd.NAV_WAYPOINT, 20, 20, -3), local_item(3, Cmd.NAV_WAYPOINT, 0, 20, -3),

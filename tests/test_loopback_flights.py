@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.mission import Cmd, Frame, MissionItem, local_item, write_mission
+from models.px4 import Cmd
+from models.mission import Frame, MissionItem, local_item, write_mission
 from sitl.truth_log import load_truth_log
 from tools.fly_cmd import FlightSetup, fly, open_flight
 

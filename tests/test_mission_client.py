@@ -15,7 +15,8 @@ os.environ["MAVLINK20"] = "1"
 import pytest
 from pymavlink import mavutil
 
-from models.mission import MissionResult, global_item, local_item, Cmd
+from models.px4 import Cmd
+from models.mission import MissionResult, global_item, local_item
 from offboard.mission_client import MissionClient, MissionError, MissionRejected, MissionTimeout
 from sitl.mission_protocol import MissionServer
 

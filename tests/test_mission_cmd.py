@@ -16,7 +16,8 @@ os.environ["MAVLINK20"] = "1"
 import pytest
 from pymavlink import mavutil
 
-from models.mission import Cmd, Frame, MissionItem, global_item, local_item, read_mission, read_mission_file, write_mission
+from models.px4 import Cmd
+from models.mission import Frame, MissionItem, global_item, local_item, read_mission, read_mission_file, write_mission
 from sitl.mission_protocol import MissionServer
 from tools.cli import main
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from models import frames
-from models.mission import (Cmd, Frame, Home, MissionFileError, MissionItem, MissionResult, check_item,
+from models.px4 import Cmd
+from models.mission import (Frame, Home, MissionFileError, MissionItem, MissionResult, check_item,
                             check_items, enu_item, global_item, item_from_message, item_position_enu, item_to_message,
                             item_yaw, local_item, read_mission, read_mission_file, result_words, write_mission)
 

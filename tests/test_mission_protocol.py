@@ -10,7 +10,8 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from models.mission import (Cmd, Frame, MissionItem, MissionResult, global_item, item_from_message, item_to_message,
+from models.px4 import Cmd
+from models.mission import (Frame, MissionItem, MissionResult, global_item, item_from_message, item_to_message,
                             local_item)
 from sitl.mission_protocol import MissionServer
 

@@ -26,7 +26,8 @@ os.environ["MAVLINK20"] = "1"
 import pytest
 from pymavlink import mavutil
 
-from models.mission import Cmd, Frame, MissionItem, global_item, read_mission, write_mission
+from models.px4 import Cmd
+from models.mission import Frame, MissionItem, global_item, read_mission, write_mission
 from offboard.mission_client import MissionClient
 from processes import sitl_process
 from tools.processes import free_udp_port

@@ -20,7 +20,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from models import frames
-from models.mission import Cmd, global_item, local_item
+from models.px4 import Cmd
+from models.mission import global_item, local_item
 from models.params import load_params
 from offboard.mission_client import MissionClient
 from processes import LockstepDriver, MavPeer, sitl_process

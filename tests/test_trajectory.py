@@ -102,7 +102,8 @@ def test_analytic_residual_is_the_rotor_drag_law():
 
 
 # Missions -> reference ------------------------------------------------------------------------
-from models.mission import Cmd, Home, local_item, read_mission, write_mission  # noqa: E402
+from models.px4 import Cmd  # noqa: E402
+from models.mission import Home, local_item, read_mission, write_mission  # noqa: E402
 from offboard.reference.mission import from_mission  # noqa: E402
 from tools.missions import lemniscate_mission  # noqa: E402
 

@@ -80,7 +80,8 @@ def random_mission(params, n_waypoints: int, max_speed: float, seed: int):
     the data hold accelerations from rest as well as turns at speed."""
     import numpy as np
 
-    from models.mission import Cmd, Frame, MissionItem, enu_item, local_item
+    from models.px4 import Cmd
+    from models.mission import Frame, MissionItem, enu_item, local_item
 
     rng = np.random.default_rng(seed)
     p = np.array([0.0, 0.0, 2.5])

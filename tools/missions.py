@@ -18,7 +18,8 @@ import sys
 import numpy as np
 
 from models.lemniscate import LemniscateSpec, lemniscate_points, ramped_phase
-from models.mission import Cmd, Frame, Home, MissionItem, enu_item
+from models.px4 import Cmd
+from models.mission import Frame, Home, MissionItem, enu_item
 from models.params import VehicleParams
 
 DESCRIPTION = __doc__.splitlines()[0].split(": ", 1)[1]

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import PchipInterpolator, make_interp_spline
 
-from models.mission import Cmd, Home, MissionItem, item_position_enu, item_yaw
+from models.px4 import Cmd
+from models.mission import Home, MissionItem, item_position_enu, item_yaw
 from models.params import VehicleParams
 
 from .flatness import FlatTrajectory, compose, flat_to_state
