@@ -66,19 +66,40 @@ def normalized_to_thrust(thrust_norm: float, max_collective_thrust: float) -> fl
     return float(thrust_norm) * float(max_collective_thrust)
 
 
-# Geodesy for GLOBAL_POSITION_INT and global mission frames: a local tangent plane around home,
-# accurate to millimetres over the few hundred metres a mission spans.
-EARTH_RADIUS = 6378137.0
-
-
-def enu_to_geodetic(p_enu, home_lat: float, home_lon: float, home_alt: float) -> tuple[float, float, float]:
-    e, n, u = p_enu
-    lat = home_lat + math.degrees(n / EARTH_RADIUS)
-    lon = home_lon + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(home_lat))))
-    return lat, lon, home_alt + u
+# Geodesy, as PX4 does it (lib/geo MapProjection): an azimuthal equidistant projection about the
+# local origin (home) on a sphere of radius 6 371 000 m. Everything that turns lat/lon into local
+# metres or back goes through these two functions: the vehicle's GLOBAL_POSITION_INT (from its
+# ENU state), its mission execution, DO_REPOSITION targets and the companion's mission reference.
+# So LOCAL_POSITION_NED and GLOBAL_POSITION_INT agree the way they do on a PX4, and a companion
+# projecting a real PX4's lat/lon builds the same local frame as the vehicle's. PX4 rounds x, y to
+# float32; quadgp keeps doubles (sub-millimetre at any mission distance).
+EARTH_RADIUS = 6371000.0   # m, PX4's CONSTANTS_RADIUS_OF_EARTH
 
 
 def geodetic_to_enu(lat: float, lon: float, alt: float, home_lat: float, home_lon: float, home_alt: float) -> np.ndarray:
-    n = math.radians(lat - home_lat) * EARTH_RADIUS
-    e = math.radians(lon - home_lon) * EARTH_RADIUS * math.cos(math.radians(home_lat))
-    return np.array([e, n, alt - home_alt])
+    """(lat, lon deg, alt m AMSL) as ENU metres about home: PX4's MapProjection::project."""
+    lat_r, lon_r = math.radians(lat), math.radians(lon)
+    ref_lat, ref_lon = math.radians(home_lat), math.radians(home_lon)
+    sin_lat, cos_lat = math.sin(lat_r), math.cos(lat_r)
+    sin_ref, cos_ref = math.sin(ref_lat), math.cos(ref_lat)
+    cos_dlon = math.cos(lon_r - ref_lon)
+    c = math.acos(max(-1.0, min(1.0, sin_ref * sin_lat + cos_ref * cos_lat * cos_dlon)))
+    k = c / math.sin(c) if c > 0.0 else 1.0
+    north = k * (cos_ref * sin_lat - sin_ref * cos_lat * cos_dlon) * EARTH_RADIUS
+    east = k * cos_lat * math.sin(lon_r - ref_lon) * EARTH_RADIUS
+    return np.array([east, north, alt - home_alt])
+
+
+def enu_to_geodetic(p_enu, home_lat: float, home_lon: float, home_alt: float) -> tuple[float, float, float]:
+    """ENU metres about home as (lat, lon deg, alt m AMSL): PX4's MapProjection::reproject."""
+    e, n, u = (float(v) for v in p_enu)
+    x, y = n / EARTH_RADIUS, e / EARTH_RADIUS
+    c = math.hypot(x, y)
+    if c == 0.0:
+        return float(home_lat), float(home_lon), home_alt + u
+    ref_lat, ref_lon = math.radians(home_lat), math.radians(home_lon)
+    sin_ref, cos_ref = math.sin(ref_lat), math.cos(ref_lat)
+    sin_c, cos_c = math.sin(c), math.cos(c)
+    lat = math.asin(cos_c * sin_ref + x * sin_c * cos_ref / c)
+    lon = ref_lon + math.atan2(y * sin_c, c * cos_ref * cos_c - x * sin_ref * sin_c)
+    return math.degrees(lat), math.degrees(lon), home_alt + u
