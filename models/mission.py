@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from enum import IntEnum
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -628,6 +628,15 @@ class MissionFileError(ValueError):
     """A mission file that cannot be read or written; the message names the file, line or field."""
 
 
+@dataclass
+class MissionFile:
+    """What a mission file holds: the item lists by mission type, the planned home if the file
+    gives one (.plan plannedHomePosition, a WPL home line 0), and notes for the user."""
+    lists: dict[int, list[MissionItem]]
+    home: Home | None = None
+    notes: list[str] = field(default_factory=list)
+
+
 WPL_HEADER = "QGC WPL 110"
 WPL_SUFFIXES = (".waypoints", ".txt")
 PLAN_SUFFIXES = (".plan",)
@@ -651,8 +660,19 @@ def read_mission(path, mission_type: int = MissionType.MISSION) -> list[MissionI
     return read_mission_file(path, default_type=mission_type).get(int(mission_type), [])
 
 
-def read_mission_file(path, default_type: int = MissionType.MISSION) -> dict[int, list[MissionItem]]:
-    """All item lists in a file, by mission type."""
+def read_mission_file(path, default_type: int = MissionType.MISSION, wpl_line0: str = "auto") -> dict[int, list[MissionItem]]:
+    """All item lists in a file, by mission type (see read_mission_doc)."""
+    return read_mission_doc(path, default_type, wpl_line0).lists
+
+
+def read_mission_doc(path, default_type: int = MissionType.MISSION, wpl_line0: str = "auto") -> MissionFile:
+    """A mission file: its item lists by type, its planned home, notes (MissionFile).
+
+    ``wpl_line0`` (QGC WPL files): "auto" takes line 0 for the planned home when it looks like
+    one (NAV_WAYPOINT, frame 0 GLOBAL with AMSL altitude, current = 1: what QGC, Mission Planner
+    and MAVProxy's ArduPilot files carry), as QGC does, and does not upload it; "home" always,
+    "item" never (every line an item, as MAVProxy's `wp load` uploads them).
+    """
     path = Path(path)
     fmt = file_format(path)
     try:
@@ -660,19 +680,22 @@ def read_mission_file(path, default_type: int = MissionType.MISSION) -> dict[int
     except (OSError, UnicodeDecodeError) as e:
         raise MissionFileError(f"{path}: cannot read: {e}") from e
     if fmt == "wpl":
-        return {int(default_type): parse_wpl(text, str(path), int(default_type))}
-    return parse_plan(text, str(path))
+        return parse_wpl_file(text, str(path), int(default_type), wpl_line0)
+    return parse_plan_file(text, str(path))
 
 
 def write_mission(path, items: Sequence[MissionItem], home: Home | None = None) -> None:
-    """Write items (for .plan any mix of mission types; for WPL a single type) to path."""
+    """Write items (for .plan any mix of mission types; for WPL a single type) to path.
+
+    ``home``: the .plan's plannedHomePosition; for a WPL file, a home line 0 as QGC and Mission
+    Planner write it (the items follow from line 1; read_mission_doc takes it off again)."""
     path = Path(path)
     fmt = file_format(path)
     by_type = split_by_type(items)
     if fmt == "wpl":
         if len(by_type) > 1:
             raise MissionFileError(f"{path}: a QGC WPL file holds one list, got mission types {sorted(by_type)}; use a .plan file")
-        text = format_wpl(items)
+        text = format_wpl(items, home)
     else:
         text = format_plan(by_type, home)
     tmp = path.with_name(path.name + ".tmp")
@@ -719,7 +742,41 @@ def _coord_from_file(value: float, frame: int, where: str, name: str):
     return int(round(value)) if math.isfinite(value) else 0
 
 
+def is_wpl_home_line(item: MissionItem) -> bool:
+    """Whether a WPL line 0 is a planned home as QGC, Mission Planner and MAVProxy write it:
+    NAV_WAYPOINT in MAV_FRAME_GLOBAL (AMSL altitude), current = 1."""
+    return (item.seq == 0 and item.command == Cmd.NAV_WAYPOINT and item.frame == Frame.GLOBAL
+            and item.current == 1 and item.mission_type == MissionType.MISSION)
+
+
+def parse_wpl_file(text: str, source: str = "<text>", mission_type: int = 0, line0: str = "auto") -> MissionFile:
+    """A QGC WPL 110 file, with its home line 0 handled as ``line0`` says (read_mission_doc):
+    a home line becomes the planned home, the other items move up by one (seq and DO_JUMP
+    targets, as QGC shifts them when it uploads to a PX4)."""
+    if line0 not in ("auto", "home", "item"):
+        raise ValueError(f"line0 {line0!r}: use auto, home or item")
+    items = parse_wpl(text, source, mission_type)
+    if not items or line0 == "item" or (line0 == "auto" and not is_wpl_home_line(items[0])):
+        return MissionFile({int(mission_type): items})
+    first = items[0]
+    if first.frame not in GLOBAL_FRAMES or first.frame in RELATIVE_ALT_FRAMES:
+        raise MissionFileError(f"{source}:2: line 0 as home needs a global AMSL frame (0 or 5), has frame {first.frame}")
+    home = Home(first.lat_deg, first.lon_deg, float(first.z))
+    rest = []
+    for it in items[1:]:
+        it = it.with_seq(it.seq - 1, current=int(it.seq == 1))
+        if it.command == Cmd.DO_JUMP and math.isfinite(it.param1):
+            if it.param1 < 1:
+                raise MissionFileError(f"{source}: item {it.seq + 1}: DO_JUMP to line 0, the planned home")
+            it = replace(it, param1=it.param1 - 1)
+        rest.append(it)
+    note = (f"{source}: line 0 ({home.lat:.7f}, {home.lon:.7f}, {home.alt:g} m AMSL) is the planned home "
+            "(QGC/Mission Planner convention): not uploaded; use --wpl-line0 item to upload it as MAVProxy does")
+    return MissionFile({int(mission_type): rest}, home, [note])
+
+
 def parse_wpl(text: str, source: str = "<text>", mission_type: int = 0) -> list[MissionItem]:
+    """Every line of a QGC WPL 110 file as an item (MAVProxy's reading; see parse_wpl_file)."""
     lines = text.splitlines()
     if not lines or lines[0].strip() != WPL_HEADER:
         first = lines[0].strip() if lines else ""
@@ -760,11 +817,21 @@ def _coord_to_file(v, frame: int) -> str:
     return _fmt(v)
 
 
-def format_wpl(items: Sequence[MissionItem]) -> str:
+def format_wpl(items: Sequence[MissionItem], home: Home | None = None) -> str:
+    """QGC WPL 110 text; with ``home`` a home line 0 first (NAV_WAYPOINT, frame 0, AMSL, current 1)
+    and the items from line 1, DO_JUMP targets counted in lines as QGC and Mission Planner do."""
     out = [WPL_HEADER]
+    shift = 0
+    if home is not None:
+        out.append("\t".join(["0", "1", "0", "16", "0", "0", "0", "0", f"{home.lat:.7f}", f"{home.lon:.7f}",
+                              _fmt(float(home.alt)), "1"]))
+        shift = 1
     for it in items:
-        cols = [str(it.seq), str(it.current), str(it.frame), str(it.command),
-                *(_fmt(p) for p in it.params), _coord_to_file(it.x, it.frame), _coord_to_file(it.y, it.frame),
+        params = list(it.params)
+        if shift and it.command == Cmd.DO_JUMP and math.isfinite(it.param1):
+            params[0] = it.param1 + shift
+        cols = [str(it.seq + shift), str(0 if shift else it.current), str(it.frame), str(it.command),
+                *(_fmt(p) for p in params), _coord_to_file(it.x, it.frame), _coord_to_file(it.y, it.frame),
                 _fmt(it.z), str(it.autocontinue)]
         out.append("\t".join(cols))
     return "\n".join(out) + "\n"
@@ -785,6 +852,16 @@ def _plan_float(v, source: str, where: str) -> float:
 
 
 def parse_plan(text: str, source: str = "<text>") -> dict[int, list[MissionItem]]:
+    """The item lists of a QGC .plan, by mission type (see parse_plan_file)."""
+    return parse_plan_file(text, source).lists
+
+
+def parse_plan_file(text: str, source: str = "<text>") -> MissionFile:
+    """A QGC .plan as QGC itself reads it and uploads it to a PX4: SimpleItems as they are,
+    ComplexItems flattened into the items QGC uploads (survey and corridor scan: their stored
+    ``TransectStyleComplexItem.Items``; structure scan: regenerated as QGC does, since QGC stores
+    no items for it), DO_JUMP targets resolved from ``doJumpId``, ``plannedHomePosition`` kept
+    as the planned home (not an item: QGC does not upload it to PX4)."""
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
@@ -798,40 +875,253 @@ def parse_plan(text: str, source: str = "<text>") -> dict[int, list[MissionItem]
         raise _plan_error(source, "mission", 'missing the "mission" object')
     if mission.get("version") != 2:
         raise _plan_error(source, "mission.version", f"{mission.get('version')!r} unsupported (expected 2)")
-    out = {int(MissionType.MISSION): _plan_mission_items(mission.get("items"), source)}
+    home = _plan_home(mission.get("plannedHomePosition"), source)
+    items, notes = _PlanItems(source).read(mission.get("items"))
+    out = {int(MissionType.MISSION): items}
     if doc.get("geoFence") is not None:
         out[int(MissionType.FENCE)] = _plan_fence_items(doc["geoFence"], source)
     if doc.get("rallyPoints") is not None:
         out[int(MissionType.RALLY)] = _plan_rally_items(doc["rallyPoints"], source)
-    return out
+    return MissionFile(out, home, notes)
 
 
-def _plan_mission_items(raw, source: str) -> list[MissionItem]:
-    if not isinstance(raw, list):
-        raise _plan_error(source, "mission.items", "must be a list")
-    items = []
-    for i, obj in enumerate(raw):
-        where = f"mission.items[{i}]"
-        if not isinstance(obj, dict):
-            raise _plan_error(source, where, "must be an object")
-        if obj.get("type") != "SimpleItem":
-            raise _plan_error(source, where, f"type {obj.get('type')!r} not supported: only SimpleItem "
-                              "(in QGC, convert surveys/patterns to waypoints before saving)")
+def _plan_home(raw, source: str) -> Home | None:
+    if raw is None:
+        return None
+    where = "mission.plannedHomePosition"
+    if not isinstance(raw, list) or len(raw) != 3:
+        raise _plan_error(source, where, "must be [lat, lon, alt AMSL]")
+    lat, lon, alt = (_plan_float(v, source, where) for v in raw)
+    if not (math.isfinite(lat) and -90 <= lat <= 90 and math.isfinite(lon) and -180 <= lon <= 180):
+        raise _plan_error(source, where, f"[{lat}, {lon}] is not a latitude/longitude")
+    if not math.isfinite(alt):
+        alt = 0.0    # QGC writes 0 when it knows no home altitude
+    return Home(lat, lon, alt)
+
+
+# QGC's altitude modes (QGroundControlQmlGlobal::AltMode) on SimpleItems
+ALT_MODE_MIXED, ALT_MODE_RELATIVE, ALT_MODE_AMSL, ALT_MODE_CALC_ABOVE_TERRAIN, ALT_MODE_TERRAIN_FRAME, ALT_MODE_NONE = range(6)
+# Complex item types and the versions of them QGC's current reader takes (and that store items)
+_COMPLEX_VERSIONS = {"survey": (4, 5), "CorridorScan": (3,), "StructureScan": (3,)}
+
+
+class _PlanItems:
+    """Reads mission.items of a .plan into the flat list QGC uploads."""
+
+    def __init__(self, source: str):
+        self.source = source
+        self.items: list[MissionItem] = []
+        self.notes: list[str] = []
+        self.jump_ids: dict[int, int] = {}         # doJumpId of a top-level SimpleItem -> its seq
+        self.jumps: list[tuple[int, str]] = []     # (seq of a DO_JUMP, where)
+
+    def error(self, where: str, what: str) -> MissionFileError:
+        return _plan_error(self.source, where, what)
+
+    def read(self, raw) -> tuple[list[MissionItem], list[str]]:
+        if not isinstance(raw, list):
+            raise self.error("mission.items", "must be a list")
+        for i, obj in enumerate(raw):
+            where = f"mission.items[{i}]"
+            if not isinstance(obj, dict):
+                raise self.error(where, "must be an object")
+            kind = obj.get("type")
+            if kind == "SimpleItem":
+                self.simple(obj, where, top_level=True)
+            elif kind == "ComplexItem":
+                self.complex(obj, where)
+            else:
+                raise self.error(where, f"type {kind!r} not supported (QGC writes \"SimpleItem\" or \"ComplexItem\")")
+        self.resolve_jumps()
+        return self.items, self.notes
+
+    def simple(self, obj: dict, where: str, top_level: bool) -> None:
+        if obj.get("type", "SimpleItem") != "SimpleItem":
+            raise self.error(where, f"type {obj.get('type')!r}: a complex item's Items must be SimpleItems")
         for key in ("command", "frame", "params", "autoContinue"):
             if key not in obj:
-                raise _plan_error(source, where, f'missing "{key}"')
+                raise self.error(where, f'missing "{key}"')
         cmd, frame, params = obj["command"], obj["frame"], obj["params"]
         for key, v in (("command", cmd), ("frame", frame)):
             if isinstance(v, bool) or not isinstance(v, int):
-                raise _plan_error(source, f"{where}.{key}", f"{v!r} is not an integer")
+                raise self.error(f"{where}.{key}", f"{v!r} is not an integer")
+        if frame in TERRAIN_FRAMES:
+            raise self.error(f"{where}.frame", f"frame {frame} (terrain altitude) cannot be flown: the vehicle has no "
+                             "terrain data; in QGC set the altitude mode to Relative or AMSL")
         if not isinstance(params, list) or len(params) != 7:
-            raise _plan_error(source, f"{where}.params", "must be a list of 7 numbers (null for unset)")
-        p = [_plan_float(v, source, f"{where}.params[{k}]") for k, v in enumerate(params)]
-        x = _coord_from_file(p[4], frame, f"{source}: {where}", "params[4]")
-        y = _coord_from_file(p[5], frame, f"{source}: {where}", "params[5]")
-        items.append(MissionItem(len(items), frame, cmd, int(len(items) == 0), int(bool(obj["autoContinue"])),
-                                 *(_f32(v) for v in p[:4]), x=x, y=y, z=_f32(p[6]), mission_type=0))
-    return items
+            raise self.error(f"{where}.params", "must be a list of 7 numbers (null for unset)")
+        p = [_plan_float(v, self.source, f"{where}.params[{k}]") for k, v in enumerate(params)]
+        if "AltitudeMode" in obj:
+            self.check_altitude_mode(obj, where, cmd, frame)
+        seq = len(self.items)
+        x = _coord_from_file(p[4], frame, f"{self.source}: {where}", "params[4]")
+        y = _coord_from_file(p[5], frame, f"{self.source}: {where}", "params[5]")
+        self.items.append(MissionItem(seq, frame, cmd, int(seq == 0), int(bool(obj["autoContinue"])),
+                                      *(_f32(v) for v in p[:4]), x=x, y=y, z=_f32(p[6]), mission_type=0))
+        if top_level:
+            jid = obj.get("doJumpId")
+            if isinstance(jid, int) and not isinstance(jid, bool):
+                self.jump_ids.setdefault(jid, seq)
+            if cmd == Cmd.DO_JUMP:
+                self.jumps.append((seq, where))
+
+    def check_altitude_mode(self, obj: dict, where: str, cmd: int, frame: int) -> None:
+        mode = obj["AltitudeMode"]
+        if isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode <= 5:
+            raise self.error(f"{where}.AltitudeMode", f"{mode!r} is not a QGC altitude mode (0..5)")
+        if mode == ALT_MODE_CALC_ABOVE_TERRAIN:
+            raise self.error(f"{where}.AltitudeMode", "altitude mode 3 (calculated above terrain) needs terrain data, "
+                             "which quadgp does not have; in QGC set the altitude mode to Relative or AMSL")
+        if mode == ALT_MODE_TERRAIN_FRAME:
+            raise self.error(f"{where}.AltitudeMode", "altitude mode 4 (terrain frame, MAV_FRAME_GLOBAL_TERRAIN_ALT) "
+                             "needs terrain data, which quadgp does not have; use Relative or AMSL")
+        if cmd in POSITIONAL_CMDS and frame != Frame.MISSION:
+            want = {ALT_MODE_RELATIVE: RELATIVE_ALT_FRAMES, ALT_MODE_AMSL: AMSL_FRAMES}.get(mode)
+            if want is not None and frame not in want:
+                raise self.error(where, f"AltitudeMode {mode} ({'relative' if mode == ALT_MODE_RELATIVE else 'AMSL'}) "
+                                 f"but frame {frame}: they must agree ({'3/6' if mode == ALT_MODE_RELATIVE else '0/5'})")
+
+    def complex(self, obj: dict, where: str) -> None:
+        ctype = obj.get("complexItemType")
+        name = f"{where} ({ctype})"
+        if ctype not in _COMPLEX_VERSIONS:
+            why = ("fixed-wing/VTOL landing patterns are not for a multicopter"
+                   if ctype in ("fwLandingPattern", "vtolLandingPattern") else "unknown complex item type")
+            raise self.error(name, f"complexItemType {ctype!r}: {why} (quadgp flattens survey, CorridorScan and StructureScan)")
+        version = obj.get("version")
+        if version not in _COMPLEX_VERSIONS[ctype]:
+            old = ctype == "survey" and version in (2, 3)
+            raise self.error(name, f"{ctype} version {version!r} not supported (QGC's current reader takes "
+                             f"{' or '.join(map(str, _COMPLEX_VERSIONS[ctype]))})"
+                             + ("; this old survey stores no items: open and save it again in QGC" if old else ""))
+        if ctype == "StructureScan":
+            first = len(self.items)
+            for k, it in enumerate(structure_scan_items(obj, self.source, name)):
+                self.items.append(replace(it, seq=first + k, current=int(first + k == 0)))
+            self.notes.append(f"{name}: regenerated {len(self.items) - first} items from the structure polygon as QGC does")
+            return
+        inner = obj.get("TransectStyleComplexItem")
+        if not isinstance(inner, dict):
+            raise self.error(name, 'missing the "TransectStyleComplexItem" object')
+        if inner.get("version", 1) not in (1, 2):
+            raise self.error(f"{name}.TransectStyleComplexItem.version", f"{inner.get('version')!r} not supported (expected 2)")
+        raw = inner.get("Items")
+        if not isinstance(raw, list):
+            raise self.error(f"{name}.TransectStyleComplexItem.Items", "missing: QGC stores the items it uploads here")
+        if not raw:
+            raise self.error(f"{name}.TransectStyleComplexItem.Items", f"the {ctype} is empty (no items): "
+                             "draw its area in QGC so that it has transects, or remove it")
+        for k, sub in enumerate(raw):
+            sub_where = f"{name}.TransectStyleComplexItem.Items[{k}]"
+            if not isinstance(sub, dict):
+                raise self.error(sub_where, "must be an object")
+            self.simple(sub, sub_where, top_level=False)
+
+    def resolve_jumps(self) -> None:
+        """QGC's DO_JUMP param1 names the target's doJumpId; on the wire it is the target's seq."""
+        for seq, where in self.jumps:
+            it = self.items[seq]
+            jid = it.param1
+            if not (math.isfinite(jid) and float(jid).is_integer() and int(jid) in self.jump_ids):
+                raise self.error(f"{where}.params[0]", f"DO_JUMP target doJumpId {jid} is not the doJumpId of a "
+                                 "SimpleItem in this mission")
+            self.items[seq] = replace(it, param1=float(self.jump_ids[int(jid)]))
+
+
+def _plan_number(obj: dict, key: str, source: str, where: str) -> float:
+    v = obj.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise _plan_error(source, f"{where}.{key}", f"{v!r}: must be a number")
+    return float(v)
+
+
+def _offset_polygon(en: list[tuple[float, float]], distance: float) -> list[tuple[float, float]]:
+    """QGC's QGCMapPolygon::offset in its tangent plane (x east, y north): every edge moved by
+    ``distance`` to its left (outwards for QGC's clockwise polygons), new vertex i where the moved
+    edges i-1 and i meet."""
+    n = len(en)
+    edges = []
+    for i in range(n):
+        (x1, y1), (x2, y2) = en[i], en[(i + 1) % n]
+        dx, dy = x2 - x1, y2 - y1
+        length = math.hypot(dx, dy)
+        if length == 0.0:
+            raise ValueError(f"vertices {i} and {(i + 1) % n} coincide")
+        ox, oy = -dy / length * distance, dx / length * distance
+        edges.append(((x1 + ox, y1 + oy), (x2 + ox, y2 + oy)))
+    out = []
+    for i in range(n):
+        (p1, p2), (q1, q2) = edges[i - 1], edges[i]
+        d1 = (p2[0] - p1[0], p2[1] - p1[1])
+        d2 = (q2[0] - q1[0], q2[1] - q1[1])
+        den = d1[0] * d2[1] - d1[1] * d2[0]
+        if abs(den) < 1e-12:
+            raise ValueError(f"edges {i - 1 if i else n - 1} and {i} are parallel: no vertex")
+        t = ((q1[0] - p1[0]) * d2[1] - (q1[1] - p1[1]) * d2[0]) / den
+        out.append((p1[0] + t * d1[0], p1[1] + t * d1[1]))
+    return out
+
+
+def structure_scan_items(obj: dict, source: str = "<text>", where: str = "StructureScan") -> list[MissionItem]:
+    """The items QGC uploads for a StructureScan complex item (QGC stores none in the plan: it
+    regenerates them from the structure polygon, StructureScanComplexItem::appendMissionItems):
+    the flight polygon is the structure polygon offset outwards by CameraCalc.DistanceToSurface;
+    an entrance waypoint at its vertex 0 (EntranceAltitude), DO_SET_ROI_WPNEXT_OFFSET (gimbal
+    pitch, yaw offset 90 deg), then per layer the polygon's vertices and back to the first (the
+    camera triggering every AdjustedFootprintSide metres from the first vertex on), the trigger
+    stopped; DO_SET_ROI_NONE and the exit waypoint at the entrance. Layers as QGC recomputes them
+    on load: ceil((StructureHeight - ScanBottomAlt) / AdjustedFootprintFrontal), at least 1.
+    All waypoints are relative to home (frame 3)."""
+    calc = obj.get("CameraCalc")
+    if not isinstance(calc, dict):
+        raise _plan_error(source, where, 'missing the "CameraCalc" object')
+    dist = _plan_number(calc, "DistanceToSurface", source, f"{where}.CameraCalc")
+    frontal = _plan_number(calc, "AdjustedFootprintFrontal", source, f"{where}.CameraCalc")
+    side = _plan_number(calc, "AdjustedFootprintSide", source, f"{where}.CameraCalc")
+    entrance = _plan_number(obj, "EntranceAltitude", source, where)
+    bottom = _plan_number(obj, "ScanBottomAlt", source, where)
+    height = _plan_number(obj, "StructureHeight", source, where)
+    pitch = _plan_number(obj, "GimbalPitch", source, where)
+    from_top = obj.get("StartFromTop")
+    if not isinstance(from_top, bool):
+        raise _plan_error(source, f"{where}.StartFromTop", f"{from_top!r}: must be true or false")
+    if frontal <= 0:
+        raise _plan_error(source, f"{where}.CameraCalc.AdjustedFootprintFrontal", f"{frontal} m: the layer height must be > 0")
+    poly = obj.get("polygon")
+    if not isinstance(poly, list) or len(poly) < 3:
+        raise _plan_error(source, f"{where}.polygon", "the structure scan is empty: it needs a polygon of at least 3 vertices")
+    verts = [_latlon(v, source, f"{where}.polygon[{k}]") for k, v in enumerate(poly)]
+    lat0, lon0 = verts[0][0] / 1e7, verts[0][1] / 1e7
+    en = [tuple(frames.geodetic_to_enu(la / 1e7, lo / 1e7, 0.0, lat0, lon0, 0.0)[:2]) for la, lo in verts]
+    try:
+        flight = _offset_polygon(en, dist)
+    except ValueError as e:
+        raise _plan_error(source, f"{where}.polygon", f"cannot offset the polygon by {dist} m: {e}") from None
+    flight_ll = [frames.enu_to_geodetic((e, n, 0.0), lat0, lon0, 0.0)[:2] for e, n in flight]
+    layers = max(math.ceil(max(height - bottom, 0.0) / frontal), 1)
+    out: list[MissionItem] = []
+
+    def wp(lat, lon, alt):
+        out.append(global_item(len(out), Cmd.NAV_WAYPOINT, lat, lon, alt, params=(0.0, 0.0, 0.0, math.nan),
+                               frame=Frame.GLOBAL_RELATIVE_ALT))
+
+    def cmd(command, p1=0.0, p2=0.0, p3=0.0, p4=0.0, x=0, y=0, z=0.0):
+        out.append(MissionItem(len(out), int(Frame.MISSION), int(command), 0, 1, _f32(p1), _f32(p2), _f32(p3), _f32(p4),
+                               x=int(round(x)), y=int(round(y)), z=_f32(z)))
+    wp(*flight_ll[0], entrance)
+    cmd(Cmd.DO_SET_ROI_WPNEXT_OFFSET, x=pitch, y=0, z=90.0)
+    half = frontal / 2.0
+    alt = height - half if from_top else bottom + half
+    for _ in range(layers):
+        for k in range(len(flight_ll) + 1):
+            wp(*flight_ll[k % len(flight_ll)], alt)
+            if k == 0:
+                cmd(Cmd.DO_SET_CAM_TRIGG_DIST, side, 0.0, 1.0)
+        cmd(Cmd.DO_SET_CAM_TRIGG_DIST, 0.0, 0.0, 0.0)
+        alt += -frontal if from_top else frontal
+    cmd(Cmd.DO_SET_ROI_NONE)
+    wp(*flight_ll[0], entrance)
+    return out
 
 
 def _latlon(v, source: str, where: str) -> tuple[int, int]:
@@ -931,16 +1221,31 @@ def _default_home(mission: Sequence[MissionItem]) -> list[float]:
     return [0.0, 0.0, 0.0]
 
 
+def _plan_simple_item(it: MissionItem) -> dict:
+    """A mission item as QGC's SimpleMissionItem saves it: doJumpId = seq + 1 and a DO_JUMP's
+    param1 naming its target's doJumpId; the altitude keys for items with a global position
+    (AltitudeMode 1 relative for frames 3/6, 2 AMSL for 0/5)."""
+    params = _plan_params(it)
+    if it.command == Cmd.DO_JUMP and math.isfinite(it.param1):
+        params[0] = float(it.param1) + 1
+    obj = {"type": "SimpleItem", "autoContinue": bool(it.autocontinue), "command": int(it.command),
+           "doJumpId": it.seq + 1, "frame": int(it.frame), "params": params}
+    if is_positional(it) and it.frame in GLOBAL_FRAMES:
+        obj["AltitudeMode"] = ALT_MODE_RELATIVE if it.frame in RELATIVE_ALT_FRAMES else ALT_MODE_AMSL
+        obj["Altitude"] = _json_num(float(it.z))
+        obj["AMSLAltAboveTerrain"] = None
+    return obj
+
+
 def format_plan(by_type: dict[int, list[MissionItem]], home: Home | None = None) -> str:
+    """A QGC .plan of these lists, with the keys and versions QGC's reader requires (top level
+    version 1, mission version 2 for PX4 multicopters, geoFence version 2, rallyPoints version 2);
+    plannedHomePosition from ``home`` (else the first global waypoint, altitude 0)."""
     mission = by_type.get(int(MissionType.MISSION), [])
     for t in by_type:
         if t not in (0, 1, 2):
             raise MissionFileError(f"mission type {t} cannot be written to a .plan file")
-    items = []
-    for it in mission:
-        items.append({"type": "SimpleItem", "autoContinue": bool(it.autocontinue), "command": int(it.command),
-                      "doJumpId": it.seq + 1, "frame": int(it.frame), "params": _plan_params(it),
-                      "Altitude": _json_num(float(it.z)), "AltitudeMode": 1, "AMSLAltAboveTerrain": None})
+    items = [_plan_simple_item(it) for it in mission]
     planned_home = [home.lat, home.lon, home.alt] if home else _default_home(mission)
     for it in by_type.get(int(MissionType.RALLY), []):
         if it.frame not in GLOBAL_FRAMES:

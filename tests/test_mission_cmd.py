@@ -127,3 +127,41 @@ def test_check_offline(tmp_path, capsys):
     write_mission(bad, [MissionItem(0, Frame.GLOBAL_RELATIVE_ALT, 31000, 1)])
     assert cli("check", str(bad)) == 1
     assert "MAV_MISSION_UNSUPPORTED" in capsys.readouterr().out
+
+
+def test_survey_plan_passes_check_and_uploads_every_item(vehicle, tmp_path, capsys):
+    """A QGC survey (a ComplexItem of 22 transect waypoints, camera triggers every 30 m): `mission
+    check` passes, and the upload stores the flattened items."""
+    import json
+    from tests.test_mission_files import qgc_survey_plan
+    path = tmp_path / "survey.plan"
+    path.write_text(json.dumps(qgc_survey_plan()))
+    assert cli("check", str(path)) == 0
+    out = capsys.readouterr().out
+    assert "mission: 47 items: ok" in out and "planned home: 47.3977420, 8.5455940, 488 m AMSL" in out
+    assert cli("upload", str(path), "--connect", vehicle.url) == 0
+    stored = vehicle.server.items(0)
+    assert len(stored) == 47 and stored == read_mission(path)
+    assert sum(it.command == Cmd.DO_SET_CAM_TRIGG_DIST for it in stored) == 22
+
+
+def test_wpl_home_line_file_loads(vehicle, tmp_path, capsys):
+    """Line 0 (frame 0, AMSL) is the planned home, as QGC reads it; --wpl-line0 item uploads it
+    too, as MAVProxy does, and the vehicle accepts the frame-0 item."""
+    from tests.test_mission_files import HOME_LINE_WPL
+    path = tmp_path / "mp.waypoints"
+    path.write_text(HOME_LINE_WPL)
+    assert cli("upload", str(path), "--connect", vehicle.url) == 0
+    assert "line 0" in capsys.readouterr().out
+    assert [it.command for it in vehicle.server.items(0)] == [22, 16, 177, 21]
+    assert cli("upload", str(path), "--wpl-line0", "item", "--connect", vehicle.url) == 0
+    stored = vehicle.server.items(0)
+    assert len(stored) == 5 and stored[0].frame == Frame.GLOBAL and stored[0].z == 488.0
+
+
+def test_check_refuses_amsl_below_planned_home(tmp_path, capsys):
+    path = tmp_path / "low.waypoints"
+    path.write_text("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t47.3977420\t8.5455940\t488.0\t1\n"
+                    "1\t0\t0\t16\t0\t0\t0\t0\t47.3980000\t8.5460000\t480.0\t1\n")
+    assert cli("check", str(path)) == 1
+    assert "8.0 m below the planned home" in capsys.readouterr().out

@@ -71,9 +71,17 @@ def _type_option(p: argparse.ArgumentParser, default: str, choices=("mission", "
                    help="which list: auto = what the file type holds (.plan: mission + fence + rally)")
 
 
+def _line0_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--wpl-line0", default="auto", choices=("auto", "home", "item"),
+                   help="QGC WPL files: auto = line 0 is the planned home (not uploaded) when it is a NAV_WAYPOINT in "
+                        "frame 0 with current=1, as QGC and Mission Planner write it; home = always; item = never "
+                        "(upload every line, as MAVProxy's `wp load` does)")
+
+
 def configure_upload(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="mission file: .waypoints / .txt (QGC WPL 110) or .plan (QGC)")
     _type_option(p, "auto", ("auto", "mission", "fence", "rally"))
+    _line0_option(p)
     _link_options(p)
 
 
@@ -81,7 +89,9 @@ def configure_download(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", required=True, help="file to write: .waypoints / .txt or .plan")
     _type_option(p, "auto", ("auto", "mission", "fence", "rally"))
     p.add_argument("--home", type=float, nargs=3, metavar=("LAT", "LON", "ALT"),
-                   help="plannedHomePosition for a .plan (default: the first global waypoint)")
+                   help="planned home (deg, deg, m AMSL): the .plan's plannedHomePosition (default: the vehicle's "
+                        "HOME_POSITION, else the first global waypoint); for a WPL file a home line 0 as QGC and "
+                        "Mission Planner write it (default: none, every line an item as MAVProxy's `wp save` writes)")
     _link_options(p)
 
 
@@ -93,6 +103,7 @@ def configure_clear(p: argparse.ArgumentParser) -> None:
 def configure_check(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="mission file: .waypoints / .txt or .plan")
     _type_option(p, "auto", ("auto", "mission", "fence", "rally"))
+    _line0_option(p)
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -105,16 +116,17 @@ def _is_plan(path: str) -> bool:
     return path.lower().endswith(".plan")
 
 
-def _lists_from_file(path: str, mission_type: str) -> dict[int, list]:
-    """The item lists to upload or check, by type (raises MissionFileError)."""
-    from models.mission import read_mission_file
+def _lists_from_file(path: str, mission_type: str, wpl_line0: str = "auto"):
+    """The item lists to upload or check, by type, and the file (raises MissionFileError)."""
+    from models.mission import read_mission_doc
     if mission_type != "auto":
         t = TYPES[mission_type]
-        return {t: read_mission_file(path, default_type=t).get(t, [])}
-    by_type = read_mission_file(path)
+        doc = read_mission_doc(path, default_type=t, wpl_line0=wpl_line0)
+        return {t: doc.lists.get(t, [])}, doc
+    doc = read_mission_doc(path, wpl_line0=wpl_line0)
     # A .plan always carries geoFence/rallyPoints, usually empty: don't clear the vehicle's
     # fence just because the plan has none (ask for --type fence to do that).
-    return {t: items for t, items in by_type.items() if t == 0 or items}
+    return {t: items for t, items in doc.lists.items() if t == 0 or items}, doc
 
 
 class _Session:
@@ -186,10 +198,12 @@ _NAMES = {v: k for k, v in TYPES.items()}
 def run_upload(args: argparse.Namespace) -> int:
     from models.mission import MissionFileError, result_words
     try:
-        lists = _lists_from_file(args.file, args.mission_type)
+        lists, doc = _lists_from_file(args.file, args.mission_type, args.wpl_line0)
     except MissionFileError as e:
         _err(str(e))
         return 2
+    for note in doc.notes:
+        print(f"note: {note}")
 
     def body(s: _Session) -> int:
         for t, items in lists.items():
@@ -218,11 +232,29 @@ def run_download(args: argparse.Namespace) -> int:
             got = s.client.download(t)
             print(f"download {_NAMES[t]}: {len(got)} items from vehicle {args.sysid}/{args.compid}")
             items += got
-        home = Home(*args.home) if args.home else None
+        if args.home:
+            home = Home(*args.home)
+        else:   # a .plan needs its plannedHomePosition; a WPL file gets a home line only when asked
+            home = _vehicle_home(s, args) if _is_plan(args.output) else None
         write_mission(args.output, items, home=home)
         print(f"wrote {args.output}")
         return 0
     return _with_session(args, body)
+
+
+def _vehicle_home(s: _Session, args: argparse.Namespace, timeout: float = 2.0):
+    """The vehicle's HOME_POSITION (asked for with REQUEST_MESSAGE), or None if it sends none."""
+    from models.mission import Home
+    from models.px4 import MSG_ID_HOME_POSITION, Cmd
+    s.conn.mav.command_long_send(args.sysid, args.compid, Cmd.REQUEST_MESSAGE, 0, MSG_ID_HOME_POSITION,
+                                 0, 0, 0, 0, 0, 0)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = s.conn.recv_match(type="HOME_POSITION", blocking=True, timeout=0.2)
+        if m is not None and m.get_srcSystem() == args.sysid:
+            return Home(m.latitude / 1e7, m.longitude / 1e7, m.altitude / 1000.0)
+    _err(f"the vehicle sent no HOME_POSITION within {timeout:g} s: the planned home is a guess (use --home)")
+    return None
 
 
 def run_clear(args: argparse.Namespace) -> int:
@@ -237,15 +269,33 @@ def run_clear(args: argparse.Namespace) -> int:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from models.mission import MissionFileError, check_items
+    from models.mission import MissionFileError, check_items, item_position_enu
     try:
-        lists = _lists_from_file(args.file, args.mission_type)
+        lists, doc = _lists_from_file(args.file, args.mission_type, args.wpl_line0)
     except MissionFileError as e:
         _err(str(e))
         return 2
+    for note in doc.notes:
+        print(f"note: {note}")
+    if doc.home is not None:
+        print(f"planned home: {doc.home.lat:.7f}, {doc.home.lon:.7f}, {doc.home.alt:g} m AMSL")
     ok = True
     for t, items in lists.items():
         bad = check_items(items, t)
+        if bad is None and t == 0 and doc.home is not None:
+            bad = _below_planned_home(items, doc.home, item_position_enu)
         print(f"{_NAMES[t]}: {len(items)} items: " + ("ok" if bad is None else f"would be rejected: {bad}"))
         ok = ok and bad is None
     return 0 if ok else 1
+
+
+def _below_planned_home(items, home, item_position_enu) -> str | None:
+    """AMSL items can only be checked against a home: the file's planned home."""
+    from models.mission import AMSL_FRAMES, FLY_TO_CMDS
+    from models.px4 import Cmd
+    for it in items:
+        if it.frame in AMSL_FRAMES and it.command in FLY_TO_CMDS and it.command != Cmd.NAV_LAND:
+            up = item_position_enu(it, home)[2]
+            if up < 0:
+                return f"item {it.seq}: altitude {it.z:g} m AMSL is {-up:.1f} m below the planned home ({home.alt:g} m AMSL)"
+    return None
