@@ -902,7 +902,7 @@ def _plan_home(raw, source: str) -> Home | None:
 # QGC's altitude modes (QGroundControlQmlGlobal::AltMode) on SimpleItems
 ALT_MODE_MIXED, ALT_MODE_RELATIVE, ALT_MODE_AMSL, ALT_MODE_CALC_ABOVE_TERRAIN, ALT_MODE_TERRAIN_FRAME, ALT_MODE_NONE = range(6)
 # Complex item types and the versions of them QGC's current reader takes (and that store items)
-_COMPLEX_VERSIONS = {"survey": (4, 5), "CorridorScan": (3,), "StructureScan": (3,)}
+_COMPLEX_VERSIONS = {"survey": (4, 5), "CorridorScan": (2,), "StructureScan": (3,)}
 
 
 class _PlanItems:

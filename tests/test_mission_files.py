@@ -518,3 +518,21 @@ def test_command_classes_partition_the_accepted_set():
         amsl = item_position_enu(_nav(cmd, frame=Frame.GLOBAL, z=HOME.alt + 10.0), HOME)
         np.testing.assert_allclose(rel, amsl, atol=1e-9)
         assert rel[2] == pytest.approx(10.0)
+
+
+def test_corridor_scan_is_flattened_from_its_items(tmp_path):
+    corridor, _ = qgc_survey(2, n_transects=3)
+    corridor.update({"complexItemType": "CorridorScan", "version": 2, "CorridorWidth": 30, "EntryPoint": 0,
+                     "polyline": corridor.pop("polygon")[:2]})
+    for key in ("angle", "entryLocation", "flyAlternateTransects", "splitConcavePolygons"):
+        corridor.pop(key)
+    lat0, lon0, _ = PLAN_HOME
+    path = tmp_path / "corridor.plan"
+    path.write_text(json.dumps(_plan_with(qgc_simple(1, 22, 3, [0, 0, 0, None, lat0, lon0, 15.0], altitude_mode=1), corridor)))
+    items = read_mission(path)
+    assert len(items) == 1 + 12 and sum(it.command == Cmd.NAV_WAYPOINT for it in items) == 6
+    assert check_items(items, 0) is None
+    corridor["version"] = 3
+    path.write_text(json.dumps(_plan_with(corridor)))
+    with pytest.raises(MissionFileError, match=r"mission.items\[0\] \(CorridorScan\): CorridorScan version 3"):
+        read_mission(path)
