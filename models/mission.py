@@ -3,8 +3,11 @@
 Shared by the vehicle (sitl/mission_protocol.py), the companion (offboard/) and the tools.
 
 `MissionItem` mirrors MISSION_ITEM_INT: x, y are degE7 ints for global frames and metres (NED,
-as on the wire) for local frames. Files: QGC WPL 110 (`.waypoints`, `.txt`, one item per line)
-and QGC `.plan` JSON (mission, geoFence, rallyPoints). Nothing here needs a socket.
+as on the wire) for local frames. The command set is PX4's for a multicopter (NAV_CMDS flown,
+PAYLOAD_CMDS / INERT_CMDS passed on, REFUSED_CMDS with reasons; check_item / check_items say what
+the vehicle stores). Files: QGC WPL 110 (`.waypoints`, `.txt`, one item per line, an optional
+home line 0) and QGC `.plan` JSON (mission with complex items flattened as QGC uploads them,
+geoFence, rallyPoints; read_mission_doc). Nothing here needs a socket.
 
 The mission-frame boundary: items speak NED metres, lat/lon and headings clockwise from north;
 quadgp inside speaks ENU and yaw anticlockwise from east. The conversion happens here and only
@@ -348,8 +351,9 @@ def _check_nav_delay_time(item: MissionItem) -> Rejection | None:
     if item.command != Cmd.NAV_DELAY or item.param1 != -1:
         return None
     for k, (v, hi, name) in enumerate(((item.param2, 23, "hour"), (item.param3, 59, "minute"), (item.param4, 59, "second"))):
-        if not (_integer(v) and 0 <= v <= hi):
-            return Rejection(MissionResult(MissionResult.INVALID_PARAM2 + k), f"item {item.seq}: NAV_DELAY {name} {v} must be 0..{hi}")
+        if not (_integer(v) and (v == -1 or 0 <= v <= hi)):
+            return Rejection(MissionResult(MissionResult.INVALID_PARAM2 + k),
+                             f"item {item.seq}: NAV_DELAY {name} {v} must be 0..{hi} (or -1: any)")
     return None
 
 
