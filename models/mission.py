@@ -149,11 +149,11 @@ MISSION_CMDS = NAV_CMDS | PASSED_ON_CMDS
 # Refused, with the reason the STATUSTEXT carries. PX4 refuses 82 (not in its parser); the VTOL
 # items a multicopter cannot fly; DO_SET_HOME because quadgp's local frame is fixed at home.
 REFUSED_CMDS: dict[int, str] = {
-    Cmd.NAV_SPLINE_WAYPOINT: "spline waypoints are not supported (PX4 refuses command 82): use NAV_WAYPOINT (16)",
+    Cmd.NAV_SPLINE_WAYPOINT: "spline waypoints not supported (PX4 refuses command 82): use NAV_WAYPOINT (16)",
     Cmd.NAV_VTOL_TAKEOFF: "VTOL take-off on a multicopter: use NAV_TAKEOFF (22)",
     Cmd.NAV_VTOL_LAND: "VTOL landing on a multicopter: use NAV_LAND (21)",
     Cmd.DO_VTOL_TRANSITION: "VTOL transition on a multicopter: it has no fixed-wing mode",
-    Cmd.DO_SET_HOME: "DO_SET_HOME in a mission is not supported: quadgp's local frame stays at the home it armed at",
+    Cmd.DO_SET_HOME: "DO_SET_HOME not supported in a mission: quadgp's local frame stays at the home it armed at",
 }
 
 MAV_ROI_NONE, MAV_ROI_WPNEXT, MAV_ROI_WPINDEX, MAV_ROI_LOCATION, MAV_ROI_TARGET = 0, 1, 2, 3, 4   # MAV_ROI
@@ -363,7 +363,7 @@ def _check_mission_params(item: MissionItem) -> Rejection | None:
         v = item.params[k - 1]
         if not ok(v):
             return Rejection(MissionResult(MissionResult.INVALID_PARAM1 + k - 1),
-                             f"item {item.seq}: {cmd_name(c)} param{k} = {v}: {what}")
+                             f"item {item.seq}: {what} (param{k} = {v}, {cmd_name(c)})")
     bad = _check_nav_delay_time(item)
     if bad:
         return bad
@@ -374,8 +374,9 @@ def _check_mission_params(item: MissionItem) -> Rejection | None:
         mode = item.param1
         want = (MAV_ROI_LOCATION, MAV_ROI_NONE) if is_positional(item) else (MAV_ROI_NONE,)
         if not (_finite(mode) and mode in want):
-            return Rejection(MissionResult.INVALID_PARAM1, f"item {item.seq}: {cmd_name(c)} ROI mode {mode} not supported "
-                             f"(use {' or '.join(str(w) for w in want)}; or DO_SET_ROI_LOCATION 195 / DO_SET_ROI_NONE 197)")
+            return Rejection(MissionResult.INVALID_PARAM1, f"item {item.seq}: ROI mode {mode} not supported for "
+                             f"{cmd_name(c)} (use {' or '.join(str(w) for w in want)}; or DO_SET_ROI_LOCATION 195 / "
+                             "DO_SET_ROI_NONE 197)")
     if is_positional(item) and c != Cmd.NAV_LAND:
         if not _finite(item.z) or abs(item.z) > MAX_ALTITUDE:
             return Rejection(MissionResult.INVALID_PARAM7, f"item {item.seq}: altitude {item.z} m not finite or too large")
@@ -402,18 +403,18 @@ def _check_mission_frame(item: MissionItem) -> Rejection | None:
     """Mission items: the frame against the command, as PX4's parser pairs them."""
     c, f = item.command, item.frame
     if f in TERRAIN_FRAMES:
-        return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: frame {f} (terrain altitude) not supported: "
-                         "the vehicle has no terrain data; use frame 3/6 (relative to home) or 0/5 (AMSL)")
+        return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: frame {f}: no terrain data (terrain "
+                         "altitude frames are not supported); use frame 3/6 (relative to home) or 0/5 (AMSL)")
     if c in (Cmd.DO_SET_ROI, Cmd.NAV_ROI) and f == Frame.MISSION:
         return None
     if c in POSITIONAL_CMDS:
         if f not in MISSION_POSITION_FRAMES:
-            return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: {cmd_name(c)} in frame {f} not supported "
-                             f"(use {sorted(int(x) for x in MISSION_POSITION_FRAMES)})")
+            return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: frame {f} not supported for "
+                             f"{cmd_name(c)} (use {sorted(int(x) for x in MISSION_POSITION_FRAMES)})")
         return _check_position(item)
     if f != Frame.MISSION:
-        return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: {cmd_name(c)} has no position and needs "
-                         f"MAV_FRAME_MISSION (2), got frame {f}")
+        return Rejection(MissionResult.UNSUPPORTED_FRAME, f"item {item.seq}: frame {f} not supported: {cmd_name(c)} "
+                         "has no position and needs MAV_FRAME_MISSION (2)")
     return None
 
 
@@ -432,12 +433,13 @@ def check_item(item: MissionItem, mission_type: int | None = None) -> Rejection 
         if mtype == MissionType.MISSION and item.command in REFUSED_CMDS:
             why = REFUSED_CMDS[item.command]
         elif mtype == MissionType.MISSION and item.command in FENCE_CMDS | RALLY_CMDS:
-            why = "a fence/rally command belongs in a fence (1) or rally (2) upload"
+            why = f"fence/rally command {int(item.command)} in a mission upload: it belongs in a fence (1) or rally (2) upload"
         elif mtype == MissionType.MISSION:
-            why = "not a mission command PX4 accepts for a multicopter (see docs/missions.md)"
+            why = (f"unknown command {int(item.command)}: not a mission command PX4 accepts for a multicopter "
+                   "(see docs/missions.md)")
         else:
-            why = f"not supported in mission type {mtype}"
-        return Rejection(MissionResult.UNSUPPORTED, f"item {item.seq}: {cmd_name(item.command)}: {why}")
+            why = f"command {int(item.command)} not supported in mission type {mtype}"
+        return Rejection(MissionResult.UNSUPPORTED, f"item {item.seq}: {why} [{cmd_name(item.command)}]")
     if item.autocontinue not in (0, 1):
         return Rejection(MissionResult.INVALID, f"item {item.seq}: autocontinue must be 0 or 1")
     if mtype == MissionType.MISSION:

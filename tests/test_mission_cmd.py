@@ -165,3 +165,20 @@ def test_check_refuses_amsl_below_planned_home(tmp_path, capsys):
                     "1\t0\t0\t16\t0\t0\t0\t0\t47.3980000\t8.5460000\t480.0\t1\n")
     assert cli("check", str(path)) == 1
     assert "8.0 m below the planned home" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("bad_item, words", [
+    (global_item(1, Cmd.NAV_SPLINE_WAYPOINT, 47.398, 8.546, 12.0), "spline waypoints not supported"),
+    (global_item(1, Cmd.NAV_WAYPOINT, 47.398, 8.546, 12.0, frame=10), "frame 10: no terrain data"),
+    (MissionItem(1, Frame.MISSION, Cmd.DO_JUMP, param1=1, param2=1), "DO_JUMP jumps to itself"),
+])
+def test_px4_refusals_reach_the_user_and_keep_the_mission(vehicle, tmp_path, capsys, bad_item, words):
+    good, bad = tmp_path / "good.waypoints", tmp_path / "bad.waypoints"
+    write_mission(good, MISSION)
+    assert cli("upload", str(good), "--connect", vehicle.url) == 0
+    write_mission(bad, [MISSION[0], bad_item])
+    capsys.readouterr()
+    assert cli("upload", str(bad), "--connect", vehicle.url) == 1
+    err = capsys.readouterr().err
+    assert f"vehicle says: Mission: item 1: {words}" in err, err    # the reason fits the 50-character STATUSTEXT
+    assert vehicle.server.items(0) == MISSION

@@ -470,13 +470,13 @@ def test_px4_mission_commands_are_accepted(item):
 
 
 @pytest.mark.parametrize("item, result, words", [
-    (_nav(Cmd.NAV_SPLINE_WAYPOINT), MissionResult.UNSUPPORTED, "spline waypoints are not supported"),
+    (_nav(Cmd.NAV_SPLINE_WAYPOINT), MissionResult.UNSUPPORTED, "spline waypoints not supported"),
     (MissionItem(0, Frame.MISSION, 31000), MissionResult.UNSUPPORTED, "not a mission command PX4 accepts"),
     (_nav(Cmd.NAV_VTOL_TAKEOFF), MissionResult.UNSUPPORTED, "VTOL"),
     (MissionItem(0, Frame.MISSION, Cmd.DO_SET_HOME, param1=1), MissionResult.UNSUPPORTED, "DO_SET_HOME"),
     (_nav(Cmd.NAV_WAYPOINT, frame=10), MissionResult.UNSUPPORTED_FRAME, "no terrain data"),
     (_nav(Cmd.NAV_WAYPOINT, frame=11), MissionResult.UNSUPPORTED_FRAME, "no terrain data"),
-    (_nav(Cmd.NAV_WAYPOINT, frame=Frame.MISSION), MissionResult.UNSUPPORTED_FRAME, "NAV_WAYPOINT (16) in frame 2"),
+    (_nav(Cmd.NAV_WAYPOINT, frame=Frame.MISSION), MissionResult.UNSUPPORTED_FRAME, "frame 2 not supported for NAV_WAYPOINT (16)"),
     (_nav(Cmd.IMAGE_START_CAPTURE), MissionResult.UNSUPPORTED_FRAME, "needs MAV_FRAME_MISSION"),
     (_nav(Cmd.NAV_LOITER_TURNS, param1=0.0), MissionResult.INVALID_PARAM1, "turns"),
     (_nav(Cmd.NAV_WAYPOINT, param2=-1.0), MissionResult.INVALID_PARAM2, "acceptance radius"),
@@ -490,7 +490,7 @@ def test_px4_mission_commands_are_accepted(item):
     (MissionItem(0, Frame.MISSION, Cmd.DO_SET_SERVO, param1=0, param2=1500), MissionResult.INVALID_PARAM1, "servo"),
     (MissionItem(0, Frame.MISSION, Cmd.DO_SET_CAM_TRIGG_DIST, param1=-3.0), MissionResult.INVALID_PARAM1, "trigger distance"),
     (_nav(Cmd.NAV_LOITER_TO_ALT, z=math.nan), MissionResult.INVALID_PARAM7, "altitude"),
-    (MissionItem(0, Frame.MISSION, Cmd.NAV_FENCE_CIRCLE_INCLUSION, param1=5), MissionResult.UNSUPPORTED, "fence (1)"),
+    (MissionItem(0, Frame.MISSION, Cmd.NAV_FENCE_CIRCLE_INCLUSION, param1=5), MissionResult.UNSUPPORTED, "fence/rally command 5003 in a mission upload"),
 ], ids=lambda v: str(v)[:40])
 def test_px4_refusals_carry_a_reason(item, result, words):
     bad = check_item(item)
