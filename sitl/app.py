@@ -185,6 +185,14 @@ def landed_state(v: Vehicle) -> LandedState:
 
 
 # -- the process ------------------------------------------------------------------------------
+def send_passed_on(gcs: Endpoint, passed_on: list) -> None:
+    """Payload mission items: the COMMAND_LONG their component (camera, gimbal, ...) would get,
+    on the ground-station link, as PX4 forwards them."""
+    for c in passed_on:
+        gcs.send(gcs.mav.command_long_encode(wire.SYSID, c.target_component, c.command, 0, *c.params))
+    passed_on.clear()
+
+
 class Sitl:
     def __init__(self, args, cfg: Config):
         self.args, self.cfg = args, cfg
@@ -387,6 +395,7 @@ class Sitl:
             for ep in self.links:
                 self.telemetry.send(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT, snap)
         reached.clear()
+        send_passed_on(self.gcs, v.nav.passed_on)
 
     def _log(self, text: str) -> None:
         if not self.quiet:

@@ -23,7 +23,7 @@ from typing import Protocol
 import numpy as np
 
 from models import frames
-from models.mission import Home, item_position_enu, item_yaw
+from models.mission import FLY_TO_CMDS, INERT_CMDS, PASSED_ON_CMDS, Home, item_position_enu, item_yaw, roi_kind
 from models.px4 import Cmd, Severity
 
 from .position_controller import Limits, Target
@@ -33,7 +33,7 @@ ALT_ACC_RAD = 0.8               # m, PX4 NAV_MC_ALT_RAD: vertical acceptance of 
 YAW_ACC_RAD = math.radians(12)  # PX4 MIS_YAW_ERR: a waypoint's heading counts as reached within this
 TURN_DONE = math.radians(3)     # CONDITION_YAW: the turn is done within this of the goal
 DEFAULT_YAW_RATE = 45.0         # deg/s, PX4 MPC_YAWRAUTO_MAX: CONDITION_YAW with param2 = 0
-LOITER_LAT_ACC = 2.0            # m/s^2: LOITER_TURNS circles at min(cruise, sqrt(this * radius))
+LOITER_LAT_ACC = 1.0            # m/s^2: LOITER_TURNS circles at min(cruise, sqrt(this * radius))
 MAX_JUMP_CHAIN = 10             # PX4 _max_jump_iteration: DO_JUMPs followed in a row in one tick
 
 # MAV_COMPONENT ids payload commands are addressed to (common.xml)
@@ -126,7 +126,7 @@ def start(nav: Nav, item) -> None:
     run.started_us = nav.flight.t_us
     run.phase = ""
     run.turn = ()
-    pos = item_position_enu(item, nav.home) if int(item.command) in POSITIONAL else None
+    pos = item_position_enu(item, nav.home) if int(item.command) in FLY_TO_CMDS else None
     if pos is not None:
         pos = np.where(np.isnan(pos), here, pos)
     run.target = pos
@@ -209,7 +209,7 @@ def loiter_to_alt(nav: Nav, item, lim: Limits):
 
 def loiter_turns(nav: Nav, item, lim: Limits):
     """LOITER_TURNS: param1 turns about the point at radius |param3| (> 0 clockwise seen from above,
-    as MAVLink says), entered where the vehicle meets the circle, at min(cruise, sqrt(2 m/s^2 r))."""
+    as MAVLink says), entered where the vehicle meets the circle, at min(cruise, sqrt(1 m/s^2 r))."""
     run, f, p = nav.run, nav.flight, nav.flight.meas.p
     c, r = run.target, abs(float(item.param3))
     turns = max(float(item.param1), 0.0)
@@ -357,9 +357,10 @@ def do_jump(nav: Nav, item, lim: Limits):
 
 
 def roi(nav: Nav, item, lim: Limits):
-    """DO_SET_ROI_LOCATION / DO_SET_ROI_NONE: face the point from now on / stop; passed on to the
-    gimbal as well (PX4's gimbal manager points at it)."""
-    nav.run.roi = None if int(item.command) == Cmd.DO_SET_ROI_NONE else item_position_enu(item, nav.home)
+    """DO_SET_ROI_LOCATION / DO_SET_ROI_NONE (and the deprecated DO_SET_ROI / NAV_ROI, by their
+    ROI mode): face the point from now on / stop; passed on to the gimbal as well (PX4's gimbal
+    manager points at it)."""
+    nav.run.roi = item_position_enu(item, nav.home) if roi_kind(item) == "location" else None
     return pass_on(nav, item, lim)
 
 
@@ -388,14 +389,30 @@ HANDLERS = {
     Cmd.NAV_TAKEOFF: takeoff, Cmd.NAV_LAND: land, Cmd.NAV_RETURN_TO_LAUNCH: return_to_launch,
     Cmd.NAV_DELAY: wait, Cmd.CONDITION_DELAY: wait, Cmd.CONDITION_YAW: condition_yaw,
     Cmd.DO_CHANGE_SPEED: change_speed, Cmd.DO_JUMP: do_jump,
-    Cmd.DO_SET_ROI_LOCATION: roi, Cmd.DO_SET_ROI_NONE: roi,
+    Cmd.DO_SET_ROI_LOCATION: roi, Cmd.DO_SET_ROI_NONE: roi, Cmd.DO_SET_ROI: roi, Cmd.NAV_ROI: roi,
 }
-POSITIONAL = frozenset({Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME, Cmd.NAV_LOITER_UNLIM, Cmd.NAV_LOITER_TURNS,
-                        Cmd.NAV_LOITER_TO_ALT, Cmd.NAV_TAKEOFF, Cmd.NAV_LAND})
+
+
+def inert(nav: Nav, item, lim: Limits):
+    """A marker PX4 stores that changes nothing quadgp flies (DO_LAND_START, ...): said, not dropped."""
+    seq = nav.current_seq
+    nav.flight.event(Severity.INFO, f"Mission {seq}: {command_name(item.command)}: no effect")
+    nav.advance(seq)
+    return nav.after_instant(lim)
+
+
+def unsupported(nav: Nav, item, lim: Limits):
+    seq = nav.current_seq
+    nav.flight.event(Severity.WARNING, f"Mission item {seq}: command {int(item.command)} not supported, skipped")
+    nav.advance(seq)
+    return nav.after_instant(lim)
 
 
 def fly(nav: Nav, item, lim: Limits):
-    """(target, limits) for the current item this tick, or None: it finished, go on to the next.
-    Every stored item that is not navigation is a payload item (the vehicle stores only what it
-    accepts), so it is passed on."""
-    return HANDLERS.get(int(item.command), pass_on)(nav, item, lim)
+    """(target, limits) for the current item this tick, or None: it finished, go on to the next."""
+    cmd = int(item.command)
+    if cmd in HANDLERS:
+        return HANDLERS[cmd](nav, item, lim)
+    if cmd in INERT_CMDS:
+        return inert(nav, item, lim)
+    return (pass_on if cmd in PASSED_ON_CMDS else unsupported)(nav, item, lim)

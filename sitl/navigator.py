@@ -9,21 +9,22 @@ Internal ENU/FLU, simulated time in us.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from models import px4
+from models.mission import Home
 from models.px4 import Cmd
-from models.mission import Home, item_position_enu, item_yaw
 
+from . import mission_items
 from .link import mavlink as mav
+from .mission_items import MissionRun, PassedOn
 from .parameters import ParameterStore
 from .position_controller import Limits, Target
 from .sensors import Measurement
 
-TAKEOFF_DONE_M = 0.15           # within this of the take-off altitude: take-off complete
+TAKEOFF_DONE_M = mission_items.TAKEOFF_DONE_M
 LAND_SPEED_NEAR_GROUND = 0.5    # m/s in the last metre
 
 
@@ -43,18 +44,6 @@ class Flight(Protocol):
     def enter(self, mode: px4.Mode, quiet: bool = False) -> None: ...
 
 
-@dataclass
-class MissionRun:
-    """Progress through the stored mission (the current item index lives in the MissionServer)."""
-    started: bool = False
-    complete: bool = False
-    item_seq: int = -1                 # the item the fields below belong to
-    target: np.ndarray | None = None
-    reached_at_us: int | None = None   # position reached (hold timers run from here)
-    phase: str = ""                    # "takeoff" (implicit, from the ground), "approach", "descend", ...
-    cruise: float | None = None        # DO_CHANGE_SPEED override, m/s
-
-
 class Navigator:
     def __init__(self, flight: Flight, store: ParameterStore, missions, home: Home):
         self.flight = flight
@@ -67,9 +56,17 @@ class Navigator:
         self.rtl_phase = ""
         self.run = MissionRun()
         self.reached: list[int] = []     # mission items reached since the app last looked
+        self.passed_on: list[PassedOn] = []   # payload items for the app to send on (COMMAND_LONG)
 
     def _p(self, name: str) -> float:
         return self.store[name]
+
+    def param(self, name: str) -> float:
+        return self.store[name]
+
+    @property
+    def current_seq(self) -> int:
+        return self.missions.current_seq
 
     def _limits(self, xy: float | None = None) -> Limits:
         vmax = self._p("MPC_XY_VEL_MAX")
@@ -98,8 +95,7 @@ class Navigator:
         elif mode == px4.LAND:
             self.mode_target = here
         elif mode == px4.RTL:
-            self.rtl_phase = "climb"
-            self.mode_target = here
+            self.start_rtl()
         elif mode == px4.MISSION:
             if self.run.complete:
                 self.missions.set_current(0)
@@ -135,6 +131,16 @@ class Navigator:
         if mode == px4.MISSION:
             return self._mission()
         return None, self._limits()
+
+    def start_rtl(self) -> None:
+        self.rtl_phase = "climb"
+        self.mode_target = self.flight.here()
+
+    def descend(self, over: Target) -> tuple[Target | None, Limits]:
+        return self._descend(over)
+
+    def rtl(self) -> tuple[Target | None, Limits]:
+        return self._rtl()
 
     def _descend(self, over: Target) -> tuple[Target | None, Limits]:
         """Descend at MPC_LAND_SPEED over a point; idle once landed."""
@@ -185,11 +191,11 @@ class Navigator:
         items = self.mission_items
         run, f = self.run, self.flight
         run.started = True
-        lim_cruise = self._limits(run.cruise or self._p("MPC_XY_CRUISE"))
+        lim = self._limits(run.cruise or self._p("MPC_XY_CRUISE"))
+        lim = Limits(lim.xy, min(run.climb or lim.up, self._p("MPC_Z_VEL_MAX_UP")),
+                     min(run.descent or lim.down, self._p("MPC_Z_VEL_MAX_DN")))
         if run.complete:
-            if f.landed:
-                return None, lim_cruise
-            return self.hold, lim_cruise
+            return (None if f.landed else self.hold), lim
         # take off first when started on the ground and the current item is not a take-off
         if f.landed and not f.took_off and run.phase != "takeoff":
             cur = items[self.missions.current_seq] if self.missions.current_seq < len(items) else None
@@ -201,111 +207,49 @@ class Navigator:
             if abs(f.meas.p[2] - run.target[2]) < TAKEOFF_DONE_M * 2:
                 run.phase = ""
                 run.item_seq = -1
+                self.hold = Target(run.target, f.here().yaw)
             else:
-                lim = Limits(lim_cruise.xy, min(lim_cruise.up, self._p("MPC_TKO_SPEED")), lim_cruise.down)
+                lim = Limits(lim.xy, min(lim.up, self._p("MPC_TKO_SPEED")), lim.down)
                 return Target(run.target, f.here().yaw), lim
-        # Each pass returns a target or finishes the current item and moves to the next one (the
-        # last one completes the mission and returns), so this ends within len(items) + 1 passes.
-        while True:
+        # Each pass returns a target or finishes the current item and moves on (a DO_JUMP moves
+        # back); the passes are bounded so that a chain of jumps cannot stall the tick: what is
+        # left is flown from the next tick on.
+        for _ in range(len(items) + mission_items.MAX_JUMP_CHAIN):
             seq = self.missions.current_seq
             if seq >= len(items):
-                return self._mission_complete(lim_cruise)
+                return self._mission_complete(lim)
             item = items[seq]
             if run.item_seq != seq:
-                self._start_item(item)
-            result = self._fly_item(item, lim_cruise)
+                mission_items.start(self, item)
+            result = mission_items.fly(self, item, lim)
             if result is not None:
                 return result
+        return self.hold or f.here(), lim
 
-    def _start_item(self, item) -> None:
-        run = self.run
-        run.item_seq = self.missions.current_seq
-        run.reached_at_us = None
-        run.phase = ""
-        pos = item_position_enu(item, self.home)
-        if pos is not None:
-            here = self.flight.meas.p
-            pos = np.where(np.isnan(pos), here, pos)
-            if item.command == Cmd.NAV_TAKEOFF:
-                pos[:2] = here[:2] if math.isnan(float(pos[0])) else pos[:2]
-        run.target = pos
-
-    def _yaw_for(self, item) -> float:
-        yaw = item_yaw(item)
-        if item.command in (Cmd.NAV_WAYPOINT, Cmd.NAV_TAKEOFF, Cmd.NAV_LAND) and math.isfinite(yaw):
-            return yaw
-        return self.flight.here().yaw
-
-    def _advance(self, seq: int) -> None:
-        """Item seq is done: report it and move on (or complete the mission)."""
-        self.reached.append(seq)
+    def advance(self, seq: int, report: bool = True) -> None:
+        """Item seq is done: report it (MISSION_ITEM_REACHED) and move on, or complete the mission."""
+        if report:
+            self.reached.append(seq)
         items = self.mission_items
         if seq + 1 < len(items):
             self.missions.set_current(seq + 1)
         else:
             self.run.complete = True
             self.flight.event(px4.Severity.INFO, "Mission finished")
-            self.hold = self.flight.here()
+            if self.hold is None or self.flight.landed:
+                self.hold = self.flight.here()
+        self.run.item_seq = -1
+
+    def jump(self, seq: int) -> None:
+        """A DO_JUMP: seq is the current item now."""
+        self.missions.set_current(seq)
         self.run.item_seq = -1
 
     def _mission_complete(self, lim: Limits) -> tuple[Target | None, Limits]:
         self.run.complete = True
         return (None if self.flight.landed else self.hold or self.flight.here()), lim
 
-    def _fly_item(self, item, lim: Limits):
-        """Target for the current item, or None when the item finished instantly (go on)."""
-        run, f, p = self.run, self.flight, self.flight.meas.p
-        seq = self.missions.current_seq
-        cmd = int(item.command)
-        if cmd == Cmd.DO_CHANGE_SPEED:
-            if float(item.param2) > 0:
-                run.cruise = float(item.param2)
-            self._advance(seq)
-            return self._after_instant(lim)
-        if run.target is None and cmd != Cmd.NAV_RETURN_TO_LAUNCH:
-            f.event(px4.Severity.WARNING, f"Mission item {seq}: command {cmd} not supported, skipped")
-            self._advance(seq)
-            return self._after_instant(lim)
-        yaw = self._yaw_for(item)
-        if cmd == Cmd.NAV_RETURN_TO_LAUNCH:
-            if run.phase == "":
-                run.phase = "rtl"
-                self.rtl_phase = "climb"
-                self.mode_target = f.here()
-            if f.landed and f.took_off:
-                self._advance(seq)
-                return None, lim
-            return self._rtl()
-        if cmd == Cmd.NAV_LAND:
-            if run.phase == "":
-                run.phase = "approach"
-                run.target = np.array([run.target[0], run.target[1], p[2]])
-            if run.phase == "approach":
-                if math.hypot(*(run.target[:2] - p[:2])) < 0.3:
-                    run.phase = "descend"
-                return Target(run.target, yaw), lim
-            if f.landed:
-                self._advance(seq)
-                return None, lim
-            return self._descend(Target(run.target, yaw))
-        if cmd == Cmd.NAV_TAKEOFF:
-            lim = Limits(lim.xy, min(lim.up, self._p("MPC_TKO_SPEED")), lim.down)
-            if abs(p[2] - run.target[2]) < TAKEOFF_DONE_M * 2:
-                self._advance(seq)
-            return Target(run.target, yaw), lim
-        # NAV_WAYPOINT, NAV_LOITER_TIME and any other positional item
-        radius = float(item.param2) if cmd == Cmd.NAV_WAYPOINT and float(item.param2) > 0 else self._p("NAV_ACC_RAD")
-        if run.reached_at_us is None and float(np.linalg.norm(run.target - p)) < radius:
-            run.reached_at_us = f.t_us
-        if run.reached_at_us is not None:
-            hold_s = float(item.param1) if cmd in (Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME) else 0.0
-            if f.t_us - run.reached_at_us >= max(hold_s, 0.0) * 1e6:
-                self.hold = Target(run.target, yaw)
-                self._advance(seq)
-                return self._after_instant(lim, default=self.hold)
-        return Target(run.target, yaw), lim
-
-    def _after_instant(self, lim: Limits, default: Target | None = None):
+    def after_instant(self, lim: Limits, default: Target | None = None):
         """After an item finished this tick: None lets the loop fly the next item now, unless the
         mission just completed."""
         if self.run.complete:

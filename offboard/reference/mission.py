@@ -39,8 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import PchipInterpolator, make_interp_spline
 
+from models import frames
+from models.mission import NAV_CMDS, PASSED_ON_CMDS, Home, MissionItem, item_position_enu, item_yaw, roi_kind
 from models.px4 import Cmd
-from models.mission import Home, MissionItem, item_position_enu, item_yaw
 from models.params import VehicleParams
 
 from .flatness import FlatTrajectory, compose, flat_to_state
@@ -66,6 +67,7 @@ class MissionRefOptions:
     stretch_step: float = 0.9        # speed factor per round where a sparse run is infeasible
     stretch_window: float = 1.0      # m of path either side of an infeasible sample slowed down
     stretch_iterations: int = 40     # rounds at most (then what is left is clipped and warned)
+    rtl_altitude: float = 30.0       # m above home an RTL returns at (the SITL's RTL_RETURN_ALT)
 
 
 @dataclass
@@ -73,6 +75,7 @@ class _Run:
     points: list[np.ndarray]
     speeds: list[float]              # one per leg
     yaw_at: list[float]              # target yaw from each waypoint on (NaN: unchanged)
+    roi: np.ndarray | None = None    # DO_SET_ROI point the run faces (overrides yaw_at)
 
 
 def accel_limit(params: VehicleParams, opt: MissionRefOptions) -> float:
@@ -82,13 +85,67 @@ def accel_limit(params: VehicleParams, opt: MissionRefOptions) -> float:
     return math.sqrt(c * c - params.gravity**2)
 
 
-def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: MissionRefOptions):
-    """Items -> list of ('run', _Run) and ('hold', seconds, position)."""
-    speed = opt.cruise_speed
+MAX_UNROLLED_ITEMS = 10_000     # DO_JUMP loops unrolled for a reference: at most this many items
+TURN_STEPS = 16                 # LOITER_TURNS: waypoints per turn of the circle
+
+
+def unroll(items: list[MissionItem], max_items: int = MAX_UNROLLED_ITEMS) -> list[MissionItem]:
+    """The items in the order the vehicle flies them, DO_JUMP loops unrolled as PX4 counts them
+    (each DO_JUMP jumps to item param1 while its own count is below its repeat count param2), up
+    to a NAV_LOITER_UNLIM (the vehicle stays there: nothing after it is flown). More than
+    ``max_items`` items, a jump for ever (negative repeats) or a jump out of the mission is an
+    error: a reference needs an end."""
+    out: list[MissionItem] = []
+    counts: dict[int, int] = {}
+    i, n = 0, len(items)
+    while i < n:
+        it = items[i]
+        if it.command == Cmd.DO_JUMP:
+            target, repeats = int(it.param1), int(it.param2)
+            if not 0 <= target < n:
+                raise TrajectoryError(f"item {it.seq}: DO_JUMP target {target} is not an item of the mission (0..{n - 1})")
+            if repeats < 0:
+                raise TrajectoryError(f"item {it.seq}: DO_JUMP repeats for ever: a reference needs an end "
+                                      "(give a repeat count, or fly it in the vehicle's MISSION mode)")
+            if counts.get(i, 0) < repeats:
+                counts[i] = counts.get(i, 0) + 1
+                i = target
+            else:
+                i += 1
+            if sum(counts.values()) > max_items:
+                raise TrajectoryError(f"the DO_JUMP loops jump more than {max_items} times: lower the repeat counts")
+            continue
+        out.append(it)
+        if len(out) > max_items:
+            raise TrajectoryError(f"the DO_JUMP loops unroll to more than {max_items} items: lower the repeat counts")
+        if it.command == Cmd.NAV_LOITER_UNLIM:
+            break
+        i += 1
+    return out
+
+
+def _turn_delta(item: MissionItem, heading_deg: float) -> float:
+    """CONDITION_YAW: the signed turn (deg, clockwise positive) from heading_deg."""
+    angle, direction = float(item.param1), float(item.param3)
+    if float(item.param4) == 1:
+        return angle * (-1.0 if direction < 0 else 1.0)
+    delta = (angle - heading_deg) % 360.0
+    if direction < 0 or (direction == 0 and delta > 180.0):
+        delta -= 360.0
+    return 0.0 if delta == -360.0 else delta
+
+
+def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: MissionRefOptions,
+           yaw0: float = 0.0, rtl_land: bool = True):
+    """Items -> list of ('run', _Run), ('hold', seconds, position, yaw) and ('turn', seconds,
+    position, yaw_from, yaw_to); yaw NaN = unchanged."""
+    speed, vspeed = opt.cruise_speed, opt.vertical_speed
     pos = None if start is None else np.asarray(start, float)
     plan: list[tuple] = []
     run: _Run | None = None
+    roi: np.ndarray | None = None
     start_yaw = [math.nan]
+    heading = [yaw0]                 # the last yaw asked for (CONDITION_YAW turns from it)
 
     def close_run():
         nonlocal run
@@ -98,12 +155,14 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
 
     def go(p, v, yaw=math.nan):
         nonlocal run, pos
+        if not math.isnan(yaw):
+            heading[0] = yaw
         if pos is None:
             pos = p
             start_yaw[0] = yaw
             return
         if run is None:
-            run = _Run([pos], [], [math.nan])
+            run = _Run([pos], [], [math.nan], roi)
         if np.linalg.norm(p - run.points[-1]) < 1e-3:   # duplicate point: nothing to fly
             if not math.isnan(yaw):
                 run.yaw_at[-1] = yaw
@@ -113,24 +172,69 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
         run.yaw_at.append(yaw)
         pos = p
 
-    for it in items:
+    def hold(seconds):
+        if seconds > 0 and pos is not None:
+            close_run()
+            yaw = _facing(roi, pos)
+            if not math.isnan(yaw):
+                heading[0] = yaw
+            plan.append(("hold", seconds, pos.copy(), yaw))
+
+    for it in unroll(list(items)):
         c = it.command
-        if c == Cmd.DO_CHANGE_SPEED:
-            if it.param2 > 0:
-                speed = float(it.param2)
+        kind = roi_kind(it)
+        if kind is not None:
+            close_run()
+            roi = item_position_enu(it, home) if kind == "location" else None
             continue
-        if c not in (Cmd.NAV_WAYPOINT, Cmd.NAV_TAKEOFF, Cmd.NAV_LAND, Cmd.NAV_LOITER_TIME):
-            raise TrajectoryError(f"item {it.seq}: command {c} is not supported in a reference; "
-                                  f"use NAV_WAYPOINT, NAV_TAKEOFF, NAV_LAND, NAV_LOITER_TIME, DO_CHANGE_SPEED")
+        if c in PASSED_ON_CMDS:          # payload and markers: the vehicle reports them, nothing to fly
+            continue
+        if c == Cmd.DO_CHANGE_SPEED:
+            kind_, v = int(it.param1), float(it.param2)
+            if v > 0 or v == -2:
+                if kind_ in (0, 1):
+                    speed = v if v > 0 else opt.cruise_speed
+                elif kind_ in (2, 3):
+                    vspeed = v if v > 0 else opt.vertical_speed
+            continue
+        if c in (Cmd.NAV_DELAY, Cmd.CONDITION_DELAY):
+            hold(max(float(it.param1), 0.0))
+            continue
+        if c == Cmd.CONDITION_YAW:
+            if pos is None:
+                continue
+            close_run()
+            h0 = heading[0]
+            delta = _turn_delta(it, frames.yaw_to_heading_deg(h0))
+            rate = float(it.param2) if float(it.param2) > 0 else 45.0
+            h1 = h0 - math.radians(delta)
+            plan.append(("turn", max(abs(delta) / rate, opt.dt), pos.copy(), h0, h1))
+            heading[0] = h1
+            continue
+        if c == Cmd.NAV_RETURN_TO_LAUNCH:
+            if pos is None:
+                continue
+            alt = max(float(pos[2]), opt.rtl_altitude)
+            close_run()
+            go(np.array([pos[0], pos[1], alt]), vspeed)
+            close_run()
+            go(np.array([0.0, 0.0, alt]), speed)
+            close_run()
+            if rtl_land:
+                go(np.zeros(3), vspeed)
+                close_run()
+            break
+        if c not in NAV_CMDS:
+            raise TrajectoryError(f"item {it.seq}: command {c} is not supported in a reference")
         p = item_position_enu(it, home)
-        yaw = item_yaw(it)
+        yaw = item_yaw(it) if c in (Cmd.NAV_WAYPOINT, Cmd.NAV_TAKEOFF, Cmd.NAV_LAND, Cmd.NAV_LOITER_UNLIM) else math.nan
         if c == Cmd.NAV_TAKEOFF:
             base = np.zeros(3) if pos is None else pos
             target = np.array([base[0], base[1], p[2]]) if np.isnan(p[0]) else p
             if pos is None:
                 pos = np.array([target[0], target[1], 0.0])
             close_run()
-            go(np.array([pos[0], pos[1], target[2]]), opt.vertical_speed)
+            go(np.array([pos[0], pos[1], target[2]]), vspeed)
             close_run()
             go(target, speed)
             close_run()
@@ -139,18 +243,41 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
                 go(np.array([p[0], p[1], pos[2]]), speed)
             close_run()
             if pos is not None:
-                go(np.array([pos[0], pos[1], 0.0]), opt.vertical_speed)
+                go(np.array([pos[0], pos[1], 0.0]), vspeed)
             close_run()
+        elif c == Cmd.NAV_LOITER_TO_ALT:
+            if pos is not None:
+                go(np.array([p[0], p[1], pos[2]]), speed)
+                close_run()
+                go(p, vspeed)
+                close_run()
+            else:
+                go(p, speed)
+        elif c == Cmd.NAV_LOITER_TURNS and pos is not None and abs(float(it.param3)) >= 0.1 and it.param1 > 0:
+            r, turns = abs(float(it.param3)), float(it.param1)
+            d = pos[:2] - p[:2]
+            th0 = math.atan2(d[1], d[0]) if math.hypot(*d) > 0.1 else math.pi / 2
+            sign = -1.0 if float(it.param3) > 0 else 1.0       # > 0: clockwise seen from above
+            n = max(int(math.ceil(TURN_STEPS * turns)), 3)
+            for k in range(n + 1):
+                th = th0 + sign * 2 * math.pi * turns * k / n
+                go(np.array([p[0] + r * math.cos(th), p[1] + r * math.sin(th), p[2]]), speed)
         else:
             go(p, speed, yaw)
-            hold = float(it.param1) if c == Cmd.NAV_LOITER_TIME or it.param1 > 0 else 0.0
-            if hold > 0:
-                close_run()
-                plan.append(("hold", hold, pos.copy()))
+            if c == Cmd.NAV_LOITER_UNLIM:
+                break
+            hold(float(it.param1) if c == Cmd.NAV_LOITER_TIME or (c == Cmd.NAV_WAYPOINT and it.param1 > 0) else 0.0)
     close_run()
     if pos is None:
         raise TrajectoryError("the mission has no positional item (NAV_WAYPOINT, NAV_TAKEOFF, ...)")
     return plan, start_yaw[0]
+
+
+def _facing(roi: np.ndarray | None, p: np.ndarray) -> float:
+    """The yaw towards the ROI from p (NaN: no ROI, or right above it)."""
+    if roi is None or math.hypot(roi[0] - p[0], roi[1] - p[1]) < 1.0:
+        return math.nan
+    return math.atan2(roi[1] - p[1], roi[0] - p[0])
 
 
 def _path_spline(points: np.ndarray, resolution: float):
@@ -388,6 +515,11 @@ def _time_piece(piece: _Piece, opt: MissionRefOptions) -> None:
         for i in range(1, len(knots)):
             if not math.isnan(run.yaw_at[i]):
                 yaws[sd[0] > 0.5 * (knots[i - 1] + knots[i])] = run.yaw_at[i]
+    if run.roi is not None:          # an ROI: face it all along the run (kept right above it)
+        d = run.roi[None, :2] - pd[0][:, :2]
+        far = np.hypot(d[:, 0], d[:, 1]) > 1.0
+        yaws[:] = math.nan
+        yaws[far] = np.arctan2(d[far, 1], d[far, 0])
     piece.p_derivs, piece.yaws, piece.s = pd, yaws, sd[0]
 
 
@@ -452,7 +584,7 @@ def _stretch(pieces: list[_Piece], starts: list[int], bad: np.ndarray, opt: Miss
 
 def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | None = None,
                  start=None, options: MissionRefOptions | None = None, yaw0: float = 0.0,
-                 strict: bool = False) -> Reference:
+                 strict: bool = False, rtl_land: bool = True) -> Reference:
     """A reference through the mission items from ``start`` (ENU m; default: the first item).
 
     Runs through sparse waypoints honour the vehicle: where the flatness-derived rotor thrusts
@@ -466,7 +598,7 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
     if opt.yaw_mode not in ("hold", "travel"):
         raise TrajectoryError(f"yaw_mode must be 'hold' or 'travel', got {opt.yaw_mode!r}")
     home = home or Home(0.0, 0.0, 0.0)
-    plan, start_yaw = _parse(list(items), home, start, opt)
+    plan, start_yaw = _parse(list(items), home, start, opt, yaw0, rtl_land)
     if not math.isnan(start_yaw):
         yaw0 = start_yaw
     if not plan:
@@ -474,12 +606,16 @@ def from_mission(items: list[MissionItem], params: VehicleParams, home: Home | N
     a_max = accel_limit(params, opt)
     pieces: list[_Piece] = []
     for entry in plan:
-        if entry[0] == "hold":
-            _, dur, p = entry
+        if entry[0] in ("hold", "turn"):
+            dur, p = entry[1], entry[2]
             n = max(int(round(dur / opt.dt)), 1)
             pd = np.zeros((5, n, 3))
             pd[0] = p
-            pieces.append(_Piece(pd, np.full(n, math.nan)))
+            if entry[0] == "hold":
+                yaws = np.full(n, entry[3])
+            else:                        # CONDITION_YAW: turn at the item's rate, hovering
+                yaws = entry[3] + (entry[4] - entry[3]) * np.arange(1, n + 1) / n
+            pieces.append(_Piece(pd, yaws))
         else:
             pieces.append(_run_piece(entry[1], opt, a_max))
     for _ in range(opt.stretch_iterations):
@@ -506,17 +642,18 @@ def flown_reference(items: list[MissionItem], params: VehicleParams, home: Home 
 
     The process takes off with the vehicle's AUTO.TAKEOFF and lands with its LAND mode, so the
     reference is built from what lies between: a leading NAV_TAKEOFF gives the reference's start
-    point (its missing coordinates: ``here``, ENU); items from the first NAV_LAND / RTL on are
-    left to the vehicle's landing at the end.
+    point (its missing coordinates: ``here``, ENU); items from the first NAV_LAND on are left to
+    the vehicle's landing at the end; an RTL is flown up to where its landing starts (above home
+    at the RTL altitude), where the vehicle's LAND takes over. DO_JUMP loops are unrolled first.
     """
-    body = list(items)
+    body = unroll(list(items))
     for k, it in enumerate(body):
         if it.command in (Cmd.NAV_LAND, Cmd.NAV_RETURN_TO_LAUNCH):
-            body = body[:k]
+            body = body[:k + int(it.command == Cmd.NAV_RETURN_TO_LAUNCH)]
             break
     start = None
     if body and body[0].command == Cmd.NAV_TAKEOFF:
         pos = item_position_enu(body[0], home)
         start = np.where(np.isnan(pos), np.asarray(here, float), pos)     # lat = lon = 0: above where it is
         body = body[1:]
-    return from_mission(body, params, home, start=start, options=options)
+    return from_mission(body, params, home, start=start, options=options, rtl_land=False)

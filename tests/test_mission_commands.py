@@ -1,0 +1,203 @@
+"""PX4's mission command set, flown: the vehicle's MISSION mode (the real SITL process in lockstep,
+a pymavlink ground station) and the offboard reference (in-process) of the same mission.
+
+The mission: take-off; a waypoint with hold time, acceptance radius and heading; DO_CHANGE_SPEED;
+a three-item loop closed by DO_JUMP with 2 repeats (a camera item inside); LOITER_TIME;
+CONDITION_YAW; NAV_DELAY; an ROI with LOITER_TURNS about home facing it; ROI none; a gimbal item;
+CONDITION_DELAY; LAND. Shown: the items reached in order with the loop flown three times
+(MISSION_ITEM_REACHED; a DO_JUMP is never reached, as PX4), the payload items reported
+(STATUSTEXT) and handed on (COMMAND_LONG to the camera 100 / gimbal 154) on the GCS link, the hold
+times, the heading of CONDITION_YAW and towards the ROI, the circle, the landing; and a
+reference with the loop unrolled and the holds in it.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+
+os.environ["MAVLINK20"] = "1"
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from models import frames
+from models.mission import Frame, Home, MissionItem, as_downloaded, check_items, global_item
+from models.params import load_params
+from models.px4 import Cmd
+from offboard.mission_client import MissionClient
+from offboard.reference.mission import from_mission, unroll
+from offboard.reference.plan import yaw_of
+from offboard.reference.trajectory import TrajectoryError
+from processes import LockstepDriver, MavPeer, sitl_process
+from tools.processes import free_udp_port
+
+HOME = (47.397742, 8.545594, 488.0)    # sitl/settings.toml
+ROI = (10.0, 10.0, 0.0)                # north, east, up (m)
+ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
+P = load_params("hummingbird")
+
+
+def at(seq: int, cmd: int, north: float, east: float, up: float, params=(0.0, 0.0, 0.0, math.nan), **kw):
+    lat, lon, _ = frames.enu_to_geodetic((east, north, up), *HOME)
+    return global_item(seq, cmd, lat, lon, up, params=params, **kw)
+
+
+def plain(seq: int, cmd: int, *params: float) -> MissionItem:
+    p = tuple(float(v) for v in params) + (0.0,) * (4 - len(params))
+    return MissionItem(seq, int(Frame.MISSION), int(cmd), 0, 1, *p)
+
+
+def mission() -> list[MissionItem]:
+    return [
+        at(0, Cmd.NAV_TAKEOFF, 0, 0, 3, current=1),
+        at(1, Cmd.NAV_WAYPOINT, 6, 0, 3, params=(1.5, 0.5, 0.0, 90.0)),      # hold 1.5 s, 0.5 m, face east
+        plain(2, Cmd.DO_CHANGE_SPEED, 1, 4.0),
+        at(3, Cmd.NAV_WAYPOINT, 6, 6, 3),                                    # loop: 3, 4, 5
+        plain(4, Cmd.IMAGE_START_CAPTURE, 0, 0, 1),
+        at(5, Cmd.NAV_WAYPOINT, 0, 6, 3),
+        plain(6, Cmd.DO_JUMP, 3, 2),                                         # twice more
+        at(7, Cmd.NAV_LOITER_TIME, 0, 0, 4, params=(2.0, 0.0, 0.0, math.nan)),
+        plain(8, Cmd.CONDITION_YAW, 180.0, 60.0, 0, 0),                      # face south
+        plain(9, Cmd.NAV_DELAY, 1.0, -1, -1, -1),
+        at(10, Cmd.DO_SET_ROI_LOCATION, *ROI, params=(0.0, 0.0, 0.0, 0.0)),
+        at(11, Cmd.NAV_LOITER_TURNS, 0, 0, 4, params=(1.0, 0.0, 3.0, 0.0)),  # 1 turn, r 3 m, clockwise
+        plain(12, Cmd.DO_SET_ROI_NONE),
+        plain(13, Cmd.DO_MOUNT_CONTROL, -45.0, 0, 0, 0),
+        plain(14, Cmd.CONDITION_DELAY, 1.0),
+        at(15, Cmd.NAV_LAND, 0, 0, 0),
+    ]
+
+
+# the order PX4 reaches them: the loop three times, the DO_JUMP never
+REACHED = [0, 1, 2] + [3, 4, 5] * 3 + list(range(7, 16))
+
+
+def test_the_mission_is_accepted_by_the_vehicle_checks():
+    assert check_items(mission(), 0) is None
+
+
+@contextlib.contextmanager
+def lockstep_vehicle():
+    po, pg = free_udp_port(), free_udp_port()
+    off, gcs = MavPeer(po, 1, 191), MavPeer(pg)
+    try:
+        with sitl_process(offboard_port=po, gcs_port=pg, lockstep=True, quiet=True) as proc:
+            d = LockstepDriver(off, gcs)
+            assert d.run(0.5, wall_timeout=30), "no lockstep telemetry: " + proc.stderr_text()
+            yield proc, d, gcs
+    finally:
+        off.close()
+        gcs.close()
+
+
+def disarmed(d: LockstepDriver) -> bool:
+    hb = [bool(m.base_mode & ARMED) for m in d.gcs_of("HEARTBEAT")]
+    return True in hb and not hb[-1] and hb.index(True) < len(hb) - 1
+
+
+def _between(d, kind: str, t0_us: int, t1_us: int) -> list:
+    return [m for m in d.gcs_of(kind) if t0_us <= m.time_boot_ms * 1000 <= t1_us]
+
+
+@pytest.fixture(scope="module")
+def flown():
+    """The mission flown by the vehicle's MISSION mode to the landing, with when each item was
+    reached (simulated us, from the ODOMETRY just before the MISSION_ITEM_REACHED)."""
+    with lockstep_vehicle() as (proc, d, gcs):
+        gcs.drain()
+        assert MissionClient(gcs.conn, 1, 1, timeout=0.5).upload(mission()) == 0
+        assert gcs.command(mav.MAV_CMD_MISSION_START, 0, 15) == 0       # switches mode and arms
+        assert d.run(200, until=disarmed, wall_timeout=400), [m.text for m in d.gcs_of("STATUSTEXT")]
+        assert proc.alive(), proc.stderr_text()
+        t_us, when = 0, []
+        for m in d.gcs_messages:
+            if m.get_type() == "ODOMETRY":
+                t_us = int(m.time_usec)
+            elif m.get_type() == "MISSION_ITEM_REACHED":
+                when.append((m.seq, t_us))
+        yield d, when
+
+
+def test_items_reached_in_order_with_the_jump_repeats(flown):
+    d, when = flown
+    assert [seq for seq, _ in when] == REACHED, [m.text for m in d.gcs_of("STATUSTEXT")]
+    assert d.gcs_of("MISSION_CURRENT")[-1].mission_state == mav.MISSION_STATE_COMPLETE
+    end = d.gcs_of("LOCAL_POSITION_NED")[-1]
+    assert math.hypot(end.x, end.y) < 0.5 and abs(end.z) < 0.1          # landed at the LAND item
+
+
+def test_payload_items_reported_and_handed_on(flown):
+    d, _ = flown
+    texts = [m.text for m in d.gcs_of("STATUSTEXT")]
+    assert sum(t.startswith("Mission 4: IMAGE_START_CAPTURE 0,0,1") for t in texts) == 3, texts
+    assert sum(t.startswith("Mission 13: DO_MOUNT_CONTROL -45") for t in texts) == 1, texts
+    cl = [(m.command, m.target_system, m.target_component, m.param1, m.param3) for m in d.gcs_of("COMMAND_LONG")]
+    assert cl.count((2000, 1, 100, 0.0, 1.0)) == 3, cl                  # the camera, once per loop
+    assert (205, 1, 154, -45.0, 0.0) in cl                                # the gimbal
+    roi = [m for m in d.gcs_of("COMMAND_LONG") if m.command == Cmd.DO_SET_ROI_LOCATION]
+    assert len(roi) == 1 and roi[0].target_component == 154
+    lat, lon, _ = frames.enu_to_geodetic((ROI[1], ROI[0], 0.0), *HOME)
+    assert (roi[0].param5, roi[0].param6) == pytest.approx((lat, lon), abs=1e-5)
+
+
+def test_holds_headings_and_the_circle(flown):
+    d, when = flown
+    t = {}
+    for seq, t_us in when:
+        t.setdefault(seq, []).append(t_us)
+    att = d.gcs_of("ATTITUDE")
+
+    def heading_at(t_us):        # ATTITUDE.yaw: NED, from north, clockwise
+        m = min(att, key=lambda m: abs(m.time_boot_ms * 1000 - t_us))
+        return math.degrees(m.yaw) % 360.0
+    assert heading_at(t[1][0]) == pytest.approx(90.0, abs=12.0)         # waypoint 1's heading
+    # LOITER_TIME (2 s) and NAV_DELAY (1 s) and CONDITION_DELAY (1 s) take at least their time
+    assert t[7][0] - t[5][-1] > 2.0e6
+    assert t[9][0] - t[8][0] >= 1.0e6 - 20_000
+    assert t[14][0] - t[13][0] >= 1.0e6 - 20_000
+    assert heading_at(t[8][0]) == pytest.approx(180.0, abs=5.0)         # CONDITION_YAW: south
+    # LOITER_TURNS: on the 3 m circle about home, facing the ROI at (10, 10)
+    pos = _between(d, "LOCAL_POSITION_NED", t[10][0] + 3e6, t[11][0] - 0.5e6)
+    assert len(pos) > 20
+    radii = [math.hypot(m.x, m.y) for m in pos]
+    assert 2.4 < min(radii) and max(radii) < 3.6, (min(radii), max(radii))
+    angles = np.unwrap([math.atan2(m.y, m.x) for m in pos])               # NED: east over north
+    assert angles[-1] - angles[0] > 1.5 * math.pi                         # clockwise from above
+    for m in pos[::5]:
+        bearing = math.degrees(math.atan2(ROI[1] - m.y, ROI[0] - m.x)) % 360.0
+        assert abs((heading_at(m.time_boot_ms * 1000) - bearing + 180) % 360 - 180) < 20.0
+
+
+def test_the_reference_unrolls_the_loop_and_holds():
+    items = as_downloaded(mission())
+    seqs = [it.seq for it in unroll(items)]
+    assert seqs == [0, 1, 2] + [3, 4, 5] * 3 + list(range(7, 16))
+    ref = from_mission(items, P, Home(*HOME))
+    holds = [s for s in ref.segments if s.kind == "hold"]
+    durations = sorted(round(s.t1 - s.t0, 2) for s in holds)
+    # waypoint 1 1.5 s, LOITER_TIME 2 s, CONDITION_YAW (east to south, 90 deg at 60 deg/s: 1.5 s),
+    # NAV_DELAY 1 s, CONDITION_DELAY 1 s
+    assert durations == [1.0, 1.0, 1.5, 1.5, 2.0], durations
+    turn = holds[2]                                                      # the CONDITION_YAW
+    heading = frames.yaw_to_heading_deg(yaw_of(ref.x_ref[int(round(turn.t1 / ref.dt)) + 30, 3:7]))
+    # south, to the reference's yaw smoothing (+-1 s: the ROI's heading 1 s later pulls a little)
+    assert heading % 360.0 == pytest.approx(180.0, abs=10.0)
+    p = ref.x_ref[:, 0:3]
+    # the loop's corner (6 east, 6 north) is passed three times
+    near = np.linalg.norm(p[:, :2] - np.array([6.0, 6.0]), axis=1) < 0.3
+    passes = np.count_nonzero(np.diff(near.astype(int)) == 1)
+    assert passes == 3
+    assert abs(p[-1, 2]) < 1e-6 and np.linalg.norm(p[-1, :2]) < 1e-3     # landed at home
+
+
+
+def test_the_reference_bounds_the_unrolled_loops():
+    items = as_downloaded(mission())
+    forever = [it if it.seq != 6 else plain(6, Cmd.DO_JUMP, 3, -1) for it in items]
+    with pytest.raises(TrajectoryError, match="DO_JUMP"):
+        unroll(forever)
+    many = [it if it.seq != 6 else plain(6, Cmd.DO_JUMP, 3, 5000) for it in items]
+    with pytest.raises(TrajectoryError, match="more than"):
+        unroll(many, max_items=1000)
