@@ -260,3 +260,61 @@ def test_dense_path_fit_smooths_the_wire_quantisation():
     curve = lemniscate_path(np.linspace(0.0, 60.0, 300001), 5.0, 2.5)[0]
     assert cKDTree(curve).query(ref.x_ref[:, 0:3])[0].max() < 0.01
     assert ref.speed.max() == pytest.approx(11.24, rel=0.03)
+
+
+# --- the mission command set in the reference (issue 12) -------------------------------------
+
+def _local(seq, cmd, north, east, up, params=(0.0, 0.0, 0.0, math.nan)):
+    from models.mission import local_item
+    return local_item(seq, cmd, north, east, -up, params=params)
+
+
+def _plain(seq, cmd, *params):
+    from models.mission import Frame, MissionItem
+    p = tuple(float(v) for v in params) + (0.0,) * (4 - len(params))
+    return MissionItem(seq, int(Frame.MISSION), int(cmd), 0, 1, *p)
+
+
+def test_reference_rtl_returns_at_the_rtl_altitude_and_lands_or_ends_where_the_landing_starts():
+    from models.px4 import Cmd
+    from offboard.reference.mission import MissionRefOptions, flown_reference, from_mission
+    items = [_local(0, Cmd.NAV_TAKEOFF, 0, 0, 3), _local(1, Cmd.NAV_WAYPOINT, 8, 4, 3),
+             _plain(2, Cmd.NAV_RETURN_TO_LAUNCH)]
+    opt = MissionRefOptions(rtl_altitude=6.0)
+    full = from_mission(items, P, options=opt)
+    p = full.x_ref[:, 0:3]
+    assert p[:, 2].max() == pytest.approx(6.0, abs=1e-3)                   # climbed to the RTL altitude
+    assert np.linalg.norm(p[-1]) < 1e-3                                    # landed at home
+    d = np.linalg.norm(p[:, :2], axis=1)
+    back = np.arange(len(d)) > int(np.argmax(d))                           # after the far point
+    leg = back & (d > 1.0) & (d < d.max() - 1.0)
+    assert leg.any() and np.abs(p[leg, 2] - 6.0).max() < 1e-3            # home at the RTL altitude
+    flown = flown_reference(items, P, None, np.zeros(3), options=opt)
+    assert np.linalg.norm(flown.x_ref[-1, 0:3] - [0.0, 0.0, 6.0]) < 1e-3  # ends where the landing starts
+
+
+def test_reference_loiter_turns_circle_loiter_unlim_ends_it_and_jumps_are_bounded():
+    from models.px4 import Cmd
+    from offboard.reference.mission import from_mission, unroll
+    items = [_local(0, Cmd.NAV_TAKEOFF, 0, 0, 3), _local(1, Cmd.NAV_WAYPOINT, 10, 0, 3),
+             _local(2, Cmd.NAV_LOITER_TURNS, 10, 5, 3, params=(2.0, 0.0, -5.0, 0.0)),   # 2 turns, anticlockwise
+             _plain(3, Cmd.IMAGE_START_CAPTURE, 0, 0, 1),
+             _local(4, Cmd.NAV_LOITER_UNLIM, 0, 0, 3),
+             _local(5, Cmd.NAV_WAYPOINT, 50, 50, 3)]                                     # never flown
+    ref = from_mission(items, P)
+    p = ref.x_ref[:, 0:3]
+    centre = np.array([5.0, 10.0])                                         # ENU: east 5, north 10
+    r = np.linalg.norm(p[:, :2] - centre, axis=1)
+    on = (np.abs(r - 5.0) < 0.3)
+    ang = np.unwrap(np.arctan2(p[on, 1] - centre[1], p[on, 0] - centre[0]))
+    assert ang.max() - ang.min() > 2 * 2 * math.pi * 0.9                    # two turns about the point
+    assert np.linalg.norm(p[-1] - [0.0, 0.0, 3.0]) < 1e-3                  # ends at the LOITER_UNLIM
+    assert np.abs(p[:, :2]).max() < 16.0                                   # item 5 not in it
+    loop = [_local(0, Cmd.NAV_WAYPOINT, 0, 0, 3), _local(1, Cmd.NAV_WAYPOINT, 5, 0, 3), _plain(2, Cmd.DO_JUMP, 0, 3)]
+    assert [it.seq for it in unroll(loop)] == [0, 1] * 4
+    with pytest.raises(TrajectoryError, match="for ever"):
+        unroll([*loop[:2], _plain(2, Cmd.DO_JUMP, 0, -1)])
+    with pytest.raises(TrajectoryError, match="not an item"):
+        unroll([*loop[:2], _plain(2, Cmd.DO_JUMP, 7, 1)])
+    with pytest.raises(TrajectoryError, match="more than 100 items"):
+        unroll([*loop[:2], _plain(2, Cmd.DO_JUMP, 0, 60)], max_items=100)

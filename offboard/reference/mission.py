@@ -1,8 +1,12 @@
 """Mission items -> a smooth, time-parametrised reference (:func:`from_mission`).
 
-1. The items become *runs*: stretches of waypoints flown without stopping, the vehicle at rest
-   at both ends (start, TAKEOFF, LAND, LOITER_TIME, a waypoint with a hold time, the end), and
-   *holds* (hovering for a time). DO_CHANGE_SPEED sets the speed of the legs after it.
+1. DO_JUMP loops are unrolled (:func:`unroll`, bounded), then the items become *runs*: stretches
+   of waypoints flown without stopping, the vehicle at rest at both ends (start, TAKEOFF, LAND,
+   LOITER_TIME, LOITER_TO_ALT, RTL legs, a waypoint with a hold time, the end), and *holds*
+   (hovering for a time: hold times, DELAY / CONDITION_DELAY, CONDITION_YAW turning at its
+   rate). LOITER_TURNS is a circle of waypoints inside a run; a LOITER_UNLIM ends the reference
+   there; payload items are skipped (the vehicle reports them). DO_CHANGE_SPEED sets the speed of
+   the legs after it (types 0/1), or the vertical speed (2/3). docs/missions.md has the table.
 2. Each run's path is a quintic spline (C4: continuous up to snap) through its waypoints
    (interpolating, end tangents along the first and last legs and zero curvature at the ends;
    least squares on 0.5 m knots when they are dense), parametrised by arc length (re-fitted on
@@ -27,7 +31,8 @@ Positions and headings come through the mission-frame boundary (``models.mission
 
 Yaw, as the items say: a waypoint's param4 (heading, NED degrees) is the yaw to have on arriving
 there; a NaN param4 means "the yaw mode" (PX4): ``yaw_mode="hold"`` keeps the current heading,
-``"travel"`` faces the direction of travel (held when slower than 0.3 m/s). Smoothed with a
+``"travel"`` faces the direction of travel (held when slower than 0.3 m/s). After a
+DO_SET_ROI_LOCATION runs and holds face the ROI instead (until ROI NONE). Smoothed with a
 wider kernel so the yaw rate stays small.
 """
 from __future__ import annotations
