@@ -201,3 +201,150 @@ def test_the_reference_bounds_the_unrolled_loops():
     many = [it if it.seq != 6 else plain(6, Cmd.DO_JUMP, 3, 5000) for it in items]
     with pytest.raises(TrajectoryError, match="more than"):
         unroll(many, max_items=1000)
+
+
+# --- a survey, as QGroundControl writes and uploads it ---------------------------------------
+
+SURVEY_ALT = 6.0                       # m above home
+TRIGGER_M = 30.0                       # camera trigger distance
+
+
+def _qgc_item(cmd: int, params, frame: int = 2, jump_id: int = 0) -> dict:
+    return {"autoContinue": True, "command": int(cmd), "doJumpId": jump_id, "frame": frame,
+            "params": [None if isinstance(v, float) and math.isnan(v) else v for v in params], "type": "SimpleItem"}
+
+
+def survey_plan(path) -> int:
+    """A QGC .plan: take-off, a survey ComplexItem over a 60 m (east) x 40 m (north) box whose
+    TransectStyleComplexItem.Items hold 22 transect waypoints (11 transects, 6 m apart) with the
+    camera triggering every 30 m (DO_SET_CAM_TRIGG_DIST on at the first, off after the last), then
+    a landing. Returns the number of survey waypoints."""
+    import json
+    lat0, lon0, amsl0 = HOME
+
+    def ll(north, east):
+        lat, lon, _ = frames.enu_to_geodetic((east, north, 0.0), lat0, lon0, amsl0)
+        return [lat, lon]
+    jump = iter(range(1, 1000))
+    inner, points = [], []
+    for k in range(11):
+        east = 10.0 + 6.0 * k
+        ends = (10.0, 50.0) if k % 2 == 0 else (50.0, 10.0)
+        for j, north in enumerate(ends):
+            lat, lon = ll(north, east)
+            points.append([lat, lon])
+            inner.append(_qgc_item(Cmd.NAV_WAYPOINT, [0, 0, 0, math.nan, lat, lon, SURVEY_ALT], 3, next(jump)))
+            if k == 0 and j == 0:
+                inner.append(_qgc_item(Cmd.DO_SET_CAM_TRIGG_DIST, [TRIGGER_M, 0, 1, 0, 0, 0, 0], 2, next(jump)))
+    inner.append(_qgc_item(Cmd.DO_SET_CAM_TRIGG_DIST, [0, 0, 1, 0, 0, 0, 0], 2, next(jump)))
+    take_off = {**_qgc_item(Cmd.NAV_TAKEOFF, [0, 0, 0, math.nan, lat0, lon0, SURVEY_ALT], 3, 1),
+                "Altitude": SURVEY_ALT, "AltitudeMode": 1, "AMSLAltAboveTerrain": None}
+    last = points[-1]
+    land = {**_qgc_item(Cmd.NAV_LAND, [0, 0, 0, math.nan, last[0], last[1], 0], 3, 40),
+            "Altitude": 0, "AltitudeMode": 1, "AMSLAltAboveTerrain": None}
+    survey = {
+        "type": "ComplexItem", "complexItemType": "survey", "version": 5,
+        "angle": 0, "entryLocation": 0, "flyAlternateTransects": False, "splitConcavePolygons": True,
+        "polygon": [ll(10, 10), ll(10, 70), ll(50, 70), ll(50, 10)],
+        "TransectStyleComplexItem": {
+            "version": 1, "Items": inner, "VisualTransectPoints": points,
+            "CameraCalc": {"CameraName": "Manual (no camera specs)", "DistanceToSurface": SURVEY_ALT,
+                           "DistanceToSurfaceRelative": True, "version": 1},
+            "CameraShots": 20, "CameraTriggerInTurnAround": True, "HoverAndCapture": False,
+            "Refly90Degrees": False, "TurnAroundDistance": 0, "FollowTerrain": False,
+        },
+    }
+    plan = {"fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
+            "mission": {"version": 2, "firmwareType": 12, "vehicleType": 2, "cruiseSpeed": 15, "hoverSpeed": 5,
+                        "globalPlanAltitudeMode": 1, "plannedHomePosition": [lat0, lon0, amsl0],
+                        "items": [take_off, survey, land]},
+            "geoFence": {"version": 2, "polygons": [], "circles": []},
+            "rallyPoints": {"version": 2, "points": []}}
+    path.write_text(json.dumps(plan, indent=4))
+    return len(points)
+
+
+def test_survey_flown_by_quadgp_fly_with_gp_ref(tmp_path, capsys):
+    import json
+    from models.mission import read_mission
+    from tools.cli import main
+    plan = tmp_path / "survey.plan"
+    n_wp = survey_plan(plan)
+    items = read_mission(plan)
+    assert n_wp >= 20 and sum(it.command == Cmd.NAV_WAYPOINT for it in items) == n_wp
+    assert [it.param1 for it in items if it.command == Cmd.DO_SET_CAM_TRIGG_DIST] == [TRIGGER_M, 0.0]
+    assert main(["mission", "check", str(plan)]) == 0
+    capsys.readouterr()
+    assert main(["fly", "--mission", str(plan), "--controller", "gp-ref", "--no-plot", "--json",
+                 "--out", str(tmp_path / "flight")]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["rms_error"] < 0.10, summary                    # metres: flown, and tracked
+    assert summary["controller"] == "gp-ref" if "controller" in summary else True
+
+
+async def _mavsdk_survey(grpc_port: int, items: list[MissionItem]) -> dict:
+    from mavsdk import System
+    from mavsdk.mission_raw import MissionItem as RawItem
+    out: dict = {"progress": []}
+    drone = System(mavsdk_server_address="127.0.0.1", port=grpc_port)
+    await drone.connect()
+    async for s in drone.core.connection_state():
+        if s.is_connected:
+            break
+    async for h in drone.telemetry.health():
+        if h.is_global_position_ok and h.is_home_position_ok:
+            break
+    raw = [RawItem(it.seq, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2, it.param3,
+                   it.param4, int(it.x), int(it.y), it.z, it.mission_type) for it in items]
+    await drone.mission_raw.upload_mission(raw)
+    out["downloaded"] = len(await drone.mission_raw.download_mission())
+    await drone.action.arm()
+    await drone.mission_raw.start_mission()
+    async for p in drone.mission_raw.mission_progress():
+        out["progress"].append((p.current, p.total))
+        if p.total and p.current >= p.total:          # MAVSDK: current == total when finished
+            break
+    async for in_air in drone.telemetry.in_air():
+        if not in_air:
+            break
+    return out
+
+
+def test_survey_flown_by_the_vehicle_mission_mode_through_mavsdk(tmp_path):
+    """MAVSDK (mission_raw) uploads the flattened survey, starts it, and follows its progress to
+    the last item; the vehicle (lockstep: this test acks on the offboard link from a thread, so
+    simulated time runs as fast as the SITL can) flies it in MISSION mode to the landing."""
+    import asyncio
+    import subprocess
+    import threading
+    from models.mission import read_mission
+    from test_real_clients import _import_mavsdk, free_tcp_port
+    mavsdk = _import_mavsdk()
+    server_bin = os.path.join(os.path.dirname(mavsdk.__file__), "bin", "mavsdk_server")
+    plan = tmp_path / "survey.plan"
+    survey_plan(plan)
+    items = read_mission(plan)
+    po, pg, grpc = free_udp_port(), free_udp_port(), free_tcp_port()
+    off = MavPeer(po, 1, 191)
+    stop = threading.Event()
+    try:
+        with sitl_process(offboard_port=po, gcs_port=pg, lockstep=True, lockstep_timeout=120, quiet=True) as proc:
+            d = LockstepDriver(off)
+            pacer = threading.Thread(target=lambda: d.run(None, until=lambda _: stop.is_set(), wall_timeout=400),
+                                     daemon=True)
+            pacer.start()
+            server = subprocess.Popen([server_bin, "-p", str(grpc), f"udpin://127.0.0.1:{pg}"],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                out = asyncio.run(asyncio.wait_for(_mavsdk_survey(grpc, items), timeout=300))
+            finally:
+                stop.set()
+                server.kill()
+                server.wait(10)
+                pacer.join(10)
+            assert proc.alive(), proc.stderr_text()
+    finally:
+        off.close()
+    assert out["downloaded"] == len(items)                            # every flattened item stored
+    cur = [c for c, _ in out["progress"]]
+    assert cur[-1] == len(items) and cur == sorted(cur), out["progress"]
