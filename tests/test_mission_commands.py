@@ -9,6 +9,11 @@ CONDITION_DELAY; LAND. Shown: the items reached in order with the loop flown thr
 (STATUSTEXT) and handed on (COMMAND_LONG to the camera 100 / gimbal 154) on the GCS link, the hold
 times, the heading of CONDITION_YAW and towards the ROI, the circle, the landing; and a
 reference with the loop unrolled and the holds in it.
+
+And a survey as QGroundControl writes it (a ComplexItem whose TransectStyleComplexItem holds 22
+transect waypoints and camera triggers every 30 m): it passes `quadgp mission check`, is flown by
+`quadgp fly --mission` with gp-ref (RMS in the summary), and by the vehicle's MISSION mode through
+MAVSDK (mission_raw upload, start_mission, progress to the last item, landed).
 """
 from __future__ import annotations
 
@@ -278,8 +283,10 @@ def test_survey_flown_by_quadgp_fly_with_gp_ref(tmp_path, capsys):
     assert main(["fly", "--mission", str(plan), "--controller", "gp-ref", "--no-plot", "--json",
                  "--out", str(tmp_path / "flight")]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["rms_error"] < 0.10, summary                    # metres: flown, and tracked
-    assert summary["controller"] == "gp-ref" if "controller" in summary else True
+    assert summary["controller"] == "gp-ref" and summary["offboard_exit_code"] == 0
+    assert summary["fallback_steps"] == 0 and summary["solver_failures"] == 0
+    assert summary["rms_error"] < 0.06, summary                    # m (25 mm when written)
+    assert summary["peak_speed"] > 4.0                             # the survey legs at cruise speed
 
 
 async def _mavsdk_survey(grpc_port: int, items: list[MissionItem]) -> dict:
@@ -307,6 +314,9 @@ async def _mavsdk_survey(grpc_port: int, items: list[MissionItem]) -> dict:
     async for in_air in drone.telemetry.in_air():
         if not in_air:
             break
+    async for pos in drone.telemetry.position():
+        out["end"] = pos
+        break
     return out
 
 
@@ -348,3 +358,9 @@ def test_survey_flown_by_the_vehicle_mission_mode_through_mavsdk(tmp_path):
     assert out["downloaded"] == len(items)                            # every flattened item stored
     cur = [c for c, _ in out["progress"]]
     assert cur[-1] == len(items) and cur == sorted(cur), out["progress"]
+    assert len(set(cur)) > 20, out["progress"]                       # progress item by item
+    land = items[-1]
+    end = out["end"]
+    assert land.command == Cmd.NAV_LAND and abs(end.relative_altitude_m) < 0.3
+    assert math.hypot((end.latitude_deg - land.x / 1e7) * 111e3,
+                      (end.longitude_deg - land.y / 1e7) * 111e3 * math.cos(math.radians(HOME[0]))) < 1.0
