@@ -318,3 +318,7 @@ def test_reference_loiter_turns_circle_loiter_unlim_ends_it_and_jumps_are_bounde
         unroll([*loop[:2], _plain(2, Cmd.DO_JUMP, 7, 1)])
     with pytest.raises(TrajectoryError, match="more than 100 items"):
         unroll([*loop[:2], _plain(2, Cmd.DO_JUMP, 0, 60)], max_items=100)
+    with pytest.raises(TrajectoryError, match="more than a reference holds"):
+        from_mission([*loop[:2], _local(2, Cmd.NAV_LOITER_TIME, 5, 0, 3, params=(1e6, 0, 0, 0))], P)
+    with pytest.raises(TrajectoryError, match="turns is more than"):
+        from_mission([*loop[:2], _local(2, Cmd.NAV_LOITER_TURNS, 5, 0, 3, params=(1e6, 0, 5, 0))], P)

@@ -73,6 +73,7 @@ class MissionRefOptions:
     stretch_window: float = 1.0      # m of path either side of an infeasible sample slowed down
     stretch_iterations: int = 40     # rounds at most (then what is left is clipped and warned)
     rtl_altitude: float = 30.0       # m above home an RTL returns at (the SITL's RTL_RETURN_ALT)
+    max_duration: float = 3600.0     # s: a mission that would take longer (holds + legs at their speeds) is refused
 
 
 @dataclass
@@ -263,6 +264,9 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
             d = pos[:2] - p[:2]
             th0 = math.atan2(d[1], d[0]) if math.hypot(*d) > 0.1 else math.pi / 2
             sign = -1.0 if float(it.param3) > 0 else 1.0       # > 0: clockwise seen from above
+            if TURN_STEPS * turns > MAX_UNROLLED_ITEMS:
+                raise TrajectoryError(f"item {it.seq}: LOITER_TURNS {turns:g} turns is more than a reference "
+                                      f"holds ({MAX_UNROLLED_ITEMS // TURN_STEPS} at most)")
             n = max(int(math.ceil(TURN_STEPS * turns)), 3)
             for k in range(n + 1):
                 th = th0 + sign * 2 * math.pi * turns * k / n
@@ -275,7 +279,24 @@ def _parse(items: list[MissionItem], home: Home, start: np.ndarray | None, opt: 
     close_run()
     if pos is None:
         raise TrajectoryError("the mission has no positional item (NAV_WAYPOINT, NAV_TAKEOFF, ...)")
+    _check_duration(plan, opt)
     return plan, start_yaw[0]
+
+
+def _check_duration(plan: list[tuple], opt: MissionRefOptions) -> None:
+    """Refuse a plan longer than ``max_duration`` (each leg at its commanded speed, every hold),
+    before building it: a reference is held in memory on a 10 ms grid."""
+    total = 0.0
+    for entry in plan:
+        if entry[0] == "run":
+            run = entry[1]
+            legs = np.linalg.norm(np.diff(np.array(run.points), axis=0), axis=1)
+            total += float(np.sum(legs / np.maximum(np.asarray(run.speeds, float), 1e-3)))
+        else:
+            total += float(entry[1])
+    if total > opt.max_duration:
+        raise TrajectoryError(f"the mission would take about {total:.0f} s, more than a reference holds "
+                              f"(max_duration {opt.max_duration:g} s): shorten the holds, loops or legs")
 
 
 def _facing(roi: np.ndarray | None, p: np.ndarray) -> float:
