@@ -364,3 +364,25 @@ def test_survey_flown_by_the_vehicle_mission_mode_through_mavsdk(tmp_path):
     assert land.command == Cmd.NAV_LAND and abs(end.relative_altitude_m) < 0.3
     assert math.hypot((end.latitude_deg - land.x / 1e7) * 111e3,
                       (end.longitude_deg - land.y / 1e7) * 111e3 * math.cos(math.radians(HOME[0]))) < 1.0
+
+
+def test_loiter_unlim_holds_until_the_current_item_is_set():
+    items = [at(0, Cmd.NAV_TAKEOFF, 0, 0, 3, current=1),
+             at(1, Cmd.NAV_LOITER_UNLIM, 5, 0, 3),
+             at(2, Cmd.NAV_WAYPOINT, 0, 5, 3),
+             at(3, Cmd.NAV_LAND, 0, 5, 0)]
+    with lockstep_vehicle() as (proc, d, gcs):
+        gcs.drain()
+        assert MissionClient(gcs.conn, 1, 1, timeout=0.5).upload(items) == 0
+        assert gcs.command(mav.MAV_CMD_MISSION_START, 0, 3) == 0
+        assert d.run(25, wall_timeout=120)
+        assert [m.seq for m in d.gcs_of("MISSION_ITEM_REACHED")] == [0]     # LOITER_UNLIM is never reached
+        assert d.gcs_of("MISSION_CURRENT")[-1].seq == 1
+        pos = d.gcs_of("LOCAL_POSITION_NED")[-50:]                            # the last second
+        assert all(math.hypot(m.x - 5.0, m.y) < 0.3 and abs(m.z + 3.0) < 0.3 for m in pos)
+        gcs.mav.mission_set_current_send(1, 1, 2)                             # the operator moves it on
+        assert d.run(60, until=disarmed, wall_timeout=120), [m.text for m in d.gcs_of("STATUSTEXT")]
+        assert [m.seq for m in d.gcs_of("MISSION_ITEM_REACHED")] == [0, 2, 3]
+        end = d.gcs_of("LOCAL_POSITION_NED")[-1]
+        assert math.hypot(end.x, end.y - 5.0) < 0.5 and abs(end.z) < 0.1
+        assert proc.alive(), proc.stderr_text()
