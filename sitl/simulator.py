@@ -8,7 +8,9 @@
 One physics step (default 1 ms): the rate controller runs when due (default every 2 ms) on the
 true body rates and sets the rotor thrust commands; the motors lag towards them; the drag of
 sitl.aero is computed from the air-relative velocity; the backend (native rigid body or JSBSim)
-integrates; a measurement is taken when due. Time is an integer step count, so long runs do not
+integrates; a measurement is taken when due. A backend that models motors and aerodynamics itself
+(rotorpy: ``fdm.includes``) gets the clamped rotor speed commands instead, and neither quadgp's
+motor lag nor sitl.aero is applied on top of it. Time is an integer step count, so long runs do not
 drift and the same seed gives the same run.
 """
 from __future__ import annotations
@@ -35,7 +37,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 SETTINGS_PATH = Path(__file__).with_name("simulator.toml")
-FDMS = ("native", "jsbsim")
+FDMS = ("native", "jsbsim", "rotorpy")
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,7 @@ class SimSettings:
     sensor_rate: int
     gains: RateGains
     jsbsim: dict = field(default_factory=dict)
+    rotorpy: dict = field(default_factory=dict)
 
 
 def load_settings(path: str | Path | None = None) -> SimSettings:
@@ -59,7 +62,7 @@ def load_settings(path: str | Path | None = None) -> SimSettings:
         r = d["rates"]
         return SimSettings(physics_rate=int(r["physics"]), rate_ctrl_rate=int(r["rate_controller"]),
                            sensor_rate=int(r["sensors"]), gains=RateGains.from_dict(d["rate_controller"]),
-                           jsbsim=dict(d.get("jsbsim", {})))
+                           jsbsim=dict(d.get("jsbsim", {})), rotorpy=dict(d.get("rotorpy", {})))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: {exc!r}; see sitl/simulator.toml for the expected sections") from exc
 
@@ -108,16 +111,23 @@ class Simulator:
         if fdm not in FDMS:
             raise ValueError(f"unknown fdm {fdm!r}: use one of {', '.join(FDMS)}")
         self.fdm_name = fdm
-        self.aero = AeroModel(self.params)
-        self._use_aero = self.drag and (self.aero.has_rotor_drag or self.aero.has_body_drag)
         self.motors = MotorModel(self.params, self.dt)
         self.rate_controller = RateController(self.params, st.gains)
         self.fdm = self._make_fdm(fdm)
+        includes = getattr(self.fdm, "includes", frozenset())
+        # a backend with its own motors takes the motors' (clamped rotor speed) commands
+        self._fdm_motors = "motors" in includes
+        self.aero = AeroModel(self.params)
+        self._use_aero = (self.drag and "aero" not in includes
+                          and (self.aero.has_rotor_drag or self.aero.has_body_drag))
         self.reset()
 
     def _make_fdm(self, fdm: str):
         if fdm == "native":
             return NativeFDM(self.params, self.dt)
+        if fdm == "rotorpy":
+            from .rotorpy_fdm import RotorpyFDM  # imported only when asked for: an optional extra
+            return RotorpyFDM(self.params, self.dt, self.settings.rotorpy, aero=self.drag)
         from .jsbsim_fdm import JSBSimFDM  # imported only when asked for: loads the engine
         return JSBSimFDM(self.params, self.dt, self.settings.jsbsim)
 
@@ -173,8 +183,13 @@ class Simulator:
         fdm, motors = self.fdm, self.motors
         if self._mode == "rates" and self._k % self._rc_every == 0:
             motors.set_thrust_command(self.rate_controller.update(self._thrust_cmd, self._rates_cmd, fdm.rates()))
-        motors.step()
         wind = None
+        if self._fdm_motors:
+            if self.wind is not None:
+                wind = self._wind_v = self.wind.step()
+            fdm.step_rotors(motors.command, wind)
+            return self._after_step()
+        motors.step()
         if self.wind is not None:
             wind = self._wind_v = self.wind.step()
         if self._use_aero:
@@ -182,9 +197,12 @@ class Simulator:
             fdm.step(motors.thrusts(), force, torque)
         else:
             fdm.step(motors.thrusts())
+        return self._after_step()
+
+    def _after_step(self) -> Measurement | None:
         self._k += 1
         if self._k % self._sensor_every == 0:
-            return self.sensor.measure(self._k * self.dt, fdm.state)
+            return self.sensor.measure(self._k * self.dt, self.fdm.state)
         return None
 
     def advance(self, duration: float) -> list[Measurement]:
@@ -213,8 +231,9 @@ class Simulator:
 
     @property
     def truth(self) -> TrueState:
-        return TrueState(t=self.t, x=self.x, rotor_speed=np.array(self.motors.rotor_speeds()),
-                         rotor_thrust=np.array(self.motors.thrusts()), on_ground=self.on_ground,
+        rotors = self.fdm if self._fdm_motors else self.motors
+        return TrueState(t=self.t, x=self.x, rotor_speed=np.array(rotors.rotor_speeds()),
+                         rotor_thrust=np.array(rotors.thrusts()), on_ground=self.on_ground,
                          wind=np.array(self._wind_v, dtype=float))
 
     @property

@@ -16,13 +16,14 @@ os.environ.setdefault("MAVLINK20", "1")  # before anything imports pymavlink's m
 # name -> (module, one-line help). Add a subcommand by adding a line here and a module.
 COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.sim_cmd", "fly the SITL physics + rate controller: take-off, hover, steps, landing; print a summary"),
-    "bench": ("tools.bench", "measure speeds: `bench physics` (native and JSBSim physics + rate controller steps/s), `bench gp`, `bench mpc` (per-step time of nominal, gp-full, gp-ref)"),
+    "bench": ("tools.bench", "measure speeds: `bench physics` (native, JSBSim and rotorpy physics + rate controller steps/s), `bench gp`, `bench mpc` (per-step time of nominal, gp-full, gp-ref)"),
     "table": ("tools.table_cmd", "reproduce the paper's Table I (errors and optimisation times, ours beside the paper's)"),
     "sweep": ("tools.sweep_cmd", "reproduce the paper's Fig. 5 (error vs peak speed; local pool or Ray)"),
     "results": ("tools.results_cmd", "regenerate docs/results.md and its figures (table, Fig. 4, Fig. 5, a flight)"),
     "collect": ("tools.collect_cmd", "fly the nominal MPC through the SITL + offboard processes and write a GP dataset"),
     "train": ("tools.train_cmd", "train the GP residual model (dense -> sparse GP per axis) from a dataset"),
     "gp-default": ("tools.gp_default_cmd", "regenerate the shipped GP model (collect with the paper's noise, train, score, Fig. 4)"),
+    "params": ("tools.params_cmd", "vehicle parameter sets: `params from-rotorpy hummingbird -o FILE.toml` (converted from rotorpy's own module)"),
     "plot": ("tools.plot_cmd", "make a figure: `plot gp` (the paper's Fig. 4), ..."),
     "sitl": ("tools.sitl_cmd", "run the simulated quadrotor as a PX4-like MAVLink vehicle (same as `python -m sitl`)"),
     "mission": ("tools.mission_cmd", "missions over the GCS link: upload FILE, download -o FILE, clear, check FILE"),
