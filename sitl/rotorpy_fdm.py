@@ -48,11 +48,13 @@ REL_TOL = 1e-9        # relative tolerance of the parameter check (the converter
 
 
 def require_rotorpy():
+    """rotorpy's multirotor module. A ValueError (what the SITL and the commands report as a setup
+    error, not a crash) naming the extra when the package is not installed."""
     try:
         import rotorpy.vehicles.multirotor as multirotor  # noqa: PLC0415
     except ImportError as exc:
-        raise RuntimeError("the rotorpy backend needs the rotorpy package: pip install -e '.[rotorpy]' "
-                           "(or pip install 'rotorpy>=3,<4')") from exc
+        raise ValueError("the rotorpy backend (--fdm rotorpy) needs the rotorpy package: "
+                         "pip install -e '.[rotorpy]' (or pip install 'rotorpy>=3,<4')") from exc
     return multirotor
 
 
@@ -168,8 +170,9 @@ class RotorpyFDM:
         if bad:
             raise ValueError(
                 f"parameter set {params.name!r} does not describe rotorpy's {self.vehicle} (quadgp's rate "
-                f"controller and mixer must know the vehicle they fly): {'; '.join(bad)}. Use --params "
-                f"rotorpy_{self.vehicle} (written by `quadgp params from-rotorpy {self.vehicle}`)")
+                f"controller and mixer must know the vehicle they fly): {'; '.join(bad)}. Use the parameter set "
+                f"rotorpy_{self.vehicle} (--params; quadgp sitl: --vehicle), written by "
+                f"`quadgp params from-rotorpy {self.vehicle}`")
         self.params, self.dt = params, dt
         self.order = rotor_map(params, qp)
         self.model = multirotor.Multirotor(qp, aero=bool(aero), enable_ground=False)

@@ -38,6 +38,16 @@ else:  # pragma: no cover
 
 SETTINGS_PATH = Path(__file__).with_name("simulator.toml")
 FDMS = ("native", "jsbsim", "rotorpy")
+# The parameter set each backend flies when none is named: rotorpy's truth is rotorpy's own vehicle,
+# and quadgp's rate controller and mixer must describe it (sitl.rotorpy_fdm.mismatches).
+FDM_DEFAULT_PARAMS = {"native": "hummingbird", "jsbsim": "hummingbird", "rotorpy": "rotorpy_hummingbird"}
+
+
+def default_params(fdm: str) -> str:
+    """The bundled parameter set of ``fdm`` (see FDM_DEFAULT_PARAMS)."""
+    if fdm not in FDM_DEFAULT_PARAMS:
+        raise ValueError(f"unknown fdm {fdm!r}: use one of {', '.join(FDMS)}")
+    return FDM_DEFAULT_PARAMS[fdm]
 
 
 @dataclass(frozen=True)

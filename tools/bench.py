@@ -1,9 +1,10 @@
-"""`quadgp bench physics`: how fast the truth simulator steps, native against JSBSim.
+"""`quadgp bench physics`: how fast the truth simulator steps, native against JSBSim and rotorpy.
 
 One step = rate controller (when due, default 500 Hz) + motors + drag + backend integration +
 sensor (when due), i.e. exactly what Simulator.step does at the physics rate. The vehicle flies
 in the air (hover with alternating small body-rate commands) so the ground shortcut is never
-taken. The backend's step alone is timed too, to separate the engine from the shared Python.
+taken. The backend's step alone is timed too, to separate the engine from the shared Python (for
+rotorpy, which includes its motors and aerodynamics, that is its motors + wrench + rigid body).
 Both clocks are reported: CPU time of this process (what one core can do; robust on a
 shared machine) and wall time (what you see now, with whatever else is running).
 """
@@ -15,11 +16,12 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 
+from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS
 from tools.report import machine
 
 DESCRIPTION = (
     "Benchmarks. `physics`: steps per second of the SITL physics + rate controller at the physics "
-    "rate (1 kHz default), native and JSBSim backends, in one run; real-time factor = steps/s "
+    "rate (1 kHz default), native, JSBSim and rotorpy backends, in one run; real-time factor = steps/s "
     "divided by the physics rate. `gp`: the GP evaluators (numpy single point, batched 10,000 "
     "points, CasADi) of --model, their times and agreement. A table by default, JSON with --json."
 )
@@ -28,9 +30,11 @@ TARGETS = ("physics", "gp", "mpc")  # gp: tools/bench_gp.py (GP evaluator speed 
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("target", choices=TARGETS, help="what to measure")
-    p.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML path)")
-    p.add_argument("--fdm", nargs="+", choices=("native", "jsbsim"), default=["native", "jsbsim"],
-                   help="backends to measure")
+    p.add_argument("--params", default=None,
+                   help="vehicle parameter set (name or TOML path); default: each backend's own "
+                        f"({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
+    p.add_argument("--fdm", nargs="+", choices=FDMS, default=list(FDMS),
+                   help="backends to measure (rotorpy needs pip install -e '.[rotorpy]')")
     p.add_argument("--steps", type=int, default=20000, help="physics steps per repeat")
     p.add_argument("--repeats", type=int, default=3, help="repeats per backend; the best is reported")
     p.add_argument("--no-drag", action="store_true", help="measure without the drag model")
@@ -57,13 +61,13 @@ class PhysicsBench:
     backend_only_steps_per_s_cpu: float   # the rigid body + ground alone (fdm.step), best repeat
 
 
-def bench_physics(params: str, fdm: str, steps: int, repeats: int, drag: bool, progress: bool) -> PhysicsBench:
+def bench_physics(params: str | None, fdm: str, steps: int, repeats: int, drag: bool, progress: bool) -> PhysicsBench:
     from tqdm import tqdm
 
     from models.dynamics import hover_state
-    from sitl.simulator import Simulator
+    from sitl.simulator import Simulator, default_params
 
-    sim = Simulator(params, fdm=fdm, noise="paper", drag=drag, seed=0)
+    sim = Simulator(params or default_params(fdm), fdm=fdm, noise="paper", drag=drag, seed=0)
     hover = sim.params.mass * sim.params.gravity
     chunk = 250                                    # steps between command changes (0.25 s)
     best_cpu = best_wall = 0.0
@@ -97,14 +101,21 @@ def bench_physics(params: str, fdm: str, steps: int, repeats: int, drag: bool, p
 
 def _backend_only(sim, steps: int, repeats: int) -> float:
     """Steps/s of the backend's step alone (hover thrusts, no drag): the engine without the shared
-    Python of motors, drag, rate controller and sensors."""
+    Python of motors, drag, rate controller and sensors. A backend that includes its motors and
+    aerodynamics (rotorpy) is stepped with hover rotor speed commands: its motors, wrench and rigid body."""
     from models.dynamics import hover_state
     u = [sim.params.hover_thrust] * 4
     zero = (0.0, 0.0, 0.0)
     best = 0.0
+    fdm = sim.fdm
+    if "motors" in getattr(fdm, "includes", ()):
+        w = [float(c) for c in sim.params.speed_from_thrust(u)]
+        def step(_u, _f, _t):
+            fdm.step_rotors(w)
+    else:
+        step = fdm.step
     for _ in range(repeats):
-        sim.fdm.reset(hover_state([0.0, 0.0, 50.0]), thrusts=u)
-        step = sim.fdm.step
+        fdm.reset(hover_state([0.0, 0.0, 50.0]), thrusts=u)
         cpu0 = time.process_time()
         for _ in range(steps):
             step(u, zero, zero)
@@ -142,8 +153,8 @@ def run(args: argparse.Namespace) -> int:
     for r in results:
         print(f"{r.fdm:<8} {r.steps_per_s_cpu:>14,.0f} {r.realtime_factor_cpu:>12.1f} "
               f"{r.steps_per_s_wall:>15,.0f} {r.realtime_factor_wall:>12.1f} {r.backend_only_steps_per_s_cpu:>15,.0f}")
-    print("engine alone: the backend's step only (rigid body + ground), without the shared motors, drag, "
-          "rate controller and sensors")
+    print("engine alone: the backend's step only (rigid body + ground; rotorpy: its motors + wrench + rigid "
+          "body), without quadgp's shared motors, drag, rate controller and sensors")
     m = machine()
     print(f"machine: {m['cpus']} cpus, load average {m['load_average_1min']} (wall numbers share the machine)")
     return 0

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS, default_params
 from tools.processes import FlightPaths, PairSetup, ProcessPair
 
 DESCRIPTION = __doc__.split("\n\n")[0].split(": ", 1)[1].replace("\n", " ")
@@ -61,7 +62,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--random-waypoints", type=int, default=10, help="waypoints per random flight")
     p.add_argument("--random-speed", type=float, default=10.0, help="largest leg speed of random flights, m/s")
     p.add_argument("--noise", choices=("paper", "off"), default="paper", help="SITL measurement noise")
-    p.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML path)")
+    p.add_argument("--params", default=None,
+                   help="vehicle parameter set (name or TOML path) of the SITL and the nominal MPC; default: "
+                        f"the --fdm's own ({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
+    p.add_argument("--fdm", choices=FDMS, default="native",
+                   help="the truth's flight dynamics, in both backends (rotorpy needs pip install -e '.[rotorpy]')")
     p.add_argument("--seed", type=int, default=0, help="seed of the first flight (flight i uses seed + i)")
     p.add_argument("--keep-logs", metavar="DIR", default=None,
                    help="keep each flight's folder (mission, flight log, truth log, process logs) here "
@@ -125,7 +130,8 @@ def write_flight_mission(item: FlightPlanItem, args, seed: int, path: Path) -> N
 def fly_once(item: FlightPlanItem, args, seed: int, out: Path) -> FlightPaths:
     """Fly one plan item with the nominal controller, its files in the folder out; RuntimeError
     (tools.processes.ProcessError included) with the processes' words."""
-    pair = ProcessPair(PairSetup(out=out, controller="nominal", params=args.params, noise=args.noise, seed=seed))
+    pair = ProcessPair(PairSetup(out=out, controller="nominal", params=args.params, fdm=args.fdm, noise=args.noise,
+                                 seed=seed))
     write_flight_mission(item, args, seed, pair.paths.mission)
     with pair:
         pair.start()
@@ -160,7 +166,7 @@ def fly_harness(item: FlightPlanItem, args, seed: int, flight: int, nominal):
         items = [it for it in random_mission(params, args.random_waypoints, item.speed, seed) if it.seq > 0]
         ref = from_mission(items, params, Home(0.0, 0.0, 0.0), start=[0.0, 0.0, 2.5])
 
-    sim = Simulator(params, noise=args.noise, seed=seed)
+    sim = Simulator(params, fdm=args.fdm, noise=args.noise, seed=seed)
     res = harness.fly(MPC(nominal, controller="nominal"), ref, sim, estimator=build_estimator(params))
     return samples_from_log(nominal, res.t, res.x_est, res.rotors, x_true=res.x_true, valid=res.ok, flight=flight)
 
@@ -177,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
     from sitl.truth_log import load_truth_log
     from tools.gp_data import dataset_from_logs
 
+    args.params = args.params or default_params(args.fdm)
     try:
         plan = parse_plan(args.plan, args.random_speed)
         nominal = NominalModel(load_params(args.params))
@@ -223,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
     source = ("sitl + offboard processes, lockstep" if args.backend == "processes"
               else "in-process harness (development)")
-    meta = {"params": args.params, "noise": args.noise, "source": f"quadgp collect ({source}, nominal MPC)",
+    meta = {"params": args.params, "fdm": args.fdm, "noise": args.noise, "source": f"quadgp collect ({source}, nominal MPC)",
             "backend": args.backend, "plan": args.plan, "seed": args.seed, "flights": flown,
             "laps_at_peak": args.laps_at_peak, "random_waypoints": args.random_waypoints,
             "wall_time_s": round(time.time() - started, 1)}

@@ -1,7 +1,7 @@
 """The experiment layer: many flights, described as data, run in parallel, aggregated over seeds.
 
 One flight is a :class:`FlightSpec` (controller, peak reference speed, noise, seed, GP model,
-vehicle parameters, backend) and gives a :class:`FlightResult` (tracking errors, the peak speed
+vehicle parameters, the SITL's flight dynamics ``fdm``: native | jsbsim | rotorpy, backend) and gives a :class:`FlightResult` (tracking errors, the peak speed
 reached, optimisation-time statistics). :func:`run_flights` maps specs to results with an
 executor: a local process pool (default) or a Ray cluster (``executor="ray"``). A flight's
 tracking numbers depend only on its spec (lockstep flights are deterministic for a seed), so the
@@ -35,6 +35,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from sitl.simulator import FDMS
 from tools.evaluation import solve_time_stats, tracking_errors
 
 CONTROLLERS = ("nominal", "gp-full", "gp-ref")
@@ -72,6 +73,7 @@ class FlightSpec:
     seed: int = 0
     model: str | None = None        # GP model file; None: the backend's default model
     params: str = "hummingbird"     # vehicle parameter set (name or TOML path)
+    fdm: str = "native"             # the truth's flight dynamics (sitl.simulator.FDMS), in every backend
     backend: str = "processes"
     keep_trace: bool = False        # return the time series (t, p, p_ref, v) in the result
     options: tuple[tuple[str, Any], ...] = ()   # extra backend keywords, as sorted pairs
@@ -81,6 +83,8 @@ class FlightSpec:
             raise ExperimentError(f"unknown controller {self.controller!r}: use one of {CONTROLLERS}")
         if self.noise not in NOISE_LEVELS:
             raise ExperimentError(f"unknown noise level {self.noise!r}: use one of {NOISE_LEVELS}")
+        if self.fdm not in FDMS:
+            raise ExperimentError(f"unknown fdm {self.fdm!r}: use one of {FDMS}")
         if self.backend not in BACKENDS:
             raise ExperimentError(f"unknown backend {self.backend!r}: use one of {tuple(BACKENDS)}")
         if not self.max_speed > 0:
@@ -209,7 +213,7 @@ def fly_harness(spec: FlightSpec) -> FlightResult:
     residual, _ = load_residual(spec.controller, spec.model, params)
     mpc = MPC(NominalModel(params), settings=opts.get("settings"), controller=spec.controller, residual=residual)
     ref = lemniscate(params, spec.max_speed, **{k: opts[k] for k in TRAJECTORY_OPTIONS if k in opts})
-    r = fly(mpc, ref, Simulator(params, noise=spec.noise, seed=spec.seed))
+    r = fly(mpc, ref, Simulator(params, fdm=spec.fdm, noise=spec.noise, seed=spec.seed))
     return result_from_arrays(spec, r.t, r.x_true[:, 0:3], r.x_ref[:, 0:3], r.x_true[:, 7:10], r.solve_time,
                               solver_failures=r.failures, deviation_steps=int(r.deviation_steps), route=r.route)
 
@@ -220,7 +224,7 @@ def fly_processes(spec: FlightSpec) -> FlightResult:
     from tools.fly_cmd import FlightSetup, fly_evaluated  # noqa: PLC0415
     with tempfile.TemporaryDirectory(prefix="quadgp-fly-") as tmp:
         setup = FlightSetup(out=Path(tmp), max_speed=spec.max_speed, controller=spec.controller, model=spec.model,
-                            params=spec.params, noise=spec.noise, seed=spec.seed,
+                            params=spec.params, fdm=spec.fdm, noise=spec.noise, seed=spec.seed,
                             settings=spec.option_dict.get("settings"))
         ev, summary = fly_evaluated(setup)
     return result_from_arrays(spec, ev.t, ev.p, ev.p_ref, ev.v, ev.solve_times, solver_failures=ev.solver_failures,

@@ -24,6 +24,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from offboard.settings import ControllerChoice, choose_controller
+from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS, default_params
 from tools.evaluation import EvaluatedFlight, EvaluationError, evaluate_flight
 from tools.processes import FlightPaths, PairSetup, ProcessError, ProcessPair
 
@@ -129,7 +130,11 @@ def configure(p) -> None:
                    help="auto: gp-ref with the shipped (or --model) GP model, nominal when there is none")
     p.add_argument("--model", metavar="FILE", default=None, help="GP model file for the gp controllers")
     p.add_argument("--settings", metavar="FILE", default=None, help="offboard settings TOML")
-    p.add_argument("--params", default="hummingbird", help="vehicle parameter set")
+    p.add_argument("--params", default=None,
+                   help="vehicle parameter set (SITL and offboard); default: the --fdm's own "
+                        f"({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
+    p.add_argument("--fdm", choices=FDMS, default="native",
+                   help="the SITL's flight dynamics (rotorpy needs pip install -e '.[rotorpy]')")
     p.add_argument("--noise", choices=("paper", "off"), default="paper", help="SITL measurement noise")
     p.add_argument("--seed", type=int, default=0, help="seed of the SITL noise (and of --drop-telemetry)")
     p.add_argument("--real-time", action="store_true", help="run the SITL in real time instead of lockstep")
@@ -150,8 +155,8 @@ def run(args) -> int:
         print("quadgp fly: --max-speed must be > 0 m/s", file=sys.stderr)
         return 2
     setup = FlightSetup(out=out, mission=Path(args.mission) if args.mission else None, max_speed=args.max_speed,
-                        controller=args.controller, model=args.model, settings=args.settings, params=args.params,
-                        noise=args.noise, seed=args.seed, lockstep=not args.real_time,
+                        controller=args.controller, model=args.model, settings=args.settings,
+                        params=args.params or default_params(args.fdm), fdm=args.fdm, noise=args.noise, seed=args.seed, lockstep=not args.real_time,
                         drop_telemetry=args.drop_telemetry, sitl_args=list(args.sitl_arg), timeout=args.timeout)
     try:
         summary = fly(setup, plot=None if args.no_plot else args.plot)

@@ -115,6 +115,7 @@ class PairSetup:
     model: str | None = None
     settings: str | None = None
     params: str = "hummingbird"
+    fdm: str = "native"                  # the SITL's flight dynamics (sitl.simulator.FDMS)
     noise: str = "paper"
     seed: int = 0
     lockstep: bool = True
@@ -165,7 +166,7 @@ class ProcessPair:
             connect=f"udpin:127.0.0.1:{offboard_port}", mission=p.mission, controller=s.controller,
             params=s.params, log=p.log, tlog=p.tlog, seed=s.seed, arm=s.arm, model=s.model, settings=s.settings,
             drop_telemetry=s.drop_telemetry or None) + list(s.offboard_args)
-        sitl = sitl_command(offboard_port, gcs_port, vehicle=s.params, noise=s.noise, seed=s.seed,
+        sitl = sitl_command(offboard_port, gcs_port, vehicle=s.params, fdm=s.fdm, noise=s.noise, seed=s.seed,
                             truth_log=p.truth, lockstep=s.lockstep) + list(s.sitl_args)
         return off, sitl
 

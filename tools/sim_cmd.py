@@ -16,6 +16,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS
+
 DESCRIPTION = (
     "Fly the SITL physics with its rate controller through take-off, hover, a position step, a "
     "yaw step and landing (noise-free unless --noise paper), and print a summary: hover error, "
@@ -25,8 +27,11 @@ DESCRIPTION = (
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML path)")
-    p.add_argument("--fdm", choices=("native", "jsbsim"), default="native", help="physics backend")
+    p.add_argument("--params", default=None,
+                   help="vehicle parameter set (name or TOML path); default: the backend's own "
+                        f"({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
+    p.add_argument("--fdm", choices=FDMS, default="native",
+                   help="physics backend (rotorpy needs pip install -e '.[rotorpy]')")
     p.add_argument("--noise", choices=("off", "paper"), default="off", help="measurement noise preset")
     p.add_argument("--no-drag", action="store_true", help="switch rotor and body drag off")
     p.add_argument("--altitude", type=float, default=1.0, help="hover altitude, m")
@@ -135,14 +140,14 @@ def fly(args: argparse.Namespace, progress: bool = True) -> SimSummary:
     from tqdm import tqdm
 
     from models import quaternion as quat
-    from sitl.simulator import Simulator
+    from sitl.simulator import Simulator, default_params
 
     from sitl.wind import WindConfig
     wind = None
     if any(args.wind) or args.gust:
         wind = WindConfig(mean=tuple(args.wind), gust_sigma=(args.gust,) * 3, gust_time_constant=args.gust_time)
-    sim = Simulator(args.params, fdm=args.fdm, noise=args.noise, drag=not args.no_drag, wind=wind,
-                    seed=args.seed)
+    sim = Simulator(args.params or default_params(args.fdm), fdm=args.fdm, noise=args.noise, drag=not args.no_drag,
+                    wind=wind, seed=args.seed)
     pilot, ph = HoverStepPilot(sim.params), Phase()
     period = 1.0 / sim.sensor_rate
     n = int(round(ph.end / period))

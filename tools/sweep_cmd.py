@@ -17,7 +17,7 @@ import numpy as np
 
 from tools import experiments as ex
 from tools.report import json_default
-from tools.table_cmd import add_flight_options, build_specs, execute, parse_list, settings_note
+from tools.table_cmd import add_flight_options, build_specs, execute, parse_list, settings_note, truth_note
 
 DESCRIPTION = ("Reproduce Fig. 5 of Choo & Kayacan: fly the lemniscate at several peak speeds with "
                "each controller over several seeds, in parallel (local process pool or Ray), print "
@@ -51,7 +51,7 @@ class SweepReport:
 
     def markdown(self) -> str:
         n = len({r.spec.seed for r in self.results})
-        where = f"backend `{self.backend}`{settings_note(self.results)}"
+        where = f"backend `{self.backend}`{truth_note(self.results)}{settings_note(self.results)}"
         lines = [f"Tracking error against speed (noise {self.noise}, {n} seed(s), mean ± sd; {where}).",
                  "", "| reference peak [m/s] | controller | peak reached [m/s] | RMS [mm] | mean Eucl. [mm] | failed |",
                  "|---|---|---|---|---|---|"]

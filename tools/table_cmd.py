@@ -14,6 +14,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS, default_params
 from tools import experiments as ex
 from tools.report import json_default
 
@@ -35,7 +36,11 @@ def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) ->
                    help="GP model file used by gp-full and gp-ref (default: the bundled model)")
     g.add_argument("--model-noisy", default=None,
                    help="GP model for the noisy flights (default: --model)")
-    g.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML)")
+    g.add_argument("--params", default=None,
+                   help="vehicle parameter set (name or TOML); default: the --fdm's own "
+                        f"({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
+    g.add_argument("--fdm", choices=FDMS, default="native",
+                   help="the truth's flight dynamics, in both backends (rotorpy needs pip install -e '.[rotorpy]')")
     g.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1)")
     g.add_argument("--seed-base", type=int, default=0, help="first seed")
     g.add_argument("--controllers", default=",".join(ex.CONTROLLERS),
@@ -76,8 +81,19 @@ def build_specs(args: argparse.Namespace, speeds: Sequence[float], noises: Seque
     specs: list[ex.FlightSpec] = []
     for noise in noises:
         specs += ex.specs_grid(controllers, speeds, [noise], seeds, model=model_for(args, noise),
-                               params=args.params, backend=args.backend, options=options)
+                               params=args.params or default_params(args.fdm), fdm=args.fdm,
+                               backend=args.backend, options=options)
     return specs
+
+
+def truth_note(results: Sequence[ex.FlightResult]) -> str:
+    """'; truth `rotorpy`, parameters `rotorpy_hummingbird`' for a report header when the flights
+    flew another flight dynamics than the native one (or another parameter set), else ''."""
+    fdms = sorted({r.spec.fdm for r in results})
+    params = sorted({r.spec.params for r in results})
+    if fdms == ["native"] and params == ["hummingbird"]:
+        return ""
+    return f"; truth {', '.join(f'`{f}`' for f in fdms)}, parameters {', '.join(f'`{p}`' for p in params)}"
 
 
 def settings_note(results: Sequence[ex.FlightResult]) -> str:
@@ -208,7 +224,7 @@ class TableReport:
         spread = f"mean ± sd over {n} seeds" if n > 1 else "1 seed"
         lines = [
             f"Tracking error on the lemniscate to {self.max_speed:g} m/s ({spread}; backend `{self.backend}`"
-            f"{settings_note(self.results)}).",
+            f"{truth_note(self.results)}{settings_note(self.results)}).",
             "",
             "| noise σ | controller | RMS [mm] (ours) | mean Eucl. [mm] (ours) | paper \"RMSE\" [mm] "
             "| %↓ RMS (ours) | %↓ mean Eucl. (ours) | %↓ (paper) | RMS xy [mm] | peak speed [m/s] | failed solves | failed flights |",
