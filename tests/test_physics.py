@@ -202,7 +202,9 @@ def test_quadgp_sim_flies_the_scripted_flight(capsys, fdm):
 
 def test_quadgp_bench_physics_json(capsys):
     rc, b = _cli_json(capsys, ["bench", "physics", "--steps", "300", "--repeats", "1", "--json"])
-    assert rc == 0 and [r["fdm"] for r in b["results"]] == ["native", "jsbsim"]
+    assert rc == 0 and [r["fdm"] for r in b["results"]] == ["native", "jsbsim", "rotorpy"]
+    # each backend flies its own parameter set by default (rotorpy: its converted Hummingbird)
+    assert [r["params"] for r in b["results"]] == ["hummingbird", "hummingbird", "rotorpy_hummingbird"]
     for r in b["results"]:
         assert r["steps_per_s_cpu"] > 0 and r["backend_only_steps_per_s_cpu"] > 0
         assert r["physics_rate_hz"] == 1000 and r["rate_ctrl_rate_hz"] == 500

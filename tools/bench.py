@@ -139,7 +139,10 @@ def run(args: argparse.Namespace) -> int:
         results = [bench_physics(args.params, fdm, args.steps, args.repeats, not args.no_drag, not args.json)
                    for fdm in args.fdm]
     except (ValueError, RuntimeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        others = [f for f in args.fdm if f != "rotorpy"]
+        hint = (f" (or measure the others only: --fdm {' '.join(others)})"
+                if "rotorpy" in args.fdm and "[rotorpy]" in str(exc) and others else "")
+        print(f"error: {exc}{hint}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps({"target": "physics", "results": [asdict(r) for r in results],
