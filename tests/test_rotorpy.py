@@ -138,6 +138,26 @@ def test_aerodynamics_differ_from_quadgp_law():
     assert rp.fdm.includes >= {"motors", "aero"}
 
 
+def test_wind_reaches_rotorpy_as_air_velocity():
+    """Hovering still in a 5 m/s east wind is flying 5 m/s west in still air, for rotorpy's wrench."""
+    from sitl.wind import WindConfig
+    p = load_params(PARAMS)
+    fdm = rf.RotorpyFDM(p, 0.001)
+    fdm.reset(hover_state([0.0, 0.0, 5.0]), thrusts=[p.hover_thrust] * 4)
+    f_wind, m_wind = fdm.wrench((5.0, 0.0, 0.0))
+    x = hover_state([0.0, 0.0, 5.0])
+    x[7] = -5.0
+    fdm.reset(x, thrusts=[p.hover_thrust] * 4)
+    f_still, m_still = fdm.wrench(None)
+    np.testing.assert_allclose(f_wind, f_still, atol=1e-12)
+    np.testing.assert_allclose(m_wind, m_still, atol=1e-12)
+    assert f_wind[0] > 0.5                                  # pushed downwind (east = body x here)
+    sim = Simulator(PARAMS, fdm="rotorpy", noise="off", wind=WindConfig(mean=(5.0, 0.0, 0.0)))
+    sim.reset(hover_state([0.0, 0.0, 5.0]))
+    sim.advance(0.5)
+    assert sim.x[7] > 0.3                                   # and it drifts with the wind
+
+
 def test_rests_on_the_ground_takes_off_and_lands():
     sim = Simulator(PARAMS, fdm="rotorpy", noise="off")
     sim.reset()
