@@ -199,3 +199,23 @@ def test_loopback_flight_on_rotorpy_lands(tmp_path):
     truth = load_truth_log(paths.truth)
     assert not truth["armed"][-1] and abs(truth["x"][-1, 2]) < 0.05     # landed and disarmed
     assert truth["x"][:, 2].max() > 1.0                                  # after really flying
+
+
+def test_fdm_travels_through_the_experiment_layer(tmp_path):
+    """--fdm reaches both backends: the SITL's command line (processes) and the specs of
+    table/sweep, each with the backend's own parameter set unless --params names one."""
+    import argparse
+
+    from tools import table_cmd
+    from tools.experiments import ExperimentError, FlightSpec
+    from tools.processes import PairSetup, ProcessPair
+    _, sitl = ProcessPair(PairSetup(out=tmp_path / "p", params=PARAMS, fdm="rotorpy")).commands(14540, 14550)
+    assert "--fdm=rotorpy" in sitl and f"--vehicle={PARAMS}" in sitl
+    with pytest.raises(ExperimentError, match="unknown fdm"):
+        FlightSpec(controller="nominal", max_speed=2.0, fdm="gazebo")
+    p = argparse.ArgumentParser()
+    table_cmd.configure(p)
+    specs = table_cmd.build_specs(p.parse_args(["--fdm", "rotorpy", "--seeds", "1"]), [3.0], ["off"])
+    assert {(s.fdm, s.params) for s in specs} == {("rotorpy", PARAMS)}
+    specs = table_cmd.build_specs(p.parse_args(["--seeds", "1"]), [3.0], ["off"])
+    assert {(s.fdm, s.params) for s in specs} == {("native", "hummingbird")}
