@@ -145,6 +145,50 @@ def test_mavproxy_wp_load_list_arm_modes(tmp_path):
         assert sitl.alive(), sitl.stderr_text()
 
 
+# A QGC WPL 110 file as MAVProxy, QGC and Mission Planner write it: line 0 is the home position in
+# MAV_FRAME_GLOBAL (0) with its AMSL altitude, current = 1. PX4 stores frame-0 items, and so must we.
+WPL_WITH_HOME = """QGC WPL 110
+0\t1\t0\t16\t0.000000\t0.000000\t0.000000\t0.000000\t47.397742\t8.545594\t{home_alt:.6f}\t1
+1\t0\t3\t22\t0.000000\t0.000000\t0.000000\t0.000000\t47.397742\t8.545594\t5.000000\t1
+2\t0\t3\t16\t0.000000\t0.000000\t0.000000\t0.000000\t47.397800\t8.545700\t6.000000\t1
+3\t0\t2\t20\t0.000000\t0.000000\t0.000000\t0.000000\t0.000000\t0.000000\t0.000000\t1
+"""
+
+
+def test_mavproxy_wp_load_of_a_file_with_a_frame_0_home_line(tmp_path):
+    """`wp load` of a WPL file whose line 0 is the home in frame 0 (AMSL): accepted, and listed and
+    saved back identically (issue #12; it was refused with "item 0: frame 0 not supported")."""
+    assert MAVPROXY, "mavproxy.py is not on PATH: MAVProxy is a dev dependency (pip install -e .[dev])"
+    gcs_port, offboard_port = free_udp_port(), free_udp_port()
+    wp = tmp_path / "home.waypoints"
+    wp.write_text(WPL_WITH_HOME.format(home_alt=488.0))
+    env = dict(os.environ, HOME=str(tmp_path), PYTHONUNBUFFERED="1", MAVLINK20="1")
+    with sitl_process(gcs_port=gcs_port, offboard_port=offboard_port, quiet=True) as sitl:
+        mp = Console([MAVPROXY, f"--master=udpin:127.0.0.1:{gcs_port}", "--no-state",
+                      "--default-modules=wp,mode,arm,cmdlong,param"], cwd=tmp_path, env=env)
+        try:
+            mp.expect(r"Detected vehicle 1:1", timeout=20)
+            mp.send(f"wp load {wp.name}")
+            mp.expect(r"Loaded 4 waypoints")
+            mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED")
+            mp.send("wp list")
+            mp.expect(r"Requesting 4 waypoints")
+            mp.expect(r"16 0 47\.39774(20000|19999)\d* 8\.54559(40000|39999)\d* 488\.0+ ")
+            mp.send("wp save saved.waypoints")
+            mp.expect(r"Saved 4 waypoints")
+            mp.send("exit")
+        finally:
+            mp.close()
+        want = [line.split("\t") for line in wp.read_text().splitlines()[1:]]
+        got = [line.split("\t") for line in (tmp_path / "saved.waypoints").read_text().splitlines()[1:]]
+        assert len(got) == len(want) == 4
+        for g, w in zip(got, want):
+            assert [int(v) for v in g[:4]] == [int(v) for v in w[:4]], (g, w)       # seq, current, frame, command
+            # values as MAVProxy prints them; lat/lon within its int() truncation to degE7 (1e-7 deg)
+            assert all(abs(float(a) - float(b)) <= 1.01e-7 for a, b in zip(g[4:], w[4:])), (g, w)
+        assert sitl.alive(), sitl.stderr_text()
+
+
 def free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
