@@ -73,6 +73,7 @@ class Options:
     drop_telemetry: float = 0.0
     seed: int = 0
     quiet: bool = False
+    mission_timeout: float | None = None     # wall s to wait for an upload when the vehicle has none
 
 
 class OffboardProcess:
@@ -102,6 +103,10 @@ class OffboardProcess:
         self.plan = None
         self.t_start: float | None = None   # simulated time at which the flight reference started
         self._offboard_seen = False
+        self.home = None
+        self.mission_ref = None              # the reference of the mission downloaded last
+        self.takeoff_alt = 0.0
+        self._late_change_told = False
 
     @property
     def t(self) -> float:
@@ -148,14 +153,43 @@ class OffboardProcess:
         self.session.wait_vehicle(self.opts.connect)
         self.mpc = self.session.busy(self._build_mpc, "MPC built")
         self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)
-        items = self.session.mission(self.upload_items, self.opts.mission)
-        home = self.session.home()
-        mission_ref, takeoff_alt = self._mission_reference(items, home)
+        items = self.session.mission(self.upload_items, self.opts.mission, self.opts.mission_timeout)
+        self.home = self.session.home()
+        self._plan(items)
         self._arm()
-        self._takeoff(takeoff_alt)
-        self._prepare(mission_ref)
+        while self._replaced_before_takeoff():   # a new upload (or a clear) before take-off
+            if not self.link.status.armed:
+                self._arm()
+        self._takeoff(self.takeoff_alt)
+        self._prepare(self.mission_ref)
         self._track()
         return self._land()
+
+    def _plan(self, items) -> None:
+        self.mission_ref, self.takeoff_alt = self._mission_reference(items, self.home)
+
+    def _replaced_before_takeoff(self) -> bool:
+        """The vehicle announces another mission than the one downloaded (a ground station uploaded
+        or cleared one): download it and build its reference (waiting for one if it was cleared).
+        True if the mission changed."""
+        s = self.session
+        if not s.mission_changed():
+            return False
+        items = s.download()
+        if not items:
+            items = s.wait_for_mission(self.opts.mission_timeout)
+        elif not s.plans.last_was_new:
+            return False          # the same items: only the vehicle's word for them was new
+        s.event("mission replaced before take-off: flying the new one")
+        self._plan(items)
+        return True
+
+    def _tell_late_change(self) -> None:
+        """After take-off the reference stays (it is flown, and precomputed): say so once."""
+        if not self._late_change_told and self.session.mission_changed():
+            self._late_change_told = True
+            self.session.event("the vehicle's mission changed after take-off: this flight goes on with the one "
+                               "downloaded before; run the offboard process again to fly the new one")
 
     def _build_mpc(self):
         from models.dynamics import NominalModel
@@ -194,6 +228,7 @@ class OffboardProcess:
             end = time.monotonic() + self.s.arm_timeout
             while not st.armed:
                 self.session.idle_tick(pace_wall=True)
+                self._replaced_before_takeoff()
                 if time.monotonic() > end:
                     raise OffboardError(f"not armed within {self.s.arm_timeout:g} s: arm from a ground station "
                                         "or pass --arm")
@@ -212,6 +247,7 @@ class OffboardProcess:
         settled = 0.0
         while self.t < t_end:
             self.session.idle_tick()
+            self._tell_late_change()
             x = self.est.estimate()
             close = abs(x[2] - altitude) < 0.15 and np.linalg.norm(x[7:10]) < 0.2
             settled = settled + self.period if close else 0.0
@@ -260,6 +296,7 @@ class OffboardProcess:
                     mode_sent_t, tries = self.t, tries + 1
             t_ref = 0.0 if self.t_start is None else self.t - self.t_start
             self._check_mode()
+            self._tell_late_change()
             self.control_step(t_ref, "track" if self.t_start is not None else "ground")
             self.session.wait_tick()
             if self.t_start is not None and t_ref >= ref_T:
@@ -405,12 +442,26 @@ def configure(p) -> None:
                    help="settings TOML ([mpc], [estimator], [offboard]); default offboard/settings/default.toml")
     p.add_argument("--params", default="hummingbird", help="vehicle parameter set (name or TOML path)")
     p.add_argument("--arm", action="store_true", help="arm the vehicle (default: wait for a ground station to arm)")
+    p.add_argument("--mission-timeout", type=_positive, default=None, metavar="S",
+                   help="with no mission on the vehicle, wait this many wall seconds for a ground station to upload "
+                        "one, then give up (exit 2); default: wait until one comes (Ctrl-C ends the wait)")
     p.add_argument("--log", metavar="FILE.npz", default=None, help="write the flight log here (docs/logs.md)")
     p.add_argument("--tlog", metavar="FILE.tlog", default=None, help="write a MAVLink telemetry log here")
     p.add_argument("--drop-telemetry", type=float, default=0.0, metavar="P",
                    help="TEST ONLY: drop this share of ODOMETRY packets at random (seeded) before the estimator")
     p.add_argument("--seed", type=int, default=0, help="seed of --drop-telemetry")
     p.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+
+
+def _positive(text: str) -> float:
+    import argparse
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a positive number of seconds")
+    return v
 
 
 def run(args) -> int:

@@ -10,7 +10,8 @@ What it does:
   dropped unread. Nothing is sent before the vehicle is found;
 - decodes ODOMETRY into :class:`offboard.estimator.Odometry` (ENU/FLU; velocity from a BODY_FRD
   or LOCAL_NED child frame), tracks the vehicle's HEARTBEAT (armed, mode), EXTENDED_SYS_STATE
-  (landed state), STATUSTEXT and COMMAND_ACK;
+  (landed state), MISSION_CURRENT (the stored plan's id and size: uploads by others), STATUSTEXT
+  and COMMAND_ACK;
 - sends SET_ATTITUDE_TARGET (body rates + thrust, type_mask 128), COMMAND_LONG, HEARTBEAT and
   TIMESYNC acks;
 - paces the process on simulated time: :meth:`VehicleLink.wait_tick` returns when the telemetry
@@ -39,6 +40,7 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from models import frames  # noqa: E402
+from models import mavlink_ext  # noqa: E402
 from models import px4  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 
@@ -78,6 +80,10 @@ class VehicleStatus:
     acks: dict = field(default_factory=dict)   # command id -> (result, wall time)
     home: tuple[float, float, float] | None = None   # HOME_POSITION lat, lon (deg), alt (m AMSL)
     applied: tuple | None = field(default=None, repr=False)   # ATTITUDE_TARGET: (thrust N, rates FLU)
+    # MISSION_CURRENT (with PX4's mission_id extension, models.mavlink_ext): the stored plan as the
+    # vehicle announces it, (mission_id, total); None before the first one
+    mission: tuple[int, int] | None = None
+    mission_seq: int | None = None
 
     @property
     def mode(self) -> str:
@@ -146,7 +152,8 @@ class VehicleSocket:
                             "no other process holds that port") from exc
         self.vehicle_address: tuple[str, int] | None = None
         self.strangers = 0          # datagrams from any address but the vehicle's: dropped unread
-        self.mav = mavlink.MAVLink(self, srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
+        # the common dialect, decoding MISSION_CURRENT with its mission_id extension
+        self.mav = mavlink_ext.MAVLink(self, srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
         self.mav.robust_parsing = True
 
     def recv(self) -> list | None:
@@ -371,6 +378,9 @@ class VehicleLink:
                 st.applied = (thrust, rates)
         elif mtype == "HOME_POSITION":
             st.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif mtype == "MISSION_CURRENT":
+            st.mission = (int(getattr(msg, "mission_id", 0)), int(msg.total))
+            st.mission_seq = int(msg.seq)
         elif mtype == "EXTENDED_SYS_STATE":
             st.landed_state = int(msg.landed_state)
         elif mtype == "COMMAND_ACK":

@@ -161,3 +161,44 @@ class MissionClient:
                     self.on_message(m)
         raise MissionTimeout(f"no answer from vehicle {self.target_system}/{self.target_component} while {doing} "
                              f"({self.retries + 1} x {self.timeout:g} s): is the vehicle running and the connection right?")
+
+
+class PlanWatch:
+    """Has the vehicle's stored mission changed since we downloaded it?
+
+    PX4 announces its plan in MISSION_CURRENT: ``mission_id`` (a MAVLink 2 extension, a CRC32 of
+    the items: models.mavlink_ext.plan_id) and ``total`` (65535 when empty). After a download the
+    expected announcement is (plan_id(items), len(items)); any other means an upload (or a clear)
+    by someone else: download again. A vehicle that computes its ids differently, or sends no
+    mission_id (decoded as 0), would look changed for ever: when a download brings the same items
+    back, the announcement it made (if its total agrees) is taken as that vehicle's word for them
+    (one extra download, then quiet; without mission_id only a change of the item count is
+    noticed).
+    """
+
+    def __init__(self) -> None:
+        self.items: list[MissionItem] | None = None
+        self.expected: tuple[int, int] | None = None
+        self._accepted: tuple[int, int] | None = None
+        self.last_was_new = False     # the last download brought other items than the one before
+
+    def downloaded(self, items: list[MissionItem], announced: tuple[int, int] | None) -> bool:
+        """Record a download (``announced``: the vehicle's MISSION_CURRENT (mission_id, total) now).
+        True if the items differ from the previous download's."""
+        from models.mavlink_ext import plan_id
+        items = list(items)
+        new_id = plan_id(items)
+        same = self.items is not None and plan_id(self.items) == new_id and len(self.items) == len(items)
+        self.items = items
+        self.expected = (new_id, len(items) if items else 65535)
+        # the vehicle's own word for these items, if it agrees about their number (a stale
+        # announcement of another plan does not; it is followed by the right one)
+        self._accepted = announced if same and announced is not None and announced[1] == self.expected[1] else None
+        self.last_was_new = not same
+        return not same
+
+    def changed(self, announced: tuple[int, int] | None) -> bool:
+        """True if the vehicle now announces a plan other than the downloaded one."""
+        if self.expected is None or announced is None:
+            return False
+        return announced != self.expected and announced != self._accepted

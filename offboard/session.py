@@ -24,7 +24,11 @@ from models import px4
 from .estimator import Outcome
 from .flightlog import FlightLog
 from .link import VehicleLink
+from .mission_client import PlanWatch
 from .settings import OffboardError, OffboardSettings
+
+
+MISSION_POLL_S = 2.0     # wall s between downloads while waiting on a vehicle that sends no MISSION_CURRENT
 
 
 class Session:
@@ -36,6 +40,7 @@ class Session:
         self.est = estimator
         self.quiet = quiet
         self.link: VehicleLink | None = None
+        self.plans = PlanWatch()         # the mission downloaded last, against the vehicle's announcements
         self.t = 0.0                     # simulated time of the current tick
         self._wall0: float | None = None
 
@@ -162,24 +167,61 @@ class Session:
                                 "global mission")
         return Home(*st.home)
 
-    def mission(self, upload_items, label: str | None):
-        """Upload ``upload_items`` (from the file ``label``) if given, then the vehicle's mission items."""
+    def _transfer(self, work, what: str):
+        """One mission-protocol exchange inside this turn (a lockstep SITL stays frozen)."""
         from .mission_client import MissionClient, MissionError
         client = MissionClient(self.link.mission_connection(), target_system=1, target_component=1,
                                timeout=self.s.mission_timeout, on_wait=self.keepalive_hook(),
                                on_message=lambda m: None)
         try:
-            if upload_items is not None:
-                client.upload(upload_items)
-                self.event(f"mission {label} uploaded ({len(upload_items)} items)")
-            items = client.download()
+            return work(client)
         except MissionError as exc:
-            raise OffboardError(f"mission transfer failed: {exc}") from exc
-        if not items:
-            raise OffboardError("the vehicle stores no mission: upload one (--mission FILE or `quadgp mission "
-                                "upload`)")
-        self.event(f"mission downloaded: {len(items)} items")
+            raise OffboardError(f"mission {what} failed: {exc}") from exc
+
+    def mission(self, upload_items, label: str | None, wait_timeout: float | None = None):
+        """Upload ``upload_items`` (from the file ``label``) if given, then the vehicle's mission
+        items; with none stored, wait for a ground station to upload some (:meth:`wait_for_mission`)."""
+        if upload_items is not None:
+            self._transfer(lambda c: c.upload(upload_items), "upload")
+            self.event(f"mission {label} uploaded ({len(upload_items)} items)")
+        items = self.download()
+        return items if items else self.wait_for_mission(wait_timeout)
+
+    def download(self) -> list:
+        """The vehicle's mission items, now; recorded in ``plans`` (what the vehicle announces next is
+        compared with them)."""
+        from models.mavlink_ext import plan_id
+        items = self._transfer(lambda c: c.download(), "download")
+        self.plans.downloaded(items, self.link.status.mission)
+        if items:
+            self.event(f"mission downloaded: {len(items)} items (plan id 0x{plan_id(items):08x})")
         return items
+
+    def mission_changed(self) -> bool:
+        """The vehicle announces (MISSION_CURRENT) a plan other than the one downloaded last."""
+        return self.plans.changed(self.link.status.mission)
+
+    def wait_for_mission(self, timeout: float | None = None) -> list:
+        """Idle ticks (at wall-clock pace) until a ground station has uploaded a mission, noticed from
+        the vehicle's MISSION_CURRENT (its mission_id and total change); said once. A vehicle that
+        never sends MISSION_CURRENT is asked every ``MISSION_POLL_S`` s instead. ``timeout`` wall s
+        (None: for ever); Ctrl-C ends it."""
+        self.event("the vehicle stores no mission: waiting for one to be uploaded (QGC, MAVProxy `wp load`, "
+                   "`quadgp mission upload FILE`)" + (f" for {timeout:g} s" if timeout is not None else ""))
+        end = None if timeout is None else time.monotonic() + timeout
+        asked = time.monotonic()
+        while True:
+            self.idle_tick(pace_wall=True)
+            silent = self.link.status.mission is None and time.monotonic() - asked > MISSION_POLL_S
+            if self.mission_changed() or silent:
+                asked = time.monotonic()
+                items = self.download()
+                if items:
+                    return items
+            if end is not None and time.monotonic() > end:
+                raise OffboardError(f"no mission was uploaded within --mission-timeout {timeout:g} s: upload one "
+                                    "(`quadgp mission upload FILE`) while the offboard process waits, or pass "
+                                    "--mission FILE")
 
     # -- commands ------------------------------------------------------------------------------
     def command(self, cmd: int, *params: float, what: str, accept_only: bool = True) -> int:

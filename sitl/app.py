@@ -32,6 +32,7 @@ from . import link as wire
 from .clock import LockstepClock, RealTimeClock
 from .commands import CommandHandler
 from .link import Endpoint, LinkError, SetpointError, mavlink as mav
+from .mission_progress import MissionProgress
 from .mission_protocol import MissionServer
 from .parameters import ParameterError, ParameterProtocol, ParameterStore
 from .position_controller import PositionController
@@ -223,7 +224,8 @@ class Sitl:
         self.links = [self.offboard, self.gcs]
         self.missions = MissionServer(sysid=wire.SYSID, compid=wire.COMPID, clock=time.monotonic)
         self.vehicle = Vehicle(params, self.store, self.missions, cfg.home, PositionController(params))
-        self.missions.on_change = self.vehicle.on_mission_changed
+        self.missions.on_change = self._mission_changed
+        self.progress = MissionProgress(self.missions, cfg.home, self.store)   # progress in OFFBOARD
         self.missions.on_set_current = self.vehicle.nav.on_mission_set_current
         try:
             self.telemetry = Telemetry(self.links, cfg.streams, self.sensor_rate, cfg.home)
@@ -268,7 +270,7 @@ class Sitl:
     # -- status -------------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:
         v = self.vehicle
-        state, mode = v.nav.mission_state()
+        state, mode = self.progress.mission_state() or v.nav.mission_state()
         items = v.nav.mission_items
         out = v.output
         status = VehicleStatus(
@@ -280,6 +282,7 @@ class Sitl:
             mission_seq=self.missions.current_seq, mission_total=len(items) if items else 65535,
             mission_state=state, mission_mode=mode,
             target=wire.attitude_target_fields(self.t_us, out.thrust, out.rates, self.params.max_collective_thrust),
+            plan_ids=tuple(self.missions.plan_id(t) for t in (0, 1, 2)),
         )
         return Snapshot(self.t_us, self.ws, status)
 
@@ -323,6 +326,16 @@ class Sitl:
             pass
         else:
             self.missions.handle(msg, ep.send)
+
+    def _mission_changed(self, mission_type: int) -> None:
+        """A plan was stored or cleared: the commander hears of it, and every link gets MISSION_CURRENT
+        with the new plan ids at once (PX4 streams it; a companion waiting for a mission notices)."""
+        self.vehicle.on_mission_changed(mission_type)
+        if mission_type in (0, 255):
+            self.progress.reset()
+        snap = self.snapshot()
+        for ep in self.links:
+            self.telemetry.send(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT, snap)
 
     def _notify(self, text: str) -> None:
         """A refusal worth telling the user, at most once per text per simulated second: a
@@ -380,6 +393,8 @@ class Sitl:
             self._log(f"[{e.t:9.3f}] {e.text}")
         v.events.clear()
         reached = v.nav.reached
+        reached += self.progress.reached     # an OFFBOARD flight of the mission (sitl.mission_progress)
+        self.progress.reached.clear()
         for seq in reached:
             self.telemetry.broadcast(lambda m, s=seq: m.mission_item_reached_encode(s))
         if reached:
@@ -411,6 +426,7 @@ class Sitl:
                                       self.cfg.home)
         out = self.vehicle.update(self.t_us, self.meas, self.sim.on_ground)
         self._apply(out)
+        self.progress.update(self.vehicle)
         self.flush_events()
         self.telemetry.tick(self.snapshot())
         self._last_emit_wall = time.monotonic()

@@ -28,6 +28,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mav
 
+from models.mavlink_ext import MissionCurrent, plan_id
 from models.mission import (MissionItem, MissionResult, MissionType, Rejection, check_item, check_items,
                             item_from_message, item_to_message)
 from models.px4 import Severity
@@ -170,6 +171,7 @@ class MissionServer:
         self.max_retries = int(max_retries)
         self.download_timeout = float(download_timeout)
         self._stores: dict[int, tuple[MissionItem, ...]] = {t: () for t in STORED_TYPES}
+        self._ids: dict[int, int] = {t: 0 for t in STORED_TYPES}   # PX4's plan ids (models.mavlink_ext)
         self._current = 0
         self._upload: Upload | None = None
         self._downloads: dict[tuple[int, int], _Download] = {}
@@ -196,6 +198,11 @@ class MissionServer:
         with self._lock:
             return list(self._stores.get(int(mission_type), ()))
 
+    def plan_id(self, mission_type: int = 0) -> int:
+        """The stored plan's id as PX4 reports it (MISSION_CURRENT.mission_id / fence_id /
+        rally_points_id): a CRC32 of its items, 0 when empty; it changes with every new plan."""
+        return self._ids.get(int(mission_type), 0)
+
     @property
     def current_seq(self) -> int:
         return self._current
@@ -214,11 +221,14 @@ class MissionServer:
         return True
 
     def mission_current_message(self, mission_state: int | None = None, mission_mode: int = 0):
-        """MISSION_CURRENT for the vehicle's 1 Hz stream (total = UINT16_MAX when empty, as PX4)."""
+        """MISSION_CURRENT for the vehicle's 1 Hz stream (total = UINT16_MAX when empty, as PX4), with
+        the plan ids of the MAVLink 2 extensions (mission_id, fence_id, rally_points_id)."""
         n = len(self._stores[0])
         if mission_state is None:
             mission_state = mav.MISSION_STATE_NO_MISSION if n == 0 else mav.MISSION_STATE_NOT_STARTED
-        return mav.MAVLink_mission_current_message(self._current, n if n else 65535, mission_state, mission_mode)
+        ids = self._ids
+        return MissionCurrent(self._current, n if n else 65535, mission_state, mission_mode,
+                              ids[MissionType.MISSION], ids[MissionType.FENCE], ids[MissionType.RALLY])
 
     # --- input --------------------------------------------------------------------------------
 
@@ -287,6 +297,7 @@ class MissionServer:
 
     def _commit(self, mission_type: int, items: tuple[MissionItem, ...]) -> None:
         self._stores[mission_type] = items
+        self._ids[mission_type] = plan_id(items)
         if mission_type == MissionType.MISSION:
             marked = [it.seq for it in items if it.current]
             self._current = marked[0] if marked else 0

@@ -13,6 +13,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+from models.mavlink_ext import MissionCurrent
 from models.mission import Home
 from models.px4 import MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED, MAV_TYPE_QUADROTOR
 
@@ -51,6 +52,7 @@ class VehicleStatus:
     mission_state: int
     mission_mode: int
     target: dict              # ATTITUDE_TARGET fields of the applied command (sitl.link)
+    plan_ids: tuple[int, int, int] = (0, 0, 0)   # mission, fence, rally ids (MISSION_CURRENT extensions)
 
 
 @dataclass
@@ -254,7 +256,8 @@ class Telemetry:
     @staticmethod
     def _mission_current(m, s: Snapshot):
         st = s.status
-        return m.mission_current_encode(st.mission_seq, st.mission_total, st.mission_state, st.mission_mode)
+        # with the MAVLink 2 extensions mission_id, fence_id, rally_points_id (models.mavlink_ext), as PX4
+        return MissionCurrent(st.mission_seq, st.mission_total, st.mission_state, st.mission_mode, *st.plan_ids)
 
     @staticmethod
     def _attitude_target(m, s: Snapshot):
