@@ -51,6 +51,7 @@ VEHICLE_SYSID, VEHICLE_COMPID = 1, 1
 OWN_SYSID, OWN_COMPID = 1, 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
 MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD = 1, 12
 MAX_DATAGRAMS_PER_POLL = 4096   # a flood of strangers must not keep poll() from returning
+DRAIN_BUDGET_S = 0.05           # wall s drain() may spend reading a backlog (or a flood) per tick
 RECEIVE_BUFFER = 4 << 20        # bytes asked of the kernel (capped at net.core.rmem_max): room for a
                                 # stranger's flood, so that the vehicle's datagrams behind it survive
 
@@ -283,9 +284,10 @@ class VehicleLink:
             self._heartbeat_due_us = t_us + 1_000_000
 
     # -- input -------------------------------------------------------------------------------
-    def poll(self) -> None:
-        """Read everything waiting; decoded ODOMETRY packets (dropped ones left out) queue up until
-        :meth:`take_odometry` or :meth:`wait_tick` hands them out."""
+    def poll(self) -> bool:
+        """Read what is waiting, up to MAX_DATAGRAMS_PER_POLL datagrams; decoded ODOMETRY packets
+        (dropped ones left out) queue up until :meth:`take_odometry` or :meth:`wait_tick` hands them
+        out. True when the socket is empty now (see :meth:`drain`)."""
         errors = 0
         for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
@@ -298,14 +300,24 @@ class VehicleLink:
                 if errors == 1:
                     self._note(self.status.t, f"bad MAVLink data ignored: {exc}")
                 if errors > 100:
-                    return
+                    return False
                 continue
             if msgs is None:
-                return
+                return True
             for msg in msgs:
                 odo = self._handle(msg)
                 if odo is not None:
                     self._pending.append(odo)
+        return False
+
+    def drain(self) -> None:
+        """Read until the socket is empty (within DRAIN_BUDGET_S wall seconds, so that a flood cannot
+        hold us): whatever piled up while we were busy (a slow step, a loaded machine, the kernel's
+        4 MB queue) is read now, and the tick is taken from the newest telemetry, never from a stale
+        one at the head of a backlog."""
+        end = time.monotonic() + DRAIN_BUDGET_S
+        while not self.poll() and time.monotonic() < end:
+            pass
 
     def _recv_datagram(self) -> list | None:
         """The vehicle's messages of one datagram (None when nothing is waiting; a stranger's
@@ -407,8 +419,10 @@ class VehicleLink:
             self.select(0.05)
 
     def try_tick(self) -> int | None:
-        """Non-blocking: the new tick (us) if the telemetry has reached last tick + period, else None."""
-        self.poll()
+        """Non-blocking: the new tick (us) if the telemetry has reached last tick + period, else None.
+        The socket is drained first: in real time the tick is the period the newest telemetry is in
+        (ticks that passed while we were busy are skipped, not waited for one by one)."""
+        self.drain()
         t_us = self.status.t_us
         if t_us is not None and t_us >= self._tick_us + self.period_us:
             # ticks on the grid of the period: in lockstep the SITL syncs at t_ack + P, and acks on

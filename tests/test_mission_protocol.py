@@ -544,3 +544,165 @@ def test_random_messages_never_raise_nor_corrupt_the_store(rig):
             assert now == before[t] or ok, (t, before[t], now)
             assert check_items(now, t) is None
     assert accepted > 10          # the fuzz did reach commits, not only rejections
+
+
+# --- plan ids (MISSION_CURRENT.mission_id, as PX4) and progress in OFFBOARD ----------------------
+
+def test_plan_id_is_px4s_crc32_of_the_items():
+    """CRC32 as MAVLink FTP / PX4's crc32part (zlib's CRC without the inversions) over each item's
+    packed (frame u8, command u16, autocontinue u8, param1..4 f32, x, y int32, z f32)."""
+    import struct
+    import zlib
+
+    from models.mavlink_ext import crc32_part, plan_id
+    data = bytes(range(256)) * 3
+    assert crc32_part(data, 0xFFFFFFFF) ^ 0xFFFFFFFF == zlib.crc32(data)
+    it = global_item(0, Cmd.NAV_WAYPOINT, 47.3980, 8.5460, 12.5, params=(1.0, 0.5, 0.0, math.nan))
+    raw = struct.pack("<BHBffffiif", it.frame, it.command, it.autocontinue, *it.params, it.x, it.y, it.z)
+    assert plan_id([it]) == crc32_part(raw) != 0
+    items = mission_global()
+    assert plan_id([]) == 0
+    assert plan_id(items) == plan_id([i.with_seq(i.seq, current=0) for i in items])      # not seq/current
+    moved = items[:1] + [global_item(1, Cmd.NAV_WAYPOINT, 47.3980, 8.5460, 12.6, params=(1.0, 0.5, 0.0, math.nan))] \
+        + items[2:]
+    assert plan_id(moved) != plan_id(items) and plan_id(items[:-1]) != plan_id(items)
+    local = mission_local()                    # local x, y as MISSION_ITEM_INT carries them (m * 1e4)
+    assert plan_id(local) != plan_id([local[0]]) and plan_id(local) == plan_id(list(local))
+
+
+def test_mission_current_announces_the_plan_ids(rig):
+    """MISSION_CURRENT carries mission_id / fence_id / rally_points_id (MAVLink 2 extensions) = the
+    stored plans' ids; a decoder without the extension still reads the base fields."""
+    from models.mavlink_ext import MAVLink as ExtMAVLink, plan_id
+    server, gcs, _, _ = rig
+    tx = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def wire(m, ext=True):
+        return (ExtMAVLink(None) if ext else mav.MAVLink(None)).decode(bytearray(m.pack(tx)))
+
+    m = wire(server.mission_current_message())
+    assert (m.mission_id, m.fence_id, m.rally_points_id, m.total) == (0, 0, 0, 65535)
+    stored(rig, mission_global())
+    stored(rig, fence(), 1)
+    m = wire(server.mission_current_message())
+    assert m.mission_id == plan_id(mission_global()) == server.plan_id(0) and m.total == 6
+    assert m.fence_id == plan_id(fence()) != 0 and m.rally_points_id == 0
+    old = wire(server.mission_current_message(), ext=False)
+    assert (old.seq, old.total) == (0, 6) and not hasattr(old, "mission_id")
+    stored(rig, mission_local())
+    assert wire(server.mission_current_message()).mission_id == plan_id(mission_local())
+    gcs.send(mav.MAVLink_mission_clear_all_message(1, 1, 255))
+    m = wire(server.mission_current_message())
+    assert (m.mission_id, m.fence_id) == (0, 0)
+
+
+def test_a_rejected_upload_keeps_the_plan_id(rig):
+    server, gcs, _, _ = rig
+    stored(rig, mission_global())
+    before = server.plan_id(0)
+    gcs.count(2)
+    gcs.one()
+    gcs.item(bad_item(0, command=31000))
+    assert server.plan_id(0) == before
+
+
+class _Flight:
+    """What sitl.mission_progress reads of the commander."""
+
+    def __init__(self):
+        from models import px4
+        self.mode, self.armed, self.landed, self.took_off, self.t_us = px4.HOLD, True, False, True, 0
+        self.meas = None
+        self.events = []
+
+    def at(self, p, mode=None, dt_us=10_000):
+        import types
+        self.meas = types.SimpleNamespace(p=list(p))
+        self.mode = mode or self.mode
+        self.t_us += dt_us
+
+    def event(self, severity, text):
+        self.events.append(text)
+
+
+def test_progress_in_offboard_follows_the_vehicle(rig):
+    """In OFFBOARD the vehicle reports items reached as the companion flies past them: take-off by
+    altitude, DO_CHANGE_SPEED at once, waypoints within the acceptance radius after their hold
+    time, the landing once landed; then the mission is complete. MISSION mode hands it back."""
+    from models import px4
+    from models.mission import Home, enu_item
+    from sitl.mission_progress import MissionProgress
+    from sitl.parameters import ParameterStore
+    server, _, _, _ = rig
+    home = Home(47.397742, 8.545594, 488.0)
+    G = Frame.GLOBAL_RELATIVE_ALT
+    items = [enu_item(0, Cmd.NAV_TAKEOFF, (0, 0, 2), frame=G, home=home),
+             MissionItem(1, Frame.MISSION, Cmd.DO_CHANGE_SPEED, 0, 1, 1.0, 2.0, -1.0, 0.0),
+             enu_item(2, Cmd.NAV_WAYPOINT, (10, 0, 2), frame=G, home=home, params=(1.0, 0.5, 0.0)),  # hold 1 s, r 0.5
+             enu_item(3, Cmd.NAV_WAYPOINT, (10, 10, 2), frame=G, home=home),                       # NAV_ACC_RAD 2 m
+             enu_item(4, Cmd.NAV_LAND, (10, 10, 0), frame=G, home=home)]
+    stored(rig, items)
+    store = ParameterStore()
+    prog, f = MissionProgress(server, home, store), _Flight()
+    f.at((0, 0, 2.0))
+    prog.update(f)
+    assert prog.mission_state() is None and prog.reached == []        # HOLD: nothing to report
+    f.at((0, 0, 2.0), px4.OFFBOARD)
+    prog.update(f)                                                     # the take-off (one position a tick)
+    assert prog.reached == [0] and server.current_seq == 1
+    f.at((0, 0, 2.0))
+    prog.update(f)                                                     # the speed change
+    assert prog.reached == [0, 1] and server.current_seq == 2
+    assert prog.mission_state() == (mav.MISSION_STATE_ACTIVE, 2)
+    f.at((9.0, 0, 2.0))
+    prog.update(f)
+    f.at((9.7, 0, 2.0))                                                # inside 0.5 m: the hold starts
+    prog.update(f)
+    f.at((9.8, 0, 2.0), dt_us=900_000)
+    prog.update(f)
+    assert prog.reached == [0, 1] and server.current_seq == 2          # 0.9 s of the 1 s hold
+    f.at((9.9, 0, 2.0), dt_us=200_000)
+    prog.update(f)
+    assert prog.reached == [0, 1, 2] and server.current_seq == 3
+    f.at((10, 8.5, 2.0))
+    prog.update(f)                                                     # 1.5 m < NAV_ACC_RAD
+    assert prog.reached == [0, 1, 2, 3] and server.current_seq == 4
+    f.at((10, 10, 0.5), px4.LAND)
+    prog.update(f)
+    assert server.current_seq == 4 and not prog.complete               # still descending
+    f.landed = True
+    prog.update(f)
+    assert prog.reached == [0, 1, 2, 3, 4] and prog.complete
+    assert prog.mission_state() == (mav.MISSION_STATE_COMPLETE, 2) and f.events
+    f.armed = False
+    prog.update(f)
+    assert prog.mission_state() == (mav.MISSION_STATE_COMPLETE, 2)     # complete stays complete
+    f.armed, f.landed = True, False
+    f.at((0, 0, 2.0), px4.MISSION)
+    prog.update(f)
+    assert prog.mission_state() is None                                # the navigator's from here
+
+
+def test_progress_restarts_from_item_0_and_stops_when_abandoned(rig):
+    from models import px4
+    from models.mission import Home, enu_item
+    from sitl.mission_progress import MissionProgress
+    from sitl.parameters import ParameterStore
+    server, _, _, _ = rig
+    home = Home(47.397742, 8.545594, 488.0)
+    items = [enu_item(i, Cmd.NAV_WAYPOINT, (5 * i, 0, 2), frame=Frame.GLOBAL_RELATIVE_ALT, home=home) for i in range(3)]
+    stored(rig, items)
+    server.set_current(2)
+    prog, f = MissionProgress(server, home, ParameterStore()), _Flight()
+    f.at((0, 0, 2), px4.OFFBOARD)
+    prog.update(f)
+    assert prog.reached == [0] and server.current_seq == 1              # from item 0, not the old current
+    f.armed = False                                                     # disarmed before the end
+    f.at((0, 0, 0))
+    prog.update(f)
+    assert prog.mission_state() is None
+    prog.reached.clear()
+    f.armed = True
+    f.at((5, 0, 2), px4.HOLD)
+    prog.update(f)
+    assert prog.reached == []                                           # not flying the mission

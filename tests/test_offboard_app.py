@@ -64,6 +64,7 @@ def test_help_of_both_entry_points():
     for cmd in ([sys.executable, "-m", "offboard", "--help"], [sys.executable, "-m", "tools.cli", "offboard", "--help"]):
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
         assert out.returncode == 0 and "--controller" in out.stdout and "--drop-telemetry" in out.stdout
+        assert "--mission-timeout" in out.stdout
 
 
 def test_no_vehicle_is_a_clear_error_not_a_hang(tmp_path):
@@ -233,3 +234,66 @@ def test_keepalives_before_the_first_ack_do_not_advance_lockstep_time():
             assert link.status.t_us == 20_000, "a keep-alive let the SITL run on"
     finally:
         link.close()
+
+
+# --- finding the vehicle in real time, and its mission ------------------------------------------
+
+def test_a_backlog_is_drained_and_the_tick_is_the_newest(monkeypatch):
+    """Telemetry that piled up while the process was busy is read at once (past the per-poll bound)
+    and the tick is the period of the newest packet, not a stale one at the head of the queue."""
+    import os
+    import socket
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink.dialects.v20 import common as mav
+
+    import offboard.link as ol
+    monkeypatch.setattr(ol, "MAX_DATAGRAMS_PER_POLL", 10)
+    link = ol.VehicleLink("udpin:127.0.0.1:0", max_collective_thrust=30.0)
+    try:
+        port = link.udp.sock.getsockname()[1]
+        tx = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(tx.heartbeat_encode(2, 12, 129, 0, 4, 3).pack(tx), ("127.0.0.1", port))
+            for k in range(1, 301):               # 3 s of 100 Hz ODOMETRY, one datagram each
+                odo = tx.odometry_encode(k * 10_000, 1, 12, 0, 0, -1, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                         [0] * 21, [0] * 21, 0, 0, 100)
+                s.sendto(odo.pack(tx), ("127.0.0.1", port))
+            import time
+            time.sleep(0.2)
+            tick = link.try_tick()
+        assert tick == 3_000_000 and link.status.t_us == 3_000_000
+        assert len(link.take_odometry()) == 300            # every packet is handed to the estimator
+    finally:
+        link.close()
+
+
+def test_plan_watch_notices_uploads_and_tolerates_other_ids():
+    from models.mavlink_ext import plan_id
+    from models.mission import Cmd, local_item
+    from offboard.mission_client import PlanWatch
+    a = [local_item(0, Cmd.NAV_TAKEOFF, 0, 0, -2), local_item(1, Cmd.NAV_WAYPOINT, 3, 0, -2)]
+    b = a + [local_item(2, Cmd.NAV_LAND, 0, 0, 0)]
+    w = PlanWatch()
+    assert not w.changed((0, 65535))                     # nothing downloaded yet
+    w.downloaded([], (0, 65535))
+    assert not w.changed((0, 65535))                     # empty, and the vehicle says so
+    assert w.changed((plan_id(a), 2))                    # an upload
+    w.downloaded(a, (plan_id(a), 2))
+    assert w.last_was_new and not w.changed((plan_id(a), 2))
+    assert w.changed((plan_id(b), 3)) and w.changed((0, 65535))     # a new upload, a clear
+    # a vehicle without mission_id (0): one extra download with the same items, then quiet
+    w2 = PlanWatch()
+    w2.downloaded(a, (0, 2))
+    assert w2.changed((0, 2))
+    w2.downloaded(a, (0, 2))
+    assert not w2.last_was_new and not w2.changed((0, 2))
+    assert w2.changed((0, 3))                            # ... but a new count is still noticed
+
+
+def test_mission_timeout_must_be_a_positive_number(capsys):
+    from offboard.app import main
+    for bad in ("0", "-1", "nan", "soon"):
+        with pytest.raises(SystemExit) as exc:
+            main(["--mission-timeout", bad])
+        assert exc.value.code == 2
+        assert "positive number of seconds" in capsys.readouterr().err
