@@ -103,10 +103,7 @@ class OffboardProcess:
         self.plan = None
         self.t_start: float | None = None   # simulated time at which the flight reference started
         self._offboard_seen = False
-        self.home = None
-        self.mission_ref = None              # the reference of the mission downloaded last
-        self.takeoff_alt = 0.0
-        self._late_change_told = False
+        self.mission: FlightMission | None = None
 
     @property
     def t(self) -> float:
@@ -154,42 +151,16 @@ class OffboardProcess:
         self.mpc = self.session.busy(self._build_mpc, "MPC built")
         self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)
         items = self.session.mission(self.upload_items, self.opts.mission, self.opts.mission_timeout)
-        self.home = self.session.home()
-        self._plan(items)
+        self.mission = FlightMission(self.session, self.params, self.est, self.session.home(), self.opts.mission_timeout)
+        self.mission.plan(items)
         self._arm()
-        while self._replaced_before_takeoff():   # a new upload (or a clear) before take-off
+        while self.mission.replaced_before_takeoff():   # a new upload (or a clear) before take-off
             if not self.link.status.armed:
                 self._arm()
-        self._takeoff(self.takeoff_alt)
-        self._prepare(self.mission_ref)
+        self._takeoff(self.mission.takeoff_alt)
+        self._prepare(self.mission.reference)
         self._track()
         return self._land()
-
-    def _plan(self, items) -> None:
-        self.mission_ref, self.takeoff_alt = self._mission_reference(items, self.home)
-
-    def _replaced_before_takeoff(self) -> bool:
-        """The vehicle announces another mission than the one downloaded (a ground station uploaded
-        or cleared one): download it and build its reference (waiting for one if it was cleared).
-        True if the mission changed."""
-        s = self.session
-        if not s.mission_changed():
-            return False
-        items = s.download()
-        if not items:
-            items = s.wait_for_mission(self.opts.mission_timeout)
-        elif not s.plans.last_was_new:
-            return False          # the same items: only the vehicle's word for them was new
-        s.event("mission replaced before take-off: flying the new one")
-        self._plan(items)
-        return True
-
-    def _tell_late_change(self) -> None:
-        """After take-off the reference stays (it is flown, and precomputed): say so once."""
-        if not self._late_change_told and self.session.mission_changed():
-            self._late_change_told = True
-            self.session.event("the vehicle's mission changed after take-off: this flight goes on with the one "
-                               "downloaded before; run the offboard process again to fly the new one")
 
     def _build_mpc(self):
         from models.dynamics import NominalModel
@@ -198,23 +169,6 @@ class OffboardProcess:
             return MPC(NominalModel(self.params), self.mpc_settings, self.opts.controller, self.residual)
         except MPCError as exc:
             raise OffboardError(str(exc)) from exc
-
-    def _mission_reference(self, items, home):
-        """The mission as a reference (offboard.reference.mission.flown_reference: what lies between the
-        vehicle's take-off and its landing) and the take-off altitude."""
-        from .reference.mission import flown_reference
-        from .reference.trajectory import TrajectoryError
-        try:
-            ref = flown_reference(items, self.params, home, self.est.estimate()[0:3])
-        except (TrajectoryError, ValueError) as exc:
-            raise OffboardError(f"cannot build a reference from the mission: {exc}") from exc
-        takeoff_alt = float(ref.x_ref[0, 2])
-        if takeoff_alt < 0.5:
-            raise OffboardError(f"the mission reference starts {takeoff_alt:.2f} m above home: give a NAV_TAKEOFF "
-                                "or a first waypoint at least 0.5 m up")
-        self.session.event(f"reference {ref.name!r}: {ref.duration:.1f} s, peak speed {ref.speed.max():.2f} m/s, "
-                           f"starting at {np.round(ref.x_ref[0, 0:3], 2).tolist()}")
-        return ref, takeoff_alt
 
     def _arm(self) -> None:
         st = self.link.status
@@ -228,7 +182,7 @@ class OffboardProcess:
             end = time.monotonic() + self.s.arm_timeout
             while not st.armed:
                 self.session.idle_tick(pace_wall=True)
-                self._replaced_before_takeoff()
+                self.mission.replaced_before_takeoff()
                 if time.monotonic() > end:
                     raise OffboardError(f"not armed within {self.s.arm_timeout:g} s: arm from a ground station "
                                         "or pass --arm")
@@ -247,7 +201,7 @@ class OffboardProcess:
         settled = 0.0
         while self.t < t_end:
             self.session.idle_tick()
-            self._tell_late_change()
+            self.mission.tell_late_change()
             x = self.est.estimate()
             close = abs(x[2] - altitude) < 0.15 and np.linalg.norm(x[7:10]) < 0.2
             settled = settled + self.period if close else 0.0
@@ -296,7 +250,7 @@ class OffboardProcess:
                     mode_sent_t, tries = self.t, tries + 1
             t_ref = 0.0 if self.t_start is None else self.t - self.t_start
             self._check_mode()
-            self._tell_late_change()
+            self.mission.tell_late_change()
             self.control_step(t_ref, "track" if self.t_start is not None else "ground")
             self.session.wait_tick()
             if self.t_start is not None and t_ref >= ref_T:
@@ -399,6 +353,58 @@ class OffboardProcess:
             self.session.say(f"flight log {path} ({self.log.n_steps} control steps)")
         summary = {"exit_code": code, "log": self.opts.log, "tlog": self.opts.tlog, **_step_stats(self.log)}
         print(json.dumps(summary), flush=True)
+
+
+class FlightMission:
+    """The mission a flight flies: the items downloaded last, their reference
+    (offboard.reference.mission.flown_reference: what lies between the vehicle's take-off and its
+    landing) and the take-off altitude. Until take-off a new upload replaces them; after it, a
+    change is only reported."""
+
+    def __init__(self, session: Session, params: VehicleParams, estimator, home, wait_timeout: float | None):
+        self.session, self.params, self.est, self.home = session, params, estimator, home
+        self.wait_timeout = wait_timeout
+        self.reference = None
+        self.takeoff_alt = 0.0
+        self._late_change_told = False
+
+    def plan(self, items) -> None:
+        from .reference.mission import flown_reference
+        from .reference.trajectory import TrajectoryError
+        try:
+            ref = flown_reference(items, self.params, self.home, self.est.estimate()[0:3])
+        except (TrajectoryError, ValueError) as exc:
+            raise OffboardError(f"cannot build a reference from the mission: {exc}") from exc
+        takeoff_alt = float(ref.x_ref[0, 2])
+        if takeoff_alt < 0.5:
+            raise OffboardError(f"the mission reference starts {takeoff_alt:.2f} m above home: give a NAV_TAKEOFF "
+                                "or a first waypoint at least 0.5 m up")
+        self.session.event(f"reference {ref.name!r}: {ref.duration:.1f} s, peak speed {ref.speed.max():.2f} m/s, "
+                           f"starting at {np.round(ref.x_ref[0, 0:3], 2).tolist()}")
+        self.reference, self.takeoff_alt = ref, takeoff_alt
+
+    def replaced_before_takeoff(self) -> bool:
+        """The vehicle announces another mission than the one downloaded (a ground station uploaded
+        or cleared one): download it and build its reference (waiting for one if it was cleared).
+        True if the mission changed."""
+        s = self.session
+        if not s.mission_changed():
+            return False
+        items = s.download()
+        if not items:
+            items = s.wait_for_mission(self.wait_timeout)
+        elif not s.plans.last_was_new:
+            return False          # the same items: only the vehicle's word for them was new
+        s.event("mission replaced before take-off: flying the new one")
+        self.plan(items)
+        return True
+
+    def tell_late_change(self) -> None:
+        """After take-off the reference stays (it is flown, and precomputed): say so once."""
+        if not self._late_change_told and self.session.mission_changed():
+            self._late_change_told = True
+            self.session.event("the vehicle's mission changed after take-off: this flight goes on with the one "
+                               "downloaded before; run the offboard process again to fly the new one")
 
 
 def _read_upload(path: str):

@@ -185,6 +185,19 @@ def landed_state(v: Vehicle) -> LandedState:
     return LandedState.IN_AIR
 
 
+def stats_line(t_us: int, v: Vehicle, links) -> str:
+    """The counters printed at shutdown."""
+    parts = [f"t={t_us / 1e6:.3f}s", f"setpoints {v.setpoints_accepted} accepted / {v.setpoints_rejected} rejected"]
+    for ep in links:
+        s = ep.stats
+        parts.append(f"{ep.name}: {s.messages} msgs, {s.bad} bad, {s.unknown} unknown, "
+                     f"{s.rejected_unsigned} unsigned/badly signed dropped, "
+                     f"{s.extra.get('handler_errors', 0)} handler errors, "
+                     f"{s.strangers} stranger datagrams and {s.unclaimed} unclaimed msgs dropped, "
+                     f"partner {'%s:%d' % ep.partner if ep.partner else 'none'}")
+    return "; ".join(parts)
+
+
 # -- the process ------------------------------------------------------------------------------
 class Sitl:
     def __init__(self, args, cfg: Config):
@@ -328,14 +341,12 @@ class Sitl:
             self.missions.handle(msg, ep.send)
 
     def _mission_changed(self, mission_type: int) -> None:
-        """A plan was stored or cleared: the commander hears of it, and every link gets MISSION_CURRENT
-        with the new plan ids at once (PX4 streams it; a companion waiting for a mission notices)."""
+        """A plan stored or cleared: the commander and the progress hear of it, and MISSION_CURRENT
+        with the new plan ids goes out at once (a companion waiting for a mission notices)."""
         self.vehicle.on_mission_changed(mission_type)
-        if mission_type in (0, 255):
+        if mission_type == 0:
             self.progress.reset()
-        snap = self.snapshot()
-        for ep in self.links:
-            self.telemetry.send(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT, snap)
+        self.telemetry.send_all(mav.MAVLINK_MSG_ID_MISSION_CURRENT, self.snapshot())
 
     def _notify(self, text: str) -> None:
         """A refusal worth telling the user, at most once per text per simulated second: a
@@ -398,9 +409,7 @@ class Sitl:
         for seq in reached:
             self.telemetry.broadcast(lambda m, s=seq: m.mission_item_reached_encode(s))
         if reached:
-            snap = self.snapshot()
-            for ep in self.links:
-                self.telemetry.send(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT, snap)
+            self.telemetry.send_all(mav.MAVLINK_MSG_ID_MISSION_CURRENT, self.snapshot())
         reached.clear()
 
     def _log(self, text: str) -> None:
@@ -479,25 +488,13 @@ class Sitl:
             self.telemetry.send(ep, mav.MAVLINK_MSG_ID_ODOMETRY, snap)
         self._last_emit_wall = time.monotonic()
 
-    def stats(self) -> str:
-        v = self.vehicle
-        parts = [f"t={self.t_us / 1e6:.3f}s", f"setpoints {v.setpoints_accepted} accepted / {v.setpoints_rejected} rejected"]
-        for ep in self.links:
-            s = ep.stats
-            parts.append(f"{ep.name}: {s.messages} msgs, {s.bad} bad, {s.unknown} unknown, "
-                         f"{s.rejected_unsigned} unsigned/badly signed dropped, "
-                         f"{s.extra.get('handler_errors', 0)} handler errors, "
-                         f"{s.strangers} stranger datagrams and {s.unclaimed} unclaimed msgs dropped, "
-                         f"partner {'%s:%d' % ep.partner if ep.partner else 'none'}")
-        return "; ".join(parts)
-
     def close(self) -> None:
         if self.truth is not None:
             meta = {"vehicle": self.params.name, "fdm": self.args.fdm, "seed": self.args.seed,
                     "noise": self.args.noise, "sensor_rate": self.sensor_rate, "lockstep": self.cfg.lockstep}
             path = self.truth.save(meta)
             self._log(f"truth log {path} ({len(self.truth)} rows)")
-        self._log("stopped: " + self.stats())
+        self._log("stopped: " + stats_line(self.t_us, self.vehicle, self.links))
         for ep in self.links:
             ep.close()
 

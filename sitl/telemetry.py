@@ -161,6 +161,11 @@ class Telemetry:
         link.send(msg)
         return True
 
+    def send_all(self, msg_id: int, snap: Snapshot) -> None:
+        """Send one message now on every link (MISSION_CURRENT after a change, as PX4)."""
+        for link in self.links:
+            self.send(link, msg_id, snap)
+
     def broadcast(self, msg_factory) -> None:
         """Send a message built per link (encoders need the link's own MAVLink object)."""
         for link in self.links:

@@ -3,7 +3,9 @@
 - MAVProxy (driven through its stdin, as a user types): `wp load` a QGC WPL 110 file, `wp list`
   and `wp save` it back, `arm throttle`, switch modes (MISSION, HOLD) with DO_SET_MODE, disarm.
 - MAVSDK-Python (the gRPC API, mavsdk<4, whose wheel ships mavsdk_server): connect, telemetry
-  (position, health), mission_raw upload and download, arm, offboard with set_attitude_rate.
+  (position, health), mission_raw upload and download, arm, offboard with set_attitude_rate, and
+  mission_raw.mission_progress advancing while the vehicle climbs through the take-off item in
+  OFFBOARD.
 
 Both are dev dependencies (a missing one fails, not skips); every wait is bounded and every
 child process is killed.
@@ -188,6 +190,15 @@ async def _mavsdk_session(grpc_port: int) -> dict:
     out["mode"] = await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD)
     # Collective thrust 0.5 is above hover: the vehicle flies the rate setpoints and climbs.
     out["climbed"] = await _first(drone.telemetry.position(), lambda p: p.relative_altitude_m > 1.0)
+    # In OFFBOARD the vehicle reports mission progress as in MISSION mode (sitl/mission_progress.py):
+    # item 0 (take-off to 5 m) is done once within NAV_ACC_RAD (2 m) of its altitude
+    # (one subscription: the stream speaks on changes, a second one could miss the step to 1)
+    out["progress"] = []
+    async for p in drone.mission_raw.mission_progress():
+        out["progress"].append((p.current, p.total))
+        if p.current >= 1:
+            break
+    out["at_progress1"] = await _first(drone.telemetry.position())
     await drone.offboard.stop()
     out["after_stop"] = await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD)
     return out
@@ -215,3 +226,5 @@ def test_mavsdk_connect_telemetry_mission_arm_offboard(tmp_path):
                                                                     for it in MISSION]
     assert [g.z for g in got] == [it.z for it in MISSION]
     assert out["armed"] and out["climbed"].relative_altitude_m > 1.0
+    assert out["progress"][-1] == (1, len(MISSION)) and out["at_progress1"].relative_altitude_m > 2.5
+    assert all(total == len(MISSION) and cur in (0, 1) for cur, total in out["progress"])

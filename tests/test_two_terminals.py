@@ -26,7 +26,7 @@ from models.mavlink_ext import MAVLink as ExtMAVLink, plan_id
 from models.mission import Cmd, Frame, Home, MissionItem, enu_item, read_mission, write_mission
 from offboard.flightlog import load_flight_log
 from sitl.truth_log import load_truth_log
-from tests.processes import MavPeer
+from processes import MavPeer
 from tools.processes import REPO, free_udp_port, process_env, start_process, stop_process, wait_for_text
 
 pytestmark = pytest.mark.timeout(420)
