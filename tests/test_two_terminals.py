@@ -220,8 +220,10 @@ def test_new_upload_before_takeoff_replaces_the_reference(terminals):
     assert _reaches(r["truth"], 2.0, 2.0, 2.5) and not _reaches(r["truth"], 3.0, 3.0, 2.0, tol=0.5)
 
 
-def test_mission_timeout_ends_the_wait(terminals):
-    """--mission-timeout S: no upload within S s -> exit 2 with what to do."""
+def test_mission_timeout_and_ctrl_c_end_the_wait(terminals):
+    """--mission-timeout S: no upload within S s -> exit 2 with what to do. Without it the wait has
+    no end, but Ctrl-C ends it (exit 130, the vehicle untouched: disarmed)."""
+    import signal
     t = terminals
     t.start_sitl()
     t.start_offboard("--mission-timeout=3")
@@ -229,3 +231,9 @@ def test_mission_timeout_ends_the_wait(terminals):
     assert code == 2
     text = t.log("offboard")
     assert "no mission was uploaded within --mission-timeout 3 s" in text and "quadgp mission upload" in text
+    t.start_offboard()                              # the same port again: the vehicle's partner
+    t.offboard_says("waiting for one to be uploaded")
+    time.sleep(1.0)
+    t.offboard.send_signal(signal.SIGINT)
+    assert t.wait_offboard(timeout=30) == 130
+    assert "interrupted (vehicle disarmed)" in t.log("offboard")
