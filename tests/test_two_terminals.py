@@ -10,7 +10,11 @@ MISSION_CURRENT.mission_id and report every item reached, in order, while the co
 in OFFBOARD.
 
 Real time on a loaded 2-core machine: every wait is a generous wall-clock bound on something that
-must happen (never a measure of speed); the flights are slow and short.
+must happen (never a measure of speed); the flights are slow and short. The one margin given for
+the load: the companion's ``link_timeout`` and the vehicle's ``COM_OF_LOSS_T`` are 2 s instead of
+0.5 s and 1 s, so that a process starved of the CPU for a second by other jobs does not end the
+flight (these tests are about starting order and missions, not real-time deadlines; with the
+defaults, such a stall ends it as it should: link lost, or the vehicle's offboard failsafe).
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ import pytest
 from models.mavlink_ext import MAVLink as ExtMAVLink, plan_id
 from models.mission import Cmd, Frame, Home, MissionItem, enu_item, read_mission, write_mission
 from offboard.flightlog import load_flight_log
+from offboard.settings import DEFAULT_SETTINGS
 from sitl.truth_log import load_truth_log
 from processes import MavPeer
 from tools.processes import REPO, free_udp_port, process_env, start_process, stop_process, wait_for_text
@@ -33,6 +38,7 @@ pytestmark = pytest.mark.timeout(420)
 
 HOME = Home(47.397742, 8.545594, 488.0)       # the SITL's default home (sitl/settings.toml)
 FLIGHT_TIMEOUT = 180.0                         # wall s for a ~35 s flight, on a loaded machine
+LOAD_MARGIN_S = 2.0                            # link_timeout / COM_OF_LOSS_T here (module docstring)
 
 
 def square_mission(path: Path, side: float, alt: float = 2.0, speed: float = 2.5) -> list[MissionItem]:
@@ -59,13 +65,19 @@ class Terminals:
 
     def start_sitl(self) -> None:
         cmd = [sys.executable, "-m", "sitl", f"--offboard=udpout:127.0.0.1:{self.offboard_port}",
-               f"--gcs=udpout:127.0.0.1:{self.gcs_port}", f"--truth-log={self.out / 'truth.npz'}"]
+               f"--gcs=udpout:127.0.0.1:{self.gcs_port}", f"--truth-log={self.out / 'truth.npz'}",
+               f"--param=COM_OF_LOSS_T={LOAD_MARGIN_S}"]
         self.sitl = start_process(cmd, self.out / "sitl.log")
         wait_for_text(self.out / "sitl.log", "ready", self.sitl, "sitl", timeout=60)
 
     def start_offboard(self, *extra: str, arm: bool = True) -> None:
+        settings = self.out / "offboard.toml"
+        text = DEFAULT_SETTINGS.read_text()
+        assert "\nlink_timeout = 0.5 " in text
+        settings.write_text(text.replace("\nlink_timeout = 0.5 ", f"\nlink_timeout = {LOAD_MARGIN_S} "))
         cmd = [sys.executable, "-m", "offboard", f"--connect=udpin:127.0.0.1:{self.offboard_port}",
-               "--controller=nominal", f"--log={self.out / 'flight.npz'}", *extra] + (["--arm"] if arm else [])
+               "--controller=nominal", f"--settings={settings}", f"--log={self.out / 'flight.npz'}", *extra] \
+            + (["--arm"] if arm else [])
         self.offboard = start_process(cmd, self.out / "offboard.log", self.out / "offboard.out")
         wait_for_text(self.out / "offboard.log", "listening on", self.offboard, "offboard", timeout=120)
 
@@ -105,11 +117,14 @@ class Terminals:
         while self.offboard.poll() is None and time.monotonic() < end:
             self.listen(0.2) if self.gcs is not None else time.sleep(0.2)
         if self.offboard.poll() is None:
-            raise AssertionError(f"the offboard process did not finish within {timeout:g} s:\n" + self.log("offboard"))
+            raise AssertionError(f"the offboard process did not finish within {timeout:g} s:" + self.logs())
         return self.offboard.returncode
 
     def log(self, name: str) -> str:
         return (self.out / f"{name}.log").read_text(errors="replace")[-3000:]
+
+    def logs(self) -> str:
+        return "\n--- offboard.log ---\n" + self.log("offboard") + "\n--- sitl.log ---\n" + self.log("sitl")
 
     def stop(self) -> None:
         self.close_gcs()
@@ -129,7 +144,7 @@ def terminals(tmp_path):
 def _flown_and_landed(t: Terminals, items: list[MissionItem]) -> dict:
     """Exit 0, the flight log's last download is these items, the vehicle landed and disarmed."""
     code = t.wait_offboard()
-    assert code == 0, f"offboard exit {code}:\n" + t.log("offboard")
+    assert code == 0, f"offboard exit {code}:" + t.logs()
     stop_process(t.sitl)                       # writes the truth log
     log = load_flight_log(t.out / "flight.npz")
     texts = [e["text"] for e in log["events"]]
