@@ -10,7 +10,8 @@ What it does:
   dropped unread. Nothing is sent before the vehicle is found;
 - decodes ODOMETRY into :class:`offboard.estimator.Odometry` (ENU/FLU; velocity from a BODY_FRD
   or LOCAL_NED child frame), tracks the vehicle's HEARTBEAT (armed, mode), EXTENDED_SYS_STATE
-  (landed state), STATUSTEXT and COMMAND_ACK;
+  (landed state), MISSION_CURRENT (the stored plan's id and size: uploads by others), STATUSTEXT
+  and COMMAND_ACK;
 - sends SET_ATTITUDE_TARGET (body rates + thrust, type_mask 128), COMMAND_LONG, HEARTBEAT and
   TIMESYNC acks;
 - paces the process on simulated time: :meth:`VehicleLink.wait_tick` returns when the telemetry
@@ -39,6 +40,7 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from models import frames  # noqa: E402
+from models import mavlink_ext  # noqa: E402
 from models import px4  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 
@@ -49,6 +51,7 @@ VEHICLE_SYSID, VEHICLE_COMPID = 1, 1
 OWN_SYSID, OWN_COMPID = 1, 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
 MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD = 1, 12
 MAX_DATAGRAMS_PER_POLL = 4096   # a flood of strangers must not keep poll() from returning
+DRAIN_BUDGET_S = 0.05           # wall s drain() may spend reading a backlog (or a flood) per tick
 RECEIVE_BUFFER = 4 << 20        # bytes asked of the kernel (capped at net.core.rmem_max): room for a
                                 # stranger's flood, so that the vehicle's datagrams behind it survive
 
@@ -78,6 +81,10 @@ class VehicleStatus:
     acks: dict = field(default_factory=dict)   # command id -> (result, wall time)
     home: tuple[float, float, float] | None = None   # HOME_POSITION lat, lon (deg), alt (m AMSL)
     applied: tuple | None = field(default=None, repr=False)   # ATTITUDE_TARGET: (thrust N, rates FLU)
+    # MISSION_CURRENT (with PX4's mission_id extension, models.mavlink_ext): the stored plan as the
+    # vehicle announces it, (mission_id, total); None before the first one
+    mission: tuple[int, int] | None = None
+    mission_seq: int | None = None
 
     @property
     def mode(self) -> str:
@@ -146,7 +153,8 @@ class VehicleSocket:
                             "no other process holds that port") from exc
         self.vehicle_address: tuple[str, int] | None = None
         self.strangers = 0          # datagrams from any address but the vehicle's: dropped unread
-        self.mav = mavlink.MAVLink(self, srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
+        # the common dialect, decoding MISSION_CURRENT with its mission_id extension
+        self.mav = mavlink_ext.MAVLink(self, srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
         self.mav.robust_parsing = True
 
     def recv(self) -> list | None:
@@ -276,9 +284,10 @@ class VehicleLink:
             self._heartbeat_due_us = t_us + 1_000_000
 
     # -- input -------------------------------------------------------------------------------
-    def poll(self) -> None:
-        """Read everything waiting; decoded ODOMETRY packets (dropped ones left out) queue up until
-        :meth:`take_odometry` or :meth:`wait_tick` hands them out."""
+    def poll(self) -> bool:
+        """Read what is waiting, up to MAX_DATAGRAMS_PER_POLL datagrams; decoded ODOMETRY packets
+        (dropped ones left out) queue up until :meth:`take_odometry` or :meth:`wait_tick` hands them
+        out. True when the socket is empty now (see :meth:`drain`)."""
         errors = 0
         for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
@@ -291,14 +300,24 @@ class VehicleLink:
                 if errors == 1:
                     self._note(self.status.t, f"bad MAVLink data ignored: {exc}")
                 if errors > 100:
-                    return
+                    return False
                 continue
             if msgs is None:
-                return
+                return True
             for msg in msgs:
                 odo = self._handle(msg)
                 if odo is not None:
                     self._pending.append(odo)
+        return False
+
+    def drain(self) -> None:
+        """Read until the socket is empty (within DRAIN_BUDGET_S wall seconds, so that a flood cannot
+        hold us): whatever piled up while we were busy (a slow step, a loaded machine, the kernel's
+        4 MB queue) is read now, and the tick is taken from the newest telemetry, never from a stale
+        one at the head of a backlog."""
+        end = time.monotonic() + DRAIN_BUDGET_S
+        while not self.poll() and time.monotonic() < end:
+            pass
 
     def _recv_datagram(self) -> list | None:
         """The vehicle's messages of one datagram (None when nothing is waiting; a stranger's
@@ -371,6 +390,9 @@ class VehicleLink:
                 st.applied = (thrust, rates)
         elif mtype == "HOME_POSITION":
             st.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif mtype == "MISSION_CURRENT":
+            st.mission = (int(getattr(msg, "mission_id", 0)), int(msg.total))
+            st.mission_seq = int(msg.seq)
         elif mtype == "EXTENDED_SYS_STATE":
             st.landed_state = int(msg.landed_state)
         elif mtype == "COMMAND_ACK":
@@ -397,8 +419,10 @@ class VehicleLink:
             self.select(0.05)
 
     def try_tick(self) -> int | None:
-        """Non-blocking: the new tick (us) if the telemetry has reached last tick + period, else None."""
-        self.poll()
+        """Non-blocking: the new tick (us) if the telemetry has reached last tick + period, else None.
+        The socket is drained first: in real time the tick is the period the newest telemetry is in
+        (ticks that passed while we were busy are skipped, not waited for one by one)."""
+        self.drain()
         t_us = self.status.t_us
         if t_us is not None and t_us >= self._tick_us + self.period_us:
             # ticks on the grid of the period: in lockstep the SITL syncs at t_ack + P, and acks on

@@ -32,6 +32,7 @@ from . import link as wire
 from .clock import LockstepClock, RealTimeClock
 from .commands import CommandHandler
 from .link import Endpoint, LinkError, SetpointError, mavlink as mav
+from .mission_progress import MissionProgress
 from .mission_protocol import MissionServer
 from .parameters import ParameterError, ParameterProtocol, ParameterStore
 from .position_controller import PositionController
@@ -184,6 +185,19 @@ def landed_state(v: Vehicle) -> LandedState:
     return LandedState.IN_AIR
 
 
+def stats_line(t_us: int, v: Vehicle, links) -> str:
+    """The counters printed at shutdown."""
+    parts = [f"t={t_us / 1e6:.3f}s", f"setpoints {v.setpoints_accepted} accepted / {v.setpoints_rejected} rejected"]
+    for ep in links:
+        s = ep.stats
+        parts.append(f"{ep.name}: {s.messages} msgs, {s.bad} bad, {s.unknown} unknown, "
+                     f"{s.rejected_unsigned} unsigned/badly signed dropped, "
+                     f"{s.extra.get('handler_errors', 0)} handler errors, "
+                     f"{s.strangers} stranger datagrams and {s.unclaimed} unclaimed msgs dropped, "
+                     f"partner {'%s:%d' % ep.partner if ep.partner else 'none'}")
+    return "; ".join(parts)
+
+
 # -- the process ------------------------------------------------------------------------------
 def send_passed_on(gcs: Endpoint, passed_on: list) -> None:
     """Payload mission items: the COMMAND_LONG their component (camera, gimbal, ...) would get,
@@ -231,7 +245,8 @@ class Sitl:
         self.links = [self.offboard, self.gcs]
         self.missions = MissionServer(sysid=wire.SYSID, compid=wire.COMPID, clock=time.monotonic)
         self.vehicle = Vehicle(params, self.store, self.missions, cfg.home, PositionController(params))
-        self.missions.on_change = self.vehicle.on_mission_changed
+        self.missions.on_change = self._mission_changed
+        self.progress = MissionProgress(self.missions, cfg.home, self.store)   # progress in OFFBOARD
         self.missions.on_set_current = self.vehicle.nav.on_mission_set_current
         try:
             self.telemetry = Telemetry(self.links, cfg.streams, self.sensor_rate, cfg.home)
@@ -276,7 +291,7 @@ class Sitl:
     # -- status -------------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:
         v = self.vehicle
-        state, mode = v.nav.mission_state()
+        state, mode = self.progress.mission_state() or v.nav.mission_state()
         items = v.nav.mission_items
         out = v.output
         status = VehicleStatus(
@@ -288,6 +303,7 @@ class Sitl:
             mission_seq=self.missions.current_seq, mission_total=len(items) if items else 65535,
             mission_state=state, mission_mode=mode,
             target=wire.attitude_target_fields(self.t_us, out.thrust, out.rates, self.params.max_collective_thrust),
+            plan_ids=tuple(self.missions.plan_id(t) for t in (0, 1, 2)),
         )
         return Snapshot(self.t_us, self.ws, status)
 
@@ -331,6 +347,14 @@ class Sitl:
             pass
         else:
             self.missions.handle(msg, ep.send)
+
+    def _mission_changed(self, mission_type: int) -> None:
+        """A plan stored or cleared: the commander and the progress hear of it, and MISSION_CURRENT
+        with the new plan ids goes out at once (a companion waiting for a mission notices)."""
+        self.vehicle.on_mission_changed(mission_type)
+        if mission_type == 0:
+            self.progress.reset()
+        self.telemetry.send_all(mav.MAVLINK_MSG_ID_MISSION_CURRENT, self.snapshot())
 
     def _notify(self, text: str) -> None:
         """A refusal worth telling the user, at most once per text per simulated second: a
@@ -388,12 +412,12 @@ class Sitl:
             self._log(f"[{e.t:9.3f}] {e.text}")
         v.events.clear()
         reached = v.nav.reached
+        reached += self.progress.reached     # an OFFBOARD flight of the mission (sitl.mission_progress)
+        self.progress.reached.clear()
         for seq in reached:
             self.telemetry.broadcast(lambda m, s=seq: m.mission_item_reached_encode(s))
         if reached:
-            snap = self.snapshot()
-            for ep in self.links:
-                self.telemetry.send(ep, mav.MAVLINK_MSG_ID_MISSION_CURRENT, snap)
+            self.telemetry.send_all(mav.MAVLINK_MSG_ID_MISSION_CURRENT, self.snapshot())
         reached.clear()
         send_passed_on(self.gcs, v.nav.passed_on)
 
@@ -420,6 +444,7 @@ class Sitl:
                                       self.cfg.home)
         out = self.vehicle.update(self.t_us, self.meas, self.sim.on_ground)
         self._apply(out)
+        self.progress.update(self.vehicle)
         self.flush_events()
         self.telemetry.tick(self.snapshot())
         self._last_emit_wall = time.monotonic()
@@ -472,25 +497,13 @@ class Sitl:
             self.telemetry.send(ep, mav.MAVLINK_MSG_ID_ODOMETRY, snap)
         self._last_emit_wall = time.monotonic()
 
-    def stats(self) -> str:
-        v = self.vehicle
-        parts = [f"t={self.t_us / 1e6:.3f}s", f"setpoints {v.setpoints_accepted} accepted / {v.setpoints_rejected} rejected"]
-        for ep in self.links:
-            s = ep.stats
-            parts.append(f"{ep.name}: {s.messages} msgs, {s.bad} bad, {s.unknown} unknown, "
-                         f"{s.rejected_unsigned} unsigned/badly signed dropped, "
-                         f"{s.extra.get('handler_errors', 0)} handler errors, "
-                         f"{s.strangers} stranger datagrams and {s.unclaimed} unclaimed msgs dropped, "
-                         f"partner {'%s:%d' % ep.partner if ep.partner else 'none'}")
-        return "; ".join(parts)
-
     def close(self) -> None:
         if self.truth is not None:
             meta = {"vehicle": self.params.name, "fdm": self.args.fdm, "seed": self.args.seed,
                     "noise": self.args.noise, "sensor_rate": self.sensor_rate, "lockstep": self.cfg.lockstep}
             path = self.truth.save(meta)
             self._log(f"truth log {path} ({len(self.truth)} rows)")
-        self._log("stopped: " + self.stats())
+        self._log("stopped: " + stats_line(self.t_us, self.vehicle, self.links))
         for ep in self.links:
             ep.close()
 
