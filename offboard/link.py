@@ -204,6 +204,7 @@ class VehicleLink:
             raise ValueError(f"drop_telemetry must be in [0, 1), got {drop_telemetry}")
         self.udp = VehicleSocket(url)
         self.mav = self.udp.mav
+        self.wait_s = 0.0            # wall seconds spent in select() (quadgp bench flight)
         self.url = url
         self.max_collective_thrust = float(max_collective_thrust)
         self.period_us = int(round(period * 1e6))
@@ -322,7 +323,9 @@ class VehicleLink:
         return msgs
 
     def select(self, timeout: float) -> None:
+        t0 = time.perf_counter()
         self.udp.select(timeout)
+        self.wait_s += time.perf_counter() - t0
 
     def _handle(self, msg) -> Odometry | None:
         mtype = msg.get_type()

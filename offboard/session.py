@@ -27,6 +27,9 @@ from .link import VehicleLink
 from .settings import OffboardError, OffboardSettings
 
 
+TIMING_STAGES = ("decode", "wait", "estimator", "mpc", "setpoint", "mpc_build", "mission", "prepare")
+
+
 class Session:
     """Turns, commands and events of one flight. ``link`` is set once it is open."""
 
@@ -37,6 +40,8 @@ class Session:
         self.quiet = quiet
         self.link: VehicleLink | None = None
         self.t = 0.0                     # simulated time of the current tick
+        # cumulative wall seconds per stage, in the JSON summary (quadgp bench flight, docs/performance.md)
+        self.timing = dict.fromkeys(TIMING_STAGES, 0.0)
         self._wall0: float | None = None
 
     # -- messages ------------------------------------------------------------------------------
@@ -54,15 +59,21 @@ class Session:
         """Feed the estimator every packet (in arrival order; it sorts them out by time) and log them."""
         for o in self.link.take_dropped():
             self.log.measurement(o.t, _x13(o), "dropped")
+        t0 = time.perf_counter()
         for o in odos:
             out = self.est.update(o)
             self.log.measurement(o.t, _x13(o), out.value)
             if out is Outcome.RESTARTED:
                 self.event(f"estimator restarted at a packet of t={o.t:.3f} (long gap or a run of outliers)")
+        self.timing["estimator"] += time.perf_counter() - t0
 
     def wait_tick(self) -> None:
         """Wait for the next tick (the turn is ours again); feed the estimator what came in."""
+        t0, w0 = time.perf_counter(), self.link.wait_s
         tick_us, odos = self.link.wait_tick(self.s.link_timeout)
+        waited = self.link.wait_s - w0
+        self.timing["wait"] += waited
+        self.timing["decode"] += time.perf_counter() - t0 - waited
         self.t = tick_us * 1e-6
         self.ingest(odos)
         self.link.heartbeat_if_due(tick_us)

@@ -99,3 +99,28 @@ class LockstepClock:
         if self._last_ack_wall is None or self.timeout_s <= 0:
             return 0.05
         return max(0.0, min(0.05, self._last_ack_wall + self.timeout_s - self._wall()))
+
+
+class StageTimes:
+    """Cumulative wall seconds per stage of the main loop (time.perf_counter differences added to
+    floats): cheap enough to be always on (two clock reads per stage and tick, no containers
+    built), printed in the exit stats line and kept in the truth log's meta as ``timing``.
+    ``first``/``last`` are the wall times of the first and last sensor tick: the flight phase."""
+
+    STAGES = ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait")
+
+    def __init__(self) -> None:
+        self.acc = dict.fromkeys(self.STAGES, 0.0)
+        self.ticks = 0
+        self.first: float | None = None
+        self.last: float | None = None
+        self.t0 = time.perf_counter()
+
+    def summary(self, sim_time_s: float) -> dict:
+        """Seconds per stage, the ticks, the flight phase's wall time and its real-time factor."""
+        flight = (self.last - self.first) if self.first is not None and self.last is not None else 0.0
+        out = {k: round(v, 6) for k, v in self.acc.items()}
+        out.update(ticks=self.ticks, sim_time_s=round(sim_time_s, 6), flight_wall_s=round(flight, 6),
+                   process_wall_s=round(time.perf_counter() - self.t0, 6),
+                   realtime_factor=round(sim_time_s / flight, 3) if flight > 0 else None)
+        return out
