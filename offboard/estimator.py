@@ -32,7 +32,7 @@ import math
 from dataclasses import dataclass, fields
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
+from .kalman import KalmanFilter   # filterpy's arithmetic without its import chain
 
 from models import quaternion as quat
 from models.params import VehicleParams

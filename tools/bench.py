@@ -23,9 +23,13 @@ DESCRIPTION = (
     "Benchmarks. `physics`: steps per second of the SITL physics + rate controller at the physics "
     "rate (1 kHz default), native, JSBSim and rotorpy backends, in one run; real-time factor = steps/s "
     "divided by the physics rate. `gp`: the GP evaluators (numpy single point, batched 10,000 "
-    "points, CasADi) of --model, their times and agreement. A table by default, JSON with --json."
+    "points, CasADi) of --model, their times and agreement. `mpc`: per-step time of the controllers. "
+    "`flight`: one lockstep SITL + offboard process flight of the lemniscate (as `quadgp fly`), its "
+    "real-time factor and where its wall time goes (docs/performance.md). A table by default, JSON with --json."
 )
-TARGETS = ("physics", "gp", "mpc")  # gp: tools/bench_gp.py (GP evaluator speed and agreement); mpc: tools/bench_mpc.py
+# gp: tools/bench_gp.py (GP evaluator speed and agreement); mpc: tools/bench_mpc.py;
+# flight: tools/bench_flight.py (one lockstep process flight and where its wall time goes)
+TARGETS = ("physics", "gp", "mpc", "flight")
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -41,6 +45,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     from tools import bench_mpc   # light module: heavy imports happen in its run()
     bench_mpc.configure(p)
+    g = p.add_argument_group("bench flight")
+    g.add_argument("--max-speed", type=float, default=8.0, help="flight: peak speed of the lemniscate, m/s")
+    g.add_argument("--out", default=None, help="flight: keep the flights' folders here (default: a temporary folder)")
     p.add_argument("--model", default=None,
                    help="gp: GP model file (default: the shipped one; 'synthetic': train one on synthetic data)")
 
@@ -129,6 +136,9 @@ def run(args: argparse.Namespace) -> int:
     if args.target == "mpc":
         from tools.bench_mpc import run as run_mpc
         return run_mpc(args)
+    if args.target == "flight":
+        from tools.bench_flight import run as run_flight
+        return run_flight(args)
     if args.target == "gp":
         from tools.bench_gp import run_gp_bench
         return run_gp_bench(args.model, repeats=args.repeats, as_json=args.json)
