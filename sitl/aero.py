@@ -32,7 +32,9 @@ class AeroModel:
         self.c_r = params.rolling_moment_coefficient
         self.lin = tuple(params.linear_drag)
         self.quad = tuple(params.quadratic_drag)
-        self.rotors = [tuple(float(c) for c in r) for r in params.rotor_positions]
+        self.rotors = tuple(tuple(float(c) for c in r) for r in params.rotor_positions)
+        if len(self.rotors) != 4 or any(len(r) != 3 for r in self.rotors):
+            raise ValueError(f"vehicle {params.name!r}: the drag model needs 4 rotor positions (x, y, z)")
         self.has_rotor_drag = bool(self.c_d or self.c_r)
         self.has_body_drag = any(self.lin) or any(self.quad)
 
@@ -44,18 +46,47 @@ class AeroModel:
         if self.has_rotor_drag:
             wx, wy, wz = w_body
             c_d, c_r = self.c_d, self.c_r
-            for (rx, ry, rz), om in zip(self.rotors, rotor_speeds):
-                a = abs(om)
-                # hub velocity v + w x r, then drop the component along the rotor axis (body z)
-                hx = vx + wy * rz - wz * ry
-                hy = vy + wz * rx - wx * rz
-                gx, gy = -a * c_d * hx, -a * c_d * hy
-                fx += gx
-                fy += gy
-                # r x F with F = (gx, gy, 0), plus the rolling moment
-                mx += -rz * gy - a * c_r * hx
-                my += rz * gx - a * c_r * hy
-                mz += rx * gy - ry * gx
+            (r0x, r0y, r0z), (r1x, r1y, r1z), (r2x, r2y, r2z), (r3x, r3y, r3z) = self.rotors
+            o0, o1, o2, o3 = rotor_speeds
+            # per rotor (unrolled; the same operations in the same order as a loop over the rotors):
+            # hub velocity v + w x r, then drop the component along the rotor axis (body z);
+            # F = (gx, gy, 0) at the hub gives r x F, plus the rolling moment
+            a = abs(o0)
+            hx = vx + wy * r0z - wz * r0y
+            hy = vy + wz * r0x - wx * r0z
+            gx, gy = -a * c_d * hx, -a * c_d * hy
+            fx += gx
+            fy += gy
+            mx += -r0z * gy - a * c_r * hx
+            my += r0z * gx - a * c_r * hy
+            mz += r0x * gy - r0y * gx
+            a = abs(o1)
+            hx = vx + wy * r1z - wz * r1y
+            hy = vy + wz * r1x - wx * r1z
+            gx, gy = -a * c_d * hx, -a * c_d * hy
+            fx += gx
+            fy += gy
+            mx += -r1z * gy - a * c_r * hx
+            my += r1z * gx - a * c_r * hy
+            mz += r1x * gy - r1y * gx
+            a = abs(o2)
+            hx = vx + wy * r2z - wz * r2y
+            hy = vy + wz * r2x - wx * r2z
+            gx, gy = -a * c_d * hx, -a * c_d * hy
+            fx += gx
+            fy += gy
+            mx += -r2z * gy - a * c_r * hx
+            my += r2z * gx - a * c_r * hy
+            mz += r2x * gy - r2y * gx
+            a = abs(o3)
+            hx = vx + wy * r3z - wz * r3y
+            hy = vy + wz * r3x - wx * r3z
+            gx, gy = -a * c_d * hx, -a * c_d * hy
+            fx += gx
+            fy += gy
+            mx += -r3z * gy - a * c_r * hx
+            my += r3z * gx - a * c_r * hy
+            mz += r3x * gy - r3y * gx
         if self.has_body_drag:
             (lx, ly, lz), (qx, qy, qz) = self.lin, self.quad
             fx -= lx * vx + qx * vx * abs(vx)

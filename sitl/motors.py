@@ -65,14 +65,23 @@ class MotorModel:
     def step(self) -> None:
         a_up, a_down = self._a_up, self._a_down
         s, c = self.state, self.command
-        for i in range(4):
-            a = a_up if c[i] > s[i] else a_down
-            s[i] = a * s[i] + (1.0 - a) * c[i]
+        s0, s1, s2, s3 = s
+        c0, c1, c2, c3 = c
+        # unrolled over the four rotors (in place: ``state`` stays the same list)
+        a = a_up if c0 > s0 else a_down
+        s[0] = a * s0 + (1.0 - a) * c0
+        a = a_up if c1 > s1 else a_down
+        s[1] = a * s1 + (1.0 - a) * c1
+        a = a_up if c2 > s2 else a_down
+        s[2] = a * s2 + (1.0 - a) * c2
+        a = a_up if c3 > s3 else a_down
+        s[3] = a * s3 + (1.0 - a) * c3
 
     def thrusts(self) -> list[float]:
         if self.has_speed:
             k = self._k_f
-            return [k * w * w for w in self.state]
+            w0, w1, w2, w3 = self.state
+            return [k * w0 * w0, k * w1 * w1, k * w2 * w2, k * w3 * w3]
         return list(self.state)
 
     def rotor_speeds(self) -> list[float]:

@@ -165,19 +165,39 @@ class NativeFDM:
         h = self.dt
         hh = 0.5 * h
         d = self._deriv
-        # classic RK4 on y = (q, v, w); the position integrates the stage velocities
-        y1 = s[3:13]
-        k1 = d(y1[0], y1[1], y1[2], y1[3], y1[7], y1[8], y1[9], fx, fy, fz, tx, ty, tz)
-        y2 = [a + hh * b for a, b in zip(y1, k1)]
-        k2 = d(y2[0], y2[1], y2[2], y2[3], y2[7], y2[8], y2[9], fx, fy, fz, tx, ty, tz)
-        y3 = [a + hh * b for a, b in zip(y1, k2)]
-        k3 = d(y3[0], y3[1], y3[2], y3[3], y3[7], y3[8], y3[9], fx, fy, fz, tx, ty, tz)
-        y4 = [a + h * b for a, b in zip(y1, k3)]
-        k4 = d(y4[0], y4[1], y4[2], y4[3], y4[7], y4[8], y4[9], fx, fy, fz, tx, ty, tz)
+        # classic RK4 on y = (q, v, w); the position integrates the stage velocities. Unrolled on
+        # locals (the same operations in the same order as a loop over the ten components: no
+        # lists built per stage, which was a third of the step's cost)
+        q0, q1, q2, q3, v0, v1, v2, w0, w1, w2 = s[3:13]
+        a0, a1, a2, a3, a4, a5, a6, a7, a8, a9 = d(q0, q1, q2, q3, w0, w1, w2, fx, fy, fz, tx, ty, tz)
+        bq0, bq1, bq2, bq3 = q0 + hh * a0, q1 + hh * a1, q2 + hh * a2, q3 + hh * a3
+        bv0, bv1, bv2 = v0 + hh * a4, v1 + hh * a5, v2 + hh * a6
+        bw0, bw1, bw2 = w0 + hh * a7, w1 + hh * a8, w2 + hh * a9
+        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9 = d(bq0, bq1, bq2, bq3, bw0, bw1, bw2, fx, fy, fz, tx, ty, tz)
+        cq0, cq1, cq2, cq3 = q0 + hh * b0, q1 + hh * b1, q2 + hh * b2, q3 + hh * b3
+        cv0, cv1, cv2 = v0 + hh * b4, v1 + hh * b5, v2 + hh * b6
+        cw0, cw1, cw2 = w0 + hh * b7, w1 + hh * b8, w2 + hh * b9
+        c0, c1, c2, c3, c4, c5, c6, c7, c8, c9 = d(cq0, cq1, cq2, cq3, cw0, cw1, cw2, fx, fy, fz, tx, ty, tz)
+        dq0, dq1, dq2, dq3 = q0 + h * c0, q1 + h * c1, q2 + h * c2, q3 + h * c3
+        dv0, dv1, dv2 = v0 + h * c4, v1 + h * c5, v2 + h * c6
+        dw0, dw1, dw2 = w0 + h * c7, w1 + h * c8, w2 + h * c9
+        e0, e1, e2, e3, e4, e5, e6, e7, e8, e9 = d(dq0, dq1, dq2, dq3, dw0, dw1, dw2, fx, fy, fz, tx, ty, tz)
         h6 = h / 6.0
-        p = [s[i] + h6 * (y1[4 + i] + 2.0 * (y2[4 + i] + y3[4 + i]) + y4[4 + i]) for i in range(3)]
-        y = [a + h6 * (b + 2.0 * (c + e) + f) for a, b, c, e, f in zip(y1, k1, k2, k3, k4)]
-        s = p + y
+        s = [
+            s[0] + h6 * (v0 + 2.0 * (bv0 + cv0) + dv0),
+            s[1] + h6 * (v1 + 2.0 * (bv1 + cv1) + dv1),
+            s[2] + h6 * (v2 + 2.0 * (bv2 + cv2) + dv2),
+            q0 + h6 * (a0 + 2.0 * (b0 + c0) + e0),
+            q1 + h6 * (a1 + 2.0 * (b1 + c1) + e1),
+            q2 + h6 * (a2 + 2.0 * (b2 + c2) + e2),
+            q3 + h6 * (a3 + 2.0 * (b3 + c3) + e3),
+            v0 + h6 * (a4 + 2.0 * (b4 + c4) + e4),
+            v1 + h6 * (a5 + 2.0 * (b5 + c5) + e5),
+            v2 + h6 * (a6 + 2.0 * (b6 + c6) + e6),
+            w0 + h6 * (a7 + 2.0 * (b7 + c7) + e7),
+            w1 + h6 * (a8 + 2.0 * (b8 + c8) + e8),
+            w2 + h6 * (a9 + 2.0 * (b9 + c9) + e9),
+        ]
         n = math.sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5] + s[6] * s[6])
         s[3] /= n
         s[4] /= n
