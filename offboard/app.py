@@ -376,7 +376,8 @@ class OffboardProcess:
             path = self.log.save(self.opts.log)
             self.session.say(f"flight log {path} ({self.log.n_steps} control steps)")
         summary = {"exit_code": code, "log": self.opts.log, "tlog": self.opts.tlog, **_step_stats(self.log),
-                   "timing": {k: round(v, 6) for k, v in self.session.timing.items()}}
+                   "timing": {**{k: round(v, 6) for k, v in self.session.timing.items()},
+                              "process_cpu": round(time.process_time(), 6)}}
         print(json.dumps(summary), flush=True)
 
 

@@ -105,7 +105,8 @@ class StageTimes:
     """Cumulative wall seconds per stage of the main loop (time.perf_counter differences added to
     floats): cheap enough to be always on (two clock reads per stage and tick, no containers
     built), printed in the exit stats line and kept in the truth log's meta as ``timing``.
-    ``first``/``last`` are the wall times of the first and last sensor tick: the flight phase."""
+    ``first``/``last`` are the wall times of the first and last sensor tick: the flight phase; the
+    summary adds the process's CPU seconds (time.process_time, start-up included)."""
 
     STAGES = ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait")
 
@@ -122,5 +123,6 @@ class StageTimes:
         out = {k: round(v, 6) for k, v in self.acc.items()}
         out.update(ticks=self.ticks, sim_time_s=round(sim_time_s, 6), flight_wall_s=round(flight, 6),
                    process_wall_s=round(time.perf_counter() - self.t0, 6),
+                   process_cpu_s=round(time.process_time(), 6),
                    realtime_factor=round(sim_time_s / flight, 3) if flight > 0 else None)
         return out

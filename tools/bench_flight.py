@@ -11,7 +11,8 @@ it listens (interpreter, imports, settings, GP model), the whole command, and th
     realtime_factor          simulated time / wall time of the flight phase (SITL's first to last tick)
     realtime_factor_command  simulated time / wall time of the whole flight command (start to stop)
 
-With --repeats N the flight is flown N times (same seed: the same flight, which the command checks)
+With --repeats N the flight is flown N times (same seed: the same flight; ``deterministic`` says whether
+it was, ``lockstep_fallbacks`` counts real-time fallbacks of a starved process, which break that)
 and the medians are reported with each run's numbers. Wall times share the machine with whatever
 else runs: the load average is reported with them (docs/performance.md).
 """
@@ -41,7 +42,9 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
     t_end = time.perf_counter()
     if code != 0:
         raise RuntimeError(f"the benchmark flight failed (offboard exit {code}); see {pair.paths.offboard_log}")
-    sitl = load_truth_log(pair.paths.truth)["meta"].get("timing")
+    truth = load_truth_log(pair.paths.truth)
+    sitl = truth["meta"].get("timing")
+    fallbacks = sum("running in real time" in e["text"] for e in truth["events"])
     off = read_offboard_summary(pair.paths.offboard_out).get("timing")
     if sitl is None or off is None:
         raise RuntimeError("a process wrote no stage timers (timing): is this tree's sitl/offboard on PYTHONPATH?")
@@ -50,12 +53,15 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
     command = t_end - t0
     flight = sitl["flight_wall_s"]
     return {
-        "rms_error": rms, "sim_time_s": sim_t, "load_average_1min": round(load0, 2),
+        "rms_error": rms, "lockstep_fallbacks": fallbacks, "sim_time_s": sim_t, "load_average_1min": round(load0, 2),
         "realtime_factor": round(sim_t / flight, 2), "realtime_factor_command": round(sim_t / command, 2),
         "wall_s": {"command": round(command, 3), "offboard_start_and_imports": round(t_ready - t0, 3),
                    "flight_phase": round(flight, 3)},
         "sitl_s": {k: sitl[k] for k in ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait")},
-        "offboard_s": off,
+        "offboard_s": {k: v for k, v in off.items() if k != "process_cpu"},
+        # CPU seconds of each whole process (start-up included): robust on a shared machine, where
+        # wall time also counts the other processes' turns
+        "cpu_s": {"sitl": sitl["process_cpu_s"], "offboard": off["process_cpu"]},
         "per_tick_ms": {
             "ticks": sitl["ticks"],
             "sitl_physics": round(1e3 * sitl["physics"] / sitl["ticks"], 4),
@@ -84,13 +90,15 @@ def bench_flight(repeats: int = 1, max_speed: float = 8.0, seed: int = 0, contro
         base = Path(out) if out else Path(tmp)
         for i in range(repeats):
             runs.append(fly_once(base / f"run{i}", max_speed, seed, controller))
-    if len({r["rms_error"] for r in runs}) != 1:
-        raise RuntimeError(f"the same seed gave different flights: rms errors {[r['rms_error'] for r in runs]}")
+    # the same seed must give the same flight; a lockstep fallback to real time (a process starved
+    # for --lockstep-timeout wall seconds on an overloaded machine) breaks that, and is reported
+    deterministic = len({r["rms_error"] for r in runs}) == 1
     med = {"realtime_factor": _median_of(runs, "realtime_factor"),
            "realtime_factor_command": _median_of(runs, "realtime_factor_command")}
-    for group in ("wall_s", "sitl_s", "offboard_s", "per_tick_ms"):
+    for group in ("wall_s", "cpu_s", "sitl_s", "offboard_s", "per_tick_ms"):
         med[group] = {k: _median_of(runs, group, k) for k in runs[0][group]}
     return {"target": "flight", "mission": f"lemniscate {max_speed:g} m/s", "seed": seed, "repeats": repeats,
+            "deterministic": deterministic, "lockstep_fallbacks": sum(r["lockstep_fallbacks"] for r in runs),
             "rms_error": runs[0]["rms_error"], "sim_time_s": runs[0]["sim_time_s"],
             "realtime_factor": med["realtime_factor"], "realtime_factor_command": med["realtime_factor_command"],
             "median": med, "runs": runs}
@@ -99,10 +107,13 @@ def bench_flight(repeats: int = 1, max_speed: float = 8.0, seed: int = 0, contro
 def print_table(r: dict) -> None:
     m = r["median"]
     print(f"bench flight: {r['mission']}, seed {r['seed']}, {r['repeats']} run(s), {r['sim_time_s']:.2f} s simulated, "
-          f"rms error {r['rms_error']:.6g} m (same in every run)")
+          f"rms error {r['rms_error']:.17g} m")
+    if not r["deterministic"] or r["lockstep_fallbacks"]:
+        print(f"WARNING: {r['lockstep_fallbacks']} lockstep fallback(s) to real time (a process starved on a loaded "
+              f"machine); rms errors {[x['rms_error'] for x in r['runs']]}: not the deterministic flight")
     print(f"real-time factor: flight phase {r['realtime_factor']:.2f}x, whole command {r['realtime_factor_command']:.2f}x "
           f"(medians; load averages {[x['load_average_1min'] for x in r['runs']]})")
-    for group, title in (("wall_s", "wall (s)"), ("sitl_s", "SITL stages (s)"), ("offboard_s", "offboard stages (s)"),
+    for group, title in (("wall_s", "wall (s)"), ("cpu_s", "process CPU (s)"), ("sitl_s", "SITL stages (s)"), ("offboard_s", "offboard stages (s)"),
                          ("per_tick_ms", "per tick (ms)")):
         print(f"{title:<22}" + ", ".join(f"{k} {v:g}" for k, v in m[group].items()))
 

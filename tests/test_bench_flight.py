@@ -1,0 +1,38 @@
+"""`quadgp bench flight --json`: the shape of its report (one real lockstep flight), not its speed."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_bench_flight_json_shape(tmp_path):
+    env = dict(os.environ, MAVLINK20="1", PYTHONPATH=str(REPO))
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "flight", "--json", "--repeats", "1",
+                        "--out", str(tmp_path)], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    r = json.loads(p.stdout)
+    assert r["target"] == "flight" and r["repeats"] == 1 and len(r["runs"]) == 1
+    run = r["runs"][0]
+    # the flight is the lemniscate of `quadgp fly`, landed: about 29 s simulated at 100 Hz ticks
+    assert 20.0 < r["sim_time_s"] < 60.0 and run["per_tick_ms"]["ticks"] == round(r["sim_time_s"] * 100)
+    assert r["rms_error"] < 0.1
+    assert set(run["cpu_s"]) == {"sitl", "offboard"} and all(v > 0 for v in run["cpu_s"].values())
+    assert set(run["sitl_s"]) == {"physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait"}
+    assert set(run["offboard_s"]) == {"decode", "wait", "estimator", "mpc", "setpoint", "mpc_build", "mission", "prepare"}
+    assert all(v >= 0.0 for v in [*run["sitl_s"].values(), *run["offboard_s"].values()])
+    w = run["wall_s"]
+    # consistency of the clocks, not speed: stages fit in the flight phase, the phase in the command
+    assert sum(run["sitl_s"].values()) <= w["command"] and w["flight_phase"] <= w["command"]
+    assert abs(r["realtime_factor"] - r["sim_time_s"] / w["flight_phase"]) < 0.01 * r["realtime_factor"]
+    assert abs(r["realtime_factor_command"] - r["sim_time_s"] / w["command"]) < 0.01 * r["realtime_factor_command"]
+    assert (tmp_path / "run0" / "truth.npz").is_file()
+
+
+def test_bench_flight_rejects_bad_repeats():
+    env = dict(os.environ, MAVLINK20="1", PYTHONPATH=str(REPO))
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "flight", "--repeats", "0"], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--repeats must be >= 1" in p.stderr
