@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import math
 import os
 import select
@@ -512,11 +513,11 @@ class Sitl:
     def close(self) -> None:
         if self.truth is not None:
             meta = {"vehicle": self.params.name, "fdm": self.args.fdm, "seed": self.args.seed,
-                    "noise": self.args.noise, "sensor_rate": self.sensor_rate, "lockstep": self.cfg.lockstep,
-                    "timing": self.timing.summary(self.t_us / 1e6)}
+                    "noise": self.args.noise, "sensor_rate": self.sensor_rate, "lockstep": self.cfg.lockstep}
             path = self.truth.save(meta)
             self._log(f"truth log {path} ({len(self.truth)} rows)")
         self._log("stopped: " + self.stats())
+        self._log("timing " + json.dumps(self.timing.summary(self.t_us / 1e6)))   # quadgp bench flight reads it
         for ep in self.links:
             ep.close()
 

@@ -104,7 +104,8 @@ class LockstepClock:
 class StageTimes:
     """Cumulative wall seconds per stage of the main loop (time.perf_counter differences added to
     floats): cheap enough to be always on (two clock reads per stage and tick, no containers
-    built), printed in the exit stats line and kept in the truth log's meta as ``timing``.
+    built), printed at exit in the stats line and as a JSON line ``sitl: timing {...}`` on stderr (not in
+    the truth log: identical runs keep identical files).
     ``first``/``last`` are the wall times of the first and last sensor tick: the flight phase; the
     summary adds the process's CPU seconds (time.process_time, start-up included)."""
 

@@ -2,7 +2,7 @@
 
 The flight is `quadgp fly`'s (tools.fly_cmd: SITL + offboard processes over UDP, lockstep), so its
 numbers are the ones a researcher waits for. Both processes keep cumulative stage timers
-(time.perf_counter sums, always on): the SITL's are in its truth log's meta (``timing``: physics,
+(time.perf_counter sums, always on): the SITL's in its exit line ``sitl: timing {json}`` (physics,
 vehicle logic, telemetry encode, truth log, serving the links, sending, waiting), the offboard's in
 its JSON summary (``timing``: decode, wait, estimator, MPC, setpoint, MPC build, mission transfer,
 gp-ref preparation). This command adds the launcher's view: the offboard process's start-up until
@@ -43,7 +43,7 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
     if code != 0:
         raise RuntimeError(f"the benchmark flight failed (offboard exit {code}); see {pair.paths.offboard_log}")
     truth = load_truth_log(pair.paths.truth)
-    sitl = truth["meta"].get("timing")
+    sitl = _sitl_timing(pair.paths.sitl_log)
     fallbacks = sum("running in real time" in e["text"] for e in truth["events"])
     off = read_offboard_summary(pair.paths.offboard_out).get("timing")
     if sitl is None or off is None:
@@ -71,6 +71,12 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
             "offboard_estimator": round(1e3 * off["estimator"] / sitl["ticks"], 4),
         },
     }
+
+
+def _sitl_timing(path: Path) -> dict | None:
+    """The SITL's stage timers: the JSON of its last ``sitl: timing`` line on stderr."""
+    lines = [ln for ln in Path(path).read_text(errors="replace").splitlines() if ln.startswith("sitl: timing {")]
+    return json.loads(lines[-1][len("sitl: timing "):]) if lines else None
 
 
 def _median_of(runs: list[dict], *keys) -> float:
