@@ -54,6 +54,13 @@ RECEIVE_BUFFER = 4 << 20        # bytes asked of the kernel (capped at net.core.
 
 MISSION_TRANSFER = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUNT",
                     "MISSION_ITEM_INT", "MISSION_ITEM")
+# Streams of the vehicle this process never reads (_handle): switched off on our link once the
+# vehicle is found (SET_MESSAGE_INTERVAL -1, as MAVSDK sets its rates), so neither side encodes or
+# decodes them every tick (docs/performance.md). A ground station's link keeps them.
+UNREAD_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                  mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                  mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+                  mavlink.MAVLINK_MSG_ID_SYSTEM_TIME)
 
 
 class LinkError(RuntimeError):
@@ -265,6 +272,11 @@ class VehicleLink:
         p = list(params) + [0.0] * (7 - len(params))
         self.status.acks.pop(command, None)
         self.mav.command_long_send(VEHICLE_SYSID, VEHICLE_COMPID, command, 0, *p[:7])
+
+    def stop_unread_streams(self) -> None:
+        """SET_MESSAGE_INTERVAL -1 for each of UNREAD_STREAMS (their COMMAND_ACKs are not waited for)."""
+        for msg_id in UNREAD_STREAMS:
+            self.send_command(px4.Cmd.SET_MESSAGE_INTERVAL, msg_id, -1)
 
     def send_heartbeat(self) -> None:
         self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,

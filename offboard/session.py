@@ -158,6 +158,7 @@ class Session:
                                     f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
             self.link.select(0.05)
         self.event(f"vehicle found: mode {st.mode}, {'armed' if st.armed else 'disarmed'}")
+        self.link.stop_unread_streams()      # in this turn: lands at the frozen instant (deterministic)
 
     def home(self):
         """The vehicle's home (asked for with REQUEST_MESSAGE if it has not sent it yet)."""
