@@ -152,12 +152,9 @@ class OffboardProcess:
 
     def _fly(self) -> int:
         self.session.wait_vehicle(self.opts.connect)
-        timing, t0 = self.session.timing, time.perf_counter()
         self.mpc = self.session.busy(self._build_mpc, "MPC built")
         self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)
-        t1 = time.perf_counter()
         items = self.session.mission(self.upload_items, self.opts.mission)
-        timing["mpc_build"], timing["mission"] = t1 - t0, time.perf_counter() - t1
         home = self.session.home()
         mission_ref, takeoff_alt = self._mission_reference(items, home)
         self._arm()
@@ -234,9 +231,7 @@ class OffboardProcess:
         x = self.est.estimate()
         self.plan = flight_plan(self.params, mission_ref, x[0:3], yaw_of(x[3:7]), self.s.hold_before,
                                 self.s.hold_after, self.s.climb_speed)
-        t0 = time.perf_counter()
         self.session.busy(lambda: self.mpc.prepare(self.plan.reference), "reference prepared (gp-ref table)")
-        self.session.timing["prepare"] = time.perf_counter() - t0
         ref = self.plan.reference
         self.log.set_reference(ref.t, ref.x_ref, ref.u_ref)      # the replay prepares the same reference
         self.log.meta.update({"ref_name": self.plan.name, "ref_duration": self.plan.duration,
@@ -293,12 +288,8 @@ class OffboardProcess:
         except HoldRequired as exc:
             self._request_hold(exc.why)
             raise FlightEnded(str(exc)) from exc
-        t1 = time.perf_counter()
         self.link.send_rates(self.t, step.thrust, step.rates)   # the lockstep ack: last message of the step
         step_time = time.perf_counter() - t0
-        timing = self.session.timing
-        timing["mpc"] += t1 - t0
-        timing["setpoint"] += step_time - (t1 - t0)
         cmd = step.command
         self.log.step(self.t, phase, self.plan.reference.states_at(t_ref)[0], step.x_est, step.thrust, step.rates,
                       step.ok, step.fallback, cmd.d, cmd.solve_time, step_time, t_ref=t_ref, on_ground=on_ground)
@@ -376,8 +367,7 @@ class OffboardProcess:
             path = self.log.save(self.opts.log)
             self.session.say(f"flight log {path} ({self.log.n_steps} control steps)")
         summary = {"exit_code": code, "log": self.opts.log, "tlog": self.opts.tlog, **_step_stats(self.log),
-                   "timing": {**{k: round(v, 6) for k, v in self.session.timing.items()},
-                              "process_cpu": round(time.process_time(), 6)}}
+                   "timing": self.session.timing_summary(self.mpc)}
         print(json.dumps(summary), flush=True)
 
 

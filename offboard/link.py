@@ -153,6 +153,7 @@ class VehicleSocket:
                             "no other process holds that port") from exc
         self.vehicle_address: tuple[str, int] | None = None
         self.strangers = 0          # datagrams from any address but the vehicle's: dropped unread
+        self.send_s = 0.0           # wall seconds in sendto (quadgp bench flight)
         self.mav = mavlink.MAVLink(self, srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
         self.mav.robust_parsing = True
 
@@ -179,10 +180,12 @@ class VehicleSocket:
         """Every encoded message leaves here: to the vehicle, and only to it."""
         if self.vehicle_address is None:
             return
+        t0 = time.perf_counter()
         try:
             self.sock.sendto(buf, self.vehicle_address)
         except OSError:
             pass   # the vehicle gone (ICMP port unreachable) or a full buffer: its silence tells
+        self.send_s += time.perf_counter() - t0   # quadgp bench flight's stage timers
 
     def select(self, timeout: float) -> None:
         """Wait up to timeout wall seconds for a datagram to read."""

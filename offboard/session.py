@@ -27,7 +27,7 @@ from .link import VehicleLink
 from .settings import OffboardError, OffboardSettings
 
 
-TIMING_STAGES = ("decode", "wait", "estimator", "mpc", "setpoint", "mpc_build", "mission", "prepare")
+TIMING_STAGES = ("decode", "wait", "estimator", "mission")
 
 
 class Session:
@@ -142,6 +142,16 @@ class Session:
         return result.get("value")
 
     # -- before flight ---------------------------------------------------------------------------
+    def timing_summary(self, mpc) -> dict:
+        """Wall seconds per stage (docs/performance.md): ours, the sends (all sendto: setpoints, acks,
+        commands), the control steps (estimate, corrections, solve, send; from the log), the MPC's
+        build and gp-ref preparation, and this process's CPU seconds."""
+        out = dict(self.timing, send=self.link.udp.send_s if self.link else 0.0,
+                   control_step=float(sum(self.log.arrays()["step_time"])),
+                   mpc_build=getattr(mpc, "build_time", None) or 0.0, prepare=getattr(mpc, "precompute_time", None) or 0.0,
+                   process_cpu=time.process_time())
+        return {k: round(v, 6) for k, v in out.items()}
+
     def wait_vehicle(self, connect: str) -> None:
         """HEARTBEAT and the first tick, without acknowledging anything: the turn is then ours (a
         lockstep SITL stays frozen at its first sync instant and repeats its HEARTBEAT meanwhile)."""
@@ -180,11 +190,13 @@ class Session:
         client = MissionClient(self.link.mission_connection(), target_system=1, target_component=1,
                                timeout=self.s.mission_timeout, on_wait=self.keepalive_hook(),
                                on_message=lambda m: None)
+        t0 = time.perf_counter()
         try:
             if upload_items is not None:
                 client.upload(upload_items)
                 self.event(f"mission {label} uploaded ({len(upload_items)} items)")
             items = client.download()
+            self.timing["mission"] = time.perf_counter() - t0
         except MissionError as exc:
             raise OffboardError(f"mission transfer failed: {exc}") from exc
         if not items:

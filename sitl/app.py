@@ -251,7 +251,6 @@ class Sitl:
         self._last_emit_wall = time.monotonic()
         self._bad_acks = 0
         self._notified: dict[str, int] = {}
-        self.timing = StageTimes()
 
     def _init_parameters(self, args) -> None:
         n = self.sim.noise
@@ -412,11 +411,7 @@ class Sitl:
         self._motors_on = out.motors_on
 
     def step_tick(self) -> None:
-        perf, acc = time.perf_counter, self.timing.acc
-        t0 = perf()
         ms = self.sim.advance(self.tick_us / 1e6)
-        t1 = perf()
-        acc["physics"] += t1 - t0
         self.t_us += self.tick_us
         if ms:
             m = ms[-1]
@@ -427,21 +422,11 @@ class Sitl:
         out = self.vehicle.update(self.t_us, self.meas, self.sim.on_ground)
         self._apply(out)
         self.flush_events()
-        t2 = perf()
-        acc["vehicle"] += t2 - t1
         self.telemetry.tick(self.snapshot())
         self._last_emit_wall = time.monotonic()
-        t3 = perf()
-        acc["telemetry"] += t3 - t2
         if self.truth is not None:
             v = self.vehicle
             self.truth.tick(self.t_us / 1e6, self.sim.truth, out.thrust, out.rates, v.mode.custom_mode, v.armed)
-            acc["truth_log"] += perf() - t3
-        tm = self.timing
-        tm.ticks += 1
-        if tm.first is None:
-            tm.first = t0
-        tm.last = perf()
 
     def run(self) -> int:
         self._log(f"{self.params.name} ({self.args.fdm}), offboard {self.cfg.offboard}, gcs {self.cfg.gcs}, "
@@ -452,11 +437,8 @@ class Sitl:
         socks = [ep.sock for ep in self.links]
         clock = self.clock
         lockstep = isinstance(clock, LockstepClock)
-        perf, acc = time.perf_counter, self.timing.acc
         while not self.stop:
-            t0 = perf()
             self.serve()
-            acc["serve"] += perf() - t0
             if end_us is not None and self.t_us >= end_us:
                 break
             nxt = self.t_us + self.tick_us
@@ -473,19 +455,15 @@ class Sitl:
                     continue
                 if clock.in_lockstep and time.monotonic() - self._last_emit_wall >= KEEPALIVE_WALL_S:
                     self._keepalive()
-            t0 = perf()
             try:
                 select.select(socks, [], [], min(clock.wait_hint(nxt), 0.05))
             except InterruptedError:
                 pass
-            acc["wait"] += perf() - t0
         return 0
 
     def flush(self) -> None:
-        t0 = time.perf_counter()
         for ep in self.links:
             ep.flush()
-        self.timing.acc["send"] += time.perf_counter() - t0
 
     def _keepalive(self) -> None:
         """Frozen: repeat this instant's HEARTBEAT and ODOMETRY so a peer that starts late finds us."""
@@ -505,9 +483,6 @@ class Sitl:
                          f"{s.extra.get('handler_errors', 0)} handler errors, "
                          f"{s.strangers} stranger datagrams and {s.unclaimed} unclaimed msgs dropped, "
                          f"partner {'%s:%d' % ep.partner if ep.partner else 'none'}")
-        t = self.timing.summary(self.t_us / 1e6)
-        parts.append("timing " + ", ".join(f"{k} {v:.3f}s" for k, v in t.items() if k in StageTimes.STAGES)
-                     + f", flight {t['flight_wall_s']:.3f}s wall for {t['sim_time_s']:.3f}s simulated")
         return "; ".join(parts)
 
     def close(self) -> None:
@@ -517,7 +492,6 @@ class Sitl:
             path = self.truth.save(meta)
             self._log(f"truth log {path} ({len(self.truth)} rows)")
         self._log("stopped: " + self.stats())
-        self._log("timing " + json.dumps(self.timing.summary(self.t_us / 1e6)))   # quadgp bench flight reads it
         for ep in self.links:
             ep.close()
 
@@ -534,10 +508,13 @@ def run(args) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    timing = StageTimes.attach(sitl)     # stage timers (docs/performance.md)
     try:
         return sitl.run()
     finally:
         sitl.close()
+        if not args.quiet:
+            print("sitl: timing " + json.dumps(timing.summary(sitl.t_us / 1e6)), file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

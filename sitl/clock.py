@@ -102,14 +102,16 @@ class LockstepClock:
 
 
 class StageTimes:
-    """Cumulative wall seconds per stage of the main loop (time.perf_counter differences added to
-    floats): cheap enough to be always on (two clock reads per stage and tick, no containers
-    built), printed at exit in the stats line and as a JSON line ``sitl: timing {...}`` on stderr (not in
-    the truth log: identical runs keep identical files).
-    ``first``/``last`` are the wall times of the first and last sensor tick: the flight phase; the
-    summary adds the process's CPU seconds (time.process_time, start-up included)."""
+    """Cumulative wall seconds per stage of the SITL's main loop (time.perf_counter differences added
+    up): cheap enough to be always on (two clock reads per timed call, no containers built).
+    ``attach(sitl)`` wraps the loop's parts on the instance (the class stays as it is): physics
+    (Simulator.advance), vehicle (Vehicle.update), telemetry (the snapshot and Telemetry.tick),
+    truth_log, serve (poll, decode, dispatch), send (flushing the links); ``wait_other`` is the rest
+    of the loop's wall time (select while frozen, loop overhead). ``summary`` adds the ticks, the
+    flight phase (first to last tick), its real-time factor and the process's CPU seconds; sitl.app
+    prints it at exit as ``sitl: timing {json}`` (not in the truth log: identical runs keep identical files)."""
 
-    STAGES = ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait")
+    STAGES = ("physics", "vehicle", "telemetry", "truth_log", "serve", "send")
 
     def __init__(self) -> None:
         self.acc = dict.fromkeys(self.STAGES, 0.0)
@@ -118,12 +120,48 @@ class StageTimes:
         self.last: float | None = None
         self.t0 = time.perf_counter()
 
+    def timed(self, fn, stage: str):
+        acc, perf = self.acc, time.perf_counter
+
+        def call(*args, **kwargs):
+            t0 = perf()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                acc[stage] += perf() - t0
+        return call
+
+    def ticked(self, fn):
+        perf = time.perf_counter
+
+        def call():
+            t0 = perf()
+            fn()
+            if self.first is None:
+                self.first = t0
+            self.last = perf()
+            self.ticks += 1
+        return call
+
+    @classmethod
+    def attach(cls, sitl) -> "StageTimes":
+        tm = cls()
+        for obj, name, stage in ((sitl.sim, "advance", "physics"), (sitl.vehicle, "update", "vehicle"),
+                                 (sitl, "snapshot", "telemetry"), (sitl.telemetry, "tick", "telemetry"),
+                                 (sitl.truth, "tick", "truth_log"), (sitl, "serve", "serve"), (sitl, "flush", "send")):
+            if obj is not None:
+                setattr(obj, name, tm.timed(getattr(obj, name), stage))
+        sitl.step_tick = tm.ticked(sitl.step_tick)
+        tm.t0 = time.perf_counter()
+        return tm
+
     def summary(self, sim_time_s: float) -> dict:
         """Seconds per stage, the ticks, the flight phase's wall time and its real-time factor."""
         flight = (self.last - self.first) if self.first is not None and self.last is not None else 0.0
+        total = time.perf_counter() - self.t0
         out = {k: round(v, 6) for k, v in self.acc.items()}
-        out.update(ticks=self.ticks, sim_time_s=round(sim_time_s, 6), flight_wall_s=round(flight, 6),
-                   process_wall_s=round(time.perf_counter() - self.t0, 6),
+        out.update(wait_other=round(max(0.0, total - sum(self.acc.values())), 6), ticks=self.ticks,
+                   sim_time_s=round(sim_time_s, 6), flight_wall_s=round(flight, 6), process_wall_s=round(total, 6),
                    process_cpu_s=round(time.process_time(), 6),
                    realtime_factor=round(sim_time_s / flight, 3) if flight > 0 else None)
         return out

@@ -20,8 +20,8 @@ def test_bench_flight_json_shape(tmp_path):
     assert 20.0 < r["sim_time_s"] < 60.0 and run["per_tick_ms"]["ticks"] == round(r["sim_time_s"] * 100)
     assert r["rms_error"] < 0.1
     assert set(run["cpu_s"]) == {"sitl", "offboard"} and all(v > 0 for v in run["cpu_s"].values())
-    assert set(run["sitl_s"]) == {"physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait"}
-    assert set(run["offboard_s"]) == {"decode", "wait", "estimator", "mpc", "setpoint", "mpc_build", "mission", "prepare"}
+    assert set(run["sitl_s"]) == {"physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait_other"}
+    assert set(run["offboard_s"]) == {"decode", "wait", "estimator", "mission", "send", "control_step", "mpc_build", "prepare"}
     assert all(v >= 0.0 for v in [*run["sitl_s"].values(), *run["offboard_s"].values()])
     w = run["wall_s"]
     # consistency of the clocks, not speed: stages fit in the flight phase, the phase in the command

@@ -3,9 +3,9 @@
 The flight is `quadgp fly`'s (tools.fly_cmd: SITL + offboard processes over UDP, lockstep), so its
 numbers are the ones a researcher waits for. Both processes keep cumulative stage timers
 (time.perf_counter sums, always on): the SITL's in its exit line ``sitl: timing {json}`` (physics,
-vehicle logic, telemetry encode, truth log, serving the links, sending, waiting), the offboard's in
-its JSON summary (``timing``: decode, wait, estimator, MPC, setpoint, MPC build, mission transfer,
-gp-ref preparation). This command adds the launcher's view: the offboard process's start-up until
+vehicle logic, telemetry snapshot + encode, truth log, serving the links, sending, the rest: waiting),
+the offboard's in its JSON summary (``timing``: decode, wait, estimator, mission transfer, sends,
+control steps, MPC build, gp-ref preparation). This command adds the launcher's view: the offboard process's start-up until
 it listens (interpreter, imports, settings, GP model), the whole command, and the real-time factors
 
     realtime_factor          simulated time / wall time of the flight phase (SITL's first to last tick)
@@ -57,7 +57,7 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
         "realtime_factor": round(sim_t / flight, 2), "realtime_factor_command": round(sim_t / command, 2),
         "wall_s": {"command": round(command, 3), "offboard_start_and_imports": round(t_ready - t0, 3),
                    "flight_phase": round(flight, 3)},
-        "sitl_s": {k: sitl[k] for k in ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait")},
+        "sitl_s": {k: sitl[k] for k in ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait_other")},
         "offboard_s": {k: v for k, v in off.items() if k != "process_cpu"},
         # CPU seconds of each whole process (start-up included): robust on a shared machine, where
         # wall time also counts the other processes' turns
