@@ -69,9 +69,9 @@ class Session:
 
     def wait_tick(self) -> None:
         """Wait for the next tick (the turn is ours again); feed the estimator what came in."""
-        t0, w0 = time.perf_counter(), self.link.wait_s
+        t0, w0 = time.perf_counter(), getattr(self.link, "wait_s", 0.0)   # (test doubles have no timers)
         tick_us, odos = self.link.wait_tick(self.s.link_timeout)
-        waited = self.link.wait_s - w0
+        waited = getattr(self.link, "wait_s", 0.0) - w0
         self.timing["wait"] += waited
         self.timing["decode"] += time.perf_counter() - t0 - waited
         self.t = tick_us * 1e-6
@@ -146,7 +146,7 @@ class Session:
         """Wall seconds per stage (docs/performance.md): ours, the sends (all sendto: setpoints, acks,
         commands), the control steps (estimate, corrections, solve, send; from the log), the MPC's
         build and gp-ref preparation, and this process's CPU seconds."""
-        out = dict(self.timing, send=self.link.udp.send_s if self.link else 0.0,
+        out = dict(self.timing, send=getattr(getattr(self.link, "udp", None), "send_s", 0.0),
                    control_step=float(sum(self.log.arrays()["step_time"])),
                    mpc_build=getattr(mpc, "build_time", None) or 0.0, prepare=getattr(mpc, "precompute_time", None) or 0.0,
                    process_cpu=time.process_time())
