@@ -251,3 +251,67 @@ def test_gusts_have_the_configured_statistics_and_are_seeded():
     assert [again.step() for _ in range(5)] == [tuple(s) for s in samples[:5]]
     with pytest.raises(ValueError, match="gust"):
         WindConfig(gust_sigma=(-1.0, 0.0, 0.0))
+
+
+def _rk4_loop_step(fdm, thrusts, force_b, torque_b):
+    """The RK4 step written as loops over the state (the form NativeFDM.step unrolls), airborne."""
+    fx, fy, fz, tx, ty, tz = fdm._body_wrench(thrusts, force_b, torque_b)
+    s, h = list(fdm.state), fdm.dt
+    d = fdm._deriv
+
+    def k(y):
+        return d(y[0], y[1], y[2], y[3], y[7], y[8], y[9], fx, fy, fz, tx, ty, tz)
+    y1 = s[3:13]
+    k1 = k(y1)
+    y2 = [a + 0.5 * h * b for a, b in zip(y1, k1)]
+    k2 = k(y2)
+    y3 = [a + 0.5 * h * b for a, b in zip(y1, k2)]
+    k3 = k(y3)
+    y4 = [a + h * b for a, b in zip(y1, k3)]
+    k4 = k(y4)
+    h6 = h / 6.0
+    p = [s[i] + h6 * (y1[4 + i] + 2.0 * (y2[4 + i] + y3[4 + i]) + y4[4 + i]) for i in range(3)]
+    out = p + [a + h6 * (b + 2.0 * (c + e) + f) for a, b, c, e, f in zip(y1, k1, k2, k3, k4)]
+    n = math.sqrt(sum(c * c for c in out[3:7]))
+    return out[:3] + [c / n for c in out[3:7]] + out[7:]
+
+
+def test_unrolled_step_is_the_loop_form_bit_for_bit():
+    """The unrolled RK4, drag and motor lag do the same operations in the same order as their loop
+    forms: the same flight, bit for bit (not merely to 1e-9)."""
+    params = load_params("hummingbird")
+    rng = np.random.default_rng(7)
+    fdm = NativeFDM(params, 1e-3)
+    fdm.reset(hover_state([0.0, 0.0, 20.0]))
+    aero = AeroModel(params)
+    for _ in range(300):
+        u = list(params.hover_thrust * rng.uniform(0.5, 1.5, size=4))
+        f, t = tuple(rng.normal(scale=0.1, size=3)), tuple(rng.normal(scale=0.01, size=3))
+        expected = _rk4_loop_step(fdm, u, f, t)
+        fdm.step(u, f, t)
+        assert fdm.state == expected
+    # drag: the unrolled rotor sum against the per-rotor loop
+    v, w, om = tuple(rng.normal(size=3)), tuple(rng.normal(size=3)), list(rng.uniform(300, 800, size=4))
+    fx = fy = mx = my = mz = 0.0
+    for (rx, ry, rz), o in zip(aero.rotors, om):
+        a = abs(o)
+        hx, hy = v[0] + w[1] * rz - w[2] * ry, v[1] + w[2] * rx - w[0] * rz
+        gx, gy = -a * aero.c_d * hx, -a * aero.c_d * hy
+        fx, fy = fx + gx, fy + gy
+        mx += -rz * gy - a * aero.c_r * hx
+        my += rz * gx - a * aero.c_r * hy
+        mz += rx * gy - ry * gx
+    (gfx, gfy, _), (gmx, gmy, gmz) = aero.wrench(v, w, om)
+    lx, ly, _ = aero.lin
+    qx, qy, _ = aero.quad
+    assert gfx == fx - (lx * v[0] + qx * v[0] * abs(v[0])) and gfy == fy - (ly * v[1] + qy * v[1] * abs(v[1]))
+    assert (gmx, gmy, gmz) == (mx, my, mz)
+    # motor lag: one step against the loop form
+    motors = MotorModel(params, 1e-3)
+    motors.reset([params.hover_thrust] * 4)
+    motors.set_thrust_command(list(params.hover_thrust * rng.uniform(0.2, 1.8, size=4)))
+    s0, c = list(motors.state), list(motors.command)
+    motors.step()
+    for i in range(4):
+        a = motors._a_up if c[i] > s0[i] else motors._a_down
+        assert motors.state[i] == a * s0[i] + (1.0 - a) * c[i]
