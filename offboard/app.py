@@ -357,7 +357,8 @@ class OffboardProcess:
         if self.opts.log:
             path = self.log.save(self.opts.log)
             self.session.say(f"flight log {path} ({self.log.n_steps} control steps)")
-        summary = {"exit_code": code, "log": self.opts.log, "tlog": self.opts.tlog, **_step_stats(self.log)}
+        summary = {"exit_code": code, "log": self.opts.log, "tlog": self.opts.tlog, **_step_stats(self.log),
+                   "timing": self.session.timing_summary(self.mpc)}
         print(json.dumps(summary), flush=True)
 
 

@@ -57,6 +57,13 @@ RECEIVE_BUFFER = 4 << 20        # bytes asked of the kernel (capped at net.core.
 
 MISSION_TRANSFER = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUNT",
                     "MISSION_ITEM_INT", "MISSION_ITEM")
+# Streams of the vehicle this process never reads (_handle): switched off on our link once the
+# vehicle is found (SET_MESSAGE_INTERVAL -1, as MAVSDK sets its rates), so neither side encodes or
+# decodes them every tick (docs/performance.md). A ground station's link keeps them.
+UNREAD_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                  mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                  mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+                  mavlink.MAVLINK_MSG_ID_SYSTEM_TIME)
 
 
 class LinkError(RuntimeError):
@@ -153,6 +160,7 @@ class VehicleSocket:
                             "no other process holds that port") from exc
         self.vehicle_address: tuple[str, int] | None = None
         self.strangers = 0          # datagrams from any address but the vehicle's: dropped unread
+        self.send_s = 0.0           # wall seconds in sendto (quadgp bench flight)
         # the common dialect, decoding MISSION_CURRENT with its mission_id extension
         self.mav = mavlink_ext.MAVLink(self, srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
         self.mav.robust_parsing = True
@@ -180,10 +188,12 @@ class VehicleSocket:
         """Every encoded message leaves here: to the vehicle, and only to it."""
         if self.vehicle_address is None:
             return
+        t0 = time.perf_counter()
         try:
             self.sock.sendto(buf, self.vehicle_address)
         except OSError:
             pass   # the vehicle gone (ICMP port unreachable) or a full buffer: its silence tells
+        self.send_s += time.perf_counter() - t0   # quadgp bench flight's stage timers
 
     def select(self, timeout: float) -> None:
         """Wait up to timeout wall seconds for a datagram to read."""
@@ -212,6 +222,7 @@ class VehicleLink:
             raise ValueError(f"drop_telemetry must be in [0, 1), got {drop_telemetry}")
         self.udp = VehicleSocket(url)
         self.mav = self.udp.mav
+        self.wait_s = 0.0            # wall seconds spent in select() (quadgp bench flight)
         self.url = url
         self.max_collective_thrust = float(max_collective_thrust)
         self.period_us = int(round(period * 1e6))
@@ -272,6 +283,11 @@ class VehicleLink:
         p = list(params) + [0.0] * (7 - len(params))
         self.status.acks.pop(command, None)
         self.mav.command_long_send(VEHICLE_SYSID, VEHICLE_COMPID, command, 0, *p[:7])
+
+    def stop_unread_streams(self) -> None:
+        """SET_MESSAGE_INTERVAL -1 for each of UNREAD_STREAMS (their COMMAND_ACKs are not waited for)."""
+        for msg_id in UNREAD_STREAMS:
+            self.send_command(px4.Cmd.SET_MESSAGE_INTERVAL, msg_id, -1)
 
     def send_heartbeat(self) -> None:
         self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
@@ -341,7 +357,9 @@ class VehicleLink:
         return msgs
 
     def select(self, timeout: float) -> None:
+        t0 = time.perf_counter()
         self.udp.select(timeout)
+        self.wait_s += time.perf_counter() - t0
 
     def _handle(self, msg) -> Odometry | None:
         mtype = msg.get_type()

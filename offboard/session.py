@@ -29,6 +29,7 @@ from .settings import OffboardError, OffboardSettings
 
 
 MISSION_POLL_S = 2.0     # wall s between downloads while waiting on a vehicle that sends no MISSION_CURRENT
+TIMING_STAGES = ("decode", "wait", "estimator", "mission")
 
 
 class Session:
@@ -42,6 +43,8 @@ class Session:
         self.link: VehicleLink | None = None
         self.plans = PlanWatch()         # the mission downloaded last, against the vehicle's announcements
         self.t = 0.0                     # simulated time of the current tick
+        # cumulative wall seconds per stage, in the JSON summary (quadgp bench flight, docs/performance.md)
+        self.timing = dict.fromkeys(TIMING_STAGES, 0.0)
         self._wall0: float | None = None
 
     # -- messages ------------------------------------------------------------------------------
@@ -59,15 +62,21 @@ class Session:
         """Feed the estimator every packet (in arrival order; it sorts them out by time) and log them."""
         for o in self.link.take_dropped():
             self.log.measurement(o.t, _x13(o), "dropped")
+        t0 = time.perf_counter()
         for o in odos:
             out = self.est.update(o)
             self.log.measurement(o.t, _x13(o), out.value)
             if out is Outcome.RESTARTED:
                 self.event(f"estimator restarted at a packet of t={o.t:.3f} (long gap or a run of outliers)")
+        self.timing["estimator"] += time.perf_counter() - t0
 
     def wait_tick(self) -> None:
         """Wait for the next tick (the turn is ours again); feed the estimator what came in."""
+        t0, w0 = time.perf_counter(), getattr(self.link, "wait_s", 0.0)   # (test doubles have no timers)
         tick_us, odos = self.link.wait_tick(self.s.link_timeout)
+        waited = getattr(self.link, "wait_s", 0.0) - w0
+        self.timing["wait"] += waited
+        self.timing["decode"] += time.perf_counter() - t0 - waited
         self.t = tick_us * 1e-6
         self.ingest(odos)
         self.link.heartbeat_if_due(tick_us)
@@ -136,6 +145,16 @@ class Session:
         return result.get("value")
 
     # -- before flight ---------------------------------------------------------------------------
+    def timing_summary(self, mpc) -> dict:
+        """Wall seconds per stage (docs/performance.md): ours, the sends (all sendto: setpoints, acks,
+        commands), the control steps (estimate, corrections, solve, send; from the log), the MPC's
+        build and gp-ref preparation, and this process's CPU seconds."""
+        out = dict(self.timing, send=getattr(getattr(self.link, "udp", None), "send_s", 0.0),
+                   control_step=float(sum(self.log.arrays()["step_time"])),
+                   mpc_build=getattr(mpc, "build_time", None) or 0.0, prepare=getattr(mpc, "precompute_time", None) or 0.0,
+                   process_cpu=time.process_time())
+        return {k: round(v, 6) for k, v in out.items()}
+
     def wait_vehicle(self, connect: str) -> None:
         """HEARTBEAT and the first tick, without acknowledging anything: the turn is then ours (a
         lockstep SITL stays frozen at its first sync instant and repeats its HEARTBEAT meanwhile)."""
@@ -152,6 +171,7 @@ class Session:
                                     f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
             self.link.select(0.05)
         self.event(f"vehicle found: mode {st.mode}, {'armed' if st.armed else 'disarmed'}")
+        self.link.stop_unread_streams()      # in this turn: lands at the frozen instant (deterministic)
 
     def home(self):
         """The vehicle's home (asked for with REQUEST_MESSAGE if it has not sent it yet)."""
@@ -173,10 +193,13 @@ class Session:
         client = MissionClient(self.link.mission_connection(), target_system=1, target_component=1,
                                timeout=self.s.mission_timeout, on_wait=self.keepalive_hook(),
                                on_message=lambda m: None)
+        t0 = time.perf_counter()
         try:
             return work(client)
         except MissionError as exc:
             raise OffboardError(f"mission {what} failed: {exc}") from exc
+        finally:
+            self.timing["mission"] += time.perf_counter() - t0
 
     def mission(self, upload_items, label: str | None, wait_timeout: float | None = None):
         """Upload ``upload_items`` (from the file ``label``) if given, then the vehicle's mission

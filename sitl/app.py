@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import math
 import os
 import select
@@ -29,7 +30,7 @@ from models.params import ParamsError, available_params, load_params
 from models.px4 import LandedState, Severity
 
 from . import link as wire
-from .clock import LockstepClock, RealTimeClock
+from .clock import LockstepClock, RealTimeClock, StageTimes
 from .commands import CommandHandler
 from .link import Endpoint, LinkError, SetpointError, mavlink as mav
 from .mission_progress import MissionProgress
@@ -520,10 +521,13 @@ def run(args) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    timing = StageTimes.attach(sitl)     # stage timers (docs/performance.md)
     try:
         return sitl.run()
     finally:
         sitl.close()
+        if not args.quiet:
+            print("sitl: timing " + json.dumps(timing.summary(sitl.t_us / 1e6)), file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -99,3 +99,69 @@ class LockstepClock:
         if self._last_ack_wall is None or self.timeout_s <= 0:
             return 0.05
         return max(0.0, min(0.05, self._last_ack_wall + self.timeout_s - self._wall()))
+
+
+class StageTimes:
+    """Cumulative wall seconds per stage of the SITL's main loop (time.perf_counter differences added
+    up): cheap enough to be always on (two clock reads per timed call, no containers built).
+    ``attach(sitl)`` wraps the loop's parts on the instance (the class stays as it is): physics
+    (Simulator.advance), vehicle (Vehicle.update), telemetry (the snapshot and Telemetry.tick),
+    truth_log, serve (poll, decode, dispatch), send (flushing the links); ``wait_other`` is the rest
+    of the loop's wall time (select while frozen, loop overhead). ``summary`` adds the ticks, the
+    flight phase (first to last tick), its real-time factor and the process's CPU seconds; sitl.app
+    prints it at exit as ``sitl: timing {json}`` (not in the truth log: identical runs keep identical files)."""
+
+    STAGES = ("physics", "vehicle", "telemetry", "truth_log", "serve", "send")
+
+    def __init__(self) -> None:
+        self.acc = dict.fromkeys(self.STAGES, 0.0)
+        self.ticks = 0
+        self.first: float | None = None
+        self.last: float | None = None
+        self.t0 = time.perf_counter()
+
+    def timed(self, fn, stage: str):
+        acc, perf = self.acc, time.perf_counter
+
+        def call(*args, **kwargs):
+            t0 = perf()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                acc[stage] += perf() - t0
+        return call
+
+    def ticked(self, fn):
+        perf = time.perf_counter
+
+        def call():
+            t0 = perf()
+            fn()
+            if self.first is None:
+                self.first = t0
+            self.last = perf()
+            self.ticks += 1
+        return call
+
+    @classmethod
+    def attach(cls, sitl) -> "StageTimes":
+        tm = cls()
+        for obj, name, stage in ((sitl.sim, "advance", "physics"), (sitl.vehicle, "update", "vehicle"),
+                                 (sitl, "snapshot", "telemetry"), (sitl.telemetry, "tick", "telemetry"),
+                                 (sitl.truth, "tick", "truth_log"), (sitl, "serve", "serve"), (sitl, "flush", "send")):
+            if obj is not None:
+                setattr(obj, name, tm.timed(getattr(obj, name), stage))
+        sitl.step_tick = tm.ticked(sitl.step_tick)
+        tm.t0 = time.perf_counter()
+        return tm
+
+    def summary(self, sim_time_s: float) -> dict:
+        """Seconds per stage, the ticks, the flight phase's wall time and its real-time factor."""
+        flight = (self.last - self.first) if self.first is not None and self.last is not None else 0.0
+        total = time.perf_counter() - self.t0
+        out = {k: round(v, 6) for k, v in self.acc.items()}
+        out.update(wait_other=round(max(0.0, total - sum(self.acc.values())), 6), ticks=self.ticks,
+                   sim_time_s=round(sim_time_s, 6), flight_wall_s=round(flight, 6), process_wall_s=round(total, 6),
+                   process_cpu_s=round(time.process_time(), 6),
+                   realtime_factor=round(sim_time_s / flight, 3) if flight > 0 else None)
+        return out
