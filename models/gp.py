@@ -1,7 +1,19 @@
 """GP residual models (paper Sections II-D, III-A, IV-B): dense exact GP -> sparse GP -> evaluators.
 
 One 1-D GP per body axis: v_x -> a_x, v_y -> a_y, v_z -> a_z (eq. 9), RBF kernel
-k(a, b) = sf2 * exp(-(a - b)^2 / (2 l^2)) and a constant prior mean m.
+k(a, b) = sf2 * exp(-(a - b)^2 / (2 l^2)) and a drag-shaped prior mean (model file version 2)
+    m(v) = c0 + c1 v + c2 v|v|                                   (`prior_mean`, one definition)
+c1 v is rotor drag (linear in the air velocity: RotorS, rotorpy's rotor drag, quadgp's sitl/aero),
+c2 v|v| is parasitic (body) drag, c0 a bias (thrust-constant or hover-trim error). Outside the
+training velocities the posterior returns to m(v), so the GP extrapolates like drag instead of
+flattening to a constant (version 1's constant mean predicted -1.6 m/s^2 at 10 m/s body-x where
+rotorpy's truth is -5.5). The coefficients are fitted WITH the hyperparameters: for given
+(l, sf2, sn2) the marginal likelihood's maximiser over c is the generalised least-squares
+estimate c = (H' K^-1 H)^-1 H' K^-1 y, so c is profiled out in closed form and L-BFGS maximises
+the profile likelihood over (l, sf2, sn2) only. Joint, not "least squares first, GP on the
+residual": an ordinary least-squares fit ignores the kernel's correlations and would hand the
+kernel a trend it then fights; the profile likelihood splits the signal between the trend and
+the RBF consistently with the noise model.
 
 Training (`train_gp_residual`), as the paper's Section IV-B:
 1. Dense GP per axis on the medians of (up to) 400 equal-width velocity bins (empty bins are
@@ -41,7 +53,8 @@ import numpy as np
 DATA_DIR = Path(__file__).parent / "data"
 DEFAULT_MODEL = "hummingbird_gp.npz"  # the shipped default (docs/gp.md says how it is made)
 MODEL_FORMAT = "quadgp-gp-residual"
-MODEL_VERSION = 1
+MODEL_VERSION = 2   # 2: drag-shaped prior mean c0 + c1 v + c2 v|v| ("mean_coef"); 1: constant mean
+MEAN_TERMS = ("1", "v", "v|v|")
 AXES = ("x", "y", "z")
 
 
@@ -58,7 +71,15 @@ class RBFHyper:
     lengthscale: float
     signal_var: float   # sf2
     noise_var: float    # sn2, the noise of one label (a bin median of n labels: ~ sn2 pi / 2n)
-    mean: float         # constant prior mean m
+    mean: tuple         # prior-mean coefficients (c0, c1, c2) of `prior_mean`
+
+
+def prior_mean(c, v, absf=np.abs):
+    """m(v) = c0 + c1 v + c2 v|v|: THE prior mean, for every evaluator. `c` indexes to three
+    coefficients (floats, arrays broadcasting against v, or torch tensors) and `absf` is the
+    library's absolute value (np.abs, torch.abs, casadi.fabs), so numpy, torch and CasADi all
+    evaluate this one expression. v|v| is C^1 (derivative 2|v|), fine for the SQP's Jacobians."""
+    return c[0] + c[1] * v + c[2] * v * absf(v)
 
 
 def rbf(a: np.ndarray, b: np.ndarray, h: RBFHyper) -> np.ndarray:
@@ -82,10 +103,11 @@ class ExactGP1D:
         self.noise = np.broadcast_to(np.asarray(self.noise, float), self.x.shape).copy()
         A = rbf(self.x, self.x, self.hyper) + np.diag(self.noise)
         self._chol = np.linalg.cholesky(A)
-        self.alpha = _chol_solve(self._chol, self.y - self.hyper.mean)
+        self.alpha = _chol_solve(self._chol, self.y - prior_mean(self.hyper.mean, self.x))
 
     def mean(self, xs: np.ndarray) -> np.ndarray:
-        return self.hyper.mean + rbf(xs, self.x, self.hyper) @ self.alpha
+        xs = np.asarray(xs, float)
+        return prior_mean(self.hyper.mean, xs) + rbf(xs, self.x, self.hyper) @ self.alpha
 
     def var(self, xs: np.ndarray) -> np.ndarray:
         """Latent (noise-free) posterior variance."""
@@ -128,7 +150,8 @@ class FitSettings:
 
 def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(),
               rel_noise: np.ndarray | None = None, min_lengthscale: float = 0.0) -> tuple[RBFHyper, float]:
-    """Maximise the exact log marginal likelihood of a 1-D RBF GP with constant mean.
+    """Maximise the exact log marginal likelihood of a 1-D RBF GP with the prior mean
+    `prior_mean` (its coefficients profiled out by generalised least squares, see the module doc).
 
     The noise of point i is sn2 * rel_noise[i] (default 1): for bin medians, the relative
     variance of a median of n_i samples (`median_noise_ratio`), so sn2 is the noise of one label.
@@ -136,7 +159,8 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
 
     Returns the hyperparameters and the negative log marginal likelihood per point. The data are
     standardised first (so the starts and the noise floor are scale free) and the result mapped
-    back to the original units.
+    back to the original units: y is centred and scaled, x only scaled inside the mean's basis
+    (x/xs, x|x|/xs^2: v|v| is not shift-invariant) and centred in the kernel (which is).
     """
     import torch
 
@@ -150,6 +174,7 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
     xm, ym = float(np.mean(x)), float(np.mean(y))
     torch.manual_seed(settings.seed)
     X = torch.tensor((x - xm) / xs, dtype=torch.float64)
+    Xu = torch.tensor(x / xs, dtype=torch.float64)     # scaled, not centred: the mean's input
     Y = torch.tensor((y - ym) / ys, dtype=torch.float64)
     r = np.ones_like(x) if rel_noise is None else np.asarray(rel_noise, float)
     if r.shape != x.shape or np.any(~np.isfinite(r)) or np.any(r <= 0):
@@ -162,32 +187,34 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
     ub = max(settings.max_lengthscale, 2.0 * lb)
     for l0 in starts:
         l0 = min(max(l0, 1.01 * lb), 0.99 * ub)
-        raw = torch.tensor([math.log((l0 - lb) / (ub - l0)), 0.0, math.log(0.1), 0.0], dtype=torch.float64,
+        raw = torch.tensor([math.log((l0 - lb) / (ub - l0)), 0.0, math.log(0.1)], dtype=torch.float64,
                            requires_grad=True)
         opt = torch.optim.LBFGS([raw], lr=1.0, max_iter=settings.max_iter, line_search_fn="strong_wolfe")
 
         def closure():
             opt.zero_grad()
-            loss = _nlml(raw, X, Y, R, floor, lb, ub, settings.dense_jitter_ratio)
+            loss = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio)[0]
             loss.backward()
             return loss
 
         try:
             opt.step(closure)
             with torch.no_grad():
-                loss = float(_nlml(raw, X, Y, R, floor, lb, ub, settings.dense_jitter_ratio))
+                loss, beta = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio)
+                loss = float(loss)
         except RuntimeError:  # a Cholesky failure in a bad start: try the next start
             continue
         if math.isfinite(loss) and (best is None or loss < best[0]):
-            best = (loss, raw.detach().numpy().copy())
+            best = (loss, raw.detach().numpy().copy(), beta.numpy().copy())
     if best is None:
         raise RuntimeError("marginal-likelihood fit failed from every start (data degenerate?)")
-    loss, r = best
+    loss, r, b = best
     h = RBFHyper(
         lengthscale=float(_bounded(r[0], lb, ub) * xs),
         signal_var=float(math.exp(r[1]) * ys**2),
         noise_var=float((math.exp(r[2]) + floor) * ys**2),
-        mean=float(r[3] * ys + ym),
+        # y = ym + ys * m_std(x / xs): back to the original units, term by term
+        mean=(float(ym + ys * b[0]), float(ys * b[1] / xs), float(ys * b[2] / xs**2)),
     )
     # per-point NLML in original units: add the Jacobian of the y standardisation
     return h, loss / len(x) + math.log(ys)
@@ -202,18 +229,26 @@ def _bounded(raw, lb, ub):
     return lb + (ub - lb) / (1.0 + math.exp(-raw))
 
 
-def _nlml(raw, X, Y, R, floor, lb, ub, jitter):
+def _nlml(raw, X, Xu, Y, R, floor, lb, ub, jitter):
+    """Negative log marginal likelihood (standardised units) with the prior mean's coefficients
+    at their GLS optimum for these hyperparameters; returns (nlml, coefficients)."""
     import torch
 
     l = _bounded(raw[0], lb, ub)
-    sf2, sn2, m = torch.exp(raw[1]), torch.exp(raw[2]) + floor, raw[3]
+    sf2, sn2 = torch.exp(raw[1]), torch.exp(raw[2]) + floor
     d = X[:, None] - X[None, :]
     K = sf2 * torch.exp(-0.5 * (d / l) ** 2) + torch.diag(sn2 * R + jitter * sf2)
     L = torch.linalg.cholesky(K)
-    r = (Y - m)[:, None]
+    eye = torch.eye(len(MEAN_TERMS), dtype=torch.float64)
+    H = torch.stack([prior_mean(e, Xu, torch.abs) for e in eye], dim=1)   # (n,3): the mean's basis
+    KH = torch.cholesky_solve(H, L)
+    # a tiny ridge keeps H'K^-1H invertible when the data barely span a term (an axis at rest)
+    beta = torch.linalg.solve(H.T @ KH + 1e-9 * eye, KH.T @ Y)
+    r = (Y - prior_mean(beta, Xu, torch.abs))[:, None]
     a = torch.cholesky_solve(r, L)
     n = len(X)
-    return 0.5 * (r * a).sum() + torch.log(torch.diagonal(L)).sum() + 0.5 * n * math.log(2 * math.pi)
+    nlml = 0.5 * (r * a).sum() + torch.log(torch.diagonal(L)).sum() + 0.5 * n * math.log(2 * math.pi)
+    return nlml, beta.detach()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -342,7 +377,7 @@ def fit_summary(ax: AxisModel, v: np.ndarray, a: np.ndarray) -> dict:
         "lengthscale": ax.hyper.lengthscale,
         "signal_std": math.sqrt(ax.hyper.signal_var),
         "noise_std": math.sqrt(ax.hyper.noise_var),
-        "prior_mean": ax.hyper.mean,
+        "prior_mean": list(ax.hyper.mean),   # (c0, c1, c2) of c0 + c1 v + c2 v|v|
         "nlml_per_point": ax.nlml,
         "v_range": [lo, hi],
         "r2_dense_train": float(explained_variance(ax.dense.mean(v)[:, None], a[:, None])[0]),
@@ -364,10 +399,10 @@ class GPResidual:
     alpha: np.ndarray             # (3,M) A^-1 (mu_Z - m)
     count: np.ndarray             # (3,) inducing points per axis
     A_chol: np.ndarray            # (3,M,M) Cholesky factor of A = K_ZZ + D
-    lengthscale: np.ndarray       # (3,) hyperparameters l, sf2, sn2, m
+    lengthscale: np.ndarray       # (3,) hyperparameters l, sf2, sn2
     signal_var: np.ndarray
     noise_var: np.ndarray
-    mean: np.ndarray
+    mean_coef: np.ndarray         # (3,3) per axis the prior mean's (c0, c1, c2), see `prior_mean`
     dense_x: np.ndarray           # (3,Nd) the dense GP: inputs, targets, noise, alpha
     dense_y: np.ndarray
     dense_noise: np.ndarray
@@ -385,6 +420,7 @@ class GPResidual:
         # precomputed for the single-point evaluator: one vectorised expression for 3 axes
         self._nhl2 = (-0.5 / self.lengthscale**2)[:, None]        # (3,1)
         self._w = self.signal_var[:, None] * self.alpha            # (3,M): sf2 folded into alpha
+        self._c = self.mean_coef.T.copy()                          # (3 terms, 3 axes) for prior_mean
 
     @classmethod
     def from_axes(cls, axes: list[AxisModel], info: TrainInfo | None = None) -> "GPResidual":
@@ -402,7 +438,8 @@ class GPResidual:
         return cls(Z=Z, alpha=alpha, count=np.array([len(a.Z) for a in axes]), A_chol=A_chol,
                    lengthscale=np.array([h.lengthscale for h in hs]),
                    signal_var=np.array([h.signal_var for h in hs]),
-                   noise_var=np.array([h.noise_var for h in hs]), mean=np.array([h.mean for h in hs]),
+                   noise_var=np.array([h.noise_var for h in hs]),
+                   mean_coef=np.array([h.mean for h in hs], float).reshape(3, len(MEAN_TERMS)),
                    dense_x=dx, dense_y=dy, dense_noise=dn, dense_alpha=da,
                    dense_count=np.array([len(a.dense.x) for a in axes]),
                    pseudo_targets=tz, pseudo_noise=nz, info=info or TrainInfo())
@@ -410,8 +447,9 @@ class GPResidual:
     # ---- the three evaluators (ResidualModel) ---------------------------------------------
     def predict(self, v_body: np.ndarray) -> np.ndarray:
         """Node 0: (3,) body velocity -> (3,) body acceleration error. ~ a few microseconds."""
-        d = np.asarray(v_body, float).reshape(3, 1) - self.Z      # (3,M)
-        return (np.exp(d * d * self._nhl2) * self._w).sum(axis=1) + self.mean
+        v = np.asarray(v_body, float).reshape(3)
+        d = v[:, None] - self.Z                                    # (3,M)
+        return (np.exp(d * d * self._nhl2) * self._w).sum(axis=1) + prior_mean(self._c, v)
 
     def predict_batch(self, v_body: np.ndarray) -> np.ndarray:
         """(n,3) -> (n,3), same arithmetic as `predict`, vectorised over points."""
@@ -420,7 +458,7 @@ class GPResidual:
             raise ValueError(f"predict_batch needs shape (n,3), got {v.shape}")
         d = v[:, :, None] - self.Z[None]                        # (n,3,M)
         k = np.exp(d * d * self._nhl2[None])
-        return np.einsum("nam,am->na", k, self._w) + self.mean
+        return np.einsum("nam,am->na", k, self._w) + prior_mean(self._c, v)
 
     def casadi(self, v_body):
         """Symbolic (3,1) -> (3,1) for the gp-full MPC (SX or MX)."""
@@ -431,7 +469,8 @@ class GPResidual:
             m = int(self.count[i])
             d = v_body[i] - ca.DM(self.Z[i, :m])
             k = ca.exp(d * d * float(self._nhl2[i, 0]))
-            out.append(ca.dot(k, ca.DM(self._w[i, :m])) + float(self.mean[i]))
+            c = [float(ci) for ci in self.mean_coef[i]]
+            out.append(ca.dot(k, ca.DM(self._w[i, :m])) + prior_mean(c, v_body[i], ca.fabs))
         return ca.vertcat(*out)
 
     def variance_batch(self, v_body: np.ndarray, include_noise: bool = False) -> np.ndarray:
@@ -454,7 +493,7 @@ class GPResidual:
         n = int(self.dense_count[axis])
         d = np.asarray(v, float)[:, None] - self.dense_x[axis, None, :n]
         k = self.signal_var[axis] * np.exp(d * d * self._nhl2[axis, 0])
-        return k @ self.dense_alpha[axis, :n] + self.mean[axis]
+        return k @ self.dense_alpha[axis, :n] + prior_mean(self.mean_coef[axis], np.asarray(v, float))
 
     def dense_var(self, axis: int, v: np.ndarray) -> np.ndarray:
         n = int(self.dense_count[axis])
@@ -471,14 +510,14 @@ class GPResidual:
 
     def hyper(self, axis: int) -> RBFHyper:
         return RBFHyper(float(self.lengthscale[axis]), float(self.signal_var[axis]),
-                        float(self.noise_var[axis]), float(self.mean[axis]))
+                        float(self.noise_var[axis]), tuple(float(c) for c in self.mean_coef[axis]))
 
     # ---- files -----------------------------------------------------------------------------
     def arrays(self) -> dict[str, np.ndarray]:
         return {
             "Z": self.Z, "alpha": self.alpha, "count": self.count, "A_chol": self.A_chol,
             "lengthscale": self.lengthscale, "signal_var": self.signal_var,
-            "noise_var": self.noise_var, "prior_mean": self.mean,
+            "noise_var": self.noise_var, "mean_coef": self.mean_coef,
             "pseudo_targets": self.pseudo_targets, "pseudo_noise": self.pseudo_noise,
             "dense_x": self.dense_x, "dense_y": self.dense_y, "dense_noise": self.dense_noise,
             "dense_alpha": self.dense_alpha, "dense_count": self.dense_count,
@@ -486,26 +525,25 @@ class GPResidual:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], info: TrainInfo, content_sha256: str = "") -> "GPResidual":
-        """The inverse of `arrays` (file names: the prior mean is "prior_mean"; others, the
-        stored checks, are ignored)."""
-        names = [f.name for f in fields(cls) if f.name not in ("mean", "info", "content_sha256")]
-        return cls(**{n: arrays[n] for n in names}, mean=arrays["prior_mean"], info=info,
-                   content_sha256=content_sha256)
+        """The inverse of `arrays` (other arrays, the stored checks, are ignored)."""
+        names = [f.name for f in fields(cls) if f.name not in ("info", "content_sha256")]
+        return cls(**{n: arrays[n] for n in names}, info=info, content_sha256=content_sha256)
 
 
 # ----------------------------------------------------------------------------------------------
 # Model file: npz, plain arrays + a JSON metadata string; verified on load
 # ----------------------------------------------------------------------------------------------
-# Schema (version 1). M = inducing points (padded), Nd = dense points (padded), per axis x, y, z:
+# Schema (version 2; version 1 had a constant "prior_mean" (3,) instead of "mean_coef"). M = inducing points (padded), Nd = dense points (padded), per axis x, y, z:
 #   format (str), version (int), metadata (str, JSON: TrainInfo + content_sha256)
 #   Z (3,M), alpha (3,M), count (3,) int, A_chol (3,M,M)       sparse GP: mean; Cholesky of A for var
-#   lengthscale, signal_var, noise_var, prior_mean (3,)         shared hyperparameters
+#   lengthscale, signal_var, noise_var (3,)                    shared hyperparameters
+#   mean_coef (3,3)                                             per axis c0, c1, c2 of the prior mean
 #   pseudo_targets, pseudo_noise (3,M)                          dense posterior at Z
 #   dense_x, dense_y, dense_noise, dense_alpha (3,Nd), dense_count (3,)   the dense GP
 #   check_v (K,3), check_mean (K,3), check_var (K,3)            reference predictions
 _SHAPES = {  # name -> shape pattern; "M", "N", "K" are consistent symbols
     "Z": (3, "M"), "alpha": (3, "M"), "count": (3,), "A_chol": (3, "M", "M"),
-    "lengthscale": (3,), "signal_var": (3,), "noise_var": (3,), "prior_mean": (3,),
+    "lengthscale": (3,), "signal_var": (3,), "noise_var": (3,), "mean_coef": (3, 3),
     "pseudo_targets": (3, "M"), "pseudo_noise": (3, "M"),
     "dense_x": (3, "N"), "dense_y": (3, "N"), "dense_noise": (3, "N"), "dense_alpha": (3, "N"),
     "dense_count": (3,),
@@ -565,8 +603,10 @@ def load_model(path: str | Path) -> GPResidual:
     except (TypeError, ValueError):
         version = -1
     if version != MODEL_VERSION:
-        raise GPModelError(f"{path}: GP model file version {version}, this quadgp reads version "
-                           f"{MODEL_VERSION}; {redo}")
+        old = " (version 1: a constant prior mean, which does not extrapolate like drag)" if version == 1 else ""
+        raise GPModelError(f"{path}: GP model file version {version}{old}, this quadgp reads version "
+                           f"{MODEL_VERSION}; regenerate it: `quadgp gp-default` for the shipped model, "
+                           f"`quadgp train DATASET -o MODEL` for your own")
     try:
         meta = json.loads(str(data.pop("metadata")))
     except (KeyError, json.JSONDecodeError) as exc:
@@ -619,7 +659,9 @@ def describe(model: GPResidual) -> str:
     """A short human-readable summary (for `quadgp train` and logs)."""
     lines = []
     for i, ax in enumerate(AXES):
+        c = model.mean_coef[i]
         lines.append(f"  {ax}: l={model.lengthscale[i]:.3g} m/s  sf={math.sqrt(model.signal_var[i]):.3g}  "
-                     f"sn={math.sqrt(model.noise_var[i]):.3g} m/s^2  m={model.mean[i]:+.3g}  "
+                     f"sn={math.sqrt(model.noise_var[i]):.3g} m/s^2  "
+                     f"m(v)={c[0]:+.3g}{c[1]:+.3g}v{c[2]:+.3g}v|v|  "
                      f"inducing={model.count[i]}  dense={model.dense_count[i]}")
     return "\n".join(lines)
