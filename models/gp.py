@@ -55,6 +55,7 @@ DEFAULT_MODEL = "hummingbird_gp.npz"  # the shipped default (docs/gp.md says how
 MODEL_FORMAT = "quadgp-gp-residual"
 MODEL_VERSION = 2   # 2: drag-shaped prior mean c0 + c1 v + c2 v|v| ("mean_coef"); 1: constant mean
 MEAN_TERMS = ("1", "v", "v|v|")
+MEAN_CHOICES = {"drag": 3, "constant": 1}   # FitSettings.mean -> how many of MEAN_TERMS are fitted
 AXES = ("x", "y", "z")
 
 
@@ -146,6 +147,9 @@ class FitSettings:
     # trend sn2 falls to its floor while sf2 and l grow, and the Cholesky factorisation fails
     dense_jitter_ratio: float = 1e-6
     seed: int = 0
+    # the prior mean's terms: "drag" = c0 + c1 v + c2 v|v| (the default), "constant" = c0 only
+    # (version 1's model, kept for ablations: it flattens to c0 outside the data)
+    mean: str = "drag"
 
 
 def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(),
@@ -166,6 +170,8 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
 
     x = np.asarray(x, float)
     y = np.asarray(y, float)
+    if settings.mean not in MEAN_CHOICES:
+        raise ValueError(f"FitSettings.mean must be one of {sorted(MEAN_CHOICES)}, got {settings.mean!r}")
     if x.ndim != 1 or x.shape != y.shape or len(x) < 3:
         raise ValueError(f"fit_hyper needs two equal 1-D arrays of >= 3 points, got {x.shape}, {y.shape}")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
@@ -181,6 +187,7 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
         raise ValueError("fit_hyper: rel_noise must be positive, one per point")
     R = torch.tensor(r, dtype=torch.float64)
     floor = settings.min_noise_ratio
+    n_terms = MEAN_CHOICES[settings.mean]
     best = None
     starts = np.geomspace(0.1, 2.0, max(1, settings.restarts))
     lb = max(settings.min_lengthscale, min_lengthscale / xs)   # bounds in units of std(x)
@@ -193,14 +200,14 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
 
         def closure():
             opt.zero_grad()
-            loss = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio)[0]
+            loss = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio, n_terms)[0]
             loss.backward()
             return loss
 
         try:
             opt.step(closure)
             with torch.no_grad():
-                loss, beta = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio)
+                loss, beta = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio, n_terms)
                 loss = float(loss)
         except RuntimeError:  # a Cholesky failure in a bad start: try the next start
             continue
@@ -213,11 +220,16 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
         lengthscale=float(_bounded(r[0], lb, ub) * xs),
         signal_var=float(math.exp(r[1]) * ys**2),
         noise_var=float((math.exp(r[2]) + floor) * ys**2),
-        # y = ym + ys * m_std(x / xs): back to the original units, term by term
-        mean=(float(ym + ys * b[0]), float(ys * b[1] / xs), float(ys * b[2] / xs**2)),
+        mean=unscale_mean(b, xs, ym, ys),
     )
     # per-point NLML in original units: add the Jacobian of the y standardisation
     return h, loss / len(x) + math.log(ys)
+
+
+def unscale_mean(b, xs: float, ym: float, ys: float) -> tuple:
+    """The training path's mean coefficients (standardised units: y = ym + ys * m_b(x / xs))
+    in the original units, term by term, so that prior_mean(result, x) is the same function."""
+    return (float(ym + ys * b[0]), float(ys * b[1] / xs), float(ys * b[2] / xs**2))
 
 
 def _bounded(raw, lb, ub):
@@ -229,7 +241,7 @@ def _bounded(raw, lb, ub):
     return lb + (ub - lb) / (1.0 + math.exp(-raw))
 
 
-def _nlml(raw, X, Xu, Y, R, floor, lb, ub, jitter):
+def _nlml(raw, X, Xu, Y, R, floor, lb, ub, jitter, n_terms=len(MEAN_TERMS)):
     """Negative log marginal likelihood (standardised units) with the prior mean's coefficients
     at their GLS optimum for these hyperparameters; returns (nlml, coefficients)."""
     import torch
@@ -240,10 +252,11 @@ def _nlml(raw, X, Xu, Y, R, floor, lb, ub, jitter):
     K = sf2 * torch.exp(-0.5 * (d / l) ** 2) + torch.diag(sn2 * R + jitter * sf2)
     L = torch.linalg.cholesky(K)
     eye = torch.eye(len(MEAN_TERMS), dtype=torch.float64)
-    H = torch.stack([prior_mean(e, Xu, torch.abs) for e in eye], dim=1)   # (n,3): the mean's basis
+    H = torch.stack([prior_mean(e, Xu, torch.abs) for e in eye[:n_terms]], dim=1)   # (n,terms): basis
     KH = torch.cholesky_solve(H, L)
     # a tiny ridge keeps H'K^-1H invertible when the data barely span a term (an axis at rest)
-    beta = torch.linalg.solve(H.T @ KH + 1e-9 * eye, KH.T @ Y)
+    b = torch.linalg.solve(H.T @ KH + 1e-9 * eye[:n_terms, :n_terms], KH.T @ Y)
+    beta = torch.cat([b, torch.zeros(len(MEAN_TERMS) - n_terms, dtype=torch.float64)])
     r = (Y - prior_mean(beta, Xu, torch.abs))[:, None]
     a = torch.cholesky_solve(r, L)
     n = len(X)

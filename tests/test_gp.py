@@ -95,15 +95,65 @@ def test_evaluators_agree(model):
         model.predict_batch(V[:, :2])
 
 
+def test_prior_mean_is_one_function_in_numpy_torch_casadi(model):
+    """The drag-shaped mean c0 + c1 v + c2 v|v|: the training path (torch, standardised units,
+    coefficients mapped back by unscale_mean) and the flown evaluators compute the same values."""
+    from models.gp import _nlml, prior_mean, unscale_mean
+
+    rng = np.random.default_rng(5)
+    x = np.sort(rng.uniform(-9, 9, 40))
+    y = -0.4 * x - 0.03 * x * np.abs(x) + 0.1 * rng.standard_normal(40)
+    xs, ym, ys = float(np.std(x)), float(np.mean(y)), float(np.std(y))
+    X = torch.tensor((x - x.mean()) / xs)
+    Xu = torch.tensor(x / xs)
+    raw = torch.tensor([0.0, 0.0, np.log(0.1)], dtype=torch.float64)
+    _, beta = _nlml(raw, X, Xu, torch.tensor((y - ym) / ys), torch.ones(40), 1e-6, 0.02, 2.0, 1e-6)
+    c = unscale_mean(beta.numpy(), xs, ym, ys)
+    m_torch = ym + ys * prior_mean(beta, Xu, torch.abs).numpy()
+    m_np = prior_mean(c, x)
+    v = ca.SX.sym("v")
+    m_ca = np.array(ca.Function("m", [v], [prior_mean(c, v, ca.fabs)]).map(40)(x)).ravel()
+    assert np.abs(m_torch - m_np).max() <= 1e-9 and np.abs(m_ca - m_np).max() <= 1e-9
+    assert c[1] < 0 and c[2] < 0   # it found the drag
+    # and in the flown model: far from the data the GP is its prior mean, in every evaluator
+    far = np.array([[60.0, -70.0, 80.0]])
+    expect = np.array([prior_mean(model.mean_coef[i], far[0, i]) for i in range(3)])
+    sx = ca.SX.sym("v", 3)
+    assert np.abs(model.predict_batch(far)[0] - expect).max() <= 1e-9
+    assert np.abs(model.predict(far[0]) - expect).max() <= 1e-9
+    assert np.abs(np.array(ca.Function("f", [sx], [model.casadi(sx)])(far[0])).ravel() - expect).max() <= 1e-9
+
+
+def test_extrapolates_linear_drag_where_the_constant_mean_does_not():
+    """Synthetic rotor drag a = -0.35 v (+ noise) trained on |v| <= 6 m/s, predicted at 1.5x
+    the range (9 m/s, truth -/+3.15 m/s^2): the drag-shaped mean is within TOL, the version-1
+    constant mean (same data, same settings otherwise) fails the same check. (The constant
+    mean does not miss by much more: the RBF's long length scale carries the trend part of
+    the way; at 10 m/s on rotorpy's truth it missed by 4 m/s^2.)"""
+    TOL = 0.25
+    rng = np.random.default_rng(7)
+    v = rng.uniform(-6, 6, (3000, 3))
+    a = -0.35 * v + NOISE * rng.standard_normal(v.shape)
+    q = np.array([[9.0, -9.0, 9.0], [-9.0, 9.0, -9.0]])
+    err = {}
+    for mean in ("drag", "constant"):
+        m = train_gp_residual(v, a, FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100, mean=mean))
+        err[mean] = np.abs(m.predict_batch(q) + 0.35 * q).max()
+    assert err["drag"] < TOL, err
+    assert err["constant"] > TOL, err
+
+
 def test_variance_small_near_data_and_prior_far_away(model):
     near = model.variance_batch(interior_grid(20))
     far = model.variance_batch(100 * model.lengthscale[None, :])
     assert np.all(near >= 0) and np.all(far >= 0)
-    assert np.all(near.max(axis=0) < 0.05 * model.signal_var)
+    # (x is linear: the drag-shaped mean explains it all, sf2 falls to ~1e-14 and the variance
+    # to rounding; hence the absolute floor)
+    assert np.all(near.max(axis=0) < 0.05 * model.signal_var + 1e-12)
     assert np.allclose(far[0], model.signal_var, rtol=1e-6)
     for i in range(3):  # the dense GP's variance (rebuilt from the stored points) agrees in kind
         dv = model.dense_var(i, interior_grid(20)[:, i])
-        assert np.all(dv >= 0) and dv.max() < 0.05 * model.signal_var[i]
+        assert np.all(dv >= 0) and dv.max() < 0.05 * model.signal_var[i] + 1e-12
     noisy = model.variance_batch(interior_grid(20), include_noise=True)
     assert np.allclose(noisy - near, model.noise_var)
 
@@ -172,7 +222,7 @@ def test_rejects_edited_wrong_version_and_wrong_shape(model, tmp_path):
     alpha[0, 3] += 1e-3  # a plausible, silent edit: only the content hash can see it
     with pytest.raises(GPModelError, match="content hash"):
         load_model(_rewrite(path, tmp_path / "edit.npz", alpha=alpha))
-    with pytest.raises(GPModelError, match="version 7.*reads version 1"):
+    with pytest.raises(GPModelError, match="version 7.*reads version 2.*quadgp gp-default"):
         load_model(_rewrite(path, tmp_path / "v7.npz", version=np.array(7)))
     with pytest.raises(GPModelError, match="version -1"):
         load_model(_rewrite(path, tmp_path / "vs.npz", version=np.array("one")))

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "results": ("tools.results_cmd", "regenerate docs/results.md and its figures (table, Fig. 4, Fig. 5, a flight)"),
     "collect": ("tools.collect_cmd", "fly the nominal MPC through the SITL + offboard processes and write a GP dataset"),
     "train": ("tools.train_cmd", "train the GP residual model (dense -> sparse GP per axis) from a dataset"),
+    "gp-extrapolation": ("tools.gp_extrapolation_cmd", "held-out R^2 of the GP beyond its training speeds (--fdm native|rotorpy): collect, train, score"),
     "gp-default": ("tools.gp_default_cmd", "regenerate the shipped GP model (collect with the paper's noise, train, score, Fig. 4)"),
     "params": ("tools.params_cmd", "vehicle parameter sets: `params from-rotorpy hummingbird -o FILE.toml` (converted from rotorpy's own module)"),
     "plot": ("tools.plot_cmd", "make a figure: `plot gp` (the paper's Fig. 4), ..."),

@@ -6,9 +6,11 @@ Each flight is two real processes, as on a vehicle and its companion computer: `
 --log ...`, on free UDP ports (tools.processes, one folder per flight). Lockstep makes a flight
 a function of its seed. For quick development `--backend harness` flies the same simulator,
 Kalman filter and MPC in this process (tools.harness: no MAVLink, no take-off; the MPC's own
-node-0 rotor thrusts for the labels). Flights are flown from a plan (default: the paper's
-lemniscate ramped up to 11.24 m/s at the crossing, i.e. about 8 m/s along each axis, and back to
-rest, alternating with random point-to-point flights as uzh-rpg/data_driven_mpc collects) until the data set holds `--samples` samples.
+node-0 rotor thrusts for the labels). Flights are flown from a plan (default: the
+lemniscate ramped up to 12 m/s at the crossing, the top of the paper's Fig. 5 sweep, i.e. about
+8.5 m/s along each body axis, then 8 and 5 m/s, alternating with random point-to-point flights
+with legs up to 12 m/s, as uzh-rpg/data_driven_mpc collects: a leg along a body axis reaches the
+speeds the diagonal lemniscate does not) until the data set holds `--samples` samples.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS, default_params
 from tools.processes import FlightPaths, PairSetup, ProcessPair
 
 DESCRIPTION = __doc__.split("\n\n")[0].split(": ", 1)[1].replace("\n", " ")
-DEFAULT_PLAN = "lemniscate:11.24,random,lemniscate:8,random,lemniscate:5,random"
+DEFAULT_PLAN = "lemniscate:12,random,lemniscate:8,random,lemniscate:5,random"
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "or random[:MAX_SPEED] (random point-to-point waypoints)")
     p.add_argument("--laps-at-peak", type=float, default=2.0, help="lemniscate laps at the peak rate")
     p.add_argument("--random-waypoints", type=int, default=10, help="waypoints per random flight")
-    p.add_argument("--random-speed", type=float, default=10.0, help="largest leg speed of random flights, m/s")
+    p.add_argument("--random-speed", type=float, default=12.0, help="largest leg speed of random flights, m/s")
     p.add_argument("--noise", choices=("paper", "off"), default="paper", help="SITL measurement noise")
     p.add_argument("--params", default=None,
                    help="vehicle parameter set (name or TOML path) of the SITL and the nominal MPC; default: "
