@@ -224,6 +224,8 @@ def test_rejects_edited_wrong_version_and_wrong_shape(model, tmp_path):
         load_model(_rewrite(path, tmp_path / "edit.npz", alpha=alpha))
     with pytest.raises(GPModelError, match="version 7.*reads version 2.*quadgp gp-default"):
         load_model(_rewrite(path, tmp_path / "v7.npz", version=np.array(7)))
+    with pytest.raises(GPModelError, match="version 1 .*constant prior mean.*`quadgp gp-default`.*`quadgp train"):
+        load_model(_rewrite(path, tmp_path / "v1.npz", version=np.array(1)))
     with pytest.raises(GPModelError, match="version -1"):
         load_model(_rewrite(path, tmp_path / "vs.npz", version=np.array("one")))
     with pytest.raises(GPModelError, match="'Z' has shape"):
@@ -292,3 +294,11 @@ def test_shipped_model_loads_and_matches_its_checks():
     # held-out flights: the bar with the paper's noise (>= 50 % of the label variance)
     (scores,) = model.info.evaluation.values()
     assert min(scores["estimate"][:2]) >= 0.5
+
+
+def test_extrapolation_band_is_past_the_training_range_only():
+    from tools.gp_extrapolation_cmd import band_mask
+
+    v = np.array([-9.0, -7.3, -7.0, -6.5, 0.0, 5.0, 5.1, 6.0, 6.1])
+    # training range [-6.5, 5.0], 20 %: (5.0, 6.0] and [-7.8, -6.5)
+    assert band_mask(v, -6.5, 5.0, 0.2).tolist() == [False, True, True, False, False, False, True, True, False]
