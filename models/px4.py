@@ -15,6 +15,8 @@ MAV_AUTOPILOT_PX4 = 12
 MAV_TYPE_QUADROTOR = 2
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE_CRITICAL = 5       # HEARTBEAT.system_status: a failsafe is active
+MAV_STATE_EMERGENCY = 6      # HEARTBEAT.system_status: crashed or flight terminated (PX4 on failure)
 
 
 class Main(IntEnum):
@@ -97,6 +99,7 @@ class Cmd(IntEnum):
     NAV_TAKEOFF = 22
     DO_SET_MODE = 176
     DO_CHANGE_SPEED = 178
+    DO_FLIGHTTERMINATION = 185      # param1 > 0.5: motors off at once (PX4 accepts it from any link)
     DO_REPOSITION = 192
     DO_SET_MISSION_CURRENT = 224
     PREFLIGHT_REBOOT_SHUTDOWN = 246

@@ -43,6 +43,8 @@ class OffboardSettings:
     prestream: float = 0.2             # s of setpoints before asking for OFFBOARD
     mission_timeout: float = 1.0       # wall s per mission-protocol step (5 retries)
     keepalive: float = 0.5             # wall s between lockstep keep-alives while busy
+    max_estimator_restarts: int = 3    # more restarts than this in one flight: it did not track (exit 5)
+    max_tilt: float = 90.0             # deg, estimated tilt beyond which the flight did not track (exit 5)
 
     @classmethod
     def from_dict(cls, d: dict) -> "OffboardSettings":
@@ -50,11 +52,16 @@ class OffboardSettings:
         unknown = set(d) - names
         if unknown:
             raise OffboardError(f"[offboard]: unknown keys {sorted(unknown)}; known: {sorted(names)}")
-        s = cls(**{k: (int(v) if k == "command_retries" else float(v)) for k, v in d.items()})
+        ints = ("command_retries", "max_estimator_restarts")
+        s = cls(**{k: (int(v) if k in ints else float(v)) for k, v in d.items()})
         for f in fields(cls):
             v = getattr(s, f.name)
-            if not (math.isfinite(v) and v > 0) and f.name not in ("prestream",):
+            if not (math.isfinite(v) and v > 0) and f.name not in ("prestream", "max_estimator_restarts"):
                 raise OffboardError(f"[offboard] {f.name} must be a finite positive number, got {v}")
+        if s.max_estimator_restarts < 0:
+            raise OffboardError(f"[offboard] max_estimator_restarts must be >= 0, got {s.max_estimator_restarts}")
+        if not s.max_tilt < 180.0:
+            raise OffboardError(f"[offboard] max_tilt is in degrees and must be below 180, got {s.max_tilt}")
         return s
 
 

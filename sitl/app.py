@@ -273,7 +273,7 @@ class Sitl:
         out = v.output
         status = VehicleStatus(
             armed=v.armed, custom_mode=v.mode.custom_mode,
-            system_status=(mav.MAV_STATE_CRITICAL if v.failsafe is not None
+            system_status=(mav.MAV_STATE_EMERGENCY if v.emergency else mav.MAV_STATE_CRITICAL if v.failsafe is not None
                            else mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY),
             landed_state=landed_state(v),
             healthy=v.healthy,
@@ -409,7 +409,7 @@ class Sitl:
             s = m.sigma
             self.ws = wire.wire_state(self.t_us, m.p, m.q, m.v, m.w, (s.position, s.attitude, s.velocity, s.rate),
                                       self.cfg.home)
-        out = self.vehicle.update(self.t_us, self.meas, self.sim.on_ground)
+        out = self.vehicle.update(self.t_us, self.meas, self.sim.on_ground, self.sim.crash)
         self._apply(out)
         self.flush_events()
         self.telemetry.tick(self.snapshot())

@@ -61,6 +61,7 @@ class CommandHandler:
             Cmd.GET_HOME_POSITION: self._get_home,
             Cmd.DO_REPOSITION: self._reposition,
             Cmd.DO_CHANGE_SPEED: lambda a, link: self.v.change_speed(a.p[1])[0],
+            Cmd.DO_FLIGHTTERMINATION: self._flight_termination,
         }
         self.followups: list[Callable[[], None]] = []
 
@@ -94,6 +95,13 @@ class CommandHandler:
         if a.p[0] == 0.0:
             return self.v.disarm(force)[0]
         return Result.DENIED   # PX4: "Unsupported ARM_DISARM param"
+
+    def _flight_termination(self, a: CommandArgs, link) -> int:
+        """PX4: param1 > 0.5 terminates (motors off, wherever the vehicle is); lower values are
+        accepted and change nothing (termination cannot be undone in flight)."""
+        if not math.isfinite(a.p[0]):
+            return Result.DENIED
+        return self.v.terminate()[0] if a.p[0] > 0.5 else Result.ACCEPTED
 
     def _set_mode(self, a: CommandArgs, link) -> int:
         base = a.p[0]

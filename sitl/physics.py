@@ -14,7 +14,10 @@ models.quaternion so the two cannot drift.
 Ground: the plane z = 0 (world up) is a unilateral constraint on the body origin. While resting,
 the vehicle stays put (no sinking, bouncing or sliding: static friction) until the net vertical
 force is upward; at touchdown the downward velocity is removed (inelastic), and once the net force
-presses the vehicle down it settles level (yaw kept) with zero velocity and rates.
+presses the vehicle down it settles level (yaw kept) with zero velocity and rates. Each contact
+made while moving into the ground is recorded in ``contact`` (speed, vertical speed and tilt just
+before the impact, the worst since the simulator last took it), so a crash can be told from a
+landing although both end at rest.
 """
 from __future__ import annotations
 
@@ -52,6 +55,12 @@ def is_resting(x13) -> bool:
     return x13[2] <= GROUND_Z and x13[9] <= 0.0
 
 
+def contact_tilt(q) -> float:
+    """Angle (rad) between the body z axis and world up, 0..pi."""
+    qw, qx, qy, qz = q
+    return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (qx * qx + qy * qy))))
+
+
 def level_quaternion(q) -> tuple[float, float, float, float]:
     """The level attitude with the same heading (yaw) as q."""
     qw, qx, qy, qz = q
@@ -78,6 +87,7 @@ class NativeFDM:
         self._tau_rows = tuple(tuple(float(c) for c in A[r]) for r in (1, 2, 3))
         self.state: list[float] = []
         self.on_ground = True
+        self.contact: tuple[float, float, float] | None = None   # (speed m/s, v_z m/s, tilt rad)
         self.reset(None)
 
     # -- state -----------------------------------------------------------------------------
@@ -99,6 +109,16 @@ class NativeFDM:
         self.on_ground = is_resting(s)
         if self.on_ground:
             self._settle()
+
+    def _record_contact(self, s) -> None:
+        """The impact as it happens (before the ground takes the velocity away)."""
+        speed = math.sqrt(s[7] * s[7] + s[8] * s[8] + s[9] * s[9])
+        tilt = contact_tilt(s[3:7])
+        c = self.contact
+        if c is None:
+            self.contact = (speed, s[9], tilt)
+        else:
+            self.contact = (max(c[0], speed), min(c[1], s[9]), max(c[2], tilt))
 
     def _settle(self) -> None:
         s = self.state
@@ -191,6 +211,7 @@ class NativeFDM:
         s = self.state
         s[2] = GROUND_Z
         if s[9] < 0.0:
+            self._record_contact(s)
             s[9] = 0.0  # inelastic: no bounce
         if self._vertical_force(fx, fy, fz) <= 0.0:
             self.on_ground = True

@@ -103,6 +103,35 @@ class PositionController:
         wz = min(max(2.0 * g.yaw * q_e[3] + yaw_rate_ff, -g.max_rate_z), g.max_rate_z)
         return float(wx), float(wy), float(wz)
 
+    def level_hold(self, q, v) -> tuple[float, tuple[float, float, float]]:
+        """Attitude hold (stale offboard setpoints): body rates that level the vehicle at its
+        heading, and the thrust that holds its climb rate at zero (hover thrust over the cosine
+        of the tilt, plus a P term on the vertical speed). Nothing horizontal is controlled: the
+        vehicle stops turning and coasts level until the failsafe's position hold brakes it."""
+        g, m = self.g, self.params.mass
+        self.reset()          # the position hold that follows starts without an old integral
+        a_z = min(max(self.params.gravity - g.vel_z * float(v[2]), 0.3 * self.params.gravity),
+                  2.0 * self.params.gravity)
+        cos_tilt = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])
+        thrust = m * a_z / max(cos_tilt, 0.5)    # beyond 60 deg of tilt, do not push sideways harder
+        if cos_tilt <= 0.0:
+            thrust = m * 0.3 * self.params.gravity   # upside down: little thrust while it rights itself
+        yaw = yaw_of(q)
+        q_d = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+        return float(np.clip(thrust, 0.0, 0.9 * self._t_max)), self.attitude_rates(q, q_d)
+
+    def stopping_point(self, p, v) -> np.ndarray:
+        """Where a brake from velocity v at the controller's horizontal acceleration limit ends
+        (the altitude kept): the hold point after an offboard loss, so the vehicle brakes to a
+        stop ahead instead of flying back to where the loss happened."""
+        p = np.array(p, dtype=float)
+        v_xy = np.array(v[:2], dtype=float)
+        speed = float(np.hypot(*v_xy))
+        if speed > 1e-6:
+            a = self.g.max_acc_xy * 0.5          # half the limit: the brake ramps up and stays inside the tilt cone
+            p[:2] += v_xy / speed * speed * speed / (2.0 * a)
+        return p
+
     def idle(self) -> tuple[float, tuple[float, float, float]]:
         """Armed on the ground: spin at idle, no rates (PX4's landed idle)."""
         self.reset()

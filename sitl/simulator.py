@@ -10,6 +10,11 @@ true body rates and sets the rotor thrust commands; the motors lag towards them;
 sitl.aero is computed from the air-relative velocity; the backend (native rigid body or JSBSim)
 integrates; a measurement is taken when due. Time is an integer step count, so long runs do not
 drift and the same seed gives the same run.
+
+Ground contacts are judged here, on the truth: a contact faster than CRASH_SPEED or more tilted
+than CRASH_TILT is a crash (``crash``, the first one, an :class:`Impact`); slower and more level
+ones are touchdowns (``touchdown``, the last one). Both end at rest on the ground, so without
+this a crash would read as a landing.
 """
 from __future__ import annotations
 
@@ -24,7 +29,7 @@ from models.params import VehicleParams, load_params
 
 from .aero import AeroModel
 from .motors import MotorModel
-from .physics import NativeFDM, is_resting
+from .physics import NativeFDM, contact_tilt, is_resting
 from .rate_controller import RateController, RateGains
 from .sensors import Measurement, NoiseConfig, StateSensor
 from .wind import Wind, WindConfig
@@ -35,6 +40,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 SETTINGS_PATH = Path(__file__).with_name("simulator.toml")
+CRASH_SPEED = 2.0                  # m/s: a ground contact faster than this is a crash
+CRASH_TILT = math.radians(45.0)    # rad: a ground contact more tilted than this is a crash
 FDMS = ("native", "jsbsim")
 
 
@@ -65,6 +72,24 @@ def load_settings(path: str | Path | None = None) -> SimSettings:
 
 
 @dataclass(frozen=True)
+class Impact:
+    """A ground contact, as it happened (before the ground stopped the vehicle)."""
+    t: float          # simulated s
+    speed: float      # m/s, |v|
+    v_z: float        # m/s, vertical (negative: downwards)
+    tilt: float       # rad, body z from vertical
+    crash: bool
+
+    @property
+    def text(self) -> str:
+        return f"crash: impact {self.speed:.1f} m/s, tilt {math.degrees(self.tilt):.0f} deg"
+
+    def as_dict(self) -> dict:
+        return {"t": round(self.t, 6), "speed": round(self.speed, 4), "v_z": round(self.v_z, 4),
+                "tilt_deg": round(math.degrees(self.tilt), 3), "crash": self.crash}
+
+
+@dataclass(frozen=True)
 class TrueState:
     t: float
     x: np.ndarray             # (13,) [p, q, v_world, w_body]
@@ -72,6 +97,7 @@ class TrueState:
     rotor_thrust: np.ndarray  # (4,) N, actual (lagged)
     on_ground: bool
     wind: np.ndarray          # (3,) m/s world
+    crash: Impact | None = None   # the first crash so far
 
 
 def _divisor(rate: int, physics_rate: int, what: str, minimum: int) -> int:
@@ -113,6 +139,7 @@ class Simulator:
         self.motors = MotorModel(self.params, self.dt)
         self.rate_controller = RateController(self.params, st.gains)
         self.fdm = self._make_fdm(fdm)
+        self._watch_contacts = not hasattr(self.fdm, "contact")   # NativeFDM records its own
         self.reset()
 
     def _make_fdm(self, fdm: str):
@@ -143,6 +170,9 @@ class Simulator:
         self._mode = "rates"
         self._thrust_cmd = 4 * hover
         self._rates_cmd = (0.0, 0.0, 0.0)
+        self.crash: Impact | None = None
+        self.touchdown: Impact | None = None
+        self.fdm.contact = None
 
     def set_rate_command(self, thrust_collective_n: float, body_rates_flu) -> None:
         """Collective thrust (N) and body rates (FLU, rad/s) for the rate controller."""
@@ -177,15 +207,32 @@ class Simulator:
         wind = None
         if self.wind is not None:
             wind = self._wind_v = self.wind.step()
+        prev = fdm.state if self._watch_contacts and not fdm.on_ground else None
         if self._use_aero:
             force, torque = self.aero.wrench(fdm.air_velocity_body(wind), fdm.rates(), motors.state)
             fdm.step(motors.thrusts(), force, torque)
         else:
             fdm.step(motors.thrusts())
+        if prev is not None and fdm.on_ground:
+            # an FDM with its own ground model (JSBSim): the contact is the step onto the ground
+            p = list(prev)
+            fdm.contact = (math.sqrt(p[7] ** 2 + p[8] ** 2 + p[9] ** 2), p[9], contact_tilt(p[3:7]))
         self._k += 1
+        if fdm.contact is not None:
+            self._judge_contact()
         if self._k % self._sensor_every == 0:
             return self.sensor.measure(self._k * self.dt, fdm.state)
         return None
+
+    def _judge_contact(self) -> None:
+        speed, v_z, tilt = self.fdm.contact
+        self.fdm.contact = None
+        impact = Impact(self._k * self.dt, speed, v_z, tilt, speed > CRASH_SPEED or tilt > CRASH_TILT)
+        if impact.crash:
+            if self.crash is None:
+                self.crash = impact
+        else:
+            self.touchdown = impact
 
     def advance(self, duration: float) -> list[Measurement]:
         """Run round(duration / dt) physics steps; the measurements that fell due, in order."""
@@ -215,7 +262,7 @@ class Simulator:
     def truth(self) -> TrueState:
         return TrueState(t=self.t, x=self.x, rotor_speed=np.array(self.motors.rotor_speeds()),
                          rotor_thrust=np.array(self.motors.thrusts()), on_ground=self.on_ground,
-                         wind=np.array(self._wind_v, dtype=float))
+                         wind=np.array(self._wind_v, dtype=float), crash=self.crash)
 
     @property
     def command(self) -> tuple[str, float, tuple[float, float, float]]:

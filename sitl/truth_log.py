@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2     # 2: the `summary` scalar (crash flag and impact)
 
 
 BLOCK_ROWS = 4096   # rows per preallocated block: hours of logging stay compact (~190 B a row)
@@ -31,6 +31,7 @@ class TruthLog:
         self._blocks: list[np.ndarray] = []
         self._rows = 0                    # rows kept
         self.events: list[dict] = []
+        self.crash = None                 # the simulator's first crash (sitl.simulator.Impact)
 
     def __len__(self) -> int:
         return self._rows
@@ -39,6 +40,8 @@ class TruthLog:
         """Called every sensor tick; keeps every `every`-th."""
         n = self._n
         self._n += 1
+        if self.crash is None and getattr(truth, "crash", None) is not None:
+            self.crash = truth.crash
         if n % self.every:
             return
         i = self._rows % BLOCK_ROWS
@@ -63,10 +66,21 @@ class TruthLog:
                 "cmd_thrust": a[:, 18].copy(), "cmd_rates": a[:, 19:22].copy(),
                 "mode": a[:, 22].astype(np.uint32), "armed": a[:, 23] > 0.5}
 
+    def summary(self, cols: dict | None = None) -> dict:
+        """How the flight ended, from the truth: ``crash`` (a ground contact above the simulator's
+        speed or tilt threshold), its ``impact``, and the largest tilt of the log."""
+        x = (cols or self.columns())["x"]
+        cos_tilt = np.clip(1.0 - 2.0 * (x[:, 4] ** 2 + x[:, 5] ** 2), -1.0, 1.0)
+        return {"crash": self.crash is not None,
+                "impact": self.crash.as_dict() if self.crash is not None else None,
+                "max_tilt_deg": round(float(np.degrees(np.arccos(cos_tilt.min()))), 3) if len(x) else 0.0}
+
     def save(self, meta: dict | None = None) -> Path:
         tmp = self.path.with_name(self.path.name + ".tmp.npz")
+        cols = self.columns()
         with open(tmp, "wb") as fh:
-            np.savez(fh, **self.columns(), events=np.array(json.dumps(self.events)),
+            np.savez(fh, **cols, events=np.array(json.dumps(self.events)),
+                     summary=np.array(json.dumps(self.summary(cols), sort_keys=True)),
                      meta=np.array(json.dumps({"schema": SCHEMA_VERSION, **(meta or {})}, sort_keys=True)))
         os.replace(tmp, self.path)
         return self.path
@@ -78,4 +92,5 @@ def load_truth_log(path: str | Path) -> dict:
         out = {k: z[k] for k in z.files}
     out["events"] = json.loads(str(out["events"]))
     out["meta"] = json.loads(str(out["meta"])) if "meta" in out else {}
+    out["summary"] = json.loads(str(out["summary"])) if "summary" in out else {}
     return out

@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sitl": ("tools.sitl_cmd", "run the simulated quadrotor as a PX4-like MAVLink vehicle (same as `python -m sitl`)"),
     "mission": ("tools.mission_cmd", "missions over the GCS link: upload FILE, download -o FILE, clear, check FILE"),
     "fly": ("tools.fly_cmd", "fly a mission (default: the lemniscate at --max-speed) through SITL + offboard processes; summary vs ground truth"),
+    "failsafe": ("tools.failsafe_cmd", "kill the companion at random moments of OFFBOARD flights (`failsafe kill`): does the vehicle brake upright and land?"),
     "offboard": ("tools.offboard_cmd", "run the offboard GP-MPC process (same as `python -m offboard`): mission, take-off, OFFBOARD flight, land"),
 }
 

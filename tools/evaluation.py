@@ -79,6 +79,12 @@ class EvaluatedFlight:
     meta: dict[str, Any]          # the flight log's meta
     events: list[str]
     truth_events: list[dict]
+    truth_summary: dict           # the truth log's summary: crash flag, impact, max tilt
+
+    @property
+    def crash(self) -> bool:
+        """The SITL's truth says the vehicle hit the ground too fast or too tilted (not a landing)."""
+        return bool(self.truth_summary.get("crash"))
 
     @property
     def peak_speed(self) -> float:
@@ -103,6 +109,8 @@ class EvaluatedFlight:
             "controller": self.meta.get("controller"), "model": self.meta.get("model"),
             "offboard_exit_code": self.offboard["exit_code"], "events": list(self.events),
             "truth_events": list(self.truth_events),
+            "crash": self.crash, "impact": self.truth_summary.get("impact"),
+            "max_tilt_deg": self.truth_summary.get("max_tilt_deg"),
         }
 
 
@@ -166,4 +174,5 @@ def evaluate_flight(flight_log: Path, truth_log: Path, offboard_out: Path) -> Ev
         window=(float(t0), float(t0 + dur)), errors=tracking_errors(p, p_ref), estimator=estimator,
         control_steps=int(track.sum()), solver_failures=int(np.sum(~f["cmd_ok"][track])),
         offboard=offboard, meta=meta, events=[e["text"] for e in f["events"]], truth_events=list(tr["events"]),
+        truth_summary=dict(tr.get("summary") or {}),
     )

@@ -87,6 +87,10 @@ def print_summary(summary: dict) -> None:
         f"velocity {e['velocity_rms'] * 1e3:.2f} mm/s RMS (raw {e['raw_velocity_rms'] * 1e3:.2f})",
         f"files           {summary['out']}",
     ]
+    if summary.get("crash"):
+        imp = summary.get("impact") or {}
+        lines.insert(1, f"CRASH           the vehicle hit the ground at {imp.get('speed', float('nan')):.1f} m/s, "
+                        f"tilt {imp.get('tilt_deg', float('nan')):.0f} deg (t = {imp.get('t', float('nan')):.2f} s)")
     print("\n".join(lines))
 
 
@@ -162,5 +166,11 @@ def run(args) -> int:
         print(json.dumps(summary, default=float))
     else:
         print_summary(summary)
-    return 0 if summary["offboard_exit_code"] == 0 else 1
+    return exit_code(summary)
+
+
+def exit_code(summary: dict) -> int:
+    """0 only for a flight the offboard process completed (exit 0) and the truth saw end without
+    a crash; 1 otherwise."""
+    return 0 if summary["offboard_exit_code"] == 0 and not summary.get("crash") else 1
 
