@@ -110,7 +110,8 @@ class OffboardProcess:
         self.plan = None
         self.t_start: float | None = None   # simulated time at which the flight reference started
         self._offboard_seen = False
-        self.vehicle_crash: str | None = None   # the vehicle's own word that it crashed / was terminated
+        self.vehicle_crash: str | None = None   # the vehicle's own word that it crashed ("crash: ...")
+        self.vehicle_terminated = False         # ... or that its flight was terminated (motors off)
 
     @property
     def t(self) -> float:
@@ -146,7 +147,7 @@ class OffboardProcess:
             code = exc.code
             if exc.land and self.link.status.armed:
                 code = max(code, self._land_after_abort())
-            elif not self.link.status.armed:
+            elif exc.code == EXIT_CRASH:
                 code = self._await_ground(code)
         except OffboardError as exc:
             self.session.event(f"error: {exc}")
@@ -157,14 +158,18 @@ class OffboardProcess:
 
     def _on_text(self, t, text: str) -> None:
         """Every STATUSTEXT and link note; a crash or a flight termination is remembered."""
-        if text.startswith(("vehicle: crash:", "vehicle: Flight termination")) and self.vehicle_crash is None:
+        if text.startswith("vehicle: crash:") and self.vehicle_crash is None:
             self.vehicle_crash = text[len("vehicle: "):]
+        elif text.startswith("vehicle: Flight termination"):
+            self.vehicle_terminated = True
         self.session.event(text, t)
 
     def _check_flight(self, x_est) -> None:
         """After every control step: the vehicle is in one piece and the flight tracks."""
         if self.vehicle_crash is not None:
             raise FlightEnded(f"the vehicle reports {self.vehicle_crash!r}", land=False, code=EXIT_CRASH)
+        if self.vehicle_terminated:
+            raise FlightEnded("the vehicle's flight was terminated (motors off)", land=False, code=EXIT_CRASH)
         if self.t_start is not None and not self.link.status.armed:
             raise FlightEnded("the vehicle disarmed in the air", land=False, code=EXIT_CRASH)
         restarts = self.est.stats.restarts
