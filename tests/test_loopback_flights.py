@@ -153,8 +153,9 @@ def test_20_percent_telemetry_loss_still_completes(lemniscate_flights):
 
 
 def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
-    """SIGKILL the offboard process in OFFBOARD: the SITL's lockstep times out, its offboard-loss
-    failsafe holds and then lands (COM_OBL_RC_ACT = 4); the vehicle ends upright on the ground."""
+    """SIGKILL the offboard process in OFFBOARD: the SITL's lockstep times out, its stale-setpoint
+    level hold and then its offboard-loss failsafe hold and land (COM_OBL_RC_ACT = 4); the vehicle
+    ends upright on the ground. (Kills at speed: tests/test_failsafes.py.)"""
     setup = _setup(tmp_path, "kill", max_speed=3.0, controller="nominal",
                    sitl_args=["--param", "COM_OBL_RC_ACT=4", "--param", "COM_FAIL_ACT_T=1",
                               "--lockstep-timeout", "1"])
@@ -179,8 +180,10 @@ def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
             time.sleep(0.2)
     truth = load_truth_log(flight.paths.truth)
     text = " ".join(e["text"] for e in truth["events"])
+    assert "Offboard setpoints stale" in text, text          # the level hold took over first (COM_OF_STALE_T)
     assert "offboard signal lost" in text.lower(), text       # the vehicle's failsafe, not a command
     assert "failsafe: landing" in text.lower(), text
+    assert not truth["summary"]["crash"] and "crash" not in text
     _upright_and_down(truth)
     # it came down, it did not fall: vertical speed never beyond 3 m/s downwards
     assert truth["x"][:, 9].min() > -3.0
