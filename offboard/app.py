@@ -24,9 +24,8 @@ for the vehicle to accept it: the vehicle is left hovering, never falling.
 
 Exit codes: 0 flown and landed; 1 the flight ended early (fallback HOLD, vehicle left OFFBOARD,
 landing not confirmed); 2 setup error (bad file, no vehicle, rejected command); 3 link lost;
-4 the vehicle crashed or was terminated (its STATUSTEXT "crash: ..." / "Flight termination"):
-never a landing; 5 the flight did not track (more than ``max_estimator_restarts`` estimator
-restarts, or an estimated tilt beyond ``max_tilt``): HOLD requested, then LAND;
+4 the vehicle crashed, was terminated or disarmed in the air (never reported as a landing);
+5 the flight did not track (estimator restart storm, tilt beyond max_tilt; offboard.verdict);
 130 interrupted (vehicle left in HOLD).
 """
 from __future__ import annotations
@@ -49,6 +48,7 @@ from .flightlog import FlightLog
 from .link import LinkError, VehicleLink
 from .session import Session
 from .settings import OffboardError, choose_controller, load_residual, read_settings
+from .verdict import EXIT_CRASH, FlightVerdict
 
 DEFAULT_URL = "udpin:0.0.0.0:14540"
 
@@ -60,11 +60,7 @@ class FlightEnded(Exception):
     def __init__(self, why: str, land: bool = True, code: int = 1):
         super().__init__(why)
         self.land = land
-        self.code = code        # the exit code: 1 ended early, 4 crashed, 5 did not track
-
-
-EXIT_CRASH = 4          # the vehicle says it crashed, or its flight was terminated
-EXIT_NOT_TRACKED = 5    # estimator restart storm or tilt beyond [offboard] max_tilt
+        self.code = code        # the exit code: 1 ended early, 4 crashed, 5 did not track (offboard.verdict)
 
 
 @dataclass
@@ -110,8 +106,7 @@ class OffboardProcess:
         self.plan = None
         self.t_start: float | None = None   # simulated time at which the flight reference started
         self._offboard_seen = False
-        self.vehicle_crash: str | None = None   # the vehicle's own word that it crashed ("crash: ...")
-        self.vehicle_terminated = False         # ... or that its flight was terminated (motors off)
+        self.verdict = FlightVerdict(self.s)    # crashed? tracked? (exit codes 4, 5)
 
     @property
     def t(self) -> float:
@@ -131,7 +126,7 @@ class OffboardProcess:
                 self.session.link = VehicleLink(
                     o.connect, max_collective_thrust=self.params.max_collective_thrust, period=self.period,
                     tlog=o.tlog, drop_telemetry=o.drop_telemetry, seed=o.seed,
-                    on_text=self._on_text)
+                    on_text=lambda t, text: (self.verdict.on_text(text), self.session.event(text, t)))
             except (LinkError, ValueError, OSError) as exc:
                 raise OffboardError(f"cannot open the link: {exc}") from exc
             self.session.say(f"listening on {o.connect}; controller {o.controller}"
@@ -147,55 +142,14 @@ class OffboardProcess:
             code = exc.code
             if exc.land and self.link.status.armed:
                 code = max(code, self._land_after_abort())
-            elif exc.code == EXIT_CRASH:
-                code = self._await_ground(code)
+            elif code == EXIT_CRASH:
+                code = self.verdict.follow_down(self.session, code)
         except OffboardError as exc:
             self.session.event(f"error: {exc}")
             code = 2
         finally:
-            code = self._finish(code)
-        return code
-
-    def _on_text(self, t, text: str) -> None:
-        """Every STATUSTEXT and link note; a crash or a flight termination is remembered."""
-        if text.startswith("vehicle: crash:") and self.vehicle_crash is None:
-            self.vehicle_crash = text[len("vehicle: "):]
-        elif text.startswith("vehicle: Flight termination"):
-            self.vehicle_terminated = True
-        self.session.event(text, t)
-
-    def _check_flight(self, x_est) -> None:
-        """After every control step: the vehicle is in one piece and the flight tracks."""
-        if self.vehicle_crash is not None:
-            raise FlightEnded(f"the vehicle reports {self.vehicle_crash!r}", land=False, code=EXIT_CRASH)
-        if self.vehicle_terminated:
-            raise FlightEnded("the vehicle's flight was terminated (motors off)", land=False, code=EXIT_CRASH)
-        if self.t_start is not None and not self.link.status.armed:
-            raise FlightEnded("the vehicle disarmed in the air", land=False, code=EXIT_CRASH)
-        restarts = self.est.stats.restarts
-        if restarts > self.s.max_estimator_restarts:
-            self._request_hold(f"{restarts} estimator restarts")
-            raise FlightEnded(f"did not track: {restarts} estimator restarts (more than [offboard] "
-                              f"max_estimator_restarts = {self.s.max_estimator_restarts})", code=EXIT_NOT_TRACKED)
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x_est[4] ** 2 + x_est[5] ** 2)))))
-        if tilt > self.s.max_tilt:
-            self._request_hold(f"tilt {tilt:.0f} deg")
-            raise FlightEnded(f"did not track: estimated tilt {tilt:.0f} deg (beyond [offboard] max_tilt = "
-                              f"{self.s.max_tilt:g} deg)", code=EXIT_NOT_TRACKED)
-
-    def _await_ground(self, code: int) -> int:
-        """The vehicle disarmed in the air (or crashed): follow it down (bounded) and report what the
-        vehicle says: a crash (exit 4), else the code as it was."""
-        st = self.link.status
-        t_end = self.t + 10.0
-        try:
-            while self.vehicle_crash is None and self.t < t_end and st.landed_state != px4.LandedState.ON_GROUND:
-                self.session.idle_tick()
-        except LinkError:
-            pass
-        if self.vehicle_crash is not None:
-            self.session.event(f"the vehicle crashed: {self.vehicle_crash}")
-            return EXIT_CRASH
+            code = self.verdict.final_code(code, self.session)
+            self._finish(code)
         return code
 
     def _fly(self) -> int:
@@ -341,7 +295,11 @@ class OffboardProcess:
         cmd = step.command
         self.log.step(self.t, phase, self.plan.reference.states_at(t_ref)[0], step.x_est, step.thrust, step.rates,
                       step.ok, step.fallback, cmd.d, cmd.solve_time, step_time, t_ref=t_ref, on_ground=on_ground)
-        self._check_flight(step.x_est)
+        bad = self.verdict.check(step.x_est, self.est.stats.restarts, self.link.status.armed, self.t_start is not None)
+        if bad is not None:
+            if bad.hold:
+                self._request_hold(bad.why)
+            raise FlightEnded(bad.why, land=bad.hold, code=bad.code)
 
     def _request_hold(self, why: str) -> None:
         """Ask for HOLD with this tick's message (no setpoint follows): the vehicle hovers itself."""
@@ -370,9 +328,8 @@ class OffboardProcess:
         t_end = self.t + self.s.land_timeout
         while self.t < t_end:
             self.session.idle_tick()
-            if self.vehicle_crash is not None:
-                self.session.event(f"the vehicle crashed: {self.vehicle_crash}")
-                return EXIT_CRASH
+            if self.verdict.crash is not None:
+                return EXIT_CRASH          # run() says so; never "landed and disarmed"
             if not st.armed and st.landed_state in (None, px4.LandedState.ON_GROUND):
                 self.session.event("landed and disarmed")
                 return 0
@@ -406,10 +363,7 @@ class OffboardProcess:
             self.session.event(f"HOLD not confirmed ({exc}); the vehicle's offboard failsafe will act")
         return 130
 
-    def _finish(self, code: int) -> int:
-        if code in (0, 1) and self.vehicle_crash is not None:
-            self.session.event(f"the vehicle crashed: {self.vehicle_crash}")
-            code = EXIT_CRASH       # never report a landing the vehicle did not make
+    def _finish(self, code: int) -> None:
         link = self.link
         self.log.meta.update({"exit_code": code, "mode": px4.mode_name(link.status.custom_mode) if link else None,
                               "link": asdict(self.link.status) if self.link else None,
@@ -423,7 +377,6 @@ class OffboardProcess:
             self.session.say(f"flight log {path} ({self.log.n_steps} control steps)")
         summary = {"exit_code": code, "log": self.opts.log, "tlog": self.opts.tlog, **_step_stats(self.log)}
         print(json.dumps(summary), flush=True)
-        return code
 
 
 def _read_upload(path: str):

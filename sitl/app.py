@@ -273,7 +273,7 @@ class Sitl:
         out = v.output
         status = VehicleStatus(
             armed=v.armed, custom_mode=v.mode.custom_mode,
-            system_status=(mav.MAV_STATE_EMERGENCY if v.emergency else mav.MAV_STATE_CRITICAL if v.failsafe is not None
+            system_status=(mav.MAV_STATE_EMERGENCY if v.fs.emergency else mav.MAV_STATE_CRITICAL if v.failsafe is not None
                            else mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY),
             landed_state=landed_state(v),
             healthy=v.healthy,

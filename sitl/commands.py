@@ -101,7 +101,7 @@ class CommandHandler:
         accepted and change nothing (termination cannot be undone in flight)."""
         if not math.isfinite(a.p[0]):
             return Result.DENIED
-        return self.v.terminate()[0] if a.p[0] > 0.5 else Result.ACCEPTED
+        return self.v.fs.terminate()[0] if a.p[0] > 0.5 else Result.ACCEPTED
 
     def _set_mode(self, a: CommandArgs, link) -> int:
         base = a.p[0]

@@ -20,6 +20,7 @@ from models.mission import Home
 from models.params import VehicleParams
 from models.px4 import HOLD, LAND, MISSION, OFFBOARD, RTL, TAKEOFF, Result, Severity
 
+from .failsafe import Failsafe, Failsafes
 from .land_detector import LandDetector
 from .link import RateSetpoint
 from .navigator import MissionRun, Navigator
@@ -46,13 +47,6 @@ class Event:
     text: str
 
 
-@dataclass
-class Failsafe:
-    action: int        # COM_OBL_RC_ACT value
-    due_us: int        # when the hold ends and the action runs
-    done: bool = False
-
-
 class Vehicle:
     """The commander: the mode, arming, failsafes and the output the simulator gets each tick."""
 
@@ -75,15 +69,12 @@ class Vehicle:
         self.setpoints_accepted = 0
         self.setpoints_rejected = 0
         self._last_reject_text_us = -10**12
-        self.failsafe: Failsafe | None = None
+        self.failsafe: Failsafe | None = None   # the active offboard-loss failsafe
         self.events: list[Event] = []
         self.nav = Navigator(self, store, missions, home)
         self.output = Output(False)
         self._dt = 0.0
-        self.crash = None            # the simulator's Impact once the vehicle crashed (sticky)
-        self.terminated = False      # MAV_CMD_DO_FLIGHTTERMINATION (sticky, as PX4: restart to fly again)
-        self._stale = False          # OFFBOARD flying the attitude hold of stale setpoints
-        self.stale_events = 0        # times the stale-setpoint hold took over (0 in a healthy flight)
+        self.fs = Failsafes(self)    # stale / lost setpoints, crash, termination (sitl.failsafe)
 
     # -- small helpers -------------------------------------------------------------------------
     def event(self, severity: int, text: str) -> None:
@@ -98,13 +89,6 @@ class Vehicle:
         m = self.meas
         return (int(self._p("SIM_SENS_FAIL")) == 0 and m is not None
                 and bool(np.all(np.isfinite(m.p)) and np.all(np.isfinite(m.q)) and np.all(np.isfinite(m.v))))
-
-    def offboard_stale(self) -> bool:
-        """OFFBOARD's rate setpoint is older than COM_OF_STALE_T (> 0; <= 0 never: PX4 flies the
-        last setpoint until COM_OF_LOSS_T)."""
-        stale_t = self._p("COM_OF_STALE_T")
-        return (stale_t > 0 and self.setpoint_t_us is not None
-                and self.t_us - self.setpoint_t_us > stale_t * 1e6)
 
     def offboard_fresh(self) -> bool:
         """A setpoint younger than COM_OF_LOSS_T exists (simulated time)."""
@@ -126,8 +110,8 @@ class Vehicle:
     def arm(self, force: bool = False) -> tuple[int, str]:
         if self.armed:
             return Result.ACCEPTED, "already armed"
-        if self.crash is not None or self.terminated:
-            return self._deny_arm("crashed" if self.crash is not None else "flight terminated")
+        if self.fs.emergency:
+            return self._deny_arm("crashed" if self.fs.crash is not None else "flight terminated")
         if not force:
             if not self.healthy:
                 return self._deny_arm("sensors unhealthy")
@@ -181,20 +165,6 @@ class Vehicle:
         if mode != self.mode:
             self.enter(mode)
         return Result.ACCEPTED, mode.name
-
-    def terminate(self) -> tuple[int, str]:
-        """MAV_CMD_DO_FLIGHTTERMINATION (and the COM_OBL_RC_ACT 6 failsafe): motors off at once,
-        wherever the vehicle is, as PX4's flight termination (without a parachute it falls)."""
-        self.terminated = True
-        self.event(Severity.EMERGENCY, "Flight termination: motors off")
-        if self.armed:
-            self.disarm(force=True, why="flight termination")
-        return Result.ACCEPTED, "terminated"
-
-    @property
-    def emergency(self) -> bool:
-        """HEARTBEAT system_status MAV_STATE_EMERGENCY: crashed or terminated (PX4 on failure)."""
-        return self.crash is not None or self.terminated
 
     def takeoff(self, alt_amsl: float = math.nan) -> tuple[int, str]:
         """NAV_TAKEOFF: AUTO.TAKEOFF to alt_amsl; NaN (MAVSDK) or an altitude not above home
@@ -300,10 +270,10 @@ class Vehicle:
         self.t_us = t_us
         if meas is not None:
             self.meas = meas
-        if crash is not None and self.crash is None:
-            self._crashed(crash)
+        if crash is not None:
+            self.fs.crashed(crash)
         self._update_landed(on_ground)
-        self._check_failsafes()
+        self.fs.check()
         self._auto_disarm()
         if not self.armed or self.meas is None:
             self.pc.reset()
@@ -320,62 +290,12 @@ class Vehicle:
         self.output = Output(True, *self._control())
         return self.output
 
-    def _crashed(self, impact) -> None:
-        """The simulator says the ground contact was a crash: say so, never "Landing detected",
-        and cut the motors (a broken vehicle; PX4's failure detector would lock it down)."""
-        self.crash = impact
-        self.failsafe = None
-        self.event(Severity.EMERGENCY, impact.text)
-        if self.armed:
-            self.disarm(force=True, why="crash")
-
     def _update_landed(self, on_ground: bool) -> None:
         change = self.land_detector.update(self.t_us, on_ground)
-        if change == "landed" and self.armed and self.took_off and self.crash is None:
+        if change == "landed" and self.armed and self.took_off and self.fs.crash is None:
             self.event(Severity.INFO, "Landing detected")
         elif change == "airborne" and self.armed:
             self.took_off = True
-
-    def _check_failsafes(self) -> None:
-        stale = self.mode == OFFBOARD and self.armed and self.offboard_stale()
-        if stale != self._stale:
-            self._stale = stale
-            if stale:
-                self.stale_events += 1
-                self.event(Severity.WARNING, f"Offboard setpoints stale ({self._p('COM_OF_STALE_T'):g} s): level hold")
-            elif self.mode == OFFBOARD and self.armed:
-                self.event(Severity.INFO, "Offboard setpoints back: following them")
-        if self.mode == OFFBOARD and not self.offboard_fresh():
-            if self.armed:
-                act = int(self._p("COM_OBL_RC_ACT"))
-                self.event(Severity.CRITICAL, "Failsafe: offboard signal lost, holding")
-                self.enter(HOLD, quiet=True)
-                if self.meas is not None and not self.landed:
-                    # brake to a stop ahead, not back to where the signal was lost
-                    self.nav.hold = Target(self.pc.stopping_point(self.meas.p, self.meas.v), yaw_of(self.meas.q))
-                self.failsafe = Failsafe(act, self.t_us + int(self._p("COM_FAIL_ACT_T") * 1e6))
-            else:
-                self.event(Severity.INFO, "Offboard signal lost while disarmed: HOLD")
-                self.enter(HOLD, quiet=True)
-        fs = self.failsafe
-        if fs is not None and not fs.done and self.t_us >= fs.due_us:
-            fs.done = True
-            self._failsafe_action(fs.action)
-
-    def _failsafe_action(self, action: int) -> None:
-        if action == 4:
-            self.event(Severity.CRITICAL, "Failsafe: landing")
-            self.enter(LAND, quiet=True)
-        elif action == 3:
-            self.event(Severity.CRITICAL, "Failsafe: returning to launch")
-            self.enter(RTL, quiet=True)
-        elif action == 6:
-            self.event(Severity.CRITICAL, "Failsafe: terminating")
-            self.terminate()
-        elif action == 7:
-            self.event(Severity.CRITICAL, "Failsafe: disarming")
-            self.disarm(force=True, why="failsafe")
-        # 0, 1, 2 (need sticks the SITL does not have) and 5: stay in hold
 
     def _auto_disarm(self) -> None:
         if not (self.armed and self.landed):
@@ -394,7 +314,7 @@ class Vehicle:
     def _control(self) -> tuple[float, tuple[float, float, float]]:
         m, pc = self.meas, self.pc
         if self.mode == OFFBOARD:
-            if self.offboard_stale():
+            if self.fs.offboard_stale():
                 return pc.level_hold(m.q, m.v)
             sp = self.setpoint
             if sp.rates_flu is not None:

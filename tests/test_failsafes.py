@@ -100,7 +100,7 @@ def test_setpoints_that_come_back_are_flown_again():
     r.step(0.3)
     r.step(0.1, turn)
     assert "Offboard setpoints back: following them" in r.texts()
-    assert r.v.mode == OFFBOARD and r.v.stale_events == 1
+    assert r.v.mode == OFFBOARD and r.v.fs.stale_events == 1
 
 
 def test_px4_behaviour_flies_the_last_setpoint_until_the_loss():
@@ -119,8 +119,8 @@ def test_motors_off_in_the_air_is_a_crash_not_a_landing():
     r.v.arm()
     r.v.takeoff()
     r.step(6.0)
-    assert r.v.terminate()[0] == Result.ACCEPTED
-    assert not r.v.armed and r.v.emergency
+    assert r.v.fs.terminate()[0] == Result.ACCEPTED
+    assert not r.v.armed and r.v.fs.emergency
     r.step(3.0)
     crash = r.sim.crash
     assert crash is not None and crash.speed > CRASH_SPEED and crash.v_z < -5.0
@@ -187,7 +187,7 @@ def test_flight_termination_command_is_acked_and_cuts_the_motors():
     link = Link()
     handler.handle(Msg(), link)
     assert [(m.command, m.result) for m in link.sent] == [(185, 0)]
-    assert not r.v.armed and r.v.terminated
+    assert not r.v.armed and r.v.fs.terminated
 
 
 def test_offboard_settings_check_the_new_keys():
