@@ -224,6 +224,7 @@ class Sitl:
         self.missions = MissionServer(sysid=wire.SYSID, compid=wire.COMPID, clock=time.monotonic)
         self.vehicle = Vehicle(params, self.store, self.missions, cfg.home, PositionController(params))
         self.missions.on_change = self.vehicle.on_mission_changed
+        self.vehicle.fs.use_wall_clock(time.monotonic, cfg.speed)   # stale setpoints: not a catch-up burst
         self.missions.on_set_current = self.vehicle.nav.on_mission_set_current
         try:
             self.telemetry = Telemetry(self.links, cfg.streams, self.sensor_rate, cfg.home)

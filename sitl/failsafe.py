@@ -5,6 +5,11 @@ and flight termination. Internal ENU/FLU, simulated time in us. docs/sitl.md "Of
 - stale: in OFFBOARD a setpoint older than COM_OF_STALE_T (> 0) is no longer flown; the vehicle
   holds a level attitude (sitl.position_controller.level_hold) until setpoints come back or
   COM_OF_LOSS_T. COM_OF_STALE_T <= 0 flies the last setpoint until the loss, as PX4 does.
+  With a wall clock (the SITL process sets one) the companion must also have been silent for
+  COM_OF_STALE_T / speed in wall time: a simulator that catches up after the OS descheduled it
+  runs many ticks in a burst no companion can answer, which is the simulator's stall, not the
+  companion's silence. In lockstep the condition changes nothing (the simulation is frozen while
+  the companion computes, and waits wall seconds for a dead one).
 - lost (COM_OF_LOSS_T): HOLD at the point where a brake from the current velocity ends, then
   after COM_FAIL_ACT_T the COM_OBL_RC_ACT action.
 - crash (the simulator's verdict on a ground contact) and flight termination: motors off, sticky.
@@ -34,6 +39,16 @@ class Failsafes:
         self.terminated = False      # MAV_CMD_DO_FLIGHTTERMINATION (sticky, as PX4: restart to fly again)
         self.stale = False           # OFFBOARD flying the level hold of stale setpoints
         self.stale_events = 0        # times the level hold took over (0 in a healthy flight)
+        self.wall = None             # wall clock (s) or None: simulated time only (tests, tools)
+        self.speed = 1.0             # real-time factor of the simulation, for the wall condition
+        self.setpoint_wall = 0.0
+
+    def use_wall_clock(self, wall, speed: float = 1.0) -> None:
+        self.wall, self.speed = wall, float(speed)
+
+    def setpoint_arrived(self) -> None:
+        if self.wall is not None:
+            self.setpoint_wall = self.wall()
 
     @property
     def emergency(self) -> bool:
@@ -44,7 +59,9 @@ class Failsafes:
         """OFFBOARD's setpoint is older than COM_OF_STALE_T (> 0; <= 0: never, as PX4)."""
         v = self.v
         stale_t = v.store["COM_OF_STALE_T"]
-        return stale_t > 0 and v.setpoint_t_us is not None and v.t_us - v.setpoint_t_us > stale_t * 1e6
+        if not (stale_t > 0 and v.setpoint_t_us is not None and v.t_us - v.setpoint_t_us > stale_t * 1e6):
+            return False
+        return self.wall is None or self.wall() - self.setpoint_wall > stale_t / self.speed
 
     def terminate(self) -> tuple[int, str]:
         """MAV_CMD_DO_FLIGHTTERMINATION (and the COM_OBL_RC_ACT 6 failsafe): motors off at once,

@@ -207,15 +207,16 @@ class Simulator:
         wind = None
         if self.wind is not None:
             wind = self._wind_v = self.wind.step()
-        prev = fdm.state if self._watch_contacts and not fdm.on_ground else None
+        airborne = not fdm.on_ground
         if self._use_aero:
             force, torque = self.aero.wrench(fdm.air_velocity_body(wind), fdm.rates(), motors.state)
             fdm.step(motors.thrusts(), force, torque)
         else:
             fdm.step(motors.thrusts())
-        if prev is not None and fdm.on_ground:
-            # an FDM with its own ground model (JSBSim): the contact is the step onto the ground
-            p = list(prev)
+        if self._watch_contacts and airborne and fdm.on_ground:
+            # an FDM with its own compliant ground model (JSBSim's gear): the step onto the ground,
+            # judged right after it (the gear has barely slowed the vehicle yet)
+            p = fdm.state
             fdm.contact = (math.sqrt(p[7] ** 2 + p[8] ** 2 + p[9] ** 2), p[9], contact_tilt(p[3:7]))
         self._k += 1
         if fdm.contact is not None:

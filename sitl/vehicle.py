@@ -233,6 +233,7 @@ class Vehicle:
         """A valid SET_ATTITUDE_TARGET: proof of life in any mode, applied only in OFFBOARD."""
         self.setpoint = sp
         self.setpoint_t_us = self.t_us
+        self.fs.setpoint_arrived()
         self.setpoints_accepted += 1
 
     def setpoint_rejected(self, reason: str) -> None:

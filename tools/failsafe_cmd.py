@@ -95,10 +95,10 @@ def tilt_deg(x: np.ndarray) -> np.ndarray:
 
 def kill_time(truth: dict, stale_time: float, loss_time: float) -> float:
     """Simulated time of the last setpoint. With the stale-setpoint hold, from the vehicle's own
-    event (the hold starts stale_time after it); with PX4's behaviour, the last row in OFFBOARD
+    (last) event (the hold starts stale_time after it); with PX4's behaviour, the last row in OFFBOARD
     whose applied command differs from the one before (every setpoint differs; after the kill the
     last one is flown unchanged), or the offboard-loss failsafe, loss_time after it."""
-    for e in truth["events"]:
+    for e in reversed(truth["events"]):      # the last one: a stall before the kill may have had its own
         if stale_time > 0 and e["text"].startswith(STALE_TEXT):
             return float(e["t"]) - stale_time
     from models.px4 import OFFBOARD
