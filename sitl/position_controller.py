@@ -121,15 +121,12 @@ class PositionController:
         return float(np.clip(thrust, 0.0, 0.9 * self._t_max)), self.attitude_rates(q, q_d)
 
     def stopping_point(self, p, v) -> np.ndarray:
-        """Where a brake from velocity v at the controller's horizontal acceleration limit ends
-        (the altitude kept): the hold point after an offboard loss, so the vehicle brakes to a
-        stop ahead instead of flying back to where the loss happened."""
+        """The hold point after an offboard loss (the altitude kept): ahead along the horizontal
+        velocity by speed / pos_xy, where the position loop asks for exactly the current speed, so
+        the brake starts at once and the vehicle comes to a stop ahead instead of turning back to
+        where the loss happened (nor cruising on to a far point after a fast loss)."""
         p = np.array(p, dtype=float)
-        v_xy = np.array(v[:2], dtype=float)
-        speed = float(np.hypot(*v_xy))
-        if speed > 1e-6:
-            a = self.g.max_acc_xy * 0.5          # half the limit: the brake ramps up and stays inside the tilt cone
-            p[:2] += v_xy / speed * speed * speed / (2.0 * a)
+        p[:2] += np.array(v[:2], dtype=float) / self.g.pos_xy
         return p
 
     def idle(self) -> tuple[float, tuple[float, float, float]]:

@@ -355,12 +355,12 @@ def run(args) -> int:
                      (lo, hi), (rlo, rhi), args.stale_time, args.controller)
         kw = dict(hold_time=args.hold_time, rtl_alt=args.rtl_alt, speed_after=args.speed_after)
         results = campaign(specs, out, **kw)
-        fig = None
+        fig, px4 = None, []
         if args.figure:
             pairs = []
             twins = [KillSpec(s.speed, s.action, s.lockstep, s.delay, s.seed, -1.0, s.controller)
                      for s in specs if s.lockstep]
-            campaign(twins, out, **kw)
+            px4 = campaign(twins, out, **kw)
             for s in [s for s in specs if s.lockstep] + twins:
                 pairs.append((s, trace(out / s.name / "truth.npz", s)))
             fig = str(figure(pairs, Path(args.figure)))
@@ -375,9 +375,12 @@ def run(args) -> int:
         raise
     if args.json:
         print(json.dumps({"flights": [dict(asdict(r), ok=r.ok) for r in results], "figure": fig,
-                          "all_ok": all(r.ok for r in results)}, default=float))
+                          "all_ok": all(r.ok for r in results),
+                          "px4_flights": [dict(asdict(r), ok=r.ok) for r in px4]}, default=float))
     else:
         print_table(results)
         if fig:
+            print("\nthe same lockstep kills with PX4's behaviour (COM_OF_STALE_T = -1), for the figure:")
+            print_table(px4)
             print(f"figure {fig}")
     return 0 if all(r.ok for r in results) else 1
