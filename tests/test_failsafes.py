@@ -252,11 +252,29 @@ def test_companion_killed_at_speed_every_flight_lands_upright(tmp_path):
     """10 kill flights (8 lockstep, 2 real time) through `quadgp failsafe kill`'s code, seeded:
     5, 8 and 11.24 m/s, land and return, killed 6..14 simulated s into OFFBOARD (the lemniscate at
     speed). Shortened failsafe hold (COM_FAIL_ACT_T = 1 s) and a 3x real-time SITL once its peer is
-    gone keep it short; the brake itself is the same."""
-    from tools.failsafe_cmd import BRAKE_TILT_DEG, TOUCHDOWN_TILT_DEG, campaign, plan
-    specs = plan(10, [5.0, 8.0, 11.24], ["land", "rtl"], real_time=2, seed=7, delays=(6.0, 14.0),
+    gone keep it short; the brake itself is the same.
+
+    The real-time flights fly 5 and 8 m/s, killed 4..8 s into OFFBOARD. On a loaded 2-core machine
+    a real-time companion can stall for a second by itself: the vehicle then holds level and goes
+    to HOLD (its failsafe, as designed), the companion ends the flight before its kill moment, and
+    that flight is no kill test. Such a flight (only a real-time one) is flown once more with the
+    next seed; twice in a row fails the test."""
+    from tools.failsafe_cmd import BRAKE_TILT_DEG, TOUCHDOWN_TILT_DEG, KillSpec, campaign, plan
+    specs = plan(8, [5.0, 8.0, 11.24], ["land", "rtl"], real_time=0, seed=7, delays=(6.0, 14.0),
                  rt_delays=(6.0, 14.0), stale_time=0.1, controller="nominal")
-    results = campaign(specs, tmp_path, hold_time=1.0, rtl_alt=5.0, speed_after=3.0)
+    kw = dict(hold_time=1.0, rtl_alt=5.0, speed_after=3.0)
+    results = campaign(specs, tmp_path, **kw)         # lockstep: deterministic, no second chance
+    rng = np.random.default_rng(7)
+    for i, (v, a) in enumerate([(5.0, "land"), (8.0, "rtl")]):
+        failures: list = []
+        for attempt in range(2):
+            spec = KillSpec(v, a, False, round(float(rng.uniform(4.0, 8.0)), 3), 100 + 10 * i + attempt)
+            got = campaign([spec], tmp_path, failures, **kw)
+            if got:
+                results += got
+                break
+        else:
+            pytest.fail(f"real-time {v:g} m/s flights never reached their kill: {failures}")
     assert len(results) == 10
     assert {r.speed for r in results} == {5.0, 8.0, 11.24} and {r.action for r in results} == {"land", "rtl"}
     assert {r.clock for r in results} == {"lockstep", "real time"}

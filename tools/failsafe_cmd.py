@@ -44,6 +44,11 @@ class FailsafeError(RuntimeError):
     """A kill flight could not be run or read; the message says what to do."""
 
 
+class NotKilledInOffboard(FailsafeError):
+    """The vehicle left OFFBOARD before the kill moment (the offboard process ended the flight
+    itself, e.g. exit 5 "did not track"): not a kill flight; counted as a failure, with the reason."""
+
+
 @dataclass(frozen=True)
 class KillSpec:
     """One kill flight."""
@@ -219,12 +224,17 @@ def fly_kill(spec: KillSpec, out: Path, hold_time: float = 5.0, rtl_alt: float =
 def _kill_when_due(flight, gcs: GcsWatch, spec: KillSpec, end: float) -> None:
     """SIGKILL the offboard process spec.delay simulated seconds into OFFBOARD; then wait (bounded)
     until the SITL says it disarmed."""
+    from models.px4 import OFFBOARD
     log = flight.paths.offboard_log
     while gcs.t_offboard is None or gcs.t < gcs.t_offboard + spec.delay:
         gcs.poll()
+        if gcs.t_offboard is not None and gcs.custom_mode != OFFBOARD.custom_mode:
+            ended = [ln for ln in log.read_text(errors="replace").splitlines() if "flight ended early" in ln]
+            raise NotKilledInOffboard(f"{spec.name}: the vehicle left OFFBOARD before the kill moment "
+                                      f"({ended[-1].strip() if ended else 'see ' + str(log)})")
         if flight.offboard.poll() is not None:
-            raise FailsafeError(f"{spec.name}: the offboard process ended before the kill (OFFBOARD + "
-                                f"{spec.delay:g} s); see {log}")
+            raise NotKilledInOffboard(f"{spec.name}: the offboard process ended (exit {flight.offboard.returncode}) "
+                                      f"before the kill (OFFBOARD + {spec.delay:g} s); see {log}")
         if time.monotonic() > end:
             raise FailsafeError(f"{spec.name}: the kill moment was not reached in time; see {log}")
     flight.offboard.send_signal(signal.SIGKILL)
@@ -314,10 +324,19 @@ def configure(p) -> None:
     k.add_argument("--json", action="store_true", help="print the results as JSON")
 
 
-def campaign(specs: list[KillSpec], out: Path, **fly_kw) -> list[KillResult]:
+def campaign(specs: list[KillSpec], out: Path, failures: list | None = None, **fly_kw) -> list[KillResult]:
+    """Fly the kill flights; those that left OFFBOARD before their kill go to ``failures`` (name,
+    reason) when given, else raise."""
     results = []
     for spec in specs:
-        r = fly_kill(spec, out, **fly_kw)
+        try:
+            r = fly_kill(spec, out, **fly_kw)
+        except NotKilledInOffboard as exc:
+            if failures is None:
+                raise
+            failures.append({"name": spec.name, "reason": str(exc)})
+            print(f"  {exc}", file=sys.stderr)
+            continue
         results.append(r)
         print(f"  {r.name}: speed {r.speed_at_kill:.1f} m/s at the kill, max tilt {r.max_tilt_after:.0f} deg, "
               f"touchdown tilt {r.touchdown_tilt:.0f} deg, {'crash' if r.crash else 'no crash'}", file=sys.stderr)
@@ -354,13 +373,14 @@ def run(args) -> int:
         specs = plan(args.flights, _floats(args.speeds, "--speeds"), actions, args.real_time, args.seed,
                      (lo, hi), (rlo, rhi), args.stale_time, args.controller)
         kw = dict(hold_time=args.hold_time, rtl_alt=args.rtl_alt, speed_after=args.speed_after)
-        results = campaign(specs, out, **kw)
+        failures: list[dict] = []
+        results = campaign(specs, out, failures, **kw)
         fig, px4 = None, []
         if args.figure:
             pairs = []
             twins = [KillSpec(s.speed, s.action, s.lockstep, s.delay, s.seed, -1.0, s.controller)
                      for s in specs if s.lockstep]
-            px4 = campaign(twins, out, **kw)
+            px4 = campaign(twins, out, [], **kw)
             for s in [s for s in specs if s.lockstep] + twins:
                 pairs.append((s, trace(out / s.name / "truth.npz", s)))
             fig = str(figure(pairs, Path(args.figure)))
@@ -375,12 +395,14 @@ def run(args) -> int:
         raise
     if args.json:
         print(json.dumps({"flights": [dict(asdict(r), ok=r.ok) for r in results], "figure": fig,
-                          "all_ok": all(r.ok for r in results),
+                          "all_ok": all(r.ok for r in results) and not failures, "not_killed": failures,
                           "px4_flights": [dict(asdict(r), ok=r.ok) for r in px4]}, default=float))
     else:
         print_table(results)
+        for f in failures:
+            print(f"NOT A KILL IN OFFBOARD: {f['reason']}")
         if fig:
             print("\nthe same lockstep kills with PX4's behaviour (COM_OF_STALE_T = -1), for the figure:")
             print_table(px4)
             print(f"figure {fig}")
-    return 0 if all(r.ok for r in results) else 1
+    return 0 if all(r.ok for r in results) and not failures else 1
