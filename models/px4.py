@@ -15,6 +15,8 @@ MAV_AUTOPILOT_PX4 = 12
 MAV_TYPE_QUADROTOR = 2
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE_CRITICAL = 5       # HEARTBEAT.system_status: a failsafe is active
+MAV_STATE_EMERGENCY = 6      # HEARTBEAT.system_status: crashed or flight terminated (PX4 on failure)
 
 
 class Main(IntEnum):
@@ -115,6 +117,7 @@ class Cmd(IntEnum):
     DO_CHANGE_SPEED = 178
     DO_SET_HOME = 179
     DO_SET_SERVO = 183
+    DO_FLIGHTTERMINATION = 185      # param1 > 0.5: motors off at once (PX4 accepts it from any link)
     DO_SET_ACTUATOR = 187
     DO_LAND_START = 189
     DO_REPOSITION = 192

@@ -24,6 +24,8 @@ for the vehicle to accept it: the vehicle is left hovering, never falling.
 
 Exit codes: 0 flown and landed; 1 the flight ended early (fallback HOLD, vehicle left OFFBOARD,
 landing not confirmed); 2 setup error (bad file, no vehicle, rejected command); 3 link lost;
+4 the vehicle crashed, was terminated or disarmed in the air (never reported as a landing);
+5 the flight did not track (estimator restart storm, tilt beyond max_tilt; offboard.verdict);
 130 interrupted (vehicle left in HOLD).
 """
 from __future__ import annotations
@@ -46,6 +48,7 @@ from .flightlog import FlightLog
 from .link import LinkError, VehicleLink
 from .session import Session
 from .settings import OffboardError, choose_controller, load_residual, read_settings
+from .verdict import EXIT_CRASH, FlightVerdict
 
 DEFAULT_URL = "udpin:0.0.0.0:14540"
 
@@ -54,9 +57,10 @@ class FlightEnded(Exception):
     """The flight stopped early (fallback HOLD, vehicle left OFFBOARD); the reason is the message.
     ``land``: whether this process should still bring the vehicle down with LAND."""
 
-    def __init__(self, why: str, land: bool = True):
+    def __init__(self, why: str, land: bool = True, code: int = 1):
         super().__init__(why)
         self.land = land
+        self.code = code        # the exit code: 1 ended early, 4 crashed, 5 did not track (offboard.verdict)
 
 
 @dataclass
@@ -110,6 +114,7 @@ class OffboardProcess:
         self.t_start: float | None = None   # simulated time at which the flight reference started
         self._offboard_seen = False
         self.mission: FlightMission | None = None
+        self.verdict = FlightVerdict(self.s)    # crashed? tracked? (exit codes 4, 5)
 
     @property
     def t(self) -> float:
@@ -129,7 +134,7 @@ class OffboardProcess:
                 self.session.link = VehicleLink(
                     o.connect, max_collective_thrust=self.params.max_collective_thrust, period=self.period,
                     tlog=o.tlog, drop_telemetry=o.drop_telemetry, seed=o.seed,
-                    on_text=lambda t, text: self.session.event(text, t))
+                    on_text=lambda t, text: (self.verdict.on_text(text), self.session.event(text, t)))
             except (LinkError, ValueError, OSError) as exc:
                 raise OffboardError(f"cannot open the link: {exc}") from exc
             self.session.say(f"listening on {o.connect}; controller {o.controller}"
@@ -142,13 +147,16 @@ class OffboardProcess:
             code = 3
         except FlightEnded as exc:
             self.session.event(f"flight ended early: {exc}")
-            code = 1
+            code = exc.code
             if exc.land and self.link.status.armed:
-                code = self._land_after_abort()
+                code = max(code, self._land_after_abort())
+            elif code == EXIT_CRASH:
+                code = self.verdict.follow_down(self.session, code)
         except OffboardError as exc:
             self.session.event(f"error: {exc}")
             code = 2
         finally:
+            code = self.verdict.final_code(code, self.session)
             self._finish(code)
         return code
 
@@ -284,6 +292,11 @@ class OffboardProcess:
         cmd = step.command
         self.log.step(self.t, phase, self.plan.reference.states_at(t_ref)[0], step.x_est, step.thrust, step.rates,
                       step.ok, step.fallback, cmd.d, cmd.solve_time, step_time, t_ref=t_ref, on_ground=on_ground)
+        bad = self.verdict.check(step.x_est, self.est.stats.restarts, self.link.status.armed, self.t_start is not None)
+        if bad is not None:
+            if bad.hold:
+                self._request_hold(bad.why)
+            raise FlightEnded(bad.why, land=bad.hold, code=bad.code)
 
     def _request_hold(self, why: str) -> None:
         """Ask for HOLD with this tick's message (no setpoint follows): the vehicle hovers itself."""
@@ -312,6 +325,8 @@ class OffboardProcess:
         t_end = self.t + self.s.land_timeout
         while self.t < t_end:
             self.session.idle_tick()
+            if self.verdict.crash is not None:
+                return EXIT_CRASH          # run() says so; never "landed and disarmed"
             if not st.armed and st.landed_state in (None, px4.LandedState.ON_GROUND):
                 self.session.event("landed and disarmed")
                 return 0

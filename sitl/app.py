@@ -248,6 +248,7 @@ class Sitl:
         self.vehicle = Vehicle(params, self.store, self.missions, cfg.home, PositionController(params))
         self.missions.on_change = self._mission_changed
         self.progress = MissionProgress(self.missions, cfg.home, self.store)   # progress in OFFBOARD
+        self.vehicle.fs.use_wall_clock(time.monotonic, cfg.speed)   # stale setpoints: not a catch-up burst
         self.missions.on_set_current = self.vehicle.nav.on_mission_set_current
         try:
             self.telemetry = Telemetry(self.links, cfg.streams, self.sensor_rate, cfg.home)
@@ -297,7 +298,7 @@ class Sitl:
         out = v.output
         status = VehicleStatus(
             armed=v.armed, custom_mode=v.mode.custom_mode,
-            system_status=(mav.MAV_STATE_CRITICAL if v.failsafe is not None
+            system_status=(mav.MAV_STATE_EMERGENCY if v.fs.emergency else mav.MAV_STATE_CRITICAL if v.failsafe is not None
                            else mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY),
             landed_state=landed_state(v),
             healthy=v.healthy,
@@ -443,7 +444,7 @@ class Sitl:
             s = m.sigma
             self.ws = wire.wire_state(self.t_us, m.p, m.q, m.v, m.w, (s.position, s.attitude, s.velocity, s.rate),
                                       self.cfg.home)
-        out = self.vehicle.update(self.t_us, self.meas, self.sim.on_ground)
+        out = self.vehicle.update(self.t_us, self.meas, self.sim.on_ground, self.sim.crash)
         self._apply(out)
         self.progress.update(self.vehicle)
         self.flush_events()

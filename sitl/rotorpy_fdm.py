@@ -198,6 +198,15 @@ class RotorpyFDM:
     def on_ground(self) -> bool:
         return self.body.on_ground
 
+    @property
+    def contact(self) -> tuple[float, float, float] | None:
+        """The rigid body's last ground contact (the native ground model), for the crash verdict."""
+        return self.body.contact
+
+    @contact.setter
+    def contact(self, value) -> None:
+        self.body.contact = value
+
     def rates(self) -> tuple[float, float, float]:
         return self.body.rates()
 

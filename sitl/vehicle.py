@@ -20,6 +20,7 @@ from models.mission import Home
 from models.params import VehicleParams
 from models.px4 import HOLD, LAND, MISSION, OFFBOARD, RTL, TAKEOFF, Result, Severity
 
+from .failsafe import Failsafe, Failsafes
 from .land_detector import LandDetector
 from .link import RateSetpoint
 from .navigator import MissionRun, Navigator
@@ -46,13 +47,6 @@ class Event:
     text: str
 
 
-@dataclass
-class Failsafe:
-    action: int        # COM_OBL_RC_ACT value
-    due_us: int        # when the hold ends and the action runs
-    done: bool = False
-
-
 class Vehicle:
     """The commander: the mode, arming, failsafes and the output the simulator gets each tick."""
 
@@ -75,11 +69,12 @@ class Vehicle:
         self.setpoints_accepted = 0
         self.setpoints_rejected = 0
         self._last_reject_text_us = -10**12
-        self.failsafe: Failsafe | None = None
+        self.failsafe: Failsafe | None = None   # the active offboard-loss failsafe
         self.events: list[Event] = []
         self.nav = Navigator(self, store, missions, home)
         self.output = Output(False)
         self._dt = 0.0
+        self.fs = Failsafes(self)    # stale / lost setpoints, crash, termination (sitl.failsafe)
 
     # -- small helpers -------------------------------------------------------------------------
     def event(self, severity: int, text: str) -> None:
@@ -115,6 +110,8 @@ class Vehicle:
     def arm(self, force: bool = False) -> tuple[int, str]:
         if self.armed:
             return Result.ACCEPTED, "already armed"
+        if self.fs.emergency:
+            return self._deny_arm("crashed" if self.fs.crash is not None else "flight terminated")
         if not force:
             if not self.healthy:
                 return self._deny_arm("sensors unhealthy")
@@ -236,6 +233,7 @@ class Vehicle:
         """A valid SET_ATTITUDE_TARGET: proof of life in any mode, applied only in OFFBOARD."""
         self.setpoint = sp
         self.setpoint_t_us = self.t_us
+        self.fs.setpoint_arrived()
         self.setpoints_accepted += 1
 
     def setpoint_rejected(self, reason: str) -> None:
@@ -267,13 +265,16 @@ class Vehicle:
             self.event(Severity.INFO, f"Mode: {mode.name}")
 
     # -- the tick ------------------------------------------------------------------------------
-    def update(self, t_us: int, meas, on_ground: bool) -> Output:
+    def update(self, t_us: int, meas, on_ground: bool, crash=None) -> Output:
+        """One tick. ``crash``: the simulator's first crash (sitl.simulator.Impact) or None."""
         self._dt = min(max((t_us - self.t_us) / 1e6, 0.0), 0.05)
         self.t_us = t_us
         if meas is not None:
             self.meas = meas
+        if crash is not None:
+            self.fs.crashed(crash)
         self._update_landed(on_ground)
-        self._check_failsafes()
+        self.fs.check()
         self._auto_disarm()
         if not self.armed or self.meas is None:
             self.pc.reset()
@@ -292,37 +293,10 @@ class Vehicle:
 
     def _update_landed(self, on_ground: bool) -> None:
         change = self.land_detector.update(self.t_us, on_ground)
-        if change == "landed" and self.armed and self.took_off:
+        if change == "landed" and self.armed and self.took_off and self.fs.crash is None:
             self.event(Severity.INFO, "Landing detected")
         elif change == "airborne" and self.armed:
             self.took_off = True
-
-    def _check_failsafes(self) -> None:
-        if self.mode == OFFBOARD and not self.offboard_fresh():
-            if self.armed:
-                act = int(self._p("COM_OBL_RC_ACT"))
-                self.event(Severity.CRITICAL, "Failsafe: offboard signal lost, holding")
-                self.enter(HOLD, quiet=True)
-                self.failsafe = Failsafe(act, self.t_us + int(self._p("COM_FAIL_ACT_T") * 1e6))
-            else:
-                self.event(Severity.INFO, "Offboard signal lost while disarmed: HOLD")
-                self.enter(HOLD, quiet=True)
-        fs = self.failsafe
-        if fs is not None and not fs.done and self.t_us >= fs.due_us:
-            fs.done = True
-            self._failsafe_action(fs.action)
-
-    def _failsafe_action(self, action: int) -> None:
-        if action == 4:
-            self.event(Severity.CRITICAL, "Failsafe: landing")
-            self.enter(LAND, quiet=True)
-        elif action == 3:
-            self.event(Severity.CRITICAL, "Failsafe: returning to launch")
-            self.enter(RTL, quiet=True)
-        elif action in (6, 7):
-            self.event(Severity.CRITICAL, "Failsafe: " + ("terminating" if action == 6 else "disarming"))
-            self.disarm(force=True, why="failsafe")
-        # 0, 1, 2 (need sticks the SITL does not have) and 5: stay in hold
 
     def _auto_disarm(self) -> None:
         if not (self.armed and self.landed):
@@ -341,6 +315,8 @@ class Vehicle:
     def _control(self) -> tuple[float, tuple[float, float, float]]:
         m, pc = self.meas, self.pc
         if self.mode == OFFBOARD:
+            if self.fs.offboard_stale():
+                return pc.level_hold(m.q, m.v)
             sp = self.setpoint
             if sp.rates_flu is not None:
                 return sp.thrust_n, sp.rates_flu
