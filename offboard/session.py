@@ -158,10 +158,17 @@ class Session:
     def wait_vehicle(self, connect: str) -> None:
         """HEARTBEAT and the first tick, without acknowledging anything: the turn is then ours (a
         lockstep SITL stays frozen at its first sync instant and repeats its HEARTBEAT meanwhile)."""
-        end = time.monotonic() + self.s.heartbeat_timeout
+        timeout = self.s.heartbeat_timeout
+        t0 = time.monotonic()
+        end = t0 + timeout if timeout > 0 else math.inf
         st = self.link.status
         ticked = False
+        said = False
         while st.heartbeat_wall is None or not ticked:
+            if not said and time.monotonic() - t0 > 2.0:
+                said = True       # once, after 2 s: a vehicle started by hand may come much later
+                self.say(f"waiting for the vehicle's HEARTBEAT and telemetry on {connect}"
+                         + (f" (up to {timeout:g} s)" if timeout > 0 else " (Ctrl-C to stop)"))
             if not ticked and self.link.try_tick() is not None:
                 ticked = True
                 self.t = self.link.tick_us * 1e-6

@@ -30,7 +30,7 @@ class OffboardSettings:
     """[offboard] in the settings file: timeouts and the shape of the flight around the mission."""
 
     link_timeout: float = 0.5          # s without telemetry: link lost, setpoints stop
-    heartbeat_timeout: float = 30.0    # wall s to wait for the vehicle's first HEARTBEAT
+    heartbeat_timeout: float = 0.0     # wall s to wait for the vehicle's first HEARTBEAT; 0: for ever
     arm_timeout: float = 120.0         # wall s to wait for a ground station to arm (without --arm)
     command_timeout: float = 0.5       # simulated s per COMMAND_LONG attempt
     command_retries: int = 4
@@ -56,6 +56,8 @@ class OffboardSettings:
         s = cls(**{k: (int(v) if k in ints else float(v)) for k, v in d.items()})
         for f in fields(cls):
             v = getattr(s, f.name)
+            if f.name == "heartbeat_timeout" and v == 0:
+                continue                          # wait for the vehicle for ever (started by hand, later)
             if not (math.isfinite(v) and v > 0) and f.name not in ("prestream", "max_estimator_restarts"):
                 raise OffboardError(f"[offboard] {f.name} must be a finite positive number, got {v}")
         if s.max_estimator_restarts < 0:

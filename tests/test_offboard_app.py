@@ -119,7 +119,7 @@ def test_no_vehicle_is_a_clear_error_not_a_hang(tmp_path):
         port = s.getsockname()[1]
     settings = tmp_path / "s.toml"
     base = (DEFAULT_SETTINGS).read_text()
-    settings.write_text(base.replace("heartbeat_timeout = 30.0", "heartbeat_timeout = 1.0"))
+    settings.write_text(base.replace("heartbeat_timeout = 0.0 ", "heartbeat_timeout = 1.0 "))
     out = subprocess.run([sys.executable, "-m", "offboard", "--connect", f"udpin:127.0.0.1:{port}",
                           "--controller", "nominal", "--settings", str(settings), "--log", str(tmp_path / "f.npz")],
                          capture_output=True, text=True, timeout=60)
