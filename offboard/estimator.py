@@ -14,6 +14,14 @@ Three small filters, each matched to what is known about its part of the state:
   (the vehicle's rate loop).
 * attitude: propagated with the estimated rates and pulled towards the measured attitude with a
   fixed gain (a complementary filter), renormalised.
+* wind (``drag_model = "analytic"``): the drag law acts on the air-relative velocity v - w. The
+  horizontal wind w is estimated on a slower time scale than b: after every accepted packet the
+  share dt/wind_time_constant of b's horizontal part is moved into w through the drag law's
+  Jacobian K = dA/dw (b -= K dw), so the predicted acceleration is unchanged by the move. In a
+  constant wind b's horizontal part (= K (w_true - w)) decays and w converges to the wind; b keeps
+  what neither the drag law nor the wind explain (and the fast part of everything). Like PX4's
+  EKF2 drag fusion, an error of the drag law itself is read as wind: on a truth whose drag
+  differs from the parameter set's (rotorpy), w is an "effective" wind, not the air's.
 
 ``LatestMeasurement`` has the same interface without a filter (the newest measurement): the
 harness's default flights.
@@ -74,6 +82,9 @@ class EstimatorSettings:
     max_gap: float = 0.5                   # s, a gap longer than this restarts the filter
     drag_model: str = "analytic"           # "analytic": the parameter set's rotor-drag law in the
                                            # prediction (models.residual); "none": b takes it all
+    wind_time_constant: float = 3.0        # s: the horizontal part of b moves into the wind
+                                           # estimate with this time constant (0: no wind estimate)
+    max_wind: float = 20.0                 # m/s, bound of the horizontal wind estimate
 
     @classmethod
     def from_dict(cls, d: dict) -> "EstimatorSettings":
@@ -170,6 +181,9 @@ class StateEstimator(Estimator):
         self._kf_w: KalmanFilter | None = None
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
         self._cache: dict = {}
+        self._wind = np.zeros(3)            # world ENU m/s, horizontal (z stays 0)
+        self._wind_on = (self.s.wind_time_constant > 0 and residual is not None
+                         and hasattr(residual, "linear"))
 
     # ---------------------------------------------------------------------------------------
     def set_input(self, thrust_collective: float, body_rates, known: bool = True,
@@ -217,6 +231,7 @@ class StateEstimator(Estimator):
             return Outcome.OUTLIER
         self._rejections = 0
         self._correct(z, m)
+        self._wind_transfer(dt)
         self.stats.accepted += 1
         return Outcome.ACCEPTED
 
@@ -238,6 +253,24 @@ class StateEstimator(Estimator):
     def disturbance(self) -> np.ndarray:
         """The estimated world-frame acceleration disturbance b (m/s^2)."""
         return self._kf_pv.x[6:9, 0].copy()
+
+    @property
+    def wind(self) -> np.ndarray:
+        """The estimated wind, world ENU m/s (horizontal; zeros without a drag law)."""
+        return self._wind.copy()
+
+    def unmodelled_acceleration(self) -> np.ndarray:
+        """World-frame acceleration the nominal model (thrust along body z, gravity) misses, as the
+        filter sees it now: the drag law at the air-relative velocity v - w plus b (m/s^2).
+        The thrust error c is left out: it is mostly the motors' lag, which the MPC's own plan
+        makes; what persists of it is in b's slow part only through the drag law's residue."""
+        if self._t is None:
+            raise RuntimeError("estimator has no measurement yet: wait for telemetry before asking")
+        a = self._kf_pv.x[6:9, 0].copy()
+        if self.residual is not None and not self._on_ground:
+            q = self._q
+            a += quat.rotate(q, self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0] - self._wind)))
+        return a
 
     @property
     def covariance_pv(self) -> np.ndarray:
@@ -306,8 +339,8 @@ class StateEstimator(Estimator):
         if self._on_ground:
             return np.zeros(3)
         acc_b = np.array([0.0, 0.0, self._thrust_eff / self.params.mass])
-        if self.residual is not None:
-            acc_b = acc_b + self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0]))
+        if self.residual is not None:     # the drag law on the air-relative velocity
+            acc_b = acc_b + self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0] - self._wind))
         a = quat.rotate(q, acc_b)
         a[2] -= self.params.gravity
         # the disturbance b enters through F (v gets b dt); the commanded part through B
@@ -327,6 +360,29 @@ class StateEstimator(Estimator):
                            Q=np.eye(3) * self.s.rate_noise**2 * dt)
         w = self._kf_w.x[:, 0]
         self._q = quat.normalize(self._q + dt * quat.q_dot(self._q, w))
+
+    def _wind_transfer(self, dt: float) -> None:
+        """Move the share dt/tau of b's horizontal part into the wind estimate (see the module doc)."""
+        if not self._wind_on or self._on_ground:
+            return
+        R = quat.rot_matrix(self._q)
+        x = self._kf_pv.x[:, 0]
+        v_air_b = R.T @ (x[3:6] - self._wind)
+        # d(drag_world)/d(w) = R diag(lin + 2 quad |v_b|) R^T (the law's slope, world frame)
+        K = (R * (self.residual.linear + 2.0 * self.residual.quadratic * np.abs(v_air_b))) @ R.T
+        Khh = K[0:2, 0:2]
+        if np.linalg.eigvalsh(0.5 * (Khh + Khh.T)).min() < 0.02:
+            return                           # (almost) no horizontal drag: wind not observable
+        alpha = min(1.0, dt / self.s.wind_time_constant)
+        dw = np.zeros(3)
+        dw[0:2] = np.linalg.solve(Khh, alpha * x[6:8])
+        w_new = self._wind + dw
+        n = float(np.hypot(w_new[0], w_new[1]))
+        if n > self.s.max_wind:
+            w_new[0:2] *= self.s.max_wind / n
+        dw = w_new - self._wind
+        self._wind = w_new
+        self._kf_pv.x[6:9, 0] -= K @ dw      # the same acceleration, now explained by the wind
 
     def _gate(self, z: np.ndarray, q_meas: np.ndarray) -> bool:
         kf = self._kf_pv
