@@ -6,7 +6,8 @@ One object does what happens at 50 Hz, for the offboard process and the in-proce
 1. the state estimate at the tick's time (any estimator with ``update(odometry)``,
    ``estimate(t)``, ``set_input(thrust, rates, known, on_ground)``: offboard.estimator's
    ``build_estimator`` Kalman filter, or ``LatestMeasurement``, the newest measurement);
-2. the MPC step;
+2. the MPC step, given the estimator's wind and unmodelled acceleration (air-relative GP input,
+   offset-free correction: offboard.mpc);
 3. never a non-finite command: a failed or non-finite solve is replaced by the shifted last good
    solution for at most ``fallback_max`` s; after that :class:`HoldRequired` is raised and the
    caller asks the vehicle for HOLD (it has no setpoint to send this tick);
@@ -79,7 +80,8 @@ class Companion:
         """The command for simulated time t, t_ref into the reference. ``on_ground``: the vehicle
         rests on the ground (the estimator's input then accelerates nothing). Raises HoldRequired."""
         x = self.est.estimate(t)
-        cmd = self.mpc.step(x, t_ref)
+        wind, accel = self._disturbance()
+        cmd = self.mpc.step(x, t_ref, wind, accel)
         thrust, rates, fb = cmd.thrust_collective, cmd.body_rates, 0
         ok = cmd.ok and math.isfinite(thrust) and bool(np.all(np.isfinite(rates)))   # never send NaN
         if ok:
@@ -92,6 +94,14 @@ class Companion:
             thrust, rates, fb = self._fallback(t, t_ref, cmd.status if not cmd.ok else "non-finite command")
         self.est.set_input(thrust, rates, on_ground=on_ground)
         return Step(x, thrust, rates, ok, fb, cmd)
+
+    def _disturbance(self):
+        """The estimator's wind and unmodelled acceleration (offboard.estimator.StateEstimator),
+        or (None, None) for an estimator without them (LatestMeasurement): still air, no offset."""
+        est = self.est
+        if not hasattr(est, "unmodelled_acceleration"):
+            return None, None
+        return est.wind, est.unmodelled_acceleration()
 
     def _fallback(self, t: float, t_ref: float, why: str) -> tuple[float, np.ndarray, int]:
         """The shifted last good solution for at most fallback_max s, then HoldRequired."""

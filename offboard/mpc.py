@@ -17,6 +17,16 @@ The three controllers differ only in the per-node corrections d_k (body-frame ac
   1..N-1, at every RK4 stage (``gp_full_in_stages``; its own compiled QP data), node 0 at the
   measured state as a parameter.
 
+Wind and offset-free (``MPC.step(x, t, wind, accel)``, given by the companion from the filter):
+every residual is evaluated at the *air-relative* body velocity R(q)^T (v - wind): node 0 online,
+gp-full inside the horizon, the gp-ref table along v_ref - wind (the table is rebuilt when the
+wind estimate has moved more than ``wind_table_tolerance`` from the wind it was built with).
+``offset_free``: the part of the filter's unmodelled acceleration ``accel`` (world: its drag law
+at v - w plus its disturbance b) that the controller's own node-0 correction does not predict,
+e = accel - R(q_0) d_0, is held constant over the horizon (an OCP parameter). At node 0 the
+correction is then exactly the filter's, so the GP and b are never counted twice; for nominal
+d_0 = 0 and e is all of it.
+
 A failed QP, or a non-finite result, gives ``Command.ok = False`` with the reason in
 ``Command.status``; the caller decides the fallback. Nothing is hidden.
 """
@@ -64,6 +74,8 @@ class MPCSettings:
     gp_ref_deviation: float = 0.5
     rate_lead: float = 0.045           # s: the body rates sent are the prediction at t + rate_lead
     gp_full_in_stages: bool = True
+    offset_free: bool = False          # the filter's unexplained acceleration held over the horizon
+    wind_table_tolerance: float = 0.5  # m/s: gp-ref rebuilds its table when the wind moved this much
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
     qp_solver: str = "direct"          # "direct" (offboard.hpipm_direct) | "casadi" (the HPIPM conic)
@@ -107,6 +119,11 @@ class MPCSettings:
                            f"got {self.rate_lead}")
         if self.qp_solver not in ("direct", "casadi"):
             raise MPCError(f"{where}: qp_solver must be 'direct' or 'casadi', got {self.qp_solver!r}")
+        if not isinstance(self.offset_free, bool):
+            raise MPCError(f"{where}: offset_free must be true or false, got {self.offset_free!r}")
+        if not (self.wind_table_tolerance > 0 and math.isfinite(self.wind_table_tolerance)):
+            raise MPCError(f"{where}: wind_table_tolerance must be a positive number of m/s, "
+                           f"got {self.wind_table_tolerance!r}")
         if self.compile not in ("gcc", "vm"):
             raise MPCError(f"{where}: compile must be 'gcc' or 'vm', got {self.compile!r}")
 
@@ -123,6 +140,7 @@ class Command:
     solve_time: float                # s, the whole step: parameters, QP data, QP, unpacking
     d: np.ndarray                    # (N,3) the corrections used (body frame, m/s^2)
     d_source: str = "none"           # "none" | "reference" | "prediction" | "symbolic"
+    offset: np.ndarray | None = None # (3,) world m/s^2: the offset-free correction e used
 
 
 def _shift_matrix(N: int, s: float) -> np.ndarray:
@@ -142,6 +160,13 @@ def _rotate_inv_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     w, r = q[:, :1], q[:, 1:]
     c = np.cross(r, v)
     return v - 2.0 * w * c + 2.0 * np.cross(r, c)
+
+
+def _rotate_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R(q) v for rows of q (n,4) and v (n,3): v + 2w (r x v) + 2 r x (r x v)."""
+    w, r = q[:, :1], q[:, 1:]
+    c = np.cross(r, v)
+    return v + 2.0 * w * c + 2.0 * np.cross(r, c)
 
 
 class MPC:
@@ -177,6 +202,8 @@ class MPC:
         self._bind(H)
         self.reference: Reference | None = None
         self.d_table: np.ndarray | None = None
+        self.table_wind = np.zeros(3)      # the wind the gp-ref table was computed for
+        self.table_rebuilds = 0            # in-flight rebuilds for a changed wind estimate
         self.precompute_time = 0.0
         self.deviation_steps = 0
         self.steps = 0
@@ -234,6 +261,9 @@ class MPC:
             self._bind_conic()
         o_u = NX * (N + 1)
         o_d = o_u + NU * N
+        o_w = L.o_wind
+        self._p_wind = self.p[o_w:o_w + 3]      # the wind estimate (world), for every residual
+        self._p_e = self.p[o_w + 3:o_w + 6]     # the offset-free correction (world accel)
         # views of p and w written in place each step
         self._p_xr = self.p[:o_u].reshape(N + 1, NX)
         self._p_ur = self.p[o_u:o_d].reshape(N, NU)
@@ -249,6 +279,7 @@ class MPC:
         if self._node0 is not None:          # reads x_0 in the iterate, writes d_0 in p
             self._n0_buf, self._n0_run = self._node0.function.buffer()
             self._n0_buf.set_arg(0, memoryview(self._W[0, :NX]))
+            self._n0_buf.set_arg(1, memoryview(self._p_wind))
             self._n0_buf.set_res(0, memoryview(self._p_dr[0]))
 
     def _bind_conic(self) -> None:
@@ -277,16 +308,16 @@ class MPC:
         self._sv_run()
 
     # Before flight ------------------------------------------------------------------------
-    def prepare(self, reference: Reference) -> None:
-        """Take the reference; for gp-ref precompute the correction table along all of it."""
+    def prepare(self, reference: Reference, wind=None) -> None:
+        """Take the reference; for gp-ref precompute the correction table along all of it, at the
+        air-relative velocity v_ref - wind (``wind``: the estimate known before flight, default
+        still air; a later estimate further than wind_table_tolerance rebuilds the table)."""
         self.reference = reference
         if self.controller == "gp-ref":
             t0 = time.perf_counter()
-            self.d_table = self.residual.predict_batch(
-                _rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10]))
+            self.table_wind = np.zeros(3) if wind is None else np.asarray(wind, float).reshape(3).copy()
+            self.d_table = self._table_corrections(reference, self.table_wind)
             self.precompute_time = time.perf_counter() - t0
-            if not np.all(np.isfinite(self.d_table)):
-                raise MPCError("the residual model gave non-finite corrections along the reference")
         ref = reference
         d_tab = self.d_table if self.d_table is not None else np.zeros((ref.t.size, ND))
         self._table = np.hstack([ref.x_ref, ref.u_ref, d_tab])
@@ -301,14 +332,41 @@ class MPC:
 
     def reset(self) -> None:
         self._t_last = None
-        self.deviation_steps = self.steps = self.failures = 0
+        self.deviation_steps = self.steps = self.failures = self.table_rebuilds = 0
+
+    def _table_corrections(self, reference: Reference, wind: np.ndarray) -> np.ndarray:
+        d = self.residual.predict_batch(_rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind))
+        if not np.all(np.isfinite(d)):
+            raise MPCError("the residual model gave non-finite corrections along the reference")
+        return d
+
+    def _follow_wind(self, wind: np.ndarray) -> None:
+        """gp-ref: rebuild the table when the wind estimate left the table's wind by more than
+        wind_table_tolerance (one batched prediction, a few ms; counted in table_rebuilds)."""
+        dw = wind - self.table_wind
+        if dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2] <= self.settings.wind_table_tolerance ** 2:
+            return
+        self.table_wind = wind.copy()
+        self.d_table = self._table_corrections(self.reference, self.table_wind)
+        self._table[:, NX + NU:] = self.d_table
+        self.table_rebuilds += 1
 
     # The control step -----------------------------------------------------------------------
-    def step(self, x_est: np.ndarray, t: float) -> Command:
+    def step(self, x_est: np.ndarray, t: float, wind=None, accel=None) -> Command:
+        """One control step from the estimate x_est at reference time t. ``wind``: the estimated
+        wind (world m/s, default still air); ``accel``: the estimator's unmodelled world
+        acceleration (offboard.estimator.StateEstimator.unmodelled_acceleration), used when
+        ``offset_free`` is on (None: no correction)."""
         if self.reference is None:
             raise MPCError("call MPC.prepare(reference) before step()")
         t_start = time.perf_counter()
         N = self.N
+        if wind is None:
+            self._p_wind[:] = 0.0
+        else:
+            self._p_wind[:] = wind
+            if self.controller == "gp-ref":
+                self._follow_wind(self._p_wind)
         rows = self._sample(t)                   # (N+1, 20): x_ref | u_ref | d_ref at the nodes
         self._warm_start(t, rows)
         x0 = self._W[0, :NX]                     # the iterate's x_0 is the estimate (a view of w)
@@ -319,6 +377,7 @@ class MPC:
         self._p_xr[:] = rows[:, :NX]
         self._p_ur[:] = rows[:N, NX:NX + NU]
         source = self._corrections(x0, rows)
+        self._offset(x0, accel)
         status = "ok"
         try:
             self._solve()
@@ -343,7 +402,18 @@ class MPC:
             d[1:] = self._d_sym.reshape(N - 1, ND)
         self.steps += 1
         return Command(t=t, thrust_collective=thrust, body_rates=rates, rotor_thrusts=u0, ok=ok,
-                       status=status, solve_time=time.perf_counter() - t_start, d=d, d_source=source)
+                       status=status, solve_time=time.perf_counter() - t_start, d=d, d_source=source,
+                       offset=self._p_e.copy())
+
+    def _offset(self, x0: np.ndarray, accel) -> None:
+        """e = accel - R(q_0) d_0: what the estimator sees beyond the controller's own correction."""
+        if not self.settings.offset_free or accel is None:
+            self._p_e[:] = 0.0
+            return
+        e = np.asarray(accel, dtype=float)
+        if self.controller != "nominal":
+            e = e - _rotate_batch(x0[None, 3:7], self._p_dr[0][None])[0]
+        self._p_e[:] = e if np.all(np.isfinite(e)) else 0.0
 
     def _sample(self, t: float) -> np.ndarray:
         """Reference rows (x, u, d) at the node times t + k dt, linear on the uniform grid."""
@@ -395,7 +465,7 @@ class MPC:
         if self.controller == "nominal":
             return "none"
         N, d = self.N, self._p_dr
-        self._n0_run()                            # d[0] = residual(R(q_0)^T v_0)
+        self._n0_run()                            # d[0] = residual(R(q_0)^T (v_0 - wind))
         if self.controller == "gp-full":
             return "symbolic"                     # d_1.. are the residual inside the dynamics
         e0, e1, e2 = x0[0] - rows[0, 0], x0[1] - rows[0, 1], x0[2] - rows[0, 2]
@@ -403,7 +473,7 @@ class MPC:
             # off the reference: the table no longer describes where the vehicle will be
             self.deviation_steps += 1
             Xn = self._W[1:N, :NX]
-            d[1:] = self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10]))
+            d[1:] = self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10] - self._p_wind))
             return "prediction"
         d[1:] = rows[1:N, NX + NU:]
         return "reference"
@@ -415,10 +485,11 @@ class MPC:
 
 
 def _node0_function(residual):
-    """x_0 (13) -> d_0 (3): the residual at the body-frame velocity of the current state."""
+    """x_0 (13), wind (3) -> d_0 (3): the residual at the air-relative body velocity of the
+    current state."""
     import casadi as ca
-    x0 = ca.SX.sym("x0", NX)
-    return ca.Function("node0_residual", [x0], [residual_at(residual, x0)], ["x0"], ["d0"])
+    x0, wind = ca.SX.sym("x0", NX), ca.SX.sym("wind", 3)
+    return ca.Function("node0_residual", [x0, wind], [residual_at(residual, x0, wind)], ["x0", "wind"], ["d0"])
 
 
 def _renamed(f, name: str):

@@ -7,6 +7,11 @@ and gp-ref fill it; nominal with zeros) or, for gp-full, the residual model's sy
 at the predicted node state for k >= 1 (node 0 stays a parameter: the measured-state trigger of
 Torrente et al.).
 
+Two more parameters, the same for every node: the estimated wind w (world, m/s), so gp-full's
+residual is evaluated at the air-relative body velocity R(q)^T (v - w), and the offset-free
+correction e (world, m/s^2), a constant acceleration over the horizon, added to v_dot at every
+node as R(q_k)^T e in the body-frame correction (zero when offset-free is off).
+
 The cost is exactly quadratic, so the Gauss-Newton Hessian is the constant weight matrix and one
 RTI step is the QP in dw:  min 1/2 dw'H dw + g'dw  s.t.  A dw = -G(w),  lbx <= dw <= ubx,
 with g = H (w - w_ref), A = dG/dw, x_0 fixed (dw_x0 = 0, the iterate's x_0 is the measurement)
@@ -49,8 +54,13 @@ class OCPLayout:
 
     @property
     def np_(self) -> int:
-        # x_ref nodes 0..N, u_ref nodes 0..N-1, d nodes 0..N-1
-        return NX * (self.N + 1) + NU * self.N + ND * self.N
+        # x_ref nodes 0..N, u_ref nodes 0..N-1, d nodes 0..N-1, wind (3), offset e (3)
+        return NX * (self.N + 1) + NU * self.N + ND * self.N + 6
+
+    @property
+    def o_wind(self) -> int:
+        """Offset of the wind (3) in p; the offset-free correction e follows it."""
+        return NX * (self.N + 1) + (NU + ND) * self.N
 
     def x_idx(self) -> np.ndarray:
         """(N+1, 13) indices of the states in w."""
@@ -60,17 +70,23 @@ class OCPLayout:
         return np.array([[k * (NX + NU) + NX + i for i in range(NU)] for k in range(self.N)])
 
 
-def residual_at(residual, x):
-    """The residual model's correction at a state: d(R(q)^T v), body frame."""
-    return residual.casadi(quat.rotate_inv(x[3:7], x[7:10]))
+def residual_at(residual, x, wind=None):
+    """The residual model's correction at a state: d(R(q)^T (v - wind)), body frame (the
+    air-relative body velocity; ``wind`` None: still air)."""
+    v = x[7:10] if wind is None else x[7:10] - wind
+    return residual.casadi(quat.rotate_inv(x[3:7], v))
 
 
-def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None):
-    """One RK4 step of the nominal model with d = residual(R(q)^T v) re-evaluated at every stage:
-    the GP inside the dynamics, as Torrente et al.'s ERK integrator has it. ``d_x``: the
-    residual at x already built (the same expression, so it is evaluated once)."""
+def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None, wind=None, e=None):
+    """One RK4 step of the nominal model with d = residual(R(q)^T (v - wind)) re-evaluated at every
+    stage: the GP inside the dynamics, as Torrente et al.'s ERK integrator has it. ``d_x``: the
+    residual at x already built (the same expression, so it is evaluated once). ``e``: a world
+    acceleration added at every stage (the offset-free correction)."""
     def f(xs, d=None):
-        return model.f(xs, u, residual_at(residual, xs) if d is None else d)
+        d = residual_at(residual, xs, wind) if d is None else d
+        if e is not None:
+            d = d + quat.rotate_inv(xs[3:7], e)
+        return model.f(xs, u, d)
     k1 = f(x, d_x)
     k2 = f(x + 0.5 * dt * k1)
     k3 = f(x + 0.5 * dt * k2)
@@ -97,16 +113,18 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     xr = [p[k * NX:(k + 1) * NX] for k in range(N + 1)]
     ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
     ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
+    wind, e = p[L.o_wind:L.o_wind + 3], p[L.o_wind + 3:L.o_wind + 6]
     F = model.casadi_rk4(dt)
     gaps, d_nodes = [], []
     for k in range(N):
         if residual is not None and k >= 1:
-            d_nodes.append(residual_at(residual, xs[k]))
+            d_nodes.append(residual_at(residual, xs[k], wind))
             if residual_in_stages:
-                gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1]) - xs[k + 1])
+                gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1], wind, e)
+                            - xs[k + 1])
                 continue
         d = d_nodes[-1] if residual is not None and k >= 1 else ds[k]
-        gaps.append(F(xs[k], us[k], d) - xs[k + 1])
+        gaps.append(F(xs[k], us[k], d + quat.rotate_inv(xs[k][3:7], e)) - xs[k + 1])
     G = ca.vertcat(*gaps)
     wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
     hdiag = np.concatenate([np.concatenate([Q, R])] * N + [Q_T]).astype(float)
