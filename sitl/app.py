@@ -63,6 +63,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="measurement noise preset (the SIM_*_NOISE parameters change it at run time)")
     g.add_argument("--no-drag", action="store_true", help="switch off rotor and body drag")
     g.add_argument("--wind", metavar="E,N,U", default=None, help="constant wind, m/s, world ENU (default: none)")
+    g.add_argument("--gusts", type=float, default=0.0, metavar="SIGMA",
+                   help="Gauss-Markov gusts on top of --wind: standard deviation per axis, m/s (sitl/wind.py)")
     g.add_argument("--physics-rate", type=int, default=None, help="physics steps per second (default sitl/simulator.toml)")
     g.add_argument("--sensor-rate", type=int, default=None, help="measurements (and ODOMETRY) per second (default sitl/simulator.toml)")
     g.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (and wind): same seed, same flight")
@@ -202,9 +204,12 @@ class Sitl:
         except ParamsError as exc:
             raise SitlError(str(exc)) from exc
         wind = None
-        if args.wind:
+        if args.wind or args.gusts:
             from .wind import WindConfig
-            wind = WindConfig(mean=tuple(_floats(args.wind, 3, "--wind")))
+            if not (math.isfinite(args.gusts) and args.gusts >= 0):
+                raise SitlError(f"--gusts must be a standard deviation >= 0 in m/s, got {args.gusts}")
+            wind = WindConfig(mean=tuple(_floats(args.wind, 3, "--wind")) if args.wind else (0.0, 0.0, 0.0),
+                              gust_sigma=(args.gusts,) * 3)
         try:
             self.sim = Simulator(params, fdm=args.fdm, physics_rate=args.physics_rate, sensor_rate=args.sensor_rate,
                                  noise=args.noise, drag=not args.no_drag, wind=wind, seed=args.seed)

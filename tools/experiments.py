@@ -74,6 +74,8 @@ class FlightSpec:
     model: str | None = None        # GP model file; None: the backend's default model
     params: str = "hummingbird"     # vehicle parameter set (name or TOML path)
     fdm: str = "native"             # the truth's flight dynamics (sitl.simulator.FDMS), in every backend
+    wind: tuple[float, float, float] | None = None   # the truth's mean wind, m/s world ENU (None: calm)
+    gusts: float = 0.0              # Gauss-Markov gusts on top, standard deviation per axis, m/s
     backend: str = "processes"
     keep_trace: bool = False        # return the time series (t, p, p_ref, v) in the result
     options: tuple[tuple[str, Any], ...] = ()   # extra backend keywords, as sorted pairs
@@ -89,13 +91,32 @@ class FlightSpec:
             raise ExperimentError(f"unknown backend {self.backend!r}: use one of {tuple(BACKENDS)}")
         if not self.max_speed > 0:
             raise ExperimentError(f"max_speed must be > 0 m/s, got {self.max_speed}")
+        if self.wind is not None:
+            w = tuple(float(v) for v in self.wind)
+            if len(w) != 3 or not all(math.isfinite(v) for v in w):
+                raise ExperimentError(f"wind must be three finite numbers E,N,U in m/s, got {self.wind!r}")
+            object.__setattr__(self, "wind", w)
+        if not (math.isfinite(self.gusts) and self.gusts >= 0):
+            raise ExperimentError(f"gusts must be a standard deviation >= 0 m/s, got {self.gusts!r}")
+
+    @property
+    def windy(self) -> bool:
+        return bool(self.gusts) or (self.wind is not None and any(self.wind))
+
+    def wind_config(self):
+        """The truth's sitl.wind.WindConfig, or None in calm air."""
+        if not self.windy:
+            return None
+        from sitl.wind import WindConfig  # noqa: PLC0415
+        return WindConfig(mean=self.wind or (0.0, 0.0, 0.0), gust_sigma=(self.gusts,) * 3)
 
     @property
     def option_dict(self) -> dict[str, Any]:
         return dict(self.options)
 
     def label(self) -> str:
-        return f"{self.controller} v={self.max_speed:g} noise={self.noise} seed={self.seed}"
+        wind = f" wind={','.join(f'{v:g}' for v in self.wind or (0, 0, 0))}+{self.gusts:g}" if self.windy else ""
+        return f"{self.controller} v={self.max_speed:g} noise={self.noise} seed={self.seed}{wind}"
 
 
 def make_options(**kwargs: Any) -> tuple[tuple[str, Any], ...]:
@@ -199,7 +220,9 @@ TRAJECTORY_OPTIONS = ("radius", "altitude", "accel", "laps_at_peak", "pad")
 
 def fly_harness(spec: FlightSpec) -> FlightResult:
     """One flight through the in-process harness (tools.harness): the SITL physics and the MPC in
-    one loop, no MAVLink, the MPC fed the newest raw measurement (no Kalman filter)."""
+    one loop, no MAVLink. In calm air the MPC is fed the newest raw measurement (no Kalman
+    filter); in wind (spec.wind / gusts) the offboard Kalman filter (build_estimator), because
+    the wind estimate and the offset-free correction come from it (result extra "estimator")."""
     from models.dynamics import NominalModel  # noqa: PLC0415
     from models.params import load_params  # noqa: PLC0415
     from offboard.mpc import MPC  # noqa: PLC0415
@@ -213,9 +236,16 @@ def fly_harness(spec: FlightSpec) -> FlightResult:
     residual, _ = load_residual(spec.controller, spec.model, params)
     mpc = MPC(NominalModel(params), settings=opts.get("settings"), controller=spec.controller, residual=residual)
     ref = lemniscate(params, spec.max_speed, **{k: opts[k] for k in TRAJECTORY_OPTIONS if k in opts})
-    r = fly(mpc, ref, Simulator(params, fdm=spec.fdm, noise=spec.noise, seed=spec.seed))
+    estimator = None
+    if spec.windy:
+        from offboard.estimator import build_estimator  # noqa: PLC0415
+        from offboard.settings import read_settings  # noqa: PLC0415
+        estimator = build_estimator(params, read_settings(opts.get("settings"))[1])
+    sim = Simulator(params, fdm=spec.fdm, noise=spec.noise, seed=spec.seed, wind=spec.wind_config())
+    r = fly(mpc, ref, sim, estimator=estimator)
     return result_from_arrays(spec, r.t, r.x_true[:, 0:3], r.x_ref[:, 0:3], r.x_true[:, 7:10], r.solve_time,
-                              solver_failures=r.failures, deviation_steps=int(r.deviation_steps), route=r.route)
+                              solver_failures=r.failures, deviation_steps=int(r.deviation_steps), route=r.route,
+                              estimator="kalman" if estimator is not None else "raw")
 
 
 def fly_processes(spec: FlightSpec) -> FlightResult:
@@ -225,6 +255,7 @@ def fly_processes(spec: FlightSpec) -> FlightResult:
     with tempfile.TemporaryDirectory(prefix="quadgp-fly-") as tmp:
         setup = FlightSetup(out=Path(tmp), max_speed=spec.max_speed, controller=spec.controller, model=spec.model,
                             params=spec.params, fdm=spec.fdm, noise=spec.noise, seed=spec.seed,
+                            wind=spec.wind if spec.windy else None, gusts=spec.gusts,
                             settings=spec.option_dict.get("settings"))
         ev, summary = fly_evaluated(setup)
     return result_from_arrays(spec, ev.t, ev.p, ev.p_ref, ev.v, ev.solve_times, solver_failures=ev.solver_failures,

@@ -26,7 +26,7 @@ from pathlib import Path
 from offboard.settings import ControllerChoice, OffboardError, choose_controller, load_residual
 from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS, default_params
 from tools.evaluation import EvaluatedFlight, EvaluationError, evaluate_flight
-from tools.processes import FlightPaths, PairSetup, ProcessError, ProcessPair
+from tools.processes import FlightPaths, PairSetup, ProcessError, ProcessPair, parse_gusts, parse_wind
 
 DESCRIPTION = ("Fly one mission through real SITL and offboard processes (lockstep): default the paper's "
                "lemniscate at --max-speed; print RMS/mean error against the SITL's ground truth, peak speed, "
@@ -155,6 +155,10 @@ def configure(p) -> None:
                    help="the SITL's flight dynamics (rotorpy needs pip install -e '.[rotorpy]')")
     p.add_argument("--noise", choices=("paper", "off"), default="paper", help="SITL measurement noise")
     p.add_argument("--seed", type=int, default=0, help="seed of the SITL noise (and of --drop-telemetry)")
+    p.add_argument("--wind", type=parse_wind, default=None, metavar="E,N,U",
+                   help="the SITL's mean wind, m/s world ENU, e.g. 3,0,0 (default calm)")
+    p.add_argument("--gusts", type=parse_gusts, default=0.0, metavar="SIGMA",
+                   help="Gauss-Markov gusts on top of --wind, standard deviation per axis, m/s (1 s correlation)")
     p.add_argument("--real-time", action="store_true", help="run the SITL in real time instead of lockstep")
     p.add_argument("--drop-telemetry", type=float, default=0.0, metavar="P",
                    help="TEST ONLY: the offboard process drops this share of ODOMETRY packets")
@@ -176,7 +180,7 @@ def run(args) -> int:
                         controller=args.controller, model=args.model, settings=args.settings,
                         params=args.params or default_params(args.fdm), fdm=args.fdm, noise=args.noise,
                         seed=args.seed, lockstep=not args.real_time, drop_telemetry=args.drop_telemetry,
-                        sitl_args=list(args.sitl_arg), timeout=args.timeout,
+                        wind=args.wind, gusts=args.gusts, sitl_args=list(args.sitl_arg), timeout=args.timeout,
                         offboard_args=["--allow-model-mismatch"] if args.allow_model_mismatch else [])
     try:
         summary = fly(setup, plot=None if args.no_plot else args.plot)

@@ -64,6 +64,28 @@ def flags(**options) -> list[str]:
     return out
 
 
+def parse_wind(text: str) -> tuple[float, float, float]:
+    """``E,N,U`` (m/s, world ENU) as a wind vector; a ValueError that says the format otherwise."""
+    try:
+        vals = tuple(float(v) for v in str(text).split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or not all(abs(v) < 1e3 for v in vals):   # also refuses nan and inf
+        raise ValueError(f"wind must be E,N,U in m/s (three finite numbers, e.g. 3,0,0), got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def parse_gusts(text: str) -> float:
+    """A gust standard deviation in m/s (>= 0)."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 <= v < 1e3:
+        raise ValueError(f"gusts must be a standard deviation >= 0 in m/s (e.g. 1), got {text!r}")
+    return v
+
+
 def sitl_command(offboard_port: int | None = None, gcs_port: int | None = None, **options) -> list[str]:
     """``python -m sitl`` sending to the offboard and ground-station ports on 127.0.0.1."""
     cmd = [sys.executable, "-m", "sitl"]
@@ -121,6 +143,8 @@ class PairSetup:
     lockstep: bool = True
     arm: bool = True                     # False: the offboard process waits for a ground station to arm
     drop_telemetry: float = 0.0
+    wind: tuple[float, float, float] | None = None   # SITL mean wind, m/s world ENU (None: calm)
+    gusts: float = 0.0                   # SITL gust standard deviation per axis, m/s (Gauss-Markov)
     sitl_args: list[str] = field(default_factory=list)
     offboard_args: list[str] = field(default_factory=list)
     offboard_port: int | None = None     # None: a free port
@@ -167,7 +191,9 @@ class ProcessPair:
             params=s.params, log=p.log, tlog=p.tlog, seed=s.seed, arm=s.arm, model=s.model, settings=s.settings,
             drop_telemetry=s.drop_telemetry or None) + list(s.offboard_args)
         sitl = sitl_command(offboard_port, gcs_port, vehicle=s.params, fdm=s.fdm, noise=s.noise, seed=s.seed,
-                            truth_log=p.truth, lockstep=s.lockstep) + list(s.sitl_args)
+                            truth_log=p.truth, lockstep=s.lockstep,
+                            wind=",".join(f"{v:g}" for v in s.wind) if s.wind else None,
+                            gusts=s.gusts or None) + list(s.sitl_args)
         return off, sitl
 
     def start(self) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 
 from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS, default_params
 from tools import experiments as ex
+from tools.processes import parse_gusts, parse_wind
 from tools.report import json_default
 
 DESCRIPTION = ("Reproduce Table I of Choo & Kayacan: fly the lemniscate to --max-speed with the "
@@ -41,6 +42,10 @@ def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) ->
                         f"({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
     g.add_argument("--fdm", choices=FDMS, default="native",
                    help="the truth's flight dynamics, in both backends (rotorpy needs pip install -e '.[rotorpy]')")
+    g.add_argument("--wind", type=parse_wind, default=None, metavar="E,N,U",
+                   help="the truth's mean wind, m/s world ENU, e.g. 3,0,0 (default calm), in both backends")
+    g.add_argument("--gusts", type=parse_gusts, default=0.0, metavar="SIGMA",
+                   help="Gauss-Markov gusts on top of --wind, standard deviation per axis, m/s")
     g.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1)")
     g.add_argument("--seed-base", type=int, default=0, help="first seed")
     g.add_argument("--controllers", default=",".join(ex.CONTROLLERS),
@@ -82,6 +87,7 @@ def build_specs(args: argparse.Namespace, speeds: Sequence[float], noises: Seque
     for noise in noises:
         specs += ex.specs_grid(controllers, speeds, [noise], seeds, model=model_for(args, noise),
                                params=args.params or default_params(args.fdm), fdm=args.fdm,
+                               wind=getattr(args, "wind", None), gusts=getattr(args, "gusts", 0.0),
                                backend=args.backend, options=options)
     return specs
 
@@ -91,9 +97,11 @@ def truth_note(results: Sequence[ex.FlightResult]) -> str:
     flew another flight dynamics than the native one (or another parameter set), else ''."""
     fdms = sorted({r.spec.fdm for r in results})
     params = sorted({r.spec.params for r in results})
+    winds = sorted({r.spec.label().split(" wind=")[1] for r in results if r.spec.windy})
+    wind = f"; wind (E,N,U + gust sigma, m/s) {', '.join(f'`{w}`' for w in winds)}" if winds else ""
     if fdms == ["native"] and params == ["hummingbird"]:
-        return ""
-    return f"; truth {', '.join(f'`{f}`' for f in fdms)}, parameters {', '.join(f'`{p}`' for p in params)}"
+        return wind
+    return f"; truth {', '.join(f'`{f}`' for f in fdms)}, parameters {', '.join(f'`{p}`' for p in params)}{wind}"
 
 
 def settings_note(results: Sequence[ex.FlightResult]) -> str:
