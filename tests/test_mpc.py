@@ -237,3 +237,59 @@ def test_direct_and_conic_hpipm_routes_agree():
         assert a.rotor_thrusts == pytest.approx(b.rotor_thrusts, abs=1e-2)
         assert np.abs(conic.dw - direct.dw).max() < 1e-2 * max(1.0, np.abs(conic.dw).max())
     assert 0 < direct.qp_iterations < 50
+
+
+# --- wind and the offset-free correction (#14 item 6) ----------------------------------------
+
+def test_offset_free_holds_the_unexplained_acceleration_over_the_horizon():
+    """A constant world acceleration e given as ``accel`` moves the plan as a disturbance would:
+    the hover thrust tilts against it; off (the default), it is ignored; gp controllers get only
+    what their own node-0 correction does not predict (never GP + b twice)."""
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    x = ref.x_ref[0].copy()
+    accel = np.array([0.8, 0.0, 0.0])
+    for bad in ("yes", 1):
+        with pytest.raises(MPCError, match="offset_free"):
+            MPCSettings.load(offset_free=bad)
+    off = MPC(MODEL, controller="nominal")
+    off.prepare(ref)
+    c_off = off.step(x, 0.0, accel=accel)
+    assert not MPCSettings.load().offset_free and np.all(c_off.offset == 0.0)
+    on = MPC(MODEL, settings=MPCSettings.load(offset_free=True), controller="nominal")
+    on.prepare(ref)
+    c_on = on.step(x, 0.0, accel=accel)
+    assert c_on.offset == pytest.approx(accel)
+    xs, _ = on.predicted()
+    assert xs[-1, 0] < xs[0, 0] + 0.2          # it holds position against the push ...
+    assert c_on.body_rates[1] < -0.05          # ... by tilting its thrust towards -x (nose up: a negative rate about FLU y)
+    res = AnalyticDragResidual(P)
+    gp = MPC(MODEL, settings=MPCSettings.load(offset_free=True), controller="gp-ref", residual=res)
+    gp.prepare(ref)
+    x_move = x.copy()
+    x_move[7] = 2.0                            # moving at 2 m/s: the residual predicts -0.41 m/s^2 along x
+    c = gp.step(x_move, 0.0, accel=accel)
+    d0 = res.predict(x_move[7:10])
+    assert c.d[0] == pytest.approx(d0, abs=1e-9)
+    assert c.offset == pytest.approx(accel - d0, abs=1e-9)    # node 0 total = the filter's accel
+
+
+def test_residuals_take_the_air_relative_velocity():
+    """Node 0, gp-full's in-horizon residual and the gp-ref table see R^T (v - wind)."""
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    res = AnalyticDragResidual(P)
+    x = ref.x_ref[0].copy()
+    wind = np.array([3.0, -1.0, 0.0])
+    for controller in ("gp-ref", "gp-full"):
+        m = MPC(MODEL, controller=controller, residual=res)
+        m.prepare(ref)
+        c = m.step(x, 0.0, wind=wind)
+        assert c.d[0] == pytest.approx(res.predict(-wind), abs=1e-9)
+        assert c.d[1, 0] > 0.4                    # the in-horizon corrections feel the wind too
+    gr = MPC(MODEL, controller="gp-ref", residual=res)
+    gr.prepare(ref, wind=wind)                    # a wind known before flight: the table has it
+    assert gr.d_table[0] == pytest.approx(res.predict(-wind), abs=1e-9)
+    gr.step(x, 0.0, wind=wind + [0.3, 0.0, 0.0])  # within the tolerance: the same table
+    assert gr.table_rebuilds == 0
+    gr.step(x, 0.02, wind=wind + [1.0, 0.0, 0.0])  # further: rebuilt once for the new wind
+    assert gr.table_rebuilds == 1 and gr.table_wind == pytest.approx(wind + [1.0, 0.0, 0.0])
+    assert gr.d_table[0] == pytest.approx(res.predict(-(wind + [1.0, 0.0, 0.0])), abs=1e-9)
