@@ -316,7 +316,7 @@ class MPC:
         if self.controller == "gp-ref":
             t0 = time.perf_counter()
             self.table_wind = np.zeros(3) if wind is None else np.asarray(wind, float).reshape(3).copy()
-            self.d_table = self._table_corrections(reference, self.table_wind)
+            self.d_table = _table_corrections(self.residual, reference, self.table_wind)
             self.precompute_time = time.perf_counter() - t0
         ref = reference
         d_tab = self.d_table if self.d_table is not None else np.zeros((ref.t.size, ND))
@@ -334,12 +334,6 @@ class MPC:
         self._t_last = None
         self.deviation_steps = self.steps = self.failures = self.table_rebuilds = 0
 
-    def _table_corrections(self, reference: Reference, wind: np.ndarray) -> np.ndarray:
-        d = self.residual.predict_batch(_rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind))
-        if not np.all(np.isfinite(d)):
-            raise MPCError("the residual model gave non-finite corrections along the reference")
-        return d
-
     def _follow_wind(self, wind: np.ndarray) -> None:
         """gp-ref: rebuild the table when the wind estimate left the table's wind by more than
         wind_table_tolerance (one batched prediction, a few ms; counted in table_rebuilds)."""
@@ -347,7 +341,7 @@ class MPC:
         if dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2] <= self.settings.wind_table_tolerance ** 2:
             return
         self.table_wind = wind.copy()
-        self.d_table = self._table_corrections(self.reference, self.table_wind)
+        self.d_table = _table_corrections(self.residual, self.reference, self.table_wind)
         self._table[:, NX + NU:] = self.d_table
         self.table_rebuilds += 1
 
@@ -377,7 +371,7 @@ class MPC:
         self._p_xr[:] = rows[:, :NX]
         self._p_ur[:] = rows[:N, NX:NX + NU]
         source = self._corrections(x0, rows)
-        self._offset(x0, accel)
+        _offset(self._p_e, x0, self._p_dr[0], accel, self.settings.offset_free, self.controller != "nominal")
         status = "ok"
         try:
             self._solve()
@@ -405,15 +399,6 @@ class MPC:
                        status=status, solve_time=time.perf_counter() - t_start, d=d, d_source=source,
                        offset=self._p_e.copy())
 
-    def _offset(self, x0: np.ndarray, accel) -> None:
-        """e = accel - R(q_0) d_0: what the estimator sees beyond the controller's own correction."""
-        if not self.settings.offset_free or accel is None:
-            self._p_e[:] = 0.0
-            return
-        e = np.asarray(accel, dtype=float)
-        if self.controller != "nominal":
-            e = e - _rotate_batch(x0[None, 3:7], self._p_dr[0][None])[0]
-        self._p_e[:] = e if np.all(np.isfinite(e)) else 0.0
 
     def _sample(self, t: float) -> np.ndarray:
         """Reference rows (x, u, d) at the node times t + k dt, linear on the uniform grid."""
@@ -482,6 +467,26 @@ class MPC:
     def predicted(self) -> tuple[np.ndarray, np.ndarray]:
         """The current solution: states (N+1,13) and rotor thrusts (N,4)."""
         return np.vstack([self._W[:, :NX], self._XN[None]]), self._W[:, NX:].copy()
+
+
+def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, has_d0: bool) -> None:
+    """out = e = accel - R(q_0) d_0: what the estimator sees beyond the controller's own node-0
+    correction (zero when offset-free is off, no accel is given, or it is not finite)."""
+    if not on or accel is None:
+        out[:] = 0.0
+        return
+    e = np.asarray(accel, dtype=float)
+    if has_d0:
+        e = e - _rotate_batch(x0[None, 3:7], d0[None])[0]
+    out[:] = e if np.all(np.isfinite(e)) else 0.0
+
+
+def _table_corrections(residual, reference: Reference, wind: np.ndarray) -> np.ndarray:
+    """gp-ref's table: the residual along the reference at the air-relative v_ref - wind."""
+    d = residual.predict_batch(_rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind))
+    if not np.all(np.isfinite(d)):
+        raise MPCError("the residual model gave non-finite corrections along the reference")
+    return d
 
 
 def _node0_function(residual):

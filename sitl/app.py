@@ -53,6 +53,17 @@ class SitlError(Exception):
 
 
 # -- options ----------------------------------------------------------------------------------
+def _wind_config(args):
+    """--wind and --gusts as a sitl.wind.WindConfig (None: calm air)."""
+    if not (args.wind or args.gusts):
+        return None
+    from .wind import WindConfig
+    if not (math.isfinite(args.gusts) and args.gusts >= 0):
+        raise SitlError(f"--gusts must be a standard deviation >= 0 in m/s, got {args.gusts}")
+    return WindConfig(mean=tuple(_floats(args.wind, 3, "--wind")) if args.wind else (0.0, 0.0, 0.0),
+                      gust_sigma=(args.gusts,) * 3)
+
+
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--settings", default=str(SETTINGS_FILE), help="TOML file with the defaults below (links, home, clock, streams)")
     g = p.add_argument_group("vehicle")
@@ -203,13 +214,7 @@ class Sitl:
             params = load_params(args.vehicle)
         except ParamsError as exc:
             raise SitlError(str(exc)) from exc
-        wind = None
-        if args.wind or args.gusts:
-            from .wind import WindConfig
-            if not (math.isfinite(args.gusts) and args.gusts >= 0):
-                raise SitlError(f"--gusts must be a standard deviation >= 0 in m/s, got {args.gusts}")
-            wind = WindConfig(mean=tuple(_floats(args.wind, 3, "--wind")) if args.wind else (0.0, 0.0, 0.0),
-                              gust_sigma=(args.gusts,) * 3)
+        wind = _wind_config(args)
         try:
             self.sim = Simulator(params, fdm=args.fdm, physics_rate=args.physics_rate, sensor_rate=args.sensor_rate,
                                  noise=args.noise, drag=not args.no_drag, wind=wind, seed=args.seed)

@@ -167,7 +167,7 @@ class _MPC:
         self.X[:, 10] = np.arange(11)               # rates at node j: (j, 0, 0)
         self.U = np.tile(np.arange(1.0, 11.0)[:, None], (1, 4))   # thrust at node i: 4 (i + 1)
 
-    def step(self, x, t):
+    def step(self, x, t, wind=None, accel=None):
         from offboard.mpc import Command
         k, self.k = self.k, self.k + 1
         bad = k >= self.fail_from and (self.recover_at is None or k < self.recover_at)
