@@ -90,3 +90,57 @@ def test_wind_estimate_off_leaves_it_to_b():
     assert est.disturbance[0] > 0.3                     # ~0.2 1/s x 3 m/s downwind
     with pytest.raises(ValueError, match="finite"):
         EstimatorSettings.from_dict({"max_wind": math.inf})
+
+
+# --- wind through the experiment layer and the command lines -----------------------------------
+
+def test_wind_options_reach_the_sitl_and_are_checked(tmp_path):
+    from tools import experiments as ex
+    from tools.processes import PairSetup, ProcessPair, parse_gusts, parse_wind
+    assert parse_wind("3,0,-0.5") == (3.0, 0.0, -0.5)
+    for bad in ("3,0", "a,b,c", "nan,0,0", "inf,0,0"):
+        with pytest.raises(ValueError, match="E,N,U"):
+            parse_wind(bad)
+    with pytest.raises(ValueError, match=">= 0"):
+        parse_gusts("-1")
+    _, sitl = ProcessPair(PairSetup(out=tmp_path, wind=(3.0, 0.0, 0.0), gusts=1.0)).commands(14540, 14550)
+    assert "--wind=3,0,0" in sitl and "--gusts=1.0" in sitl
+    _, calm = ProcessPair(PairSetup(out=tmp_path)).commands(14540, 14550)
+    assert not any(a.startswith(("--wind", "--gusts")) for a in calm)
+    spec = ex.FlightSpec("nominal", 4.0, wind=[3, 0, 0], gusts=1.0)
+    assert spec.wind == (3.0, 0.0, 0.0) and spec.windy and "wind=3,0,0+1" in spec.label()
+    assert spec.wind_config().gust_sigma == (1.0, 1.0, 1.0)
+    assert ex.FlightSpec("nominal", 4.0).wind_config() is None
+    with pytest.raises(ex.ExperimentError, match="wind"):
+        ex.FlightSpec("nominal", 4.0, wind=(3.0, 0.0))
+    with pytest.raises(ex.ExperimentError, match="gusts"):
+        ex.FlightSpec("nominal", 4.0, gusts=-1.0)
+
+
+def test_sitl_takes_gusts():
+    import argparse
+    from sitl.app import _wind_config, SitlError
+    ns = argparse.Namespace(wind="2,0,0", gusts=0.5)
+    w = _wind_config(ns)
+    assert w.mean == (2.0, 0.0, 0.0) and w.gust_sigma == (0.5, 0.5, 0.5)
+    assert _wind_config(argparse.Namespace(wind=None, gusts=0.0)) is None
+    with pytest.raises(SitlError, match="gusts"):
+        _wind_config(argparse.Namespace(wind=None, gusts=float("nan")))
+
+
+def test_offset_free_holds_nominal_in_wind_in_the_harness(tmp_path):
+    """The harness backend in a 3 m/s wind flies the Kalman filter; nominal with offset_free on
+    must beat it off by a wide margin (processes, 8 m/s: 124 -> 31 mm, docs/mpc.md)."""
+    from pathlib import Path
+    from tools import experiments as ex
+    default = Path(__file__).resolve().parents[1] / "offboard" / "settings" / "default.toml"
+    on = tmp_path / "of.toml"
+    on.write_text(default.read_text().replace("offset_free = false", "offset_free = true"))
+    res = {}
+    for name, settings in (("off", None), ("on", str(on))):
+        spec = ex.FlightSpec("nominal", 5.0, noise="paper", wind=(3.0, 0.0, 0.0), backend="harness",
+                             options=ex.make_options(settings=settings))
+        res[name] = ex.fly_harness(spec)
+        assert res[name].ok and res[name].extra["estimator"] == "kalman"
+    print({k: round(r.rms_error * 1e3, 1) for k, r in res.items()})
+    assert res["on"].rms_error < 0.6 * res["off"].rms_error
