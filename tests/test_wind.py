@@ -144,3 +144,18 @@ def test_offset_free_holds_nominal_in_wind_in_the_harness(tmp_path):
         assert res[name].ok and res[name].extra["estimator"] == "kalman"
     print({k: round(r.rms_error * 1e3, 1) for k, r in res.items()})
     assert res["on"].rms_error < 0.6 * res["off"].rms_error
+
+
+@pytest.mark.parametrize("command", ["table", "sweep"])
+def test_table_and_sweep_take_wind(command):
+    import argparse
+    import importlib
+    mod = importlib.import_module(f"tools.{command}_cmd")
+    from tools.table_cmd import build_specs
+    p = argparse.ArgumentParser()
+    mod.configure(p)
+    args = p.parse_args(["--wind", "3,0,0", "--gusts", "1", "--seeds", "1", "--controllers", "nominal"])
+    specs = build_specs(args, [8.0], ["paper"])
+    assert specs and all(s.wind == (3.0, 0.0, 0.0) and s.gusts == 1.0 for s in specs)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--wind", "3,0"])
