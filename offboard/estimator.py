@@ -261,12 +261,14 @@ class StateEstimator(Estimator):
 
     def unmodelled_acceleration(self) -> np.ndarray:
         """World-frame acceleration the nominal model (thrust along body z, gravity) misses, as the
-        filter sees it now: the drag law at the air-relative velocity v - w plus b (m/s^2).
-        The thrust error c is left out: it is mostly the motors' lag, which the MPC's own plan
-        makes; what persists of it is in b's slow part only through the drag law's residue."""
+        filter sees it now: the drag law at the air-relative velocity v - w, plus b, plus the
+        thrust error c along body z (m/s^2). With c: in the harness, 8 m/s gp-ref offset-free,
+        3 m/s wind + 1 m/s gusts 28.6 -> 26.8 mm, calm 16.6 -> 16.7 mm (vertical gusts change
+        the thrust the rotors give, which the filter puts in c)."""
         if self._t is None:
             raise RuntimeError("estimator has no measurement yet: wait for telemetry before asking")
-        a = self._kf_pv.x[6:9, 0].copy()
+        x = self._kf_pv.x[:, 0]
+        a = x[6:9] + x[9] * quat.rot_matrix(self._q)[:, 2]
         if self.residual is not None and not self._on_ground:
             q = self._q
             a += quat.rotate(q, self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0] - self._wind)))
