@@ -65,6 +65,11 @@ class CommandHandler:
         }
         self.followups: list[Callable[[], None]] = []
 
+    @property
+    def commands(self) -> tuple[int, ...]:
+        """The MAV_CMD numbers this vehicle handles (every other command is acked UNSUPPORTED)."""
+        return tuple(self._table)
+
     def for_me(self, msg) -> bool:
         return msg.target_system in (self.sysid, 0) and msg.target_component in (self.compid, 0)
 

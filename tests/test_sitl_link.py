@@ -7,6 +7,7 @@ changes how long the test takes, not what it measures.
 from __future__ import annotations
 
 import math
+import re
 import os
 import signal
 import struct
@@ -398,3 +399,45 @@ def test_with_signing_an_unsigned_heartbeat_does_not_win_a_link():
         plain[0].close()
         signed[0].close()
         ep.close()
+
+
+def test_every_handled_command_in_every_frame_gets_one_ack(tmp_path):
+    """No handler may die silently (issue #13: COMMAND_INT DO_REPOSITION in a local frame raised an
+    AttributeError and got no ACK): every command the vehicle handles, plus an unknown one, as
+    COMMAND_LONG with zeros and with NaNs, and as COMMAND_INT in every frame a client may use,
+    gets exactly one COMMAND_ACK, and no handler raises."""
+    from sitl.commands import CommandHandler
+    handled = CommandHandler(None, None, None, lambda: None).commands      # the table, not a copy
+    assert px4.Cmd.DO_REPOSITION in handled and px4.Cmd.COMPONENT_ARM_DISARM in handled
+    # flight termination last: it cuts the motors until restart (param1 0 / NaN does not terminate)
+    commands = sorted(set(handled) - {px4.Cmd.DO_FLIGHTTERMINATION}) + [31999, px4.Cmd.DO_FLIGHTTERMINATION]
+    frames = (0, 1, 2, 3, 4, 5, 6, 8, 10, 11, 12)
+    po, pg = free_udp_port(), free_udp_port()
+    gcs = MavPeer(pg)
+    acks = 0
+    with sitl_process(offboard_port=po, gcs_port=pg, speed=3) as proc:     # not quiet: its stats line
+        try:
+            gcs.wait("HEARTBEAT", 20)
+            for cmd in commands:
+                sends = [lambda: gcs.mav.command_long_send(1, 1, cmd, 0, *([0.0] * 7)),
+                         lambda: gcs.mav.command_long_send(1, 1, cmd, 0, *([math.nan] * 7))]
+                sends += [lambda f=f: gcs.mav.command_int_send(1, 1, f, cmd, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+                          for f in frames]
+                for send in sends:
+                    gcs.drain()
+                    send()
+                    ack = gcs.wait("COMMAND_ACK", WAIT, cond=lambda m: m.command == cmd)
+                    assert ack is not None, f"no COMMAND_ACK for command {cmd}"
+                    acks += 1
+                    extra = gcs.recv(0.05)            # exactly one: no second ACK for the same command
+                    while extra is not None:
+                        assert not (extra.get_type() == "COMMAND_ACK" and extra.command == cmd), (cmd, extra)
+                        extra = gcs.recv(0.0)
+            assert proc.alive(), proc.stderr_text()
+        finally:
+            gcs.close()
+            proc.terminate()
+        err = proc.stderr_text()
+    assert acks == len(commands) * (2 + len(frames))
+    counts = re.findall(r"(\d+) handler errors", err)
+    assert counts and all(int(n) == 0 for n in counts), err[-2000:]
