@@ -24,9 +24,9 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 from offboard.settings import ControllerChoice, OffboardError, choose_controller, load_residual
-from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS, default_params
+from sitl.simulator import default_params
 from tools.evaluation import EvaluatedFlight, EvaluationError, evaluate_flight
-from tools.processes import FlightPaths, PairSetup, ProcessError, ProcessPair, parse_gusts, parse_wind
+from tools.processes import FlightPaths, PairSetup, ProcessError, ProcessPair, add_truth_options
 
 DESCRIPTION = ("Fly one mission through real SITL and offboard processes (lockstep): default the paper's "
                "lemniscate at --max-speed; print RMS/mean error against the SITL's ground truth, peak speed, "
@@ -152,17 +152,9 @@ def configure(p) -> None:
     p.add_argument("--settings", metavar="FILE", default=None, help="offboard settings TOML")
     p.add_argument("--allow-model-mismatch", action="store_true",
                    help="fly a GP model trained for another parameter set than --params (a warning is printed)")
-    p.add_argument("--params", default=None,
-                   help="vehicle parameter set (SITL and offboard); default: the --fdm's own "
-                        f"({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
-    p.add_argument("--fdm", choices=FDMS, default="native",
-                   help="the SITL's flight dynamics (rotorpy needs pip install -e '.[rotorpy]')")
+    add_truth_options(p)
     p.add_argument("--noise", choices=("paper", "off"), default="paper", help="SITL measurement noise")
     p.add_argument("--seed", type=int, default=0, help="seed of the SITL noise (and of --drop-telemetry)")
-    p.add_argument("--wind", type=parse_wind, default=None, metavar="E,N,U",
-                   help="the SITL's mean wind, m/s world ENU, e.g. 3,0,0 (default calm)")
-    p.add_argument("--gusts", type=parse_gusts, default=0.0, metavar="SIGMA",
-                   help="Gauss-Markov gusts on top of --wind, standard deviation per axis, m/s (1 s correlation)")
     p.add_argument("--real-time", action="store_true", help="run the SITL in real time instead of lockstep")
     p.add_argument("--drop-telemetry", type=float, default=0.0, metavar="P",
                    help="TEST ONLY: the offboard process drops this share of ODOMETRY packets")

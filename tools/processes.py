@@ -86,6 +86,21 @@ def parse_gusts(text: str) -> float:
     return v
 
 
+def add_truth_options(p, who: str = "the SITL's") -> None:
+    """The options that describe the truth a flight flies in (--params, --fdm, --wind, --gusts),
+    worded once for every command that takes them (`quadgp fly`, `table`, `sweep`)."""
+    from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS  # noqa: PLC0415
+    p.add_argument("--params", default=None,
+                   help="vehicle parameter set (name or TOML path); default: the --fdm's own "
+                        f"({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
+    p.add_argument("--fdm", choices=FDMS, default="native",
+                   help=f"{who} flight dynamics (rotorpy needs pip install -e '.[rotorpy]')")
+    p.add_argument("--wind", type=parse_wind, default=None, metavar="E,N,U",
+                   help=f"{who} mean wind, m/s world ENU, e.g. 3,0,0 (default calm)")
+    p.add_argument("--gusts", type=parse_gusts, default=0.0, metavar="SIGMA",
+                   help="Gauss-Markov gusts on top of --wind, standard deviation per axis, m/s (1 s correlation)")
+
+
 def sitl_command(offboard_port: int | None = None, gcs_port: int | None = None, **options) -> list[str]:
     """``python -m sitl`` sending to the offboard and ground-station ports on 127.0.0.1."""
     cmd = [sys.executable, "-m", "sitl"]

@@ -14,9 +14,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from sitl.simulator import FDM_DEFAULT_PARAMS, FDMS, default_params
+from sitl.simulator import default_params
 from tools import experiments as ex
-from tools.processes import parse_gusts, parse_wind
+from tools.processes import add_truth_options
 from tools.report import json_default
 
 DESCRIPTION = ("Reproduce Table I of Choo & Kayacan: fly the lemniscate to --max-speed with the "
@@ -37,15 +37,7 @@ def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) ->
                    help="GP model file used by gp-full and gp-ref (default: the bundled model)")
     g.add_argument("--model-noisy", default=None,
                    help="GP model for the noisy flights (default: --model)")
-    g.add_argument("--params", default=None,
-                   help="vehicle parameter set (name or TOML); default: the --fdm's own "
-                        f"({', '.join(f'{k}: {v}' for k, v in FDM_DEFAULT_PARAMS.items())})")
-    g.add_argument("--fdm", choices=FDMS, default="native",
-                   help="the truth's flight dynamics, in both backends (rotorpy needs pip install -e '.[rotorpy]')")
-    g.add_argument("--wind", type=parse_wind, default=None, metavar="E,N,U",
-                   help="the truth's mean wind, m/s world ENU, e.g. 3,0,0 (default calm), in both backends")
-    g.add_argument("--gusts", type=parse_gusts, default=0.0, metavar="SIGMA",
-                   help="Gauss-Markov gusts on top of --wind, standard deviation per axis, m/s")
+    add_truth_options(g, "the truth's")
     g.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1)")
     g.add_argument("--seed-base", type=int, default=0, help="first seed")
     g.add_argument("--controllers", default=",".join(ex.CONTROLLERS),
