@@ -98,6 +98,9 @@ def reference_from_flat(params: VehicleParams, flat: FlatTrajectory, name: str,
                      segments=list(segments or []))
 
 
+FEASIBILITY_TOLERANCE = 1e-3    # share of max_thrust a rotor-thrust violation may have before it is reported
+
+
 def check_feasible(params: VehicleParams, u: np.ndarray, name: str, strict: bool) -> np.ndarray:
     """Rotor thrusts outside the vehicle's range: an error if strict, else a warning and clipped.
 
@@ -107,11 +110,15 @@ def check_feasible(params: VehicleParams, u: np.ndarray, name: str, strict: bool
     hi, lo = float(u.max()), float(u.min())
     if hi <= params.max_thrust and lo >= 0.0:
         return u
-    msg = (f"reference {name!r} needs rotor thrusts in [{lo:.2f}, {hi:.2f}] N but {params.name} has "
-           f"[0, {params.max_thrust:.2f}] N: lower the speed or the acceleration")
-    if strict:
-        raise TrajectoryError(msg)
-    log.warning("%s; u_ref clipped to the range", msg)
+    # a violation below the printed resolution (e.g. -1e-4 N at a hover-to-dive corner) is clipped
+    # without a word: "needs [-0.00, 3.97] N" would only puzzle the reader
+    tol = FEASIBILITY_TOLERANCE * params.max_thrust
+    if hi > params.max_thrust + tol or lo < -tol:
+        msg = (f"reference {name!r} needs rotor thrusts in [{lo:.2f}, {hi:.2f}] N but {params.name} has "
+               f"[0, {params.max_thrust:.2f}] N: lower the speed or the acceleration")
+        if strict:
+            raise TrajectoryError(msg)
+        log.warning("%s; u_ref clipped to the range", msg)
     return np.clip(u, 0.0, params.max_thrust)
 
 
