@@ -101,17 +101,27 @@ class Console:
         self.proc.wait(10)
 
 
+def mavproxy(cwd, gcs_port: int) -> "Console":
+    """MAVProxy on the GCS link, as a user starts it, once it has seen the vehicle."""
+    env = dict(os.environ, HOME=str(cwd), PYTHONUNBUFFERED="1", MAVLINK20="1")
+    mp = Console([MAVPROXY, f"--master=udpin:127.0.0.1:{gcs_port}", "--no-state",
+                  "--default-modules=wp,mode,arm,cmdlong,param"], cwd=cwd, env=env)
+    try:
+        mp.expect(r"Detected vehicle 1:1", timeout=20)
+    except BaseException:
+        mp.close()
+        raise
+    return mp
+
+
 def test_mavproxy_wp_load_list_arm_modes(tmp_path):
     assert MAVPROXY, "mavproxy.py is not on PATH: MAVProxy is a dev dependency (pip install -e .[dev])"
     gcs_port, offboard_port = free_udp_port(), free_udp_port()
     wp = tmp_path / "mission.waypoints"
     write_mission(wp, MISSION)
-    env = dict(os.environ, HOME=str(tmp_path), PYTHONUNBUFFERED="1", MAVLINK20="1")
     with sitl_process(gcs_port=gcs_port, offboard_port=offboard_port, quiet=True) as sitl:
-        mp = Console([MAVPROXY, f"--master=udpin:127.0.0.1:{gcs_port}", "--no-state",
-                      "--default-modules=wp,mode,arm,cmdlong,param"], cwd=tmp_path, env=env)
+        mp = mavproxy(tmp_path, gcs_port)
         try:
-            mp.expect(r"Detected vehicle 1:1", timeout=20)
             mp.expect(r"Mode LOITER")                              # PX4 AUTO.LOITER decoded as LOITER
             mp.send(f"wp load {wp.name}")
             mp.expect(r"Loaded 3 waypoints")
@@ -164,12 +174,9 @@ def test_mavproxy_wp_load_of_a_file_with_a_frame_0_home_line(tmp_path):
     gcs_port, offboard_port = free_udp_port(), free_udp_port()
     wp = tmp_path / "home.waypoints"
     wp.write_text(WPL_WITH_HOME.format(home_alt=488.0))
-    env = dict(os.environ, HOME=str(tmp_path), PYTHONUNBUFFERED="1", MAVLINK20="1")
     with sitl_process(gcs_port=gcs_port, offboard_port=offboard_port, quiet=True) as sitl:
-        mp = Console([MAVPROXY, f"--master=udpin:127.0.0.1:{gcs_port}", "--no-state",
-                      "--default-modules=wp,mode,arm,cmdlong,param"], cwd=tmp_path, env=env)
+        mp = mavproxy(tmp_path, gcs_port)
         try:
-            mp.expect(r"Detected vehicle 1:1", timeout=20)
             mp.send(f"wp load {wp.name}")
             mp.expect(r"Loaded 4 waypoints")
             mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED")
