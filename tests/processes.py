@@ -18,7 +18,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from tools.processes import sitl_command, start_process, stop_process
+from tools.processes import free_udp_port, sitl_command, start_process, stop_process
 
 
 class SitlProcess:
@@ -197,3 +197,19 @@ class LockstepDriver:
 
     def gcs_of(self, kind: str) -> list:
         return [m for m in self.gcs_messages if m.get_type() == kind]
+
+
+@contextlib.contextmanager
+def lockstep_vehicle(**options):
+    """A lockstep SITL process with an offboard peer (1/191) and a GCS peer, driven by a
+    LockstepDriver, half a simulated second in: yields (process, driver, gcs)."""
+    po, pg = free_udp_port(), free_udp_port()
+    off, gcs = MavPeer(po, 1, 191), MavPeer(pg)
+    try:
+        with sitl_process(offboard_port=po, gcs_port=pg, lockstep=True, quiet=True, **options) as proc:
+            d = LockstepDriver(off, gcs)
+            assert d.run(0.5, wall_timeout=30), "no lockstep telemetry: " + proc.stderr_text()
+            yield proc, d, gcs
+    finally:
+        off.close()
+        gcs.close()

@@ -17,7 +17,6 @@ MAVSDK (mission_raw upload, start_mission, progress to the last item, landed).
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 
@@ -35,7 +34,7 @@ from offboard.mission_client import MissionClient
 from offboard.reference.mission import from_mission, unroll
 from offboard.reference.plan import yaw_of
 from offboard.reference.trajectory import TrajectoryError
-from processes import LockstepDriver, MavPeer, sitl_process
+from processes import LockstepDriver, MavPeer, lockstep_vehicle, sitl_process
 from tools.processes import free_udp_port
 
 HOME = (47.397742, 8.545594, 488.0)    # sitl/settings.toml
@@ -83,18 +82,6 @@ def test_the_mission_is_accepted_by_the_vehicle_checks():
     assert check_items(mission(), 0) is None
 
 
-@contextlib.contextmanager
-def lockstep_vehicle():
-    po, pg = free_udp_port(), free_udp_port()
-    off, gcs = MavPeer(po, 1, 191), MavPeer(pg)
-    try:
-        with sitl_process(offboard_port=po, gcs_port=pg, lockstep=True, quiet=True) as proc:
-            d = LockstepDriver(off, gcs)
-            assert d.run(0.5, wall_timeout=30), "no lockstep telemetry: " + proc.stderr_text()
-            yield proc, d, gcs
-    finally:
-        off.close()
-        gcs.close()
 
 
 def disarmed(d: LockstepDriver) -> bool:

@@ -8,7 +8,6 @@ and counted, the offboard-loss failsafe (hold, then land); identical truth logs 
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import time
@@ -24,7 +23,7 @@ from models.px4 import Cmd
 from models.mission import global_item, local_item
 from models.params import load_params
 from offboard.mission_client import MissionClient
-from processes import LockstepDriver, MavPeer, sitl_process
+from processes import LockstepDriver, MavPeer, lockstep_vehicle, sitl_process
 from tools.processes import free_udp_port
 from sitl.truth_log import load_truth_log
 
@@ -36,18 +35,6 @@ P = load_params("hummingbird")
 HOVER = P.mass * P.gravity / P.max_collective_thrust      # normalised hover thrust
 
 
-@contextlib.contextmanager
-def lockstep_vehicle(**options):
-    po, pg = free_udp_port(), free_udp_port()
-    off, gcs = MavPeer(po, 1, 191), MavPeer(pg)
-    try:
-        with sitl_process(offboard_port=po, gcs_port=pg, lockstep=True, quiet=True, **options) as proc:
-            d = LockstepDriver(off, gcs)
-            assert d.run(0.5, wall_timeout=30), "no lockstep telemetry: " + proc.stderr_text()
-            yield proc, d, gcs
-    finally:
-        off.close()
-        gcs.close()
 
 
 def texts(d: LockstepDriver) -> list[str]:
