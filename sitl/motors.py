@@ -32,16 +32,16 @@ class MotorModel:
         self.params = params
         self.dt = dt
         self.has_speed = params.motor_constant is not None
-        self._k_f = params.motor_constant if self.has_speed else 1.0
+        self.k_f = params.motor_constant if self.has_speed else 1.0
         if self.has_speed:
             # The lagged quantity is the rotor speed, rad/s.
-            self._lo = params.min_rotor_speed
-            self._hi = float(params.max_rotor_speed)
+            self.lo = params.min_rotor_speed
+            self.hi = float(params.max_rotor_speed)
         else:
             # The lagged quantity is the thrust, N.
-            self._lo, self._hi = 0.0, params.max_thrust
-        self._a_up = _alpha(params.time_constant_up, dt)
-        self._a_down = _alpha(params.time_constant_down, dt)
+            self.lo, self.hi = 0.0, params.max_thrust
+        self.alpha_up = _alpha(params.time_constant_up, dt)
+        self.alpha_down = _alpha(params.time_constant_down, dt)
         self.state = [0.0] * 4      # rotor speeds (rad/s) or thrusts (N), see has_speed
         self.command = [0.0] * 4    # same quantity, clamped
 
@@ -52,9 +52,9 @@ class MotorModel:
 
     def set_thrust_command(self, thrusts) -> None:
         """Thrust command per rotor, N; clamped to what the motor can do."""
-        lo, hi = self._lo, self._hi
+        lo, hi = self.lo, self.hi
         if self.has_speed:
-            k = self._k_f
+            k = self.k_f
             cmd = [math.sqrt(t / k) if t > 0.0 else 0.0 for t in thrusts]
         else:
             cmd = [float(t) for t in thrusts]
@@ -63,7 +63,7 @@ class MotorModel:
         self.command = [lo if c < lo else hi if c > hi else c for c in cmd]
 
     def step(self) -> None:
-        a_up, a_down = self._a_up, self._a_down
+        a_up, a_down = self.alpha_up, self.alpha_down
         s, c = self.state, self.command
         s0, s1, s2, s3 = s
         c0, c1, c2, c3 = c
@@ -79,7 +79,7 @@ class MotorModel:
 
     def thrusts(self) -> list[float]:
         if self.has_speed:
-            k = self._k_f
+            k = self.k_f
             w0, w1, w2, w3 = self.state
             return [k * w0 * w0, k * w1 * w1, k * w2 * w2, k * w3 * w3]
         return list(self.state)

@@ -79,12 +79,12 @@ class NativeFDM:
         self.params = params
         self.dt = dt
         self._m = params.mass
-        self._inv_m = 1.0 / params.mass
+        self.inv_mass = 1.0 / params.mass
         self._g = params.gravity
         self._J = tuple(params.inertia)
         A = params.allocation
         # torque rows of the allocation (tau = A[1:] @ T), as float tuples
-        self._tau_rows = tuple(tuple(float(c) for c in A[r]) for r in (1, 2, 3))
+        self.tau_rows = tuple(tuple(float(c) for c in A[r]) for r in (1, 2, 3))
         self.state: list[float] = []
         self.on_ground = True
         self.contact: tuple[float, float, float] | None = None   # (speed m/s, v_z m/s, tilt rad)
@@ -140,7 +140,7 @@ class NativeFDM:
 
     # -- dynamics --------------------------------------------------------------------------
     def _body_wrench(self, thrusts, force_b, torque_b):
-        (r1, r2, r3) = self._tau_rows
+        (r1, r2, r3) = self.tau_rows
         t0, t1, t2, t3 = thrusts
         fx, fy, fz = force_b
         fz += t0 + t1 + t2 + t3
@@ -152,7 +152,7 @@ class NativeFDM:
     def _deriv(self, qw, qx, qy, qz, wx, wy, wz, fx, fy, fz, tx, ty, tz):
         """(q_dot, v_dot, w_dot) of eq. (2) with a body wrench; p_dot = v is handled by step."""
         Jx, Jy, Jz = self._J
-        im = self._inv_m
+        im = self.inv_mass
         # rotate_body_to_world inlined (a call per RK4 stage is a fifth of the step's cost)
         return (
             0.5 * (-qx * wx - qy * wy - qz * wz),

@@ -62,12 +62,12 @@ class Mixer:
 
     def __init__(self, params: VehicleParams):
         inv = np.linalg.inv(params.allocation)
-        self._cols = [tuple(float(c) for c in inv[:, j]) for j in range(4)]  # per input channel
+        self.columns = [tuple(float(c) for c in inv[:, j]) for j in range(4)]  # per input channel
         self.t_max = params.max_thrust
 
     def mix(self, thrust: float, tau_x: float, tau_y: float, tau_z: float) -> list[float]:
         hi = self.t_max
-        c_t, c_x, c_y, c_z = self._cols
+        c_t, c_x, c_y, c_z = self.columns
         thrust = min(max(thrust, 0.0), 4.0 * hi)
         base = [c * thrust for c in c_t]
         rp = [a * tau_x + b * tau_y for a, b in zip(c_x, c_y)]
@@ -87,11 +87,11 @@ class RateController:
         self.params = params
         self.gains = gains
         self.mixer = Mixer(params)
-        self._J = tuple(params.inertia)
+        self.inertia = tuple(params.inertia)
 
     def update(self, thrust: float, w_des, w) -> list[float]:
         """Rotor thrust commands (N) for collective thrust (N) and desired body rates (rad/s)."""
-        Jx, Jy, Jz = self._J
+        Jx, Jy, Jz = self.inertia
         g = self.gains
         wx, wy, wz = w
         # w x J w (gyroscopic term, cancelled so the axes decouple)

@@ -42,9 +42,11 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 SETTINGS_PATH = Path(__file__).with_name("simulator.toml")
+_FALLBACK_TOLD = False             # the compiled step's fallback is reported once per process
 CRASH_SPEED = 2.0                  # m/s: a ground contact faster than this is a crash
 CRASH_TILT = math.radians(45.0)    # rad: a ground contact more tilted than this is a crash
 FDMS = ("native", "jsbsim", "rotorpy")
+NATIVE_STEPS = ("compiled", "python")   # the native backend's step: sitl/native_step.c or the Python modules
 # The parameter set each backend flies when none is named: rotorpy's truth is rotorpy's own vehicle,
 # and quadgp's rate controller and mixer must describe it (sitl.rotorpy_fdm.mismatches).
 FDM_DEFAULT_PARAMS = {"native": "hummingbird", "jsbsim": "hummingbird", "rotorpy": "rotorpy_hummingbird"}
@@ -65,6 +67,7 @@ class SimSettings:
     gains: RateGains
     jsbsim: dict = field(default_factory=dict)
     rotorpy: dict = field(default_factory=dict)
+    native_step: str = "compiled"    # [native] step: "compiled" (sitl/native_step.c) or "python"
 
 
 def load_settings(path: str | Path | None = None) -> SimSettings:
@@ -79,9 +82,16 @@ def load_settings(path: str | Path | None = None) -> SimSettings:
         r = d["rates"]
         return SimSettings(physics_rate=int(r["physics"]), rate_ctrl_rate=int(r["rate_controller"]),
                            sensor_rate=int(r["sensors"]), gains=RateGains.from_dict(d["rate_controller"]),
-                           jsbsim=dict(d.get("jsbsim", {})), rotorpy=dict(d.get("rotorpy", {})))
+                           jsbsim=dict(d.get("jsbsim", {})), rotorpy=dict(d.get("rotorpy", {})),
+                           native_step=_native_step(d.get("native", {}).get("step", "compiled")))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: {exc!r}; see sitl/simulator.toml for the expected sections") from exc
+
+
+def _native_step(value: str) -> str:
+    if value not in NATIVE_STEPS:
+        raise ValueError(f"[native] step = {value!r}: use one of {', '.join(NATIVE_STEPS)}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -127,7 +137,7 @@ class Simulator:
                  physics_rate: int | None = None, rate_ctrl_rate: int | None = None,
                  sensor_rate: int | None = None, noise: NoiseConfig | str | None = None,
                  drag: bool = True, wind: WindConfig | None = None, seed: int = 0,
-                 settings: SimSettings | str | Path | None = None):
+                 settings: SimSettings | str | Path | None = None, native_step: str | None = None):
         self.params = load_params(params) if isinstance(params, (str, Path)) else params
         st = settings if isinstance(settings, SimSettings) else load_settings(settings)
         self.settings = st
@@ -157,6 +167,8 @@ class Simulator:
         self._use_aero = (self.drag and "aero" not in includes
                           and (self.aero.has_rotor_drag or self.aero.has_body_drag))
         self._watch_contacts = not hasattr(self.fdm, "contact")   # NativeFDM records its own
+        self.native_step = _native_step(native_step or st.native_step) if fdm == "native" else None
+        self._compiled = self._compiled_step() if self.native_step == "compiled" else None
         self.reset()
 
     def _make_fdm(self, fdm: str):
@@ -167,6 +179,22 @@ class Simulator:
             return RotorpyFDM(self.params, self.dt, self.settings.rotorpy, aero=self.drag)
         from .jsbsim_fdm import JSBSimFDM  # imported only when asked for: loads the engine
         return JSBSimFDM(self.params, self.dt, self.settings.jsbsim)
+
+    def _compiled_step(self):
+        """The C step on this simulator's objects; without gcc (or a failed build) the Python
+        step, said once per process on stderr, since both give the same flight (sitl/native_step.py)."""
+        from .native_step import NativeStep, NativeStepError
+        try:
+            return NativeStep(self.fdm, self.motors, self.rate_controller, self.aero, self._rc_every, self._use_aero)
+        except (NativeStepError, OSError) as exc:
+            global _FALLBACK_TOLD
+            if not _FALLBACK_TOLD:
+                print(f"sitl.simulator: {exc}; the native physics runs its Python step (the same flight, "
+                      f"slower); [native] step = \"python\" in {SETTINGS_PATH.name} chooses it without this "
+                      "message", file=sys.stderr, flush=True)
+                _FALLBACK_TOLD = True
+            self.native_step = "python"
+            return None
 
     # -- commands ----------------------------------------------------------------------------
     def reset(self, x13=None) -> None:
@@ -220,6 +248,9 @@ class Simulator:
     # -- time --------------------------------------------------------------------------------
     def step(self) -> Measurement | None:
         """One physics step; returns the measurement if one fell due at the new time."""
+        if self._compiled is not None:
+            ms = self._advance_compiled(1)
+            return ms[0] if ms else None
         fdm, motors = self.fdm, self.motors
         if self._mode == "rates" and self._k % self._rc_every == 0:
             motors.set_thrust_command(self.rate_controller.update(self._thrust_cmd, self._rates_cmd, fdm.rates()))
@@ -267,11 +298,37 @@ class Simulator:
         """Run round(duration / dt) physics steps; the measurements that fell due, in order."""
         if not (math.isfinite(duration) and duration >= 0):
             raise ValueError(f"advance needs a finite duration >= 0 s, got {duration!r}")
+        if self._compiled is not None:
+            return self._advance_compiled(int(round(duration * self.physics_rate)))
         out = []
         for _ in range(int(round(duration * self.physics_rate))):
             m = self.step()
             if m is not None:
                 out.append(m)
+        return out
+
+    def _advance_compiled(self, n: int) -> list[Measurement]:
+        """n steps of the C step (sitl/native_step.py), in runs that end at each measurement or
+        contact, which are taken as in step(). The wind is drawn up front: its random stream is
+        its own, so the draws are the same whenever they are made."""
+        winds = [self.wind.step() for _ in range(n)] if self.wind is not None else None
+        out, done, every = [], 0, self._sensor_every
+        while done < n:
+            todo = min(n - done, every - self._k % every)
+            try:
+                got = self._compiled.run(self._k, todo, self._mode == "rates", self._thrust_cmd, self._rates_cmd,
+                                         winds[done:done + todo] if winds else None)
+            except ValueError:
+                self._k += self._compiled.failed_after
+                raise
+            done += got
+            self._k += got
+            if winds:
+                self._wind_v = winds[done - 1]
+            if self.fdm.contact is not None:
+                self._judge_contact()
+            if self._k % every == 0:
+                out.append(self.sensor.measure(self._k * self.dt, self.fdm.state))
         return out
 
     # -- readouts ----------------------------------------------------------------------------

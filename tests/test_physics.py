@@ -202,11 +202,14 @@ def test_quadgp_sim_flies_the_scripted_flight(capsys, fdm):
 
 def test_quadgp_bench_physics_json(capsys):
     rc, b = _cli_json(capsys, ["bench", "physics", "--steps", "300", "--repeats", "1", "--json"])
-    assert rc == 0 and [r["fdm"] for r in b["results"]] == ["native", "jsbsim", "rotorpy"]
+    assert rc == 0 and [r["fdm"] for r in b["results"]] == ["native", "native", "jsbsim", "rotorpy"]
+    assert [r["step"] for r in b["results"]] == ["compiled", "python", "python", "python"]
     # each backend flies its own parameter set by default (rotorpy: its converted Hummingbird)
-    assert [r["params"] for r in b["results"]] == ["hummingbird", "hummingbird", "rotorpy_hummingbird"]
+    assert [r["params"] for r in b["results"]] == ["hummingbird", "hummingbird", "hummingbird", "rotorpy_hummingbird"]
     for r in b["results"]:
-        assert r["steps_per_s_cpu"] > 0 and r["backend_only_steps_per_s_cpu"] > 0
+        assert r["steps_per_s_cpu"] > 0 and r["steps"] == 300
+        assert (r["backend_only_steps_per_s_cpu"] is None) == (r["step"] == "compiled")
+        assert r["backend_only_steps_per_s_cpu"] is None or r["backend_only_steps_per_s_cpu"] > 0
         assert r["physics_rate_hz"] == 1000 and r["rate_ctrl_rate_hz"] == 500
 
 
@@ -313,5 +316,5 @@ def test_unrolled_step_is_the_loop_form_bit_for_bit():
     s0, c = list(motors.state), list(motors.command)
     motors.step()
     for i in range(4):
-        a = motors._a_up if c[i] > s0[i] else motors._a_down
+        a = motors.alpha_up if c[i] > s0[i] else motors.alpha_down
         assert motors.state[i] == a * s0[i] + (1.0 - a) * c[i]

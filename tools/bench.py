@@ -1,10 +1,13 @@
 """`quadgp bench physics`: how fast the truth simulator steps, native against JSBSim and rotorpy.
 
 One step = rate controller (when due, default 500 Hz) + motors + drag + backend integration +
-sensor (when due), i.e. exactly what Simulator.step does at the physics rate. The vehicle flies
-in the air (hover with alternating small body-rate commands) so the ground shortcut is never
-taken. The backend's step alone is timed too, to separate the engine from the shared Python (for
-rotorpy, which includes its motors and aerodynamics, that is its motors + wrench + rigid body).
+sensor (when due), i.e. exactly what Simulator.step does at the physics rate, run as the SITL runs
+it: ``Simulator.advance`` one sensor period (10 steps at the defaults) at a time. The native backend
+is measured twice: its compiled step (sitl/native_step.c, the default) and its Python step. The
+vehicle flies in the air (hover with alternating small body-rate commands) so the ground shortcut
+is never taken. The backend's step alone is timed too, to separate the engine from the shared
+Python (for rotorpy, which includes its motors and aerodynamics, that is its motors + wrench +
+rigid body; for the compiled step there is no separate engine: null).
 Both clocks are reported: CPU time of this process (what one core can do; robust on a
 shared machine) and wall time (what you see now, with whatever else is running).
 """
@@ -55,6 +58,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 @dataclass
 class PhysicsBench:
     fdm: str
+    step: str                  # native: "compiled" or "python" (sitl/simulator.toml [native] step); others: "python"
     params: str
     physics_rate_hz: int
     rate_ctrl_rate_hz: int
@@ -65,18 +69,21 @@ class PhysicsBench:
     steps_per_s_wall: float    # best repeat, wall clock
     realtime_factor_cpu: float
     realtime_factor_wall: float
-    backend_only_steps_per_s_cpu: float   # the rigid body + ground alone (fdm.step), best repeat
+    backend_only_steps_per_s_cpu: float | None   # the rigid body + ground alone (fdm.step), best repeat
 
 
-def bench_physics(params: str | None, fdm: str, steps: int, repeats: int, drag: bool, progress: bool) -> PhysicsBench:
+def bench_physics(params: str | None, fdm: str, steps: int, repeats: int, drag: bool, progress: bool,
+                  native_step: str | None = None) -> PhysicsBench:
     from tqdm import tqdm
 
     from models.dynamics import hover_state
     from sitl.simulator import Simulator, default_params
 
-    sim = Simulator(params or default_params(fdm), fdm=fdm, noise="paper", drag=drag, seed=0)
+    sim = Simulator(params or default_params(fdm), fdm=fdm, noise="paper", drag=drag, seed=0, native_step=native_step)
     hover = sim.params.mass * sim.params.gravity
-    chunk = 250                                    # steps between command changes (0.25 s)
+    tick = sim.physics_rate // sim.sensor_rate     # steps per Simulator.advance, as the SITL's tick
+    chunk = 25 * tick                              # steps between command changes (0.25 s)
+    steps = max(tick, steps // tick * tick)
     best_cpu = best_wall = 0.0
     bar = tqdm(total=repeats * steps, desc=f"bench {fdm}", unit="step", disable=not progress, leave=False)
     for _ in range(repeats):
@@ -86,8 +93,8 @@ def bench_physics(params: str | None, fdm: str, steps: int, repeats: int, drag: 
         while done < steps:
             n = min(chunk, steps - done)
             sim.set_rate_command(hover, (0.3 * sign, -0.3 * sign, 0.2 * sign))
-            for _ in range(n):
-                sim.step()
+            for _ in range(n // tick):
+                sim.advance(tick * sim.dt)
             done += n
             sign = -sign
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
@@ -97,13 +104,13 @@ def bench_physics(params: str | None, fdm: str, steps: int, repeats: int, drag: 
         best_wall = max(best_wall, steps / wall)
         best_cpu = max(best_cpu, steps / cpu) if cpu > 0 else best_cpu
     bar.close()
-    backend_only = _backend_only(sim, steps, repeats)
+    backend_only = _backend_only(sim, steps, repeats) if sim.native_step != "compiled" else None
     rate = sim.physics_rate
-    return PhysicsBench(fdm=fdm, params=sim.params.name, physics_rate_hz=rate,
+    return PhysicsBench(fdm=fdm, step=sim.native_step or "python", params=sim.params.name, physics_rate_hz=rate,
                         rate_ctrl_rate_hz=sim.rate_ctrl_rate, drag=drag, steps=steps,
                         repeats=repeats, steps_per_s_cpu=round(best_cpu, 1), steps_per_s_wall=round(best_wall, 1),
                         realtime_factor_cpu=round(best_cpu / rate, 1), realtime_factor_wall=round(best_wall / rate, 1),
-                        backend_only_steps_per_s_cpu=round(backend_only, 1))
+                        backend_only_steps_per_s_cpu=None if backend_only is None else round(backend_only, 1))
 
 
 def _backend_only(sim, steps: int, repeats: int) -> float:
@@ -145,9 +152,10 @@ def run(args: argparse.Namespace) -> int:
     if args.steps < 100 or args.repeats < 1:
         print("error: --steps must be >= 100 and --repeats >= 1", file=sys.stderr)
         return 2
+    runs = [(fdm, step) for fdm in args.fdm for step in (("compiled", "python") if fdm == "native" else (None,))]
     try:
-        results = [bench_physics(args.params, fdm, args.steps, args.repeats, not args.no_drag, not args.json)
-                   for fdm in args.fdm]
+        results = [bench_physics(args.params, fdm, args.steps, args.repeats, not args.no_drag, not args.json, step)
+                   for fdm, step in runs]
     except (ValueError, RuntimeError) as exc:
         others = [f for f in args.fdm if f != "rotorpy"]
         hint = (f" (or measure the others only: --fdm {' '.join(others)})"
@@ -161,13 +169,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"physics + rate controller, {results[0].params}, {results[0].physics_rate_hz} Hz physics, "
           f"{results[0].rate_ctrl_rate_hz} Hz rate loop, drag {'on' if results[0].drag else 'off'}, "
           f"best of {args.repeats} x {args.steps} steps")
-    print(f"{'backend':<8} {'steps/s (cpu)':>14} {'x real time':>12} {'steps/s (wall)':>15} {'x real time':>12}"
+    print(f"{'backend':<8} {'step':<9} {'steps/s (cpu)':>14} {'x real time':>12} {'steps/s (wall)':>15} {'x real time':>12}"
           f" {'engine alone/s':>15}")
     for r in results:
-        print(f"{r.fdm:<8} {r.steps_per_s_cpu:>14,.0f} {r.realtime_factor_cpu:>12.1f} "
-              f"{r.steps_per_s_wall:>15,.0f} {r.realtime_factor_wall:>12.1f} {r.backend_only_steps_per_s_cpu:>15,.0f}")
+        alone = "-" if r.backend_only_steps_per_s_cpu is None else f"{r.backend_only_steps_per_s_cpu:,.0f}"
+        print(f"{r.fdm:<8} {r.step:<9} {r.steps_per_s_cpu:>14,.0f} {r.realtime_factor_cpu:>12.1f} "
+              f"{r.steps_per_s_wall:>15,.0f} {r.realtime_factor_wall:>12.1f} {alone:>15}")
     print("engine alone: the backend's step only (rigid body + ground; rotorpy: its motors + wrench + rigid "
-          "body), without quadgp's shared motors, drag, rate controller and sensors")
+          "body), without quadgp's shared motors, drag, rate controller and sensors; the compiled step has "
+          "no separate engine (-). Steps run as the SITL runs them: one sensor period per Simulator.advance")
     m = machine()
     print(f"machine: {m['cpus']} cpus, load average {m['load_average_1min']} (wall numbers share the machine)")
     return 0
