@@ -212,6 +212,25 @@ def stats_line(t_us: int, v: Vehicle, links) -> str:
     return "; ".join(parts)
 
 
+def vehicle_status(sitl: "Sitl") -> VehicleStatus:
+    """What the streams report about the vehicle now (telemetry.VehicleStatus)."""
+    v = sitl.vehicle
+    state, mode = sitl.progress.mission_state() or v.nav.mission_state()
+    items = v.nav.mission_items
+    out = v.output
+    return VehicleStatus(
+        armed=v.armed, custom_mode=v.mode.custom_mode,
+        system_status=(mav.MAV_STATE_EMERGENCY if v.fs.emergency else mav.MAV_STATE_CRITICAL if v.failsafe is not None
+                       else mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY),
+        landed_state=landed_state(v),
+        healthy=v.healthy,
+        mission_seq=sitl.missions.current_seq, mission_total=len(items) if items else 65535,
+        mission_state=state, mission_mode=mode,
+        target=wire.attitude_target_fields(sitl.t_us, out.thrust, out.rates, sitl.params.max_collective_thrust),
+        plan_ids=tuple(sitl.missions.plan_id(t) for t in (0, 1, 2)),
+    )
+
+
 # -- the process ------------------------------------------------------------------------------
 def send_passed_on(gcs: Endpoint, passed_on: list) -> None:
     """Payload mission items: the COMMAND_LONG their component (camera, gimbal, ...) would get,
@@ -302,22 +321,9 @@ class Sitl:
 
     # -- status -------------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:
-        v = self.vehicle
-        state, mode = self.progress.mission_state() or v.nav.mission_state()
-        items = v.nav.mission_items
-        out = v.output
-        status = VehicleStatus(
-            armed=v.armed, custom_mode=v.mode.custom_mode,
-            system_status=(mav.MAV_STATE_EMERGENCY if v.fs.emergency else mav.MAV_STATE_CRITICAL if v.failsafe is not None
-                           else mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY),
-            landed_state=landed_state(v),
-            healthy=v.healthy,
-            mission_seq=self.missions.current_seq, mission_total=len(items) if items else 65535,
-            mission_state=state, mission_mode=mode,
-            target=wire.attitude_target_fields(self.t_us, out.thrust, out.rates, self.params.max_collective_thrust),
-            plan_ids=tuple(self.missions.plan_id(t) for t in (0, 1, 2)),
-        )
-        return Snapshot(self.t_us, self.ws, status)
+        """This instant for the encoders; its VehicleStatus is built when a stream first reads it
+        (Snapshot.status), which is used at once: the vehicle does not change in between."""
+        return Snapshot(self.t_us, self.ws, lambda: vehicle_status(self))
 
     # -- messages -----------------------------------------------------------------------------
     def serve(self) -> None:

@@ -37,6 +37,8 @@ from models import quaternion as quat  # noqa: E402
 from models.mission import Home  # noqa: E402
 from models.px4 import Severity  # noqa: E402
 
+from .mavframe import Layout  # noqa: E402
+
 SYSID, COMPID = 1, 1
 MAX_DATAGRAMS_PER_POLL = 256   # bound the work per loop so a flood cannot starve the simulation
 MAX_DATAGRAM = 1200            # bytes of frames per UDP datagram (below any loopback/LAN MTU)
@@ -200,6 +202,20 @@ class Endpoint:
         """Queue a message; it leaves with the next flush() (the main loop flushes every pass)."""
         self.mav.send(msg)
 
+    def send_payload(self, layout: Layout, payload: bytes, args) -> None:
+        """Queue a message given as its packed payload (sitl.mavframe; ``args`` its field values,
+        for a link pymavlink must sign): the same frame as ``send`` of the message, built directly,
+        with this link's sequence number and counters."""
+        mav = self.mav
+        if mav.signing.sign_outgoing or mav.send_callback is not None:
+            mav.send(layout.message(args))
+            return
+        buf = layout.frame(payload, mav.seq, mav.srcSystem, mav.srcComponent)
+        self._queue(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+
     def poll(self) -> list:
         """Read the pending datagrams; return the partner's valid, known messages in arrival order."""
         out = []
@@ -334,7 +350,57 @@ class WireState:
     sigma: tuple[float, float, float, float]  # position, attitude, velocity, rate
 
 
+_S = math.sqrt(0.5)   # models.frames' ENU->NED quaternion (0, S, S, 0)
+
+
 def wire_state(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
+    """The measurement in wire frames. Scalar Python floats: the same operations in the same order
+    as ``wire_state_reference`` (models.frames, models.quaternion on numpy arrays, whose per-call
+    overhead on 3- and 4-vectors was most of the cost); tests/test_sitl_tick.py checks they are equal."""
+    px, py, pz = (float(c) for c in p)
+    qw, qx, qy, qz = (float(c) for c in q)
+    vx, vy, vz = (float(c) for c in v)
+    # frames.q_enu_flu_to_ned_frd: (0, S, S, 0) * q * (0, 1, 0, 0), w kept >= 0
+    S = _S
+    aw = 0.0 * qw - S * qx - S * qy - 0.0 * qz
+    ax = 0.0 * qx + S * qw + S * qz - 0.0 * qy
+    ay = 0.0 * qy - S * qz + S * qw + 0.0 * qx
+    az = 0.0 * qz + S * qy - S * qx + 0.0 * qw
+    nw = aw * 0.0 - ax * 1.0 - ay * 0.0 - az * 0.0
+    nx = aw * 1.0 + ax * 0.0 + ay * 0.0 - az * 0.0
+    ny = aw * 0.0 - ax * 0.0 + ay * 0.0 + az * 1.0
+    nz = aw * 0.0 + ax * 0.0 - ay * 1.0 + az * 0.0
+    if not nw >= 0:
+        nw, nx, ny, nz = -nw, -nx, -ny, -nz
+    # quat.rotate_inv(q, v) = R(q)^T v, then FLU -> FRD
+    bx = (1 - 2 * (qy * qy + qz * qz)) * vx + 2 * (qx * qy + qw * qz) * vy + 2 * (qx * qz - qw * qy) * vz
+    by = 2 * (qx * qy - qw * qz) * vx + (1 - 2 * (qx * qx + qz * qz)) * vy + 2 * (qy * qz + qw * qx) * vz
+    bz = 2 * (qx * qz + qw * qy) * vx + 2 * (qy * qz - qw * qx) * vy + (1 - 2 * (qx * qx + qy * qy)) * vz
+    # quat.to_euler of the wire quaternion
+    roll = math.atan2(2 * (nw * nx + ny * nz), 1 - 2 * (nx * nx + ny * ny))
+    sp = 2 * (nw * ny - nz * nx)
+    pitch = math.asin(-1.0 if sp < -1.0 else 1.0 if sp > 1.0 else sp)
+    yaw = math.atan2(2 * (nw * nz + nx * ny), 1 - 2 * (ny * ny + nz * nz))
+    wx, wy, wz = (float(c) for c in w)
+    lat, lon, alt = frames.enu_to_geodetic((px, py, pz), home.lat, home.lon, home.alt)
+    return WireState(
+        t_us=t_us,
+        pos_ned=(py, px, -pz),
+        vel_ned=(vy, vx, -vz),
+        vel_frd=(bx, -by, -bz),
+        q_ned_frd=(nw, nx, ny, nz),
+        rates_frd=(wx, -wy, -wz),
+        euler=(roll, pitch, yaw),
+        lat_e7=int(round(lat * 1e7)),
+        lon_e7=int(round(lon * 1e7)),
+        alt_mm=int(round(alt * 1000)),
+        relative_alt_mm=int(round((alt - home.alt) * 1000)),
+        sigma=sigma,
+    )
+
+
+def wire_state_reference(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
+    """The numpy form of ``wire_state`` (models.frames and models.quaternion, the definitions)."""
     q_w = frames.q_enu_flu_to_ned_frd(q)
     v_ned = frames.enu_to_ned(v)
     # velocity in the body frame (ODOMETRY child frame BODY_FRD, as PX4 streams it)

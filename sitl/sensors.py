@@ -81,6 +81,36 @@ class StateSensor:
         self.rng = np.random.default_rng(seed)
 
     def measure(self, t: float, x13) -> Measurement:
+        """Scalar Python floats, the same operations in the same order as the numpy form
+        (``measure_reference``): numpy's per-call overhead on 3- and 4-vectors was most of the
+        measurement's cost. tests/test_sensors.py checks the two are equal, bit for bit."""
+        px, py, pz, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = (float(c) for c in x13)
+        n = self.noise
+        if n.enabled:
+            e = self.rng.standard_normal(12).tolist()
+            sp, sa, sv, sr = n.position, n.attitude, n.velocity, n.rate
+            px, py, pz = px + sp * e[0], py + sp * e[1], pz + sp * e[2]
+            # q * small_rotation(sa e[3:6]), then normalised (models.quaternion.q_mul, from_axis_angle)
+            ax, ay, az = sa * e[3], sa * e[4], sa * e[5]
+            angle = math.sqrt(ax * ax + ay * ay + az * az)
+            if angle < 1e-12:
+                rw, rx, ry, rz = 1.0, 0.0, 0.0, 0.0
+            else:
+                c, s_ = math.cos(angle / 2), math.sin(angle / 2)
+                rw, rx, ry, rz = c, s_ * (ax / angle), s_ * (ay / angle), s_ * (az / angle)
+            qw, qx, qy, qz = (qw * rw - qx * rx - qy * ry - qz * rz, qw * rx + qx * rw + qy * rz - qz * ry,
+                              qw * ry - qx * rz + qy * rw + qz * rx, qw * rz + qx * ry - qy * rx + qz * rw)
+            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
+            vx, vy, vz = vx + sv * e[6], vy + sv * e[7], vz + sv * e[8]
+            wx, wy, wz = wx + sr * e[9], wy + sr * e[10], wz + sr * e[11]
+        if qw < 0:
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
+        return Measurement(t=float(t), p=np.array((px, py, pz)), q=np.array((qw, qx, qy, qz)),
+                           v=np.array((vx, vy, vz)), w=np.array((wx, wy, wz)), sigma=n)
+
+    def measure_reference(self, t: float, x13) -> Measurement:
+        """The numpy form of ``measure`` (the definition the scalar lines expand)."""
         x = np.asarray(x13, dtype=float)
         n = self.noise
         p, q, v, w = x[0:3].copy(), x[3:7].copy(), x[7:10].copy(), x[10:13].copy()

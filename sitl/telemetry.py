@@ -6,6 +6,11 @@ sensor tick; a stream is due when its next due time has come, and the next due t
 the interval (not from "now"), so the average rate is exact even when the interval is not a
 multiple of the tick. The encoders read wire-frame values only (sitl.link.WireState): no frame
 conversion here.
+
+Cost per tick (docs/performance.md, "The SITL tick"): the streams are framed by sitl.mavframe
+(encoders in ``FRAMED`` return the message's field values; the payload is packed once per
+snapshot and shared by the links, each link adds its header and CRC), and a snapshot's
+VehicleStatus is built only when a stream that reads it falls due (``Snapshot.status``).
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ from models.px4 import MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV
 
 from .link import Endpoint, WireState
 from .link import mavlink as mav
+from .mavframe import layout
 
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255   # reports itself as PX4 1.15.0 release
 CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -55,15 +61,51 @@ class VehicleStatus:
     plan_ids: tuple[int, int, int] = (0, 0, 0)   # mission, fence, rally ids (MISSION_CURRENT extensions)
 
 
-@dataclass
 class Snapshot:
-    t_us: int
-    ws: WireState | None      # None before the first measurement
-    status: VehicleStatus
+    """One instant for the encoders: time, the wire state (None before the first measurement) and
+    the vehicle status, given as a VehicleStatus or as a function building it when first read (most
+    ticks send only ODOMETRY, which does not read it)."""
+
+    __slots__ = ("t_us", "ws", "_status")
+
+    def __init__(self, t_us: int, ws: WireState | None, status):
+        self.t_us, self.ws, self._status = t_us, ws, status
+
+    @property
+    def status(self) -> VehicleStatus:
+        if callable(self._status):
+            self._status = self._status()
+        return self._status
 
 
 class StreamError(ValueError):
     pass
+
+
+# Streams framed by sitl.mavframe: their encoders return the message's field values (the order of
+# pymavlink's *_encode), not a message object; the rest are rare and go through pymavlink.
+FRAMED = frozenset((mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_ODOMETRY, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                    mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mav.MAVLINK_MSG_ID_GPS_RAW_INT,
+                    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mav.MAVLINK_MSG_ID_SYS_STATUS,
+                    mav.MAVLINK_MSG_ID_SYSTEM_TIME, mav.MAVLINK_MSG_ID_ATTITUDE_TARGET))
+_COVARIANCES: dict = {}
+
+
+def _covariances(sigma) -> tuple[list[float], list[float]]:
+    """ODOMETRY's pose and velocity covariances (upper-right triangles of 6x6, row-major: diagonal
+    at 0, 6, 11, 15, 18, 20) for the sigmas (position, attitude, velocity, rate); cached per sigma."""
+    got = _COVARIANCES.get(sigma)
+    if got is None:
+        sp, sa, sv, sr = sigma
+        pose = [0.0] * 21
+        vel = [0.0] * 21
+        for i, (a, b) in zip((0, 6, 11, 15, 18, 20), ((sp, sv), (sp, sv), (sp, sv), (sa, sr), (sa, sr), (sa, sr))):
+            pose[i], vel[i] = a * a, b * b
+        if len(_COVARIANCES) > 64:
+            _COVARIANCES.clear()
+        got = _COVARIANCES[sigma] = (pose, vel)
+    return got
 
 
 def _hz_to_interval(value, sensor_rate: int) -> int:
@@ -137,6 +179,7 @@ class Telemetry:
             defaults[msg_id] = _hz_to_interval(value, sensor_rate)
         self.tables = {id(link): StreamTable(defaults) for link in links}
         self.links = links
+        self._payloads: tuple[Snapshot | None, dict] = (None, {})   # packed once per snapshot
 
     # -- scheduling ----------------------------------------------------------------------------
     def tick(self, snap: Snapshot) -> None:
@@ -155,10 +198,27 @@ class Telemetry:
 
     def send(self, link: Endpoint, msg_id: int, snap: Snapshot) -> bool:
         """Send one message now (a stream falling due, or REQUEST_MESSAGE). False if it has no data yet."""
+        if msg_id in FRAMED:
+            return self._send_framed(link, msg_id, snap)
         msg = self._enc[msg_id](link.mav, snap)
         if msg is None:
             return False
         link.send(msg)
+        return True
+
+    def _send_framed(self, link: Endpoint, msg_id: int, snap: Snapshot) -> bool:
+        of, cache = self._payloads
+        if of is not snap:
+            cache = {}
+            self._payloads = (snap, cache)
+        got = cache.get(msg_id)
+        if got is None:
+            args = self._enc[msg_id](None, snap)
+            if args is None:
+                return False
+            lay = layout(msg_id)
+            got = cache[msg_id] = (lay, lay.payload(args), args)
+        link.send_payload(*got)
         return True
 
     def send_all(self, msg_id: int, snap: Snapshot) -> None:
@@ -180,46 +240,40 @@ class Telemetry:
     def _heartbeat(m, s: Snapshot):
         st = s.status
         base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if st.armed else 0)
-        return m.heartbeat_encode(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, st.custom_mode, st.system_status, 3)
+        return (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, st.custom_mode, st.system_status, 3)
 
     @staticmethod
     def _odometry(m, s: Snapshot):
         w = s.ws
         if w is None:
             return None
-        sp, sa, sv, sr = w.sigma
-        # upper-right triangles of 6x6 covariances, row-major: diagonal at 0, 6, 11, 15, 18, 20
-        pose = [0.0] * 21
-        vel = [0.0] * 21
-        for i, (a, b) in zip((0, 6, 11, 15, 18, 20), ((sp, sv), (sp, sv), (sp, sv), (sa, sr), (sa, sr), (sa, sr))):
-            pose[i], vel[i] = a * a, b * b
+        pose, vel = _covariances(w.sigma)
         x, y, z = w.pos_ned
         vx, vy, vz = w.vel_frd
         p, q, r = w.rates_frd
-        return m.odometry_encode(w.t_us, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, x, y, z,
-                                 list(w.q_ned_frd), vx, vy, vz, p, q, r, pose, vel, 0,
-                                 mav.MAV_ESTIMATOR_TYPE_MOCAP, 100)
+        return (w.t_us, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, x, y, z, w.q_ned_frd,
+                vx, vy, vz, p, q, r, pose, vel, 0, mav.MAV_ESTIMATOR_TYPE_MOCAP, 100)
 
     @staticmethod
     def _attitude_quaternion(m, s: Snapshot):
         w = s.ws
         if w is None:
             return None
-        return m.attitude_quaternion_encode(w.t_us // 1000, *w.q_ned_frd, *w.rates_frd)
+        return (w.t_us // 1000, *w.q_ned_frd, *w.rates_frd)
 
     @staticmethod
     def _attitude(m, s: Snapshot):
         w = s.ws
         if w is None:
             return None
-        return m.attitude_encode(w.t_us // 1000, *w.euler, *w.rates_frd)
+        return (w.t_us // 1000, *w.euler, *w.rates_frd)
 
     @staticmethod
     def _local_position(m, s: Snapshot):
         w = s.ws
         if w is None:
             return None
-        return m.local_position_ned_encode(w.t_us // 1000, *w.pos_ned, *w.vel_ned)
+        return (w.t_us // 1000, *w.pos_ned, *w.vel_ned)
 
     @staticmethod
     def _global_position(m, s: Snapshot):
@@ -228,8 +282,7 @@ class Telemetry:
             return None
         vx, vy, vz = (int(round(c * 100)) for c in w.vel_ned)
         hdg = int(round(math.degrees(w.euler[2]) * 100)) % 36000
-        return m.global_position_int_encode(w.t_us // 1000, w.lat_e7, w.lon_e7, w.alt_mm,
-                                            w.relative_alt_mm, vx, vy, vz, hdg)
+        return (w.t_us // 1000, w.lat_e7, w.lon_e7, w.alt_mm, w.relative_alt_mm, vx, vy, vz, hdg)
 
     @staticmethod
     def _gps_raw(m, s: Snapshot):
@@ -239,7 +292,7 @@ class Telemetry:
         vel = int(round(math.hypot(w.vel_ned[0], w.vel_ned[1]) * 100))
         cog = int(round(math.degrees(math.atan2(w.vel_ned[1], w.vel_ned[0])) * 100)) % 36000
         fix = 3 if s.status.healthy else 0
-        return m.gps_raw_int_encode(w.t_us, fix, w.lat_e7, w.lon_e7, w.alt_mm, 80, 120, vel, cog, 12)
+        return (w.t_us, fix, w.lat_e7, w.lon_e7, w.alt_mm, 80, 120, vel, cog, 12)
 
     def _home_position(self, m, s: Snapshot):
         h = self.home
@@ -248,15 +301,15 @@ class Telemetry:
 
     @staticmethod
     def _extended_sys_state(m, s: Snapshot):
-        return m.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, s.status.landed_state)
+        return (mav.MAV_VTOL_STATE_UNDEFINED, s.status.landed_state)
 
     @staticmethod
     def _sys_status(m, s: Snapshot):
         health = SENSORS if s.status.healthy else SENSORS & ~SENSORS_NAV
-        return m.sys_status_encode(SENSORS, SENSORS, health, 0, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
+        return (SENSORS, SENSORS, health, 0, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
 
     def _system_time(self, m, s: Snapshot):
-        return m.system_time_encode(self.boot_unix_us + s.t_us, s.t_us // 1000)
+        return (self.boot_unix_us + s.t_us, s.t_us // 1000)
 
     @staticmethod
     def _mission_current(m, s: Snapshot):
@@ -266,7 +319,8 @@ class Telemetry:
 
     @staticmethod
     def _attitude_target(m, s: Snapshot):
-        return m.attitude_target_encode(**s.status.target)
+        t = s.status.target
+        return tuple(t[name] for name in mav.MAVLink_attitude_target_message.fieldnames)
 
     @staticmethod
     def _autopilot_version(m, s: Snapshot):

@@ -64,6 +64,9 @@ class _Link:
     def send(self, msg):
         self.sent.append(self.mav.decode(bytearray(msg.pack(self.mav))))
 
+    def send_payload(self, layout, payload, args):   # a stream framed by sitl.mavframe
+        self.send(layout.message(args))
+
 
 @pytest.mark.parametrize("east, north", [(500.0, 0.0), (0.0, -500.0), (353.6, 353.6), (-420.0, 271.0)])
 def test_local_position_agrees_with_px4_projection_of_global_position(east, north):

@@ -1,0 +1,78 @@
+"""MAVLink 2 frames of pymavlink's message classes, packed without building message objects.
+
+pymavlink's ``MAVLink.send(msg)`` builds a header object, a bytearray, a CRC object and several
+struct packs per message: about 30 us of Python per frame, against a few for the same bytes done
+directly. The SITL sends ODOMETRY (and a handful of streams) every 10 ms on each link, so its
+telemetry streams are framed here: the payload is packed once per tick with the message class's
+own ``unpacker`` (struct format, MAVLink 2 trailing zeros stripped), and each link adds its header
+(its own sequence number) and the CRC (pymavlink's x25crc with the class's CRC extra).
+tests/test_sitl_tick.py checks the frames equal pymavlink's, byte for byte. Signing is left to
+pymavlink (``Layout.message`` builds the object for a signed link).
+"""
+from __future__ import annotations
+
+import inspect
+import os
+import struct
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (as sitl.link)
+
+HEADER = struct.Struct("<BBBBBBBHB")    # MAVLink 2: magic, len, incompat, compat, seq, sys, comp, id
+CRC = struct.Struct("<H")
+
+
+class Layout:
+    """One pymavlink message class: its field values (in the constructor's order, as its
+    ``*_encode`` takes them) to a payload, and a payload to a frame."""
+
+    def __init__(self, cls):
+        self.cls = cls
+        self.msg_id = cls.id
+        self._extra = bytes((cls.crc_extra,))
+        self._packer = cls.unpacker
+        # wire order: fields sorted by type size (ordered_fieldnames), arrays flattened
+        self._order = tuple((cls.fieldnames.index(name), length)
+                            for name, length in zip(cls.ordered_fieldnames, cls.array_lengths))
+        self._id = (cls.id & 0xFFFF, cls.id >> 16)
+        # the constructor's defaults (MAVLink 2 extension fields), for args that stop before them
+        params = list(inspect.signature(cls.__init__).parameters.values())[1:]
+        self._defaults = tuple(p.default for p in params)
+        self._required = sum(p.default is inspect.Parameter.empty for p in params)
+
+    def payload(self, args) -> bytes:
+        """The MAVLink 2 payload of the message with these constructor-order field values."""
+        if len(args) < len(self._defaults):
+            if len(args) < self._required:
+                raise TypeError(f"{self.cls.msgname}: {len(args)} field values, needs at least {self._required}")
+            args = tuple(args) + self._defaults[len(args):]
+        flat = []
+        for i, length in self._order:
+            if length:
+                flat.extend(args[i])
+            else:
+                flat.append(args[i])
+        data = self._packer.pack(*flat)
+        return data.rstrip(b"\0") or data[:1]    # as pymavlink: trailing zeros off, at least one byte
+
+    def frame(self, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
+        """An unsigned MAVLink 2 frame of the payload."""
+        lo, hi = self._id
+        head = HEADER.pack(253, len(payload), 0, 0, seq, sysid, compid, lo, hi)
+        crc = mavlink.x25crc(head[1:] + payload)
+        crc.accumulate(self._extra)
+        return head + payload + CRC.pack(crc.crc)
+
+    def message(self, args):
+        """The pymavlink message object (for a link pymavlink must sign)."""
+        return self.cls(*args)
+
+
+LAYOUTS: dict[int, Layout] = {}
+
+
+def layout(msg_id: int) -> Layout:
+    """The (cached) layout of a message id of the SITL's dialect."""
+    if msg_id not in LAYOUTS:
+        LAYOUTS[msg_id] = Layout(mavlink.mavlink_map[msg_id])
+    return LAYOUTS[msg_id]

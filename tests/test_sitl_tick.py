@@ -1,0 +1,123 @@
+"""The SITL's per-tick work done cheaply is the same work: scalar sensor and wire-state lines equal
+their numpy definitions bit for bit, and the streams framed by sitl.mavframe are pymavlink's
+frames byte for byte (docs/performance.md, "The SITL tick")."""
+import math
+import socket
+
+import numpy as np
+import pytest
+
+from models import quaternion as quat
+from models.mission import Home
+from sitl.link import Endpoint, mavlink as mav, wire_state, wire_state_reference
+from sitl.mavframe import layout
+from sitl.sensors import NoiseConfig, StateSensor
+from sitl.telemetry import FRAMED, Snapshot, Telemetry, VehicleStatus
+
+HOME = Home(47.397742, 8.545594, 488.0)
+
+
+def _states(n: int, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        x = rng.standard_normal(13) * rng.uniform(0.01, 30.0)
+        x[3:7] = quat.normalize(rng.standard_normal(4))
+        if i % 7 == 0:
+            x[3:7] = [1.0, 0.0, 0.0, 0.0] if i % 14 else -x[3:7]
+        if i % 11 == 0:
+            x[3:7] *= 1.001            # a slightly non-unit quaternion (the noise-free path keeps it)
+        yield x.tolist() if i % 2 else x
+
+
+@pytest.mark.parametrize("noise", [NoiseConfig(), NoiseConfig.off(), NoiseConfig(attitude=0.0),
+                                   NoiseConfig(0.1, 0.8, 0.2, 0.3)], ids=["paper", "off", "no-attitude", "large"])
+def test_scalar_measurement_is_the_numpy_one_bit_for_bit(noise):
+    a, b = StateSensor(noise, seed=5), StateSensor(noise, seed=5)
+    for i, x in enumerate(_states(5000)):
+        ma, mb = a.measure(0.01 * i, x), b.measure_reference(0.01 * i, x)
+        assert ma.t == mb.t and ma.sigma == mb.sigma
+        for f in ("p", "q", "v", "w"):
+            assert getattr(ma, f).tolist() == getattr(mb, f).tolist(), (i, f)
+
+
+def test_scalar_wire_state_is_the_numpy_one_bit_for_bit():
+    for i, x in enumerate(_states(5000)):
+        x = np.asarray(x)
+        args = (1000 * i, x[0:3], x[3:7] / np.linalg.norm(x[3:7]), x[7:10], x[10:13], (0.007, 0.007, 0.007, 0.007), HOME)
+        a, b = wire_state(*args), wire_state_reference(*args)
+        assert a == b, i
+        assert all(type(c) is float for c in a.pos_ned + a.vel_frd + a.q_ned_frd + a.euler)
+
+
+def _status(armed: bool) -> VehicleStatus:
+    target = dict(time_boot_ms=1234, type_mask=128, q=[1.0, 0.0, 0.0, 0.0], body_roll_rate=0.1,
+                  body_pitch_rate=-0.2, body_yaw_rate=0.3, thrust=0.55)
+    return VehicleStatus(armed=armed, custom_mode=6 << 16, system_status=4, landed_state=2, healthy=armed,
+                         mission_seq=3, mission_total=9, mission_state=4, mission_mode=1, target=target)
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_framed_streams_are_pymavlinks_frames(signed):
+    """Every framed stream, on a real link (UDP), over a sequence-number wrap: the bytes pymavlink
+    sends for the same message (a signed link: pymavlink itself signs)."""
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    ep = Endpoint("gcs", f"udpout:127.0.0.1:{rx.getsockname()[1]}")
+    frames = []
+    ref = mav.MAVLink(type("W", (), {"write": lambda self, b: frames.append(bytes(b))})(), srcSystem=1, srcComponent=1)
+    if signed:
+        for m in (ep.mav, ref):
+            m.signing.secret_key, m.signing.sign_outgoing, m.signing.link_id = bytes(range(32)), True, 1
+            m.signing.timestamp = 10**12
+    ep.mav.seq = ref.seq = 250
+    tel = Telemetry([ep], {}, 100, HOME)
+    got = b""
+    for k, x in enumerate(_states(12)):
+        x = np.asarray(x)
+        ws = wire_state(10_000 * k, x[0:3], x[3:7] / np.linalg.norm(x[3:7]), x[7:10], x[10:13],
+                        (0.007, 0.01 * k, 0.007, 0.007), HOME)
+        snap = Snapshot(10_000 * k, ws, _status(k % 2 == 0))
+        for msg_id in sorted(FRAMED):
+            assert tel.send(ep, msg_id, snap)
+            ref.send(layout(msg_id).message(tel._enc[msg_id](None, snap)))
+        ep.flush()
+        while len(got) < sum(map(len, frames)):
+            got += rx.recv(65535)
+    assert got == b"".join(frames) and len(frames) == 12 * len(FRAMED)
+    assert ep.mav.seq == ref.seq and ep.mav.total_bytes_sent == ref.total_bytes_sent
+    decoded = mav.MAVLink(None)
+    if signed:
+        decoded.signing.secret_key = bytes(range(32))
+    msgs = decoded.parse_buffer(got)
+    assert len(msgs) == len(frames) and all(m.get_type() != "BAD_DATA" for m in msgs)
+    ep.close()
+    rx.close()
+
+
+def test_framed_encoders_match_pymavlinks_own_encoders():
+    """The field tuples are the *_encode arguments: the ODOMETRY of a WireState as pymavlink builds it."""
+    ws = wire_state(20_000, [1.0, 2.0, 3.0], [math.cos(0.2), 0.0, 0.0, math.sin(0.2)], [0.5, -0.5, 0.1],
+                    [0.01, 0.02, 0.03], (0.007, 0.004, 0.007, 0.004), HOME)
+    tel = Telemetry([], {}, 100, HOME)
+    args = tel._enc[mav.MAVLINK_MSG_ID_ODOMETRY](None, Snapshot(20_000, ws, None))
+    m = mav.MAVLink(None)
+    ours = layout(mav.MAVLINK_MSG_ID_ODOMETRY).message(args).pack(m)
+    m.seq = 0
+    theirs = m.odometry_encode(*args).pack(m)
+    assert ours == theirs
+    msg = mav.MAVLink(None).decode(bytearray(ours))
+    assert msg.x == pytest.approx(2.0) and msg.y == pytest.approx(1.0) and msg.z == pytest.approx(-3.0)
+    assert msg.pose_covariance[0] == pytest.approx(0.007 ** 2) and msg.pose_covariance[15] == pytest.approx(0.004 ** 2)
+
+
+def test_snapshot_status_is_built_only_when_read():
+    calls = []
+
+    def build():
+        calls.append(1)
+        return _status(True)
+
+    snap = Snapshot(0, None, build)
+    assert not calls
+    assert snap.status.armed and snap.status.armed and len(calls) == 1
