@@ -18,6 +18,7 @@ import struct
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (as sitl.link)
 
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None)   # None: pymavlink without fastcrc, its Python CRC
 HEADER = struct.Struct("<BBBBBBBHB")    # MAVLink 2: magic, len, incompat, compat, seq, sys, comp, id
 CRC = struct.Struct("<H")
 
@@ -59,9 +60,12 @@ class Layout:
         """An unsigned MAVLink 2 frame of the payload."""
         lo, hi = self._id
         head = HEADER.pack(253, len(payload), 0, 0, seq, sysid, compid, lo, hi)
-        crc = mavlink.x25crc(head[1:] + payload)
-        crc.accumulate(self._extra)
-        return head + payload + CRC.pack(crc.crc)
+        body = head[1:] + payload + self._extra
+        if _MCRF4XX is not None:      # the C CRC pymavlink's x25crc itself calls (fastcrc)
+            crc = _MCRF4XX(body, 0xFFFF)
+        else:
+            crc = mavlink.x25crc(body).crc
+        return head + payload + CRC.pack(crc)
 
     def message(self, args):
         """The pymavlink message object (for a link pymavlink must sign)."""

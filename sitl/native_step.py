@@ -27,6 +27,7 @@ import hashlib
 import itertools
 import os
 import shutil
+import struct
 import subprocess
 import tempfile
 from pathlib import Path
@@ -90,6 +91,12 @@ class State(C.Structure):
                 ("on_ground", C.c_int), ("has_contact", C.c_int), ("rates_mode", C.c_int)]
 
 
+# The doubles at the start of struct state, copied with one struct call each way (a field-by-field
+# ctypes copy cost several times the ten C steps): x, motor, command, thrust_cmd, rates_cmd (in);
+# the same and contact (out).
+COPY_IN, COPY_OUT = struct.Struct("=25d"), struct.Struct("=28d")
+assert State.contact.offset == COPY_IN.size and State.k.offset >= COPY_OUT.size
+
 _LIBS: dict[Path, C.CDLL] = {}
 
 
@@ -136,11 +143,7 @@ class NativeStep:
         """Steps k .. k+n-1 (fewer if a ground contact is recorded: the caller judges it at once);
         winds: one world wind vector per step, or None for still air. Returns the steps done."""
         s, fdm, motors = self._s, self.fdm, self.motors
-        s.x[:] = fdm.state
-        s.motor[:] = motors.state
-        s.command[:] = motors.command
-        s.thrust_cmd = thrust_cmd
-        s.rates_cmd[:] = rates_cmd
+        COPY_IN.pack_into(s, 0, *fdm.state, *motors.state, *motors.command, thrust_cmd, *rates_cmd)
         s.k, s.on_ground, s.rates_mode = k, fdm.on_ground, rates_mode
         c = fdm.contact
         s.has_contact = c is not None
@@ -150,11 +153,12 @@ class NativeStep:
         if winds is not None:
             wind = (C.c_double * (3 * n))(*itertools.chain.from_iterable(winds[:n]))
         done = self._fn(self._pp, self._sp, n, wind)
-        fdm.state = s.x[:]
-        motors.state[:] = s.motor[:]
-        motors.command = s.command[:]
+        out = COPY_OUT.unpack_from(s, 0)
+        fdm.state = list(out[0:13])
+        motors.state[:] = out[13:17]
+        motors.command = list(out[17:21])
         fdm.on_ground = bool(s.on_ground)
-        fdm.contact = tuple(s.contact) if s.has_contact else None
+        fdm.contact = out[25:28] if s.has_contact else None
         if done < 0:
             # as the Python path: the steps before the bad command stand, that one raises
             self.failed_after = s.k - k

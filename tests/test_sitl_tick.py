@@ -10,6 +10,7 @@ import pytest
 from models import quaternion as quat
 from models.mission import Home
 from sitl.link import Endpoint, mavlink as mav, wire_state, wire_state_reference
+from sitl import mavframe
 from sitl.mavframe import layout
 from sitl.sensors import NoiseConfig, StateSensor
 from sitl.telemetry import FRAMED, Snapshot, Telemetry, VehicleStatus
@@ -56,10 +57,13 @@ def _status(armed: bool) -> VehicleStatus:
                          mission_seq=3, mission_total=9, mission_state=4, mission_mode=1, target=target)
 
 
-@pytest.mark.parametrize("signed", [False, True])
-def test_framed_streams_are_pymavlinks_frames(signed):
+@pytest.mark.parametrize("signed, crc", [(False, "fastcrc"), (False, "python"), (True, "fastcrc")])
+def test_framed_streams_are_pymavlinks_frames(signed, crc, monkeypatch):
     """Every framed stream, on a real link (UDP), over a sequence-number wrap: the bytes pymavlink
-    sends for the same message (a signed link: pymavlink itself signs)."""
+    sends for the same message (a signed link: pymavlink itself signs; crc "python": pymavlink
+    without fastcrc)."""
+    if crc == "python":
+        monkeypatch.setattr(mavframe, "_MCRF4XX", None)
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(2.0)
