@@ -471,7 +471,7 @@ class Sitl:
             self.truth.tick(self.t_us / 1e6, self.sim.truth, out.thrust, out.rates, v.mode.custom_mode, v.armed)
 
     def run(self) -> int:
-        self._log(f"{self.params.name} ({self.args.fdm}), offboard {self.cfg.offboard}, gcs {self.cfg.gcs}, "
+        self._log(f"{self.params.name} ({self.args.fdm}{f', {self.sim.native_step} step' if self.sim.native_step else ''}), offboard {self.cfg.offboard}, gcs {self.cfg.gcs}, "
                   f"{'lockstep' if self.cfg.lockstep else f'real time x{self.cfg.speed:g}'}, seed {self.args.seed}: ready")
         if self.truth is not None:
             self.truth.tick(0.0, self.sim.truth, 0.0, (0.0, 0.0, 0.0), self.vehicle.mode.custom_mode, False)

@@ -1,6 +1,7 @@
 """`quadgp bench flight --json`: the shape of its report (one real lockstep flight), not its speed."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -29,6 +30,9 @@ def test_bench_flight_json_shape(tmp_path):
     assert abs(r["realtime_factor"] - r["sim_time_s"] / w["flight_phase"]) < 0.01 * r["realtime_factor"]
     assert abs(r["realtime_factor_command"] - r["sim_time_s"] / w["command"]) < 0.01 * r["realtime_factor_command"]
     assert (tmp_path / "run0" / "truth.npz").is_file()
+    # the SITL says which native step it ran: the compiled one wherever gcc is (docs/sitl-physics.md)
+    sitl_log = (tmp_path / "run0" / "sitl.log").read_text()
+    assert "(native, compiled step)" in sitl_log or (shutil.which("gcc") is None and "(native, python step)" in sitl_log)
 
 
 def test_bench_flight_rejects_bad_repeats():
