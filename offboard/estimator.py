@@ -36,6 +36,7 @@ than ignored forever.
 from __future__ import annotations
 
 import enum
+import logging
 import math
 from dataclasses import dataclass, fields
 
@@ -44,6 +45,8 @@ from .kalman import KalmanFilter   # filterpy's arithmetic without its import ch
 
 from models import quaternion as quat
 from models.params import VehicleParams
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,9 @@ class Odometry:
     q: np.ndarray       # (4,) body-to-world
     v: np.ndarray       # (3,) m/s, world
     w: np.ndarray       # (3,) rad/s, body
+
+
+_WORDS = ("drag_model", "implementation")     # the settings that are words, not numbers
 
 
 @dataclass(frozen=True)
@@ -85,6 +91,8 @@ class EstimatorSettings:
     wind_time_constant: float = 3.0        # s: the horizontal part of b moves into the wind
                                            # estimate with this time constant (0: no wind estimate)
     max_wind: float = 20.0                 # m/s, bound of the horizontal wind estimate
+    implementation: str = "c"              # "c": the arithmetic compiled (offboard.estimator_c, needs
+                                           # gcc; without it a warning and numpy); "numpy": the reference
 
     @classmethod
     def from_dict(cls, d: dict) -> "EstimatorSettings":
@@ -92,13 +100,15 @@ class EstimatorSettings:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"[estimator]: unknown keys {sorted(unknown)}; known: {sorted(names)}")
-        values = {k: (int(v) if k == "max_rejections" else v if k == "drag_model" else float(v))
+        values = {k: (int(v) if k == "max_rejections" else v if k in _WORDS else float(v))
                   for k, v in d.items()}
         s = cls(**values)
         if s.drag_model not in ("analytic", "none"):
             raise ValueError(f"[estimator] drag_model must be 'analytic' or 'none', got {s.drag_model!r}")
+        if s.implementation not in IMPLEMENTATIONS:
+            raise ValueError(f"[estimator] implementation must be one of {IMPLEMENTATIONS}, got {s.implementation!r}")
         for f in fields(cls):
-            if f.name == "drag_model":
+            if f.name in _WORDS:
                 continue
             val = getattr(s, f.name)
             if not math.isfinite(val) or val < 0:
@@ -159,7 +169,9 @@ class StateEstimator(Estimator):
     """Kalman filter giving the MPC its 13-state estimate from ODOMETRY packets.
 
     Call ``set_input(t, thrust, rates)`` whenever a command is sent, ``update(odometry)`` for every
-    packet, and ``estimate(t)`` when the controller needs the state.
+    packet, and ``estimate(t)`` when the controller needs the state. The packet logic (order, gate,
+    restarts) is here; the arithmetic is :class:`NumpyFilter`'s or, with ``[estimator]
+    implementation = "c"``, offboard.estimator_c's (the same filter in C, to about 1e-13).
     """
 
     def __init__(self, params: VehicleParams, settings: EstimatorSettings | None = None, residual=None):
@@ -171,19 +183,14 @@ class StateEstimator(Estimator):
         self.residual = residual
         self.stats = EstimatorStats()
         self._thrust = params.mass * params.gravity   # until the first command: hover
-        self._thrust_eff = self._thrust                # the thrust the motors have reached
         self._rates_cmd = np.zeros(3)
         self._known = True                  # the input is the command the vehicle flies
         self._on_ground = False             # resting on the ground: no acceleration whatever the thrust
         self._t: float | None = None
         self._rejections = 0
-        self._kf_pv: KalmanFilter | None = None
-        self._kf_w: KalmanFilter | None = None
-        self._q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._cache: dict = {}
-        self._wind = np.zeros(3)            # world ENU m/s, horizontal (z stays 0)
-        self._wind_on = (self.s.wind_time_constant > 0 and residual is not None
-                         and hasattr(residual, "linear"))
+        self._f, self.implementation = _make_filter(params, self.s, residual)
+        self._f.thrust_eff = self._thrust             # the thrust the motors have reached
+        self._push_input()
 
     # ---------------------------------------------------------------------------------------
     def set_input(self, thrust_collective: float, body_rates, known: bool = True,
@@ -195,21 +202,25 @@ class StateEstimator(Estimator):
         the ground holds the vehicle, so the thrust accelerates nothing (spin-up, touch-down).
         """
         rates = np.asarray(body_rates, dtype=float)
-        if math.isfinite(thrust_collective) and np.all(np.isfinite(rates)):
+        if math.isfinite(thrust_collective) and all(map(math.isfinite, rates)):
             self._thrust = float(thrust_collective)
             self._rates_cmd = rates.copy()
-        if bool(on_ground) != self._on_ground and self._kf_pv is not None:
+        if bool(on_ground) != self._on_ground and self._t is not None:
             # lift-off or touch-down: the ground force appears or vanishes; b and c start afresh
-            self._kf_pv.x[6:10] = 0.0
-            self._kf_pv.P[6:10, :] = 0.0
-            self._kf_pv.P[:, 6:10] = 0.0
-            self._kf_pv.P[6:10, 6:10] = np.diag([self.s.disturbance_init**2] * 3 + [self.s.thrust_error_init**2])
+            f = self._f
+            f.x[6:10] = 0.0
+            f.P[6:10, :] = 0.0
+            f.P[:, 6:10] = 0.0
+            f.P[6:10, 6:10] = np.diag([self.s.disturbance_init**2] * 3 + [self.s.thrust_error_init**2])
         self._known, self._on_ground = bool(known), bool(on_ground)
+        self._push_input()
+
+    def _push_input(self) -> None:
+        self._f.set_input(self._thrust, self._rates_cmd, self._known, self._on_ground)
 
     def update(self, m: Odometry) -> Outcome:
-        z = np.concatenate([m.p, m.v])
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(m.q)) and np.all(np.isfinite(m.w))
-                and math.isfinite(m.t)) or np.linalg.norm(m.q) < 0.5:
+        zm = np.concatenate([m.p, m.v, m.w, m.q])        # the filter's measurement: p v w q
+        if not (np.isfinite(zm).all() and math.isfinite(m.t)) or math.sqrt(zm[9:13] @ zm[9:13]) < 0.5:
             self.stats.nonfinite += 1
             return Outcome.NONFINITE
         if self._t is None:
@@ -221,17 +232,15 @@ class StateEstimator(Estimator):
             return Outcome.STALE
         if dt > self.s.max_gap:
             return self._restart(m)
-        self._predict(dt)
+        used = self._f.step(dt, zm)       # predict; gate; the correction if it passed
         self._t = m.t
-        if not self._gate(z, m.q):
+        if not used:
             self.stats.outliers += 1
             self._rejections += 1
             if self._rejections >= self.s.max_rejections:
                 return self._restart(m)
             return Outcome.OUTLIER
         self._rejections = 0
-        self._correct(z, m)
-        self._wind_transfer(dt)
         self.stats.accepted += 1
         return Outcome.ACCEPTED
 
@@ -239,25 +248,17 @@ class StateEstimator(Estimator):
         """x13 at time t (default: the last packet's time), predicted forward without updating."""
         if self._t is None:
             raise RuntimeError("estimator has no measurement yet: wait for telemetry before asking")
-        dt = 0.0 if t is None else max(0.0, t - self._t)
-        x_pv, q, w = self._kf_pv.x[:, 0], self._q, self._kf_w.x[:, 0]
-        if dt > 0.0:
-            F, B, _ = self._matrices(dt)
-            x_pv = F @ x_pv + B @ self._accel_cmd(q)
-            q = quat.normalize(q + dt * quat.q_dot(q, w))
-        out = np.empty(13)
-        out[0:3], out[3:7], out[7:10], out[10:13] = x_pv[0:3], q, x_pv[3:6], w
-        return out
+        return self._f.estimate(0.0 if t is None else max(0.0, t - self._t))
 
     @property
     def disturbance(self) -> np.ndarray:
         """The estimated world-frame acceleration disturbance b (m/s^2)."""
-        return self._kf_pv.x[6:9, 0].copy()
+        return self._f.x[6:9, 0].copy()
 
     @property
     def wind(self) -> np.ndarray:
         """The estimated wind, world ENU m/s (horizontal; zeros without a drag law)."""
-        return self._wind.copy()
+        return np.array(self._f.wind, dtype=float)
 
     def unmodelled_acceleration(self) -> np.ndarray:
         """World-frame acceleration the nominal model (thrust along body z, gravity) misses, as the
@@ -267,34 +268,17 @@ class StateEstimator(Estimator):
         the thrust the rotors give, which the filter puts in c)."""
         if self._t is None:
             raise RuntimeError("estimator has no measurement yet: wait for telemetry before asking")
-        x = self._kf_pv.x[:, 0]
-        a = x[6:9] + x[9] * quat.rot_matrix(self._q)[:, 2]
-        if self.residual is not None and not self._on_ground:
-            q = self._q
-            a += quat.rotate(q, self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0] - self._wind)))
-        return a
+        return self._f.unmodelled()
 
     @property
     def covariance_pv(self) -> np.ndarray:
-        return self._kf_pv.P[:6, :6].copy()
+        return self._f.P[:6, :6].copy()
 
     # ---------------------------------------------------------------------------------------
     def _init(self, m: Odometry) -> None:
         s = self.s
-        kf = KalmanFilter(dim_x=10, dim_z=6, dim_u=3)
-        kf.x = np.concatenate([m.p, m.v, np.zeros(4)]).reshape(10, 1)
-        kf.P = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3 + [s.disturbance_init**2] * 3
-                       + [s.thrust_error_init**2])
-        kf.H = np.hstack([np.eye(6), np.zeros((6, 4))])
-        kf.R = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3)
-        self._kf_pv = kf
-        kw = KalmanFilter(dim_x=3, dim_z=3, dim_u=3)
-        kw.x = np.asarray(m.w, dtype=float).reshape(3, 1).copy()
-        kw.P = np.eye(3) * s.sigma_w**2
-        kw.H = np.eye(3)
-        kw.R = np.eye(3) * s.sigma_w**2
-        self._kf_w = kw
-        self._q = quat.normalize(np.asarray(m.q, dtype=float))
+        P0 = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3 + [s.disturbance_init**2] * 3 + [s.thrust_error_init**2])
+        self._f.reset(m.p, m.v, m.w, quat.normalize(np.asarray(m.q, dtype=float)), P0, np.eye(3) * s.sigma_w**2)
         self._t = float(m.t)
         self._rejections = 0
 
@@ -303,13 +287,97 @@ class StateEstimator(Estimator):
         self._init(m)
         return Outcome.RESTARTED
 
+
+IMPLEMENTATIONS = ("c", "numpy")
+
+
+def _make_filter(params: VehicleParams, s: EstimatorSettings, residual):
+    """(filter, its name): the compiled one if asked for and buildable (a warning otherwise), or numpy."""
+    if s.implementation == "c":
+        from . import estimator_c
+        from .cbuild import BuildError
+        try:
+            return estimator_c.CFilter(params, s, residual), "c"
+        except BuildError as exc:
+            log.warning("the compiled estimator is unavailable (%s): the numpy one runs (slower, "
+                        "the same filter to about 1e-13)", exc)
+    return NumpyFilter(params, s, residual), "numpy"
+
+
+class NumpyFilter:
+    """The filter's arithmetic in numpy (the reference: offboard.estimator_c must agree with it).
+    State: the [p v b c] filter, the rate filter, the attitude q, the wind; the input in force."""
+
+    def __init__(self, params: VehicleParams, settings: EstimatorSettings, residual=None):
+        self.params = params
+        self.s = settings
+        self.residual = residual
+        self.thrust_eff = params.mass * params.gravity
+        self._thrust = self.thrust_eff
+        self._rates_cmd = np.zeros(3)
+        self._known = True
+        self._on_ground = False
+        self._kf_pv: KalmanFilter | None = None
+        self._kf_w: KalmanFilter | None = None
+        self.q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._cache: dict = {}
+        self.wind = np.zeros(3)            # world ENU m/s, horizontal (z stays 0)
+        self._wind_on = (self.s.wind_time_constant > 0 and residual is not None
+                         and hasattr(residual, "linear"))
+
+    @property
+    def x(self) -> np.ndarray:
+        """(10, 1) [p v b c]."""
+        return self._kf_pv.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._kf_pv.P
+
+    def reset(self, p, v, w, q, P0: np.ndarray, Pw0: np.ndarray) -> None:
+        s = self.s
+        kf = KalmanFilter(dim_x=10, dim_z=6, dim_u=3)
+        kf.x = np.concatenate([p, v, np.zeros(4)]).reshape(10, 1)
+        kf.P = P0
+        kf.H = np.hstack([np.eye(6), np.zeros((6, 4))])
+        kf.R = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3)
+        self._kf_pv = kf
+        kw = KalmanFilter(dim_x=3, dim_z=3, dim_u=3)
+        kw.x = np.asarray(w, dtype=float).reshape(3, 1).copy()
+        kw.P = Pw0
+        kw.H = np.eye(3)
+        kw.R = np.eye(3) * s.sigma_w**2
+        self._kf_w = kw
+        self.q = q
+
+    def set_input(self, thrust: float, rates: np.ndarray, known: bool, on_ground: bool) -> None:
+        self._thrust, self._rates_cmd, self._known, self._on_ground = thrust, rates, known, on_ground
+
+    def estimate(self, dt: float) -> np.ndarray:
+        x_pv, q, w = self._kf_pv.x[:, 0], self.q, self._kf_w.x[:, 0]
+        if dt > 0.0:
+            F, B, _ = self._matrices(dt)
+            x_pv = F @ x_pv + B @ self._accel_cmd(q)
+            q = quat.normalize(q + dt * quat.q_dot(q, w))
+        out = np.empty(13)
+        out[0:3], out[3:7], out[7:10], out[10:13] = x_pv[0:3], q, x_pv[3:6], w
+        return out
+
+    def unmodelled(self) -> np.ndarray:
+        x = self._kf_pv.x[:, 0]
+        a = x[6:9] + x[9] * quat.rot_matrix(self.q)[:, 2]
+        if self.residual is not None and not self._on_ground:
+            q = self.q
+            a += quat.rotate(q, self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0] - self.wind)))
+        return a
+
     def _matrices(self, dt: float, q: np.ndarray | None = None):
         """F (10,10), B (10,3), Q (10,10) for [p(3), v(3), b(3), c] over dt, the body z axis of q
         held over the step. Both disturbances are random walks entering the acceleration, b along
         the world axes, c along body z: for a source of density q_s entering v through D (3 x k)
         the exact discretisation gives the blocks below (dt^5/20, dt^4/8, dt^3/6, ... times q_s)."""
         F, B, Q = (a.copy() for a in self._base_matrices(dt))
-        zb = quat.rot_matrix(self._q if q is None else q)[:, 2]
+        zb = quat.rot_matrix(self.q if q is None else q)[:, 2]
         F[0:3, 9], F[3:6, 9] = 0.5 * dt * dt * zb, dt * zb
         qc, D = self.s.thrust_error_noise**2, np.outer(zb, zb)
         Q[0:3, 0:3] += qc * dt**5 / 20 * D
@@ -340,36 +408,47 @@ class StateEstimator(Estimator):
         """Acceleration the command asks for: thrust along the body z axis, minus gravity."""
         if self._on_ground:
             return np.zeros(3)
-        acc_b = np.array([0.0, 0.0, self._thrust_eff / self.params.mass])
+        acc_b = np.array([0.0, 0.0, self.thrust_eff / self.params.mass])
         if self.residual is not None:     # the drag law on the air-relative velocity
-            acc_b = acc_b + self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0] - self._wind))
+            acc_b = acc_b + self.residual.predict(quat.rotate_inv(q, self._kf_pv.x[3:6, 0] - self.wind))
         a = quat.rotate(q, acc_b)
         a[2] -= self.params.gravity
         # the disturbance b enters through F (v gets b dt); the commanded part through B
         return a
 
+    def step(self, dt: float, zm: np.ndarray) -> bool:
+        """One measurement zm = [p v w q] dt after the last: predict; gate; if it passes (True),
+        correct and move wind out of b."""
+        self._predict(dt)
+        z = zm[0:6]
+        if not self._gate(z, zm[9:13]):
+            return False
+        self._correct(z, zm[6:9], zm[9:13])
+        self._wind_transfer(dt)
+        return True
+
     def _predict(self, dt: float) -> None:
         # the thrust direction at the middle of the step: at 4 rad/s it turns 2 deg in 10 ms
-        q_mid = quat.normalize(self._q + 0.5 * dt * quat.q_dot(self._q, self._kf_w.x[:, 0]))
+        q_mid = quat.normalize(self.q + 0.5 * dt * quat.q_dot(self.q, self._kf_w.x[:, 0]))
         F, B, Q = self._matrices(dt, q_mid)
         self._kf_pv.predict(u=self._accel_cmd(q_mid).reshape(3, 1), B=B, F=F, Q=Q)
         if self.s.thrust_tau > 0:
-            self._thrust_eff += (1.0 - math.exp(-dt / self.s.thrust_tau)) * (self._thrust - self._thrust_eff)
+            self.thrust_eff += (1.0 - math.exp(-dt / self.s.thrust_tau)) * (self._thrust - self.thrust_eff)
         else:
-            self._thrust_eff = self._thrust
+            self.thrust_eff = self._thrust
         a = math.exp(-dt / self.s.rate_tau)
         self._kf_w.predict(u=self._rates_cmd.reshape(3, 1), B=np.eye(3) * (1 - a), F=np.eye(3) * a,
                            Q=np.eye(3) * self.s.rate_noise**2 * dt)
         w = self._kf_w.x[:, 0]
-        self._q = quat.normalize(self._q + dt * quat.q_dot(self._q, w))
+        self.q = quat.normalize(self.q + dt * quat.q_dot(self.q, w))
 
     def _wind_transfer(self, dt: float) -> None:
         """Move the share dt/tau of b's horizontal part into the wind estimate (see the module doc)."""
         if not self._wind_on or self._on_ground:
             return
-        R = quat.rot_matrix(self._q)
+        R = quat.rot_matrix(self.q)
         x = self._kf_pv.x[:, 0]
-        v_air_b = R.T @ (x[3:6] - self._wind)
+        v_air_b = R.T @ (x[3:6] - self.wind)
         # d(drag_world)/d(w) = R diag(lin + 2 quad |v_b|) R^T (the law's slope, world frame)
         K = (R * (self.residual.linear + 2.0 * self.residual.quadratic * np.abs(v_air_b))) @ R.T
         Khh = K[0:2, 0:2]
@@ -378,12 +457,12 @@ class StateEstimator(Estimator):
         alpha = min(1.0, dt / self.s.wind_time_constant)
         dw = np.zeros(3)
         dw[0:2] = np.linalg.solve(Khh, alpha * x[6:8])
-        w_new = self._wind + dw
+        w_new = self.wind + dw
         n = float(np.hypot(w_new[0], w_new[1]))
         if n > self.s.max_wind:
             w_new[0:2] *= self.s.max_wind / n
-        dw = w_new - self._wind
-        self._wind = w_new
+        dw = w_new - self.wind
+        self.wind = w_new
         self._kf_pv.x[6:9, 0] -= K @ dw      # the same acceleration, now explained by the wind
 
     def _gate(self, z: np.ndarray, q_meas: np.ndarray) -> bool:
@@ -391,12 +470,12 @@ class StateEstimator(Estimator):
         y = z - (kf.H @ kf.x)[:, 0]
         S = kf.H @ kf.P @ kf.H.T + kf.R
         d2 = float(y @ np.linalg.solve(S, y))
-        return d2 <= self.s.gate_chi2 and _angle(self._q, q_meas) <= self.s.attitude_gate
+        return d2 <= self.s.gate_chi2 and _angle(self.q, q_meas) <= self.s.attitude_gate
 
-    def _correct(self, z: np.ndarray, m: Odometry) -> None:
+    def _correct(self, z: np.ndarray, w, q_meas) -> None:
         self._kf_pv.update(z.reshape(6, 1))
-        self._kf_w.update(np.asarray(m.w, dtype=float).reshape(3, 1))
-        self._q = _blend(self._q, quat.normalize(np.asarray(m.q, dtype=float)), self.s.attitude_gain)
+        self._kf_w.update(np.asarray(w, dtype=float).reshape(3, 1))
+        self.q = _blend(self.q, quat.normalize(np.asarray(q_meas, dtype=float)), self.s.attitude_gain)
 
 
 def _angle(q1: np.ndarray, q2: np.ndarray) -> float:

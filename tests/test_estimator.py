@@ -11,7 +11,7 @@ import pytest
 
 from models import quaternion as quat
 from models.params import load_params
-from offboard.estimator import EstimatorSettings, Odometry, Outcome, StateEstimator
+from offboard.estimator import EstimatorSettings, Odometry, Outcome, StateEstimator, build_estimator
 
 PARAMS = load_params("hummingbird")
 SIG_P, SIG_V, SIG_A, SIG_W = 0.007, 0.007, math.radians(0.4), math.radians(0.4)
@@ -185,6 +185,86 @@ def test_settings_validation():
         EstimatorSettings.from_dict({"sigma_pos": 0.01})
     with pytest.raises(ValueError, match="finite"):
         EstimatorSettings.from_dict({"sigma_p": float("nan")})
+    assert EstimatorSettings.from_dict({"implementation": "numpy"}).implementation == "numpy"
+    with pytest.raises(ValueError, match="implementation"):
+        EstimatorSettings.from_dict({"implementation": "fortran"})
+
+
+# --- the compiled arithmetic (offboard.estimator_c) against the numpy reference -------------------
+
+def _eventful(seed: int):
+    """A synthetic flight through everything the filter does: on the ground (spin-up), lift-off,
+    the vehicle's own input (known=False), lost packets, duplicates and late packets, a glitch, a
+    run of outliers that restarts the filter, a non-finite packet, a long gap, touch-down. Events
+    in order: ("m", odometry) or ("i", thrust, rates, known, on_ground) or ("e", t) (an estimate)."""
+    t, p, v, q, w, thrust, meas = synthetic_flight(duration=8.0, seed=seed)
+    rng = np.random.default_rng(seed + 100)
+    ev = []
+    for k, m in enumerate(meas):
+        if 300 <= k < 316:                                  # a real jump: max_rejections, a restart
+            m = Odometry(t=m.t, p=m.p + [0.4, 0.0, 0.0], q=m.q, v=m.v, w=m.w)
+        elif k == 200:
+            m = Odometry(t=m.t, p=m.p, q=m.q, v=np.array([np.nan, 0.0, 0.0]), w=m.w)
+        elif k == 250:
+            m = Odometry(t=m.t, p=m.p + [0.3, 0.0, 0.0], q=m.q, v=m.v, w=m.w)   # one glitch
+        if 500 <= k < 560:
+            continue                                        # 0.6 s silence: > max_gap, a restart
+        if rng.random() > 0.15:
+            ev.append(("m", m))
+        if k % 37 == 5:
+            ev.append(("m", meas[max(0, k - 2)]))           # late / duplicate
+        if k % 2 == 0:
+            ev.append(("e", m.t + 0.013))
+            ev.append(("i", thrust[k], w[k], not 120 <= k < 200, k < 40 or k > 760))
+    return ev
+
+
+def _replay(est, events):
+    outcomes, rows = [], []
+    for e in events:
+        if e[0] == "m":
+            outcomes.append(est.update(e[1]))
+        elif e[0] == "i":
+            est.set_input(e[1], e[2], known=e[3], on_ground=e[4])
+        elif est.initialised:
+            rows.append(np.concatenate([est.estimate(e[1]), est.estimate(), est.wind, est.disturbance,
+                                        est.unmodelled_acceleration(), est.covariance_pv.ravel()]))
+    return outcomes, np.array(rows)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_compiled_filter_agrees_with_numpy_to_1e_9(seed):
+    """The same filter in C and in numpy: the same outcome for every packet, estimates (now and
+    13 ms ahead), wind, b, unmodelled acceleration and covariance within 1e-9 (the rounding
+    differs: BLAS/LAPACK against plain loops)."""
+    events = _eventful(seed)
+    runs = {}
+    for impl in ("numpy", "c"):
+        est = build_estimator(PARAMS, EstimatorSettings(implementation=impl))
+        assert est.implementation == impl                  # the C path really ran (gcc present)
+        runs[impl] = (_replay(est, events), est.stats)
+    (out_n, x_n), stats_n = runs["numpy"]
+    (out_c, x_c), stats_c = runs["c"]
+    assert out_c == out_n and stats_c == stats_n
+    assert stats_n.restarts >= 2 and stats_n.outliers >= 10 and stats_n.stale > 0 and stats_n.nonfinite == 1
+    assert np.abs(x_n[:, 26:29]).max() > 0.05              # the wind estimate moved (the law is off)
+    assert x_c.shape == x_n.shape and np.abs(x_c - x_n).max() <= 1e-9
+
+
+def test_compiled_filter_is_deterministic():
+    events = _eventful(2)
+    a = _replay(build_estimator(PARAMS), events)[1]
+    b = _replay(build_estimator(PARAMS), events)[1]
+    assert np.array_equal(a, b)
+
+
+def test_compiled_filter_refuses_a_residual_it_does_not_know():
+    class Learned:
+        def predict(self, v):
+            return np.zeros(3)
+    with pytest.raises(ValueError, match="numpy"):
+        StateEstimator(PARAMS, EstimatorSettings(implementation="c"), Learned())
+    assert StateEstimator(PARAMS, EstimatorSettings(implementation="numpy"), Learned()).implementation == "numpy"
 
 
 # --- on the vehicle's truth simulator (sitl.simulator), closed loop at 50 Hz ---------------------
