@@ -39,6 +39,8 @@ class Session:
         self.s = settings
         self.log = log
         self.est = estimator
+        # which arithmetic the filter runs ("c" or "numpy", offboard.estimator): a replay can check it
+        log.meta["estimator_implementation"] = getattr(estimator, "implementation", type(estimator).__name__)
         self.quiet = quiet
         self.link: VehicleLink | None = None
         self.plans = PlanWatch()         # the mission downloaded last, against the vehicle's announcements

@@ -10,6 +10,8 @@ offboard Kalman filter from offboard.estimator.build_estimator) must give the co
 sent, to the float32 of the wire (SET_ATTITUDE_TARGET carries float32 normalised thrust and FRD
 rates).
 """
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -62,6 +64,30 @@ def _replay(log: dict):
     return thrust, rates, x_est, params
 
 
+def _filter_replay(log: dict, implementation: str):
+    """The flight's filter inputs (measurements, the vehicle's input, each step's command) replayed
+    through build_estimator's filter with ``implementation``: (outcomes, x_est at every step)."""
+    params = load_params(log["meta"]["params"])
+    est_settings = read_settings(None if log["meta"]["settings"] == "default" else log["meta"]["settings"])[1]
+    est = build_estimator(params, replace(est_settings, implementation=implementation))
+    assert est.implementation == implementation
+    order = sorted([(s, "meas", i) for i, s in enumerate(log["meas_seq"])]
+                   + [(s, "input", i) for i, s in enumerate(log["input_seq"])]
+                   + [(s, "step", i) for i, s in enumerate(log["seq"])])
+    outcomes, x_est = [], np.full((log["t"].size, 13), np.nan)
+    for _, kind, i in order:
+        if kind == "meas" and OUTCOME_OF[int(log["meas_outcome"][i])] != "dropped":
+            x = log["meas"][i]
+            outcomes.append(est.update(Odometry(t=log["meas_t"][i], p=x[0:3], q=x[3:7], v=x[7:10], w=x[10:13])).value)
+        elif kind == "input":
+            est.set_input(log["input_thrust"][i], log["input_rates"][i], known=bool(log["input_known"][i]),
+                          on_ground=bool(log["input_on_ground"][i]))
+        elif kind == "step":
+            x_est[i] = est.estimate(log["t"][i])
+            est.set_input(log["cmd_thrust"][i], log["cmd_rates"][i], on_ground=bool(log["on_ground"][i]))
+    return outcomes, x_est
+
+
 def _wire(thrust, rates, params):
     """What SET_ATTITUDE_TARGET carries: float32 normalised thrust and FRD body rates."""
     t = np.array([min(1.0, max(0.0, frames.thrust_to_normalized(f, params.max_collective_thrust))) for f in thrust])
@@ -82,3 +108,10 @@ def test_the_harness_companion_replays_a_process_flight(tmp_path):
     replay_thrust, replay_rates = _wire(thrust, rates, params)
     np.testing.assert_array_equal(replay_thrust, sent_thrust)
     np.testing.assert_array_equal(replay_rates, sent_rates)
+    # the process's filter is the compiled one; numpy's arithmetic (today's reference) gives the
+    # same outcomes and estimates within 1e-9 on this flight
+    assert log["meta"]["estimator_implementation"] == "c"
+    flown = [OUTCOME_OF[int(o)] for o in log["meas_outcome"] if OUTCOME_OF[int(o)] != "dropped"]
+    outcomes, x_numpy = _filter_replay(log, "numpy")
+    assert outcomes == flown
+    assert np.abs(x_numpy - log["x_est"]).max() <= 1e-9
