@@ -44,6 +44,7 @@ from models import mavlink_ext  # noqa: E402
 from models import px4  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 
+from . import wire  # noqa: E402
 from .estimator import Odometry  # noqa: E402
 
 
@@ -99,19 +100,52 @@ class VehicleStatus:
 
 
 def decode_odometry(msg) -> Odometry | None:
-    """ODOMETRY (NED/FRD) -> Odometry (ENU/FLU). None for a child frame we do not understand."""
-    q_wire = np.asarray(msg.q, dtype=float)
-    q = frames.q_ned_frd_to_enu_flu(q_wire) if np.all(np.isfinite(q_wire)) else np.full(4, np.nan)
-    p = frames.ned_to_enu([msg.x, msg.y, msg.z])
-    vel = [msg.vx, msg.vy, msg.vz]
+    """ODOMETRY (NED/FRD) -> Odometry (ENU/FLU). None for a child frame we do not understand.
+
+    The conversions of models.frames (q_ned_frd_to_enu_flu, ned_to_enu, frd_to_flu) and
+    models.quaternion.rotate written out on floats: the same operations in the same order, so
+    the same bits (tests/test_offboard_link.py), without some twenty numpy calls per packet."""
+    qw, qx, qy, qz = msg.q
+    # finite on the wire <=> finite after the rotation (|products| <= 1.5 float32 max: no overflow)
+    finite = math.isfinite(qw) and math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)
+    q = _q_ned_frd_to_enu_flu(float(qw), float(qx), float(qy), float(qz)) if finite else np.full(4, np.nan)
+    p = np.array([float(msg.y), float(msg.x), -float(msg.z)])
+    vel = (float(msg.vx), -float(msg.vy), -float(msg.vz))         # FRD -> FLU, or NED as sent
     if msg.child_frame_id == MAV_FRAME_BODY_FRD:
-        v = quat.rotate(q, frames.frd_to_flu(vel)) if np.all(np.isfinite(q)) else np.full(3, np.nan)
+        v = _rot(q) @ np.array(vel) if finite else np.full(3, np.nan)   # R(q) v: numpy's product, its bits
     elif msg.child_frame_id == MAV_FRAME_LOCAL_NED:
-        v = frames.ned_to_enu(vel)
+        v = np.array([float(msg.vy), float(msg.vx), -float(msg.vz)])
     else:
         return None
-    w = frames.frd_to_flu([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
-    return Odometry(t=msg.time_usec * 1e-6, p=p, q=q, v=np.asarray(v, dtype=float), w=w)
+    w = np.array([float(msg.rollspeed), -float(msg.pitchspeed), -float(msg.yawspeed)])
+    return Odometry(t=msg.time_usec * 1e-6, p=p, q=q, v=v, w=w)
+
+
+_S = math.sqrt(0.5)
+
+
+def _q_ned_frd_to_enu_flu(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
+    """models.frames.q_ned_frd_to_enu_flu: conj(q_enu_to_ned) * q * conj(q_flu_to_frd), the two
+    Hamilton products of models.quaternion.q_mul term by term (zeros included: the same bits)."""
+    aw, ax, ay, az = 0.0, -_S, -_S, -0.0                  # conj of (0, s, s, 0)
+    bw = aw * qw - ax * qx - ay * qy - az * qz
+    bx = aw * qx + ax * qw + ay * qz - az * qy
+    by = aw * qy - ax * qz + ay * qw + az * qx
+    bz = aw * qz + ax * qy - ay * qx + az * qw
+    cw, cx, cy, cz = 0.0, -1.0, -0.0, -0.0                # conj of (0, 1, 0, 0)
+    out = np.array([bw * cw - bx * cx - by * cy - bz * cz,
+                    bw * cx + bx * cw + by * cz - bz * cy,
+                    bw * cy - bx * cz + by * cw + bz * cx,
+                    bw * cz + bx * cy - by * cx + bz * cw])
+    return out if out[0] >= 0 else -out
+
+
+def _rot(q: np.ndarray) -> np.ndarray:
+    """models.quaternion.rot_matrix on floats."""
+    w, x, y, z = q.tolist()
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _parse_url(url: str) -> tuple[str, str, int]:
@@ -176,7 +210,7 @@ class VehicleSocket:
         if allowed is not None and sender != allowed:
             self.strangers += 1
             return []
-        msgs = self.mav.parse_buffer(data) or []
+        msgs = wire.parse_datagram(data, self.mav.parse_buffer)   # ODOMETRY without pymavlink's parser
         if self.vehicle_address is None:
             if not any(_is_vehicle_heartbeat(m) for m in msgs):
                 self.strangers += 1

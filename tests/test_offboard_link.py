@@ -262,3 +262,106 @@ def test_connection_strings_other_than_udp_are_refused():
     for url in ("tcp:127.0.0.1:5760", "udpout:127.0.0.1:0", "udpin:127.0.0.1:x", "/dev/ttyUSB0"):
         with pytest.raises(LinkError, match="udpin:HOST:PORT"):
             VehicleLink(url, max_collective_thrust=PARAMS.max_collective_thrust)
+
+
+# --- the ODOMETRY fast path (offboard.wire) against pymavlink ------------------------------------
+
+def _reference_decode(msg):
+    """decode_odometry as models.frames and models.quaternion compose it (the code before the
+    float-written one): the fast one must give the same bits."""
+    from offboard.estimator import Odometry
+    q_wire = np.asarray(msg.q, dtype=float)
+    q = frames.q_ned_frd_to_enu_flu(q_wire) if np.all(np.isfinite(q_wire)) else np.full(4, np.nan)
+    vel = [msg.vx, msg.vy, msg.vz]
+    if msg.child_frame_id == 12:
+        v = quat.rotate(q, frames.frd_to_flu(vel)) if np.all(np.isfinite(q)) else np.full(3, np.nan)
+    else:
+        v = frames.ned_to_enu(vel)
+    return Odometry(t=msg.time_usec * 1e-6, p=frames.ned_to_enu([msg.x, msg.y, msg.z]), q=q,
+                    v=np.asarray(v, dtype=float), w=frames.frd_to_flu([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
+
+
+def _encoder(sysid=1, compid=1):
+    from models import mavlink_ext
+    return mavlink_ext.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+
+
+def _odometry_frame(mav, rng, child=12, tail=(0, 0, 0), nan_q=False):
+    q = quat.from_euler(*rng.uniform(-3, 3, 3))
+    qn = [float("nan")] * 4 if nan_q else list(frames.q_enu_flu_to_ned_frd(q))
+    cov = [float("nan")] * 21 if rng.random() < 0.5 else list(rng.normal(size=21))
+    return mav.odometry_encode(int(rng.integers(0, 2**40)), 1, child, *rng.normal(0, 20, 3), qn,
+                               *rng.normal(0, 8, 3), *rng.normal(0, 3, 3), cov, cov, *tail).pack(mav)
+
+
+def _parser():
+    from models import mavlink_ext
+    p = mavlink_ext.MAVLink(None)
+    p.robust_parsing = True
+    return p
+
+
+def _same(a, b) -> bool:
+    """Bit-equal values (NaN equal to NaN, -0.0 not equal to 0.0), lists element by element."""
+    if isinstance(a, (list, tuple, np.ndarray)):
+        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+        return a.shape == b.shape and a.tobytes() == b.tobytes()
+    return type(a) is type(b) and (a == b or (a != a and b != b))
+
+
+ODO_FIELDS = ("time_usec", "x", "y", "z", "q", "vx", "vy", "vz", "rollspeed", "pitchspeed", "yawspeed",
+              "frame_id", "child_frame_id")
+
+
+def test_fast_odometry_decode_matches_pymavlink_bit_for_bit():
+    from offboard import wire
+    rng = np.random.default_rng(7)
+    mav, pm = _encoder(), _parser()
+    short = 0
+    for k in range(400):
+        child = (12, 1)[k % 2]
+        frame = _odometry_frame(mav, rng, child=child, tail=(int(rng.integers(0, 3)), 0, 0) if k % 3 else (0, 0, 0),
+                                nan_q=k % 50 == 0)
+        short += len(frame) < 12 + 233                     # MAVLink 2 trims trailing zero bytes
+        (ref,) = pm.parse_buffer(frame)
+        (fast,) = wire.parse_datagram(frame, _parser().parse_buffer)
+        assert isinstance(fast, wire.OdometryFrame)
+        for f in ODO_FIELDS:
+            assert _same(getattr(fast, f), getattr(ref, f)), f
+        assert (fast.get_srcSystem(), fast.get_srcComponent()) == (ref.get_srcSystem(), ref.get_srcComponent())
+        assert bytes(fast.get_msgbuf()) == bytes(ref.get_msgbuf())   # what the tlog writes
+        a, b, c = decode_odometry(fast), decode_odometry(ref), _reference_decode(ref)
+        for f in ("t", "p", "q", "v", "w"):
+            assert _same(getattr(a, f), getattr(b, f)) and _same(getattr(a, f), getattr(c, f)), f
+    assert short > 100
+
+
+def test_datagrams_give_pymavlink_messages_in_order():
+    """Several frames per datagram, as the SITL sends them: ODOMETRY decoded by offboard.wire, the
+    rest by pymavlink, in order; a bad ODOMETRY CRC, a signed or a truncated frame, or garbage:
+    the datagram goes to pymavlink whole (BAD_DATA counted as before)."""
+    from offboard import wire
+    rng = np.random.default_rng(3)
+    mav = _encoder()
+    hb = mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav)
+    ts = mav.timesync_encode(0, 123456).pack(mav)
+    o1, o2 = _odometry_frame(mav, rng), _odometry_frame(mav, rng, child=1)
+    good = hb + o1 + ts + o2
+    bad_crc = hb + o1[:-1] + bytes([o1[-1] ^ 0xFF]) + ts
+    signed = bytearray(o2)
+    signed[2] |= 1                                         # says "signed": 13 bytes of signature expected
+    cases = {"good": good, "bad_crc": bad_crc, "signed": bytes(signed) + bytes(13), "truncated": good[:-5],
+             "garbage": b"\xfd\x09garbage-not-mavlink\x00\xff" * 3, "v1": b"\xfe" + good[1:]}
+    for name, data in cases.items():
+        ref = _parser().parse_buffer(data) or []
+        got = wire.parse_datagram(data, _parser().parse_buffer)
+        assert [m.get_type() for m in got] == [m.get_type() for m in ref], name
+        for g, r in zip(got, ref):
+            if r.get_type() == "ODOMETRY":
+                assert all(_same(getattr(g, f), getattr(r, f)) for f in ODO_FIELDS), name
+            elif r.get_type() != "BAD_DATA":
+                assert g.to_dict() == r.to_dict(), name
+    fast = wire.parse_datagram(good, _parser().parse_buffer)
+    assert [type(m).__name__ for m in fast] == ["MAVLink_heartbeat_message", "OdometryFrame",
+                                                "MAVLink_timesync_message", "OdometryFrame"]
+    assert "BAD_DATA" in [m.get_type() for m in wire.parse_datagram(bad_crc, _parser().parse_buffer)]

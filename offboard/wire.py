@@ -1,0 +1,110 @@
+"""The vehicle's datagrams split into MAVLink 2 frames; ODOMETRY decoded here, the rest by pymavlink.
+
+Two ODOMETRY frames arrive every 20 ms tick and are nearly all the offboard link reads. pymavlink's
+generic path (a byte-at-a-time parser state machine, then ``decode``: the full 233-byte payload
+unpacked, 42 covariance floats regrouped, a message object built) costs more than the rest of
+the tick's link work. Here a clean ODOMETRY frame (MAVLink 2, no incompatibility flags: unsigned)
+is checked the same way (length, CRC-16/MCRF4XX with the message's CRC extra, pymavlink's own
+``x25crc``) and only the fields the link reads are unpacked into an :class:`OdometryFrame` that
+answers what offboard.link asks of a pymavlink message. Every other frame goes to pymavlink's
+parser one frame at a time, and a datagram that does not split cleanly into frames (garbage, a
+truncated frame, MAVLink 1, a bad ODOMETRY CRC) goes to it whole, exactly as before, so every
+error is counted where it was. tests/test_offboard_link.py checks the fields against pymavlink's.
+"""
+from __future__ import annotations
+
+import struct
+
+from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.generator.mavcrc import x25crc
+
+ODOMETRY_ID = mavlink.MAVLINK_MSG_ID_ODOMETRY
+_ODO = mavlink.MAVLink_odometry_message
+# the wire layout this decoder knows (pymavlink's, fields sorted by size): a change fails here, loudly
+if _ODO.unpacker.format != "<Qfff4fffffff21f21fBBBBb":
+    raise ImportError(f"offboard.wire: pymavlink's ODOMETRY layout changed ({_ODO.unpacker.format}); update the decoder")
+_HEAD = struct.Struct("<Qfff4fffffff")          # time_usec, x y z, q[4], vx vy vz, roll/pitch/yaw speed
+_PAYLOAD = _ODO.unpacker.size                   # 233 bytes; MAVLink 2 drops trailing zeros on the wire
+_FRAME_ID_AT, _CHILD_AT = 228, 229              # after the two 21-float covariances
+_CRC_EXTRA = bytes([_ODO.crc_extra])
+MAGIC_V2 = mavlink.PROTOCOL_MARKER_V2           # 0xFD
+HEADER, CRC, SIGNATURE = 10, 2, 13
+
+
+class OdometryFrame:
+    """A decoded ODOMETRY: the fields offboard.link reads (``decode_odometry``, ``_handle``, the
+    tlog), with pymavlink's names and values (floats widened from float32 as struct does)."""
+
+    __slots__ = ("time_usec", "x", "y", "z", "q", "vx", "vy", "vz", "rollspeed", "pitchspeed", "yawspeed",
+                 "frame_id", "child_frame_id", "_sys", "_comp", "_buf")
+
+    def __init__(self, frame: bytes):
+        payload = frame[HEADER:-CRC]
+        if len(payload) < _PAYLOAD:
+            payload = payload + bytes(_PAYLOAD - len(payload))
+        (self.time_usec, self.x, self.y, self.z, q0, q1, q2, q3, self.vx, self.vy, self.vz,
+         self.rollspeed, self.pitchspeed, self.yawspeed) = _HEAD.unpack_from(payload)
+        self.q = [q0, q1, q2, q3]
+        self.frame_id, self.child_frame_id = payload[_FRAME_ID_AT], payload[_CHILD_AT]
+        self._sys, self._comp, self._buf = frame[5], frame[6], frame
+
+    def get_type(self) -> str:
+        return "ODOMETRY"
+
+    def get_srcSystem(self) -> int:   # noqa: N802 -- pymavlink's name
+        return self._sys
+
+    def get_srcComponent(self) -> int:   # noqa: N802
+        return self._comp
+
+    def get_msgbuf(self) -> bytes:
+        return self._buf
+
+
+def split(data: bytes) -> list[tuple[int, int, int, int]] | None:
+    """(start, end, msg id, incompat flags) of each MAVLink 2 frame filling ``data`` exactly, or
+    None if it is not such a sequence (then pymavlink's parser takes the datagram whole)."""
+    out, i, n = [], 0, len(data)
+    while i < n:
+        if data[i] != MAGIC_V2 or i + HEADER > n:
+            return None
+        flags = data[i + 2]
+        end = i + HEADER + data[i + 1] + CRC + (SIGNATURE if flags & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+        if end > n:
+            return None
+        out.append((i, end, data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16, flags))
+        i = end
+    return out
+
+
+def decode_odometry_frame(frame: bytes) -> OdometryFrame | None:
+    """The frame (one unsigned MAVLink 2 ODOMETRY, whole) decoded, or None if its CRC is wrong."""
+    crc = x25crc(frame[1:-CRC] + _CRC_EXTRA).crc
+    if crc != (frame[-2] | frame[-1] << 8):
+        return None
+    return OdometryFrame(frame)
+
+
+def parse_datagram(data: bytes, parse_buffer) -> list:
+    """The messages of one datagram: clean ODOMETRY frames decoded here, every other frame by
+    ``parse_buffer`` (pymavlink's ``MAVLink.parse_buffer``); the whole datagram by it when it does
+    not split into frames or an ODOMETRY frame is not clean (so its errors are pymavlink's)."""
+    frames = split(data)
+    if frames is None:
+        return parse_buffer(data) or []
+    msgs: list = []
+    decoded = []
+    for start, end, msg_id, flags in frames:
+        if msg_id == ODOMETRY_ID:
+            m = decode_odometry_frame(data[start:end]) if flags == 0 else None
+            if m is None:
+                return parse_buffer(data) or []
+            decoded.append(m)
+        else:
+            decoded.append((start, end))
+    for item in decoded:
+        if isinstance(item, tuple):
+            msgs.extend(parse_buffer(data[item[0]:item[1]]) or [])
+        else:
+            msgs.append(item)
+    return msgs
