@@ -30,10 +30,12 @@ landing not confirmed); 2 setup error (bad file, no vehicle, rejected command); 
 """
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, fields
 
@@ -495,6 +497,26 @@ def _positive(text: str) -> float:
     return v
 
 
+# Modules the flight needs only after the vehicle is found: imported in a background thread while
+# the process waits for it, not inside the lockstep flight, where offboard.reference.mission's
+# scipy.interpolate (about 0.9 s CPU, docs/performance.md "The offboard tick") froze the SITL.
+PRELOAD = ("offboard.reference.mission", "offboard.reference.plan")
+
+
+def preload(modules=PRELOAD) -> threading.Thread:
+    """Import ``modules`` in a daemon thread (the flight's own import then finds them loaded, or
+    waits on the import lock for the one under way)."""
+    def work() -> None:
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except Exception:   # noqa: BLE001 -- the flight's own import raises it again, where it is reported
+                return
+    th = threading.Thread(target=work, name="preload", daemon=True)
+    th.start()
+    return th
+
+
 def run(args) -> int:
     opts = Options(**{f.name: getattr(args, f.name) for f in fields(Options)})
 
@@ -510,6 +532,7 @@ def run(args) -> int:
     except OffboardError as exc:
         print(f"offboard: {exc}", file=sys.stderr)
         return 2
+    preload()
     return proc.run()
 
 
