@@ -297,21 +297,21 @@ class VehicleLink:
         r = frames.flu_to_frd(rates_flu)
         thrust = min(1.0, max(0.0, frames.thrust_to_normalized(thrust_n, self.max_collective_thrust)))
         self._acked_us = max(self._acked_us, self._t_ms(t) * 1000)
-        self.mav.set_attitude_target_send(
-            self._t_ms(t), VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0],
+        wire.send_set_attitude_target(   # mav.set_attitude_target_send without the message object
+            self.mav, self._t_ms(t), VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0],
             float(r[0]), float(r[1]), float(r[2]), thrust)
 
     def send_timesync_ack(self, t_us: int) -> None:
         """TIMESYNC with tc1 = 0: acknowledges simulated time t_us (docs/interfaces.md)."""
         self._acked_us = max(self._acked_us, int(t_us))
-        self.mav.timesync_send(0, int(t_us) * 1000)
+        wire.send_timesync(self.mav, 0, int(t_us) * 1000)
 
     def send_keepalive(self) -> None:
         """A lockstep keep-alive: TIMESYNC repeating the time last acknowledged, so the SITL stays
         frozen (its lockstep timeout restarts). Not the current tick: before our first ack the SITL
         waits at t = P with t_ack = 0, and an ack of P would let it run on by one period, at a
         moment set by wall-clock time (how long the MPC build took) instead of simulated time."""
-        self.mav.timesync_send(0, self._acked_us * 1000)
+        wire.send_timesync(self.mav, 0, self._acked_us * 1000)
 
     def send_command(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))

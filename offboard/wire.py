@@ -1,4 +1,4 @@
-"""The vehicle's datagrams split into MAVLink 2 frames; ODOMETRY decoded here, the rest by pymavlink.
+"""The offboard link's message work per tick: ODOMETRY decoded, the turn's ack encoded, here.
 
 Two ODOMETRY frames arrive every 20 ms tick and are nearly all the offboard link reads. pymavlink's
 generic path (a byte-at-a-time parser state machine, then ``decode``: the full 233-byte payload
@@ -10,6 +10,10 @@ answers what offboard.link asks of a pymavlink message. Every other frame goes t
 parser one frame at a time, and a datagram that does not split cleanly into frames (garbage, a
 truncated frame, MAVLink 1, a bad ODOMETRY CRC) goes to it whole, exactly as before, so every
 error is counted where it was. tests/test_offboard_link.py checks the fields against pymavlink's.
+
+Sending: SET_ATTITUDE_TARGET and TIMESYNC (every lockstep turn ends with one) are packed with the
+message classes' own ``struct`` layouts and framed as pymavlink's ``MAVLink.send`` frames them
+(zero trim, sequence number, CRC, send callback), the same bytes without a message object.
 """
 from __future__ import annotations
 
@@ -108,3 +112,66 @@ def parse_datagram(data: bytes, parse_buffer) -> list:
         else:
             msgs.append(item)
     return msgs
+
+
+# -- sending -------------------------------------------------------------------------------------
+# The two messages of a lockstep turn's end (SET_ATTITUDE_TARGET on every control tick, TIMESYNC
+# on idle ticks) encoded without building a pymavlink message object: pymavlink's MAVLink.send
+# (MAVLink_message._pack) step by step, so the same bytes leave (tests/test_offboard_link.py).
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_CRC16 = struct.Struct("<H")
+_SETPOINT = mavlink.MAVLink_set_attitude_target_message
+_TIMESYNC = mavlink.MAVLink_timesync_message
+
+
+class EncodedFrame:
+    """What a send callback (offboard.link's tlog) reads of a sent message."""
+
+    __slots__ = ("_buf", "_type")
+
+    def __init__(self, buf: bytes, mtype: str):
+        self._buf, self._type = buf, mtype
+
+    def get_msgbuf(self) -> bytes:
+        return self._buf
+
+    def get_type(self) -> str:
+        return self._type
+
+
+def _send(mav, msg_cls, payload: bytes, mtype: str) -> None:
+    """mav.send(message) for a message of ``msg_cls`` whose packed payload is ``payload`` (an
+    unsigned link: the callers leave signing to pymavlink)."""
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:    # MAVLink 2 trims trailing zero bytes
+        plen -= 1
+    msg_id = msg_cls.id
+    body = _HEADER_V2.pack(MAGIC_V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                           msg_id & 0xFFFF, msg_id >> 16) + payload[:plen]
+    buf = body + _CRC16.pack(x25crc(body[1:] + bytes([msg_cls.crc_extra])).crc)
+    mav.file.write(buf)
+    mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(buf)
+    if mav.send_callback is not None and mav.send_callback_args is not None and mav.send_callback_kwargs is not None:
+        mav.send_callback(EncodedFrame(buf, mtype), *mav.send_callback_args, **mav.send_callback_kwargs)
+
+
+def send_set_attitude_target(mav, time_boot_ms: int, target_system: int, target_component: int, type_mask: int,
+                             q, roll_rate: float, pitch_rate: float, yaw_rate: float, thrust: float) -> None:
+    """``mav.set_attitude_target_send(...)``, the same bytes."""
+    if mav.signing.sign_outgoing:
+        mav.set_attitude_target_send(time_boot_ms, target_system, target_component, type_mask, q, roll_rate,
+                                     pitch_rate, yaw_rate, thrust)
+        return
+    _send(mav, _SETPOINT, _SETPOINT.unpacker.pack(time_boot_ms, q[0], q[1], q[2], q[3], roll_rate, pitch_rate,
+                                                  yaw_rate, thrust, target_system, target_component, type_mask),
+          "SET_ATTITUDE_TARGET")
+
+
+def send_timesync(mav, tc1: int, ts1: int) -> None:
+    """``mav.timesync_send(tc1, ts1)``, the same bytes."""
+    if mav.signing.sign_outgoing:
+        mav.timesync_send(tc1, ts1)
+        return
+    _send(mav, _TIMESYNC, _TIMESYNC.unpacker.pack(tc1, ts1), "TIMESYNC")

@@ -365,3 +365,44 @@ def test_datagrams_give_pymavlink_messages_in_order():
     assert [type(m).__name__ for m in fast] == ["MAVLink_heartbeat_message", "OdometryFrame",
                                                 "MAVLink_timesync_message", "OdometryFrame"]
     assert "BAD_DATA" in [m.get_type() for m in wire.parse_datagram(bad_crc, _parser().parse_buffer)]
+
+
+def test_fast_encoders_send_pymavlink_bytes():
+    """SET_ATTITUDE_TARGET and TIMESYNC from offboard.wire: the bytes pymavlink sends, the sequence
+    numbers running on, and the send callback (the tlog) seeing the same frames."""
+    from offboard import wire
+
+    class Capture:
+        def __init__(self):
+            self.out = []
+
+        def write(self, buf):
+            self.out.append(bytes(buf))
+
+    def link_pair():
+        from models import mavlink_ext
+        out = []
+        for _ in range(2):
+            cap = Capture()
+            mav = mavlink_ext.MAVLink(cap, srcSystem=1, srcComponent=191)
+            logged = []
+            mav.set_send_callback(lambda m, logged=logged: logged.append(bytes(m.get_msgbuf())))
+            out.append((mav, cap, logged))
+        return out
+
+    (ref, ref_out, ref_log), (fast, fast_out, fast_log) = link_pair()
+    rng = np.random.default_rng(11)
+    for k in range(300):
+        ms, roll, pitch, yaw = int(rng.integers(0, 2**32)), *rng.normal(0, 3, 3)
+        thrust = float(rng.choice([0.0, 1.0, rng.random()]))
+        if k % 7 == 0:
+            roll = pitch = yaw = 0.0
+        ref.set_attitude_target_send(ms, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], roll, pitch, yaw, thrust)
+        wire.send_set_attitude_target(fast, ms, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], roll, pitch, yaw, thrust)
+        ts1 = int(rng.integers(0, 2**50)) * (k % 5 != 0)   # 0: trailing zero bytes, trimmed
+        ref.timesync_send(0, ts1)
+        wire.send_timesync(fast, 0, ts1)
+    assert fast_out.out == ref_out.out and fast_log == ref_log and len(ref_out.out) == 600
+    assert fast.seq == ref.seq and fast.total_bytes_sent == ref.total_bytes_sent
+    decoded = [m.get_type() for b in fast_out.out for m in _parser().parse_buffer(b)]
+    assert decoded == ["SET_ATTITUDE_TARGET", "TIMESYNC"] * 300
