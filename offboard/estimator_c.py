@@ -408,6 +408,10 @@ class CFilter:
         self.wind = self.st[WIND:WIND + 3]
         self.x_w = self.st[XW:XW + 3]
 
+    def __reduce_ex__(self, protocol):
+        # the C calls hold raw addresses of this object's buffers: a copy would update the original
+        raise TypeError("a CFilter cannot be copied or pickled (it holds pointers to its own buffers)")
+
     def reset(self, p, v, w, q, P0: np.ndarray, Pw0: np.ndarray) -> None:
         st = self.st
         st[X:X + 10] = 0.0
