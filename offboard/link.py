@@ -44,6 +44,7 @@ from models import mavlink_ext  # noqa: E402
 from models import px4  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 
+from . import wire  # noqa: E402
 from .estimator import Odometry  # noqa: E402
 
 
@@ -99,19 +100,52 @@ class VehicleStatus:
 
 
 def decode_odometry(msg) -> Odometry | None:
-    """ODOMETRY (NED/FRD) -> Odometry (ENU/FLU). None for a child frame we do not understand."""
-    q_wire = np.asarray(msg.q, dtype=float)
-    q = frames.q_ned_frd_to_enu_flu(q_wire) if np.all(np.isfinite(q_wire)) else np.full(4, np.nan)
-    p = frames.ned_to_enu([msg.x, msg.y, msg.z])
-    vel = [msg.vx, msg.vy, msg.vz]
+    """ODOMETRY (NED/FRD) -> Odometry (ENU/FLU). None for a child frame we do not understand.
+
+    The conversions of models.frames (q_ned_frd_to_enu_flu, ned_to_enu, frd_to_flu) and
+    models.quaternion.rotate written out on floats: the same operations in the same order, so
+    the same bits (tests/test_offboard_link.py), without some twenty numpy calls per packet."""
+    qw, qx, qy, qz = msg.q
+    # finite on the wire <=> finite after the rotation (|products| <= 1.5 float32 max: no overflow)
+    finite = math.isfinite(qw) and math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)
+    q = _q_ned_frd_to_enu_flu(float(qw), float(qx), float(qy), float(qz)) if finite else np.full(4, np.nan)
+    p = np.array([float(msg.y), float(msg.x), -float(msg.z)])
+    vel = (float(msg.vx), -float(msg.vy), -float(msg.vz))         # FRD -> FLU, or NED as sent
     if msg.child_frame_id == MAV_FRAME_BODY_FRD:
-        v = quat.rotate(q, frames.frd_to_flu(vel)) if np.all(np.isfinite(q)) else np.full(3, np.nan)
+        v = _rot(q) @ np.array(vel) if finite else np.full(3, np.nan)   # R(q) v: numpy's product, its bits
     elif msg.child_frame_id == MAV_FRAME_LOCAL_NED:
-        v = frames.ned_to_enu(vel)
+        v = np.array([float(msg.vy), float(msg.vx), -float(msg.vz)])
     else:
         return None
-    w = frames.frd_to_flu([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
-    return Odometry(t=msg.time_usec * 1e-6, p=p, q=q, v=np.asarray(v, dtype=float), w=w)
+    w = np.array([float(msg.rollspeed), -float(msg.pitchspeed), -float(msg.yawspeed)])
+    return Odometry(t=msg.time_usec * 1e-6, p=p, q=q, v=v, w=w)
+
+
+_S = math.sqrt(0.5)
+
+
+def _q_ned_frd_to_enu_flu(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
+    """models.frames.q_ned_frd_to_enu_flu: conj(q_enu_to_ned) * q * conj(q_flu_to_frd), the two
+    Hamilton products of models.quaternion.q_mul term by term (zeros included: the same bits)."""
+    aw, ax, ay, az = 0.0, -_S, -_S, -0.0                  # conj of (0, s, s, 0)
+    bw = aw * qw - ax * qx - ay * qy - az * qz
+    bx = aw * qx + ax * qw + ay * qz - az * qy
+    by = aw * qy - ax * qz + ay * qw + az * qx
+    bz = aw * qz + ax * qy - ay * qx + az * qw
+    cw, cx, cy, cz = 0.0, -1.0, -0.0, -0.0                # conj of (0, 1, 0, 0)
+    out = np.array([bw * cw - bx * cx - by * cy - bz * cz,
+                    bw * cx + bx * cw + by * cz - bz * cy,
+                    bw * cy - bx * cz + by * cw + bz * cx,
+                    bw * cz + bx * cy - by * cx + bz * cw])
+    return out if out[0] >= 0 else -out
+
+
+def _rot(q: np.ndarray) -> np.ndarray:
+    """models.quaternion.rot_matrix on floats."""
+    w, x, y, z = q.tolist()
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _parse_url(url: str) -> tuple[str, str, int]:
@@ -176,7 +210,7 @@ class VehicleSocket:
         if allowed is not None and sender != allowed:
             self.strangers += 1
             return []
-        msgs = self.mav.parse_buffer(data) or []
+        msgs = wire.parse_datagram(data, self.mav.parse_buffer)   # ODOMETRY without pymavlink's parser
         if self.vehicle_address is None:
             if not any(_is_vehicle_heartbeat(m) for m in msgs):
                 self.strangers += 1
@@ -263,21 +297,21 @@ class VehicleLink:
         r = frames.flu_to_frd(rates_flu)
         thrust = min(1.0, max(0.0, frames.thrust_to_normalized(thrust_n, self.max_collective_thrust)))
         self._acked_us = max(self._acked_us, self._t_ms(t) * 1000)
-        self.mav.set_attitude_target_send(
-            self._t_ms(t), VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0],
+        wire.send_set_attitude_target(   # mav.set_attitude_target_send without the message object
+            self.mav, self._t_ms(t), VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0],
             float(r[0]), float(r[1]), float(r[2]), thrust)
 
     def send_timesync_ack(self, t_us: int) -> None:
         """TIMESYNC with tc1 = 0: acknowledges simulated time t_us (docs/interfaces.md)."""
         self._acked_us = max(self._acked_us, int(t_us))
-        self.mav.timesync_send(0, int(t_us) * 1000)
+        wire.send_timesync(self.mav, 0, int(t_us) * 1000)
 
     def send_keepalive(self) -> None:
         """A lockstep keep-alive: TIMESYNC repeating the time last acknowledged, so the SITL stays
         frozen (its lockstep timeout restarts). Not the current tick: before our first ack the SITL
         waits at t = P with t_ack = 0, and an ack of P would let it run on by one period, at a
         moment set by wall-clock time (how long the MPC build took) instead of simulated time."""
-        self.mav.timesync_send(0, self._acked_us * 1000)
+        wire.send_timesync(self.mav, 0, self._acked_us * 1000)
 
     def send_command(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
