@@ -229,8 +229,9 @@ class OffboardProcess:
     def _prepare(self, mission_ref) -> None:
         from .reference.plan import flight_plan, yaw_of
         x = self.est.estimate()
-        self.plan = flight_plan(self.params, mission_ref, x[0:3], yaw_of(x[3:7]), self.s.hold_before,
-                                self.s.hold_after, self.s.climb_speed)
+        self.plan = self.session.busy(lambda: flight_plan(self.params, mission_ref, x[0:3], yaw_of(x[3:7]),
+                                                          self.s.hold_before, self.s.hold_after,
+                                                          self.s.climb_speed), "flight plan built")
         self.session.busy(lambda: self.mpc.prepare(self.plan.reference), "reference prepared (gp-ref table)")
         ref = self.plan.reference
         self.log.set_reference(ref.t, ref.x_ref, ref.u_ref)      # the replay prepares the same reference
@@ -396,7 +397,11 @@ class FlightMission:
         from .reference.mission import flown_reference
         from .reference.trajectory import TrajectoryError
         try:
-            ref = flown_reference(items, self.params, self.home, self.est.estimate()[0:3])
+            # in a thread with keep-alives: on a loaded machine the build can outlast the SITL's
+            # lockstep timeout, and a real-time fallback would change the flight
+            start = self.est.estimate()[0:3]
+            ref = self.session.busy(lambda: flown_reference(items, self.params, self.home, start),
+                                    "mission reference built")
         except (TrajectoryError, ValueError) as exc:
             raise OffboardError(f"cannot build a reference from the mission: {exc}") from exc
         takeoff_alt = float(ref.x_ref[0, 2])
