@@ -16,17 +16,14 @@ avoided. The shim is compiled with gcc once and cached like the QP data (``offbo
 from __future__ import annotations
 
 import ctypes as C
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from models.dynamics import NU, NX
+
+from .ocp import CompileError, gcc_shared
 
 MODES = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}    # enum hpipm_mode
 STATUS = {0: "ok", 1: "max iterations reached", 2: "minimum step length reached", 3: "NaN in the computations"}
@@ -93,26 +90,13 @@ def hpipm_library() -> Path:
     return lib
 
 
-def _shim_library(cache: Path, flags: tuple[str, ...]) -> Path:
-    gcc = shutil.which("gcc")
-    if gcc is None:
-        raise DirectHPIPMError("gcc not found: the direct HPIPM route needs it for its small C shim")
+def _shim_library(flags: tuple[str, ...]) -> Path:
     lib = hpipm_library()
-    key = hashlib.sha256((_SHIM + " ".join(flags) + str(lib)).encode()).hexdigest()[:16]
-    cache.mkdir(parents=True, exist_ok=True)
-    so = cache / f"hpipm_rti_{key}.so"
-    if so.exists():
-        return so
-    with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        c_file = Path(tmp) / "hpipm_rti.c"
-        c_file.write_text(_SHIM)
-        tmp_so = Path(tmp) / so.name
-        cmd = [gcc, *flags, "-fPIC", "-shared", str(c_file), "-o", str(tmp_so), f"-L{lib.parent}",
-               f"-l:{lib.name}", f"-Wl,-rpath,{lib.parent}"]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise DirectHPIPMError(f"gcc failed ({' '.join(cmd)}): {res.stderr[-500:]}")
-        os.replace(tmp_so, so)       # atomic: concurrent processes never load a half-written file
+    try:
+        so, _ = gcc_shared(_SHIM, "hpipm_rti", flags, (f"-L{lib.parent}", f"-l:{lib.name}",
+                           f"-Wl,-rpath,{lib.parent}"), str(lib))
+    except CompileError as exc:
+        raise DirectHPIPMError(f"the direct HPIPM route needs gcc for its small C shim: {exc}") from exc
     return so
 
 
@@ -135,10 +119,10 @@ class DirectHPIPM:
     """
 
     def __init__(self, N: int, h_diag: np.ndarray, a_rows: np.ndarray, a_cols: np.ndarray,
-                 options: dict, cache: Path, flags: tuple[str, ...] = ("-O2",)):
+                 options: dict, flags: tuple[str, ...] = ("-O2",)):
         self.N = N
         L = C.CDLL(str(hpipm_library()), mode=C.RTLD_GLOBAL)
-        shim = C.CDLL(str(_shim_library(cache, flags)))
+        shim = C.CDLL(str(_shim_library(flags)))
         for name in _SIZES:
             getattr(L, name).restype = C.c_size_t
         self._mem: list = []
@@ -152,6 +136,7 @@ class DirectHPIPM:
         self._iter = C.c_int(0)
         self._fn = shim.quadgp_hpipm_rti
         self._fn.restype = C.c_int
+        self.solve_address = C.cast(self._fn, C.c_void_p).value   # for a C caller (offboard.mpc_step)
         self._a_ptr: C.c_void_p | None = None
 
     def _buf(self, size: int):
@@ -223,6 +208,10 @@ class DirectHPIPM:
                       C.c_int(self.N), C.c_int(NX), C.c_int(NU), vp(a), vp(self.a_dest),
                       C.c_int(a.size), vp(self.ab), vp(b), vp(self.gap), vp(self.g), vp(self.lb),
                       vp(self.ub), vp(self.dw), C.byref(self._iter))
+
+    def handles(self) -> tuple[int, int, int, int]:
+        """Addresses of HPIPM's qp, sol, arg and ws structs (the shim's first four arguments)."""
+        return tuple(C.addressof(b) for b in (self.qp, self.sol, self.arg, self.ws))
 
     def solve(self) -> SolveResult:
         status = self._fn(*self._args)

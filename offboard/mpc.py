@@ -32,6 +32,7 @@ A failed QP, or a non-finite result, gives ``Command.ok = False`` with the reaso
 """
 from __future__ import annotations
 
+import ctypes as C
 import logging
 import math
 import sys
@@ -45,8 +46,9 @@ from models.dynamics import NU, NX, NominalModel
 from models.residual import ResidualModel
 
 from .hpipm_direct import STATUS as HPIPM_STATUS
+from . import mpc_step
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
-from .ocp import ND, OCPLayout, build_qp_data, cache_dir, compile_function, hpipm_solver, residual_at
+from .ocp import ND, OCPLayout, build_qp_data, compile_function, hpipm_solver, residual_at
 from .reference.trajectory import Reference
 
 if sys.version_info >= (3, 11):
@@ -79,6 +81,7 @@ class MPCSettings:
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
     qp_solver: str = "direct"          # "direct" (offboard.hpipm_direct) | "casadi" (the HPIPM conic)
+    step: str = "compiled"             # "compiled" (offboard.mpc_step, one C call) | "python" (numpy)
     hpipm: dict = field(default_factory=lambda: {"mode": "speed_abs", "mu0": 0.01, "iter_max": 50})
 
     @property
@@ -124,6 +127,8 @@ class MPCSettings:
         if not (self.wind_table_tolerance > 0 and math.isfinite(self.wind_table_tolerance)):
             raise MPCError(f"{where}: wind_table_tolerance must be a positive number of m/s, "
                            f"got {self.wind_table_tolerance!r}")
+        if self.step not in ("compiled", "python"):
+            raise MPCError(f"{where}: step must be 'compiled' or 'python', got {self.step!r}")
         if self.compile not in ("gcc", "vm"):
             raise MPCError(f"{where}: compile must be 'gcc' or 'vm', got {self.compile!r}")
 
@@ -194,12 +199,14 @@ class MPC:
         # costs ~0.4 us, the same in numpy ~5 us (a tenth of the Python side of a step)
         self._node0 = (compile_function(_node0_function(residual), s.compile, tuple(s.gcc_flags))
                        if controller != "nominal" else None)
-        self._direct = self._direct_solver(H, f) if s.qp_solver == "direct" else None
+        self._direct = _direct_solver(self.N, H, f, s) if s.qp_solver == "direct" else None
         self.qp_route = "hpipm-direct" if self._direct is not None else "casadi-conic"
         self.solver = None if self._direct is not None else hpipm_solver(H, f.sparsity_out("a"), self.N, s.hpipm)
         self.build_time = time.perf_counter() - t0
         self.qp_iterations = -1            # HPIPM iterations of the last solve (direct route)
         self._bind(H)
+        self._cstep = _CompiledStep.build(self) if s.step == "compiled" else None
+        self.step_route = "compiled" if self._cstep is not None else "python"
         self.reference: Reference | None = None
         self.d_table: np.ndarray | None = None
         self.table_wind = np.zeros(3)      # the wind the gp-ref table was computed for
@@ -209,17 +216,6 @@ class MPC:
         self.steps = 0
         self.failures = 0
         self._t_last: float | None = None
-
-    def _direct_solver(self, H, f) -> "DirectHPIPM | None":
-        """HPIPM called directly (offboard.hpipm_direct); None, with a warning, if it cannot be
-        set up here (no gcc, or a casadi wheel without libhpipm.so): the conic route then runs."""
-        try:
-            rows, cols = f.sparsity_out("a").get_triplet()
-            return DirectHPIPM(self.N, np.asarray(H.nonzeros(), float), np.array(rows), np.array(cols),
-                               dict(self.settings.hpipm), cache_dir(), tuple(self.settings.gcc_flags))
-        except DirectHPIPMError as exc:
-            log.warning("direct HPIPM route unavailable (%s): using CasADi's HPIPM conic (slower)", exc)
-            return None
 
     # Buffers ------------------------------------------------------------------------------
     def _bind(self, H) -> None:
@@ -299,8 +295,7 @@ class MPC:
             r = self._direct.solve()
             self.qp_iterations = r.iterations
             if r.status != 0:
-                raise RuntimeError(f"HPIPM status {r.status}: {HPIPM_STATUS.get(r.status, 'unknown')} "
-                                   f"after {r.iterations} iterations")
+                raise RuntimeError(_hpipm_failure(r.status, r.iterations))
             return
         set_res = self._sv_buf.set_res
         for i, mv in enumerate(self._sv_out):
@@ -332,6 +327,8 @@ class MPC:
 
     def reset(self) -> None:
         self._t_last = None
+        if self._cstep is not None:
+            self._cstep.restart(self)
         self.deviation_steps = self.steps = self.failures = self.table_rebuilds = 0
 
     def _follow_wind(self, wind: np.ndarray) -> None:
@@ -340,7 +337,7 @@ class MPC:
         dw = wind - self.table_wind
         if dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2] <= self.settings.wind_table_tolerance ** 2:
             return
-        self.table_wind = wind.copy()
+        self.table_wind[:] = wind           # in place: the compiled step reads this array
         self.d_table = _table_corrections(self.residual, self.reference, self.table_wind)
         self._table[:, NX + NU:] = self.d_table
         self.table_rebuilds += 1
@@ -353,6 +350,8 @@ class MPC:
         ``offset_free`` is on (None: no correction)."""
         if self.reference is None:
             raise MPCError("call MPC.prepare(reference) before step()")
+        if self._cstep is not None:
+            return self._cstep.step(self, x_est, t, wind, accel)
         t_start = time.perf_counter()
         N = self.N
         if wind is None:
@@ -457,8 +456,7 @@ class MPC:
         if e0 * e0 + e1 * e1 + e2 * e2 > self._dev2:
             # off the reference: the table no longer describes where the vehicle will be
             self.deviation_steps += 1
-            Xn = self._W[1:N, :NX]
-            d[1:] = self.residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10] - self._p_wind))
+            d[1:] = _predicted_corrections(self.residual, self._W, N, self._p_wind)
             return "prediction"
         d[1:] = rows[1:N, NX + NU:]
         return "reference"
@@ -467,6 +465,130 @@ class MPC:
     def predicted(self) -> tuple[np.ndarray, np.ndarray]:
         """The current solution: states (N+1,13) and rotor thrusts (N,4)."""
         return np.vstack([self._W[:, :NX], self._XN[None]]), self._W[:, NX:].copy()
+
+
+class _CompiledStep:
+    """MPC.step with its work around the QP in C (offboard.mpc_step): the same operations on the
+    MPC's own buffers, one ctypes call a step. Python keeps the residual model's rare numpy
+    branches (gp-ref's table rebuild, corrections off the reference) and builds the Command."""
+
+    @classmethod
+    def build(cls, m: "MPC") -> "_CompiledStep | None":
+        """None, with a warning, where it cannot run: the Python step then runs (``step_route``)."""
+        why = ("the QP is solved by CasADi's conic (qp_solver = 'casadi')" if m._direct is None else
+               "the QP data run in CasADi's VM" if m.compiled.path is None or
+               (m._node0 is not None and m._node0.path is None) else None)
+        try:
+            lib = None if why else mpc_step.step_library(tuple(m.settings.gcc_flags))
+        except mpc_step.CompileError as exc:
+            why = str(exc)
+        if why:
+            log.warning("compiled MPC step unavailable (%s): using the Python step (slower)", why)
+            return None
+        return cls(m, lib)
+
+    def __init__(self, m: "MPC", lib):
+        self.lib, D, s = lib, m._direct, m.settings
+        self.x_in, self.accel, self.out, self.d_out = np.zeros(NX), np.zeros(3), np.zeros(4), np.zeros((m.N, ND))
+        outs = [m.g, m.a, m.b, m.lbx, m.ubx] + ([m._d_sym] if m._d_sym is not None else [])
+        self._qp = mpc_step.CasadiEntry(m.compiled.function, m.compiled.path, (m.w, m.p), outs)
+        self._n0 = mpc_step.CasadiEntry(m._node0.function, m._node0.path) if m._node0 is not None else None
+        d = self.data = mpc_step.StepData()
+        d.N, d.nx, d.nu, d.nd, d.nnz = m.N, NX, NU, ND, m.a.size
+        d.controller, d.offset_free = mpc_step.CONTROLLER_CODES[m.controller], int(s.offset_free)
+        d.dt, d.horizon, d.dev2, d.lead_frac = m.dt, s.horizon, m._dev2, m._lead_frac
+        d.tol2 = s.wind_table_tolerance ** 2
+        self._keep = [m._direct, m._d_sym]
+        for name, arr in (("rows", m._rows), ("Z", m._wpad), ("Zs", m._Zs), ("dw", D.dw), ("p_xr", m._p_xr),
+                          ("p_ur", m._p_ur), ("p_dr", m._p_dr), ("p_wind", m._p_wind), ("p_e", m._p_e),
+                          ("x_in", self.x_in), ("accel_in", self.accel), ("d_out", self.d_out), ("out", self.out),
+                          ("ab", D.ab), ("gap", D.gap), ("g", D.g), ("lb", D.lb), ("ub", D.ub), ("a", m.a),
+                          ("b", m.b), ("a_dest", D.a_dest), ("d_sym", m._d_sym)):
+            setattr(d, name, None if arr is None else arr.ctypes.data)
+        d.qp_data, d.qp_arg, d.qp_res, d.qp_iw, d.qp_w = self._entry(self._qp)
+        if self._n0 is not None:
+            d.node0, d.n0_arg, d.n0_res, d.n0_iw, d.n0_w = self._entry(self._n0)
+        d.rti = D.solve_address
+        d.hqp, d.hsol, d.harg, d.hws = D.handles()
+        self._ref = C.byref(d)
+        self._run, self._finish = lib.quadgp_mpc_step, lib.quadgp_mpc_finish
+        self._offset_free = s.offset_free
+        self._source = {"nominal": "none", "gp-full": "symbolic", "gp-ref": "reference"}[m.controller]
+
+    @staticmethod
+    def _entry(e: "mpc_step.CasadiEntry") -> tuple:
+        return (e.address, C.addressof(e.arg), C.addressof(e.res), C.addressof(e.iw), C.addressof(e.w))
+
+    def restart(self, m: "MPC") -> None:
+        """A new reference (prepare) or reset: bind the table, forget the previous solution."""
+        d = self.data
+        d.has_last = 0
+        if m.reference is None:
+            return
+        self._keep[2:] = [m._table, m._node_offsets, m.table_wind]
+        d.table, d.node_offsets, d.table_wind = (a.ctypes.data for a in self._keep[2:])
+        d.t0, d.inv_dt, d.f_max, d.i_max, d.stride = m._t0, m._inv_dt, m._f_max, m._i_max, m._stride
+
+    def step(self, m: "MPC", x_est, t: float, wind, accel) -> Command:
+        t_start = time.perf_counter()
+        self.x_in[:] = x_est
+        flags = 0
+        if wind is None:
+            m._p_wind[:] = 0.0
+        else:
+            m._p_wind[:] = wind
+            flags = 1
+        if self._offset_free and accel is not None:
+            self.accel[:] = accel
+            flags |= 2
+        code = self._run(self._ref, t, flags)
+        if code == mpc_step.NEED_TABLE:
+            m._follow_wind(m._p_wind)
+            code = self._run(self._ref, t, flags)
+        source = self._source
+        if code == mpc_step.NEED_PREDICTION:
+            m.deviation_steps += 1
+            m._p_dr[1:] = _predicted_corrections(m.residual, m._W, m.N, m._p_wind)
+            source = "prediction"
+            code = self._finish(self._ref, flags)
+        d = self.data
+        m.qp_iterations = d.iterations
+        status = _STEP_STATUS.get(code) or f"QP failed: {_hpipm_failure(d.status, d.iterations)[:120]}"
+        if code in (mpc_step.QP_FAILED, mpc_step.QP_NON_FINITE, mpc_step.QP_DATA_FAILED):
+            m.failures += 1
+        m.steps += 1
+        out = self.out
+        return Command(t=t, thrust_collective=float(out[0]), body_rates=out[1:4].copy(),
+                       rotor_thrusts=m._W[0, NX:].copy(), ok=code == mpc_step.OK, status=status,
+                       solve_time=time.perf_counter() - t_start, d=self.d_out.copy(), d_source=source,
+                       offset=m._p_e.copy())
+
+
+_STEP_STATUS = {mpc_step.OK: "ok", mpc_step.QP_NON_FINITE: "QP returned non-finite values",
+                mpc_step.COMMAND_NON_FINITE: "non-finite command",
+                mpc_step.QP_DATA_FAILED: "QP data evaluation failed"}
+
+
+def _direct_solver(N: int, H, f, settings: MPCSettings) -> "DirectHPIPM | None":
+    """HPIPM called directly (offboard.hpipm_direct); None, with a warning, if it cannot be
+    set up here (no gcc, or a casadi wheel without libhpipm.so): the conic route then runs."""
+    try:
+        rows, cols = f.sparsity_out("a").get_triplet()
+        return DirectHPIPM(N, np.asarray(H.nonzeros(), float), np.array(rows), np.array(cols),
+                           dict(settings.hpipm), tuple(settings.gcc_flags))
+    except DirectHPIPMError as exc:
+        log.warning("direct HPIPM route unavailable (%s): using CasADi's HPIPM conic (slower)", exc)
+        return None
+
+
+def _hpipm_failure(status: int, iterations: int) -> str:
+    return f"HPIPM status {status}: {HPIPM_STATUS.get(status, 'unknown')} after {iterations} iterations"
+
+
+def _predicted_corrections(residual, W: np.ndarray, N: int, wind: np.ndarray) -> np.ndarray:
+    """gp-ref off the reference: d_1..d_{N-1} at the iterate's (shifted prediction's) nodes."""
+    Xn = W[1:N, :NX]
+    return residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10] - wind))
 
 
 def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, has_d0: bool) -> None:

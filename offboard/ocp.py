@@ -170,6 +170,36 @@ class Compiled:
     compile_time: float  # s spent in gcc now (0 on a cache hit)
 
 
+class CompileError(RuntimeError):
+    """gcc is missing or failed on generated C (the message says which, with its stderr)."""
+
+
+def gcc_shared(source: str, stem: str, flags: tuple[str, ...] = ("-O2",), link: tuple[str, ...] = (),
+               key_extra: str = "") -> tuple[Path, bool]:
+    """Compile C source to a shared library under cache_dir(), named by a hash of the source, the
+    flags and ``key_extra``: (path, compiled now). One place for every compiled piece (QP data,
+    the HPIPM shim, the compiled step), so they are cached and replaced alike."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        raise CompileError("gcc not found")
+    key = hashlib.sha256((source + " ".join(flags) + key_extra).encode()).hexdigest()[:16]
+    d = cache_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    so = d / f"{stem}_{key}.so"
+    if so.exists():
+        return so, False
+    with tempfile.TemporaryDirectory(dir=d) as tmp:
+        c_file = Path(tmp) / f"{stem}.c"
+        c_file.write_text(source)
+        tmp_so = Path(tmp) / so.name
+        cmd = [gcc, *flags, "-fPIC", "-shared", str(c_file), "-o", str(tmp_so), *link]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise CompileError(f"gcc failed ({' '.join(cmd)}): {res.stderr[-500:]}")
+        os.replace(tmp_so, so)   # atomic: concurrent processes never load a half-written file
+    return so, True
+
+
 def compile_function(f: ca.Function, mode: str = "gcc", flags: tuple[str, ...] = ("-O2",)) -> Compiled:
     """Compile f to C with gcc, cached under cache_dir() by a hash of the generated source.
 
@@ -179,32 +209,16 @@ def compile_function(f: ca.Function, mode: str = "gcc", flags: tuple[str, ...] =
     import time
     if mode == "vm":
         return Compiled(f, "vm", None, 0.0)
-    gcc = shutil.which("gcc")
-    if gcc is None:
-        log.warning("gcc not found: the MPC's QP data run in CasADi's VM (slower). Install gcc for the compiled route.")
-        return Compiled(f, "vm", None, 0.0)
     name = f.name()
     cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
     cg.add(f)
-    src = cg.dump()
-    key = hashlib.sha256((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
-    d = cache_dir()
-    d.mkdir(parents=True, exist_ok=True)
-    so = d / f"{name}_{key}.so"
     t0 = time.perf_counter()
-    compiled_now = 0.0
-    if not so.exists():
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
-            c_file = Path(tmp) / f"{name}.c"
-            c_file.write_text(src)
-            tmp_so = Path(tmp) / so.name
-            cmd = [gcc, *flags, "-fPIC", "-shared", str(c_file), "-o", str(tmp_so), "-lm"]
-            res = subprocess.run(cmd, capture_output=True, text=True)
-            if res.returncode != 0:
-                log.warning("gcc failed (%s): the MPC's QP data run in CasADi's VM. stderr: %s",
-                            " ".join(cmd), res.stderr[-500:])
-                return Compiled(f, "vm", None, 0.0)
-            os.replace(tmp_so, so)   # atomic: concurrent processes never load a half-written file
-        compiled_now = time.perf_counter() - t0
+    try:
+        so, now = gcc_shared(cg.dump(), name, flags, ("-lm",), ca.__version__)
+    except CompileError as exc:
+        log.warning("%s: the MPC's QP data run in CasADi's VM (slower). Install gcc for the compiled route.", exc)
+        return Compiled(f, "vm", None, 0.0)
+    compiled_now = time.perf_counter() - t0 if now else 0.0
+    if now:
         log.info("compiled %s in %.1f s -> %s", name, compiled_now, so)
     return Compiled(ca.external(name, str(so)), "gcc", so, compiled_now)

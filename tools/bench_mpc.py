@@ -7,7 +7,9 @@ turn, so that the shared machine's load varies alike for the three. The per-step
 unpacking; median, p95 and max over the flight. The gp-ref precompute (one batched prediction
 along the whole reference, before flight) is timed separately. The paper's figures (Table I,
 ACADOS on their machine) are printed beside ours; they are not the same machine or the same
-solver build, so compare ratios rather than milliseconds.
+solver build, so compare ratios rather than milliseconds. ``--step both`` flies each controller
+with the compiled step and with the Python step, the six in turn: the A/B of docs/performance.md
+("The MPC step") in one sitting.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import argparse
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 PAPER_MS = {"nominal": 1.489, "gp-full": 4.527, "gp-ref": 3.452}
 CONTROLLERS = ("nominal", "gp-full", "gp-ref")
@@ -34,6 +36,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     g.add_argument("--noise", default="paper", help="sensor noise preset of the simulator ('paper' or 'off')")
     g.add_argument("--seed", type=int, default=0, help="simulator seed")
     g.add_argument("--settings", default=None, help="MPC settings TOML (default offboard/settings/default.toml)")
+    g.add_argument("--step", choices=("settings", "compiled", "python", "both"), default="settings",
+                   help="the MPC step route: the settings' (default), 'compiled' (offboard.mpc_step), 'python' "
+                        "(the numpy step), or 'both': each controller with each route, all six in turn (A/B)")
     g.add_argument("--sequential", action="store_true",
                    help="fly the controllers one after the other (warm caches: lower absolute times, but a "
                         "load burst on the shared machine then hits one controller only) instead of in turn")
@@ -44,6 +49,7 @@ class ControllerTiming:
     controller: str
     route: str                 # "gcc" or "vm" (QP data)
     qp_route: str              # "hpipm-direct" or "casadi-conic" (the QP solver)
+    step_route: str            # "compiled" (offboard.mpc_step) or "python" (the numpy step)
     steps: int
     median_ms: float
     p95_ms: float
@@ -82,7 +88,8 @@ def make_residual(name: str, params, seed: int = 0):
 
 
 def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, seed: int,
-              settings_path: str | None, progress: bool = True, sequential: bool = False) -> dict:
+              settings_path: str | None, progress: bool = True, sequential: bool = False,
+              step: str = "settings") -> dict:
     import numpy as np
 
     from models.dynamics import NominalModel
@@ -96,22 +103,24 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
     params = load_params("hummingbird")
     model = NominalModel(params)
     settings = MPCSettings.load(settings_path)
+    routes = {"settings": (settings.step,), "both": ("compiled", "python")}.get(step, (step,))
     spec = LemniscateSpec(max_speed=speed)
     laps = max(0.5, (duration - 2 * spec.pad - 2 * spec.t_ramp) * spec.omega / (2 * math.pi))
     ref = lemniscate(params, speed, laps_at_peak=laps)
     residual, res_desc = make_residual(residual_name, params, seed)
     out: list[ControllerTiming] = []
     mpcs, builds = [], []
-    for c in CONTROLLERS:
-        if progress:
-            print(f"  building {c} ...", flush=True)
-        t0 = time.perf_counter()
-        mpcs.append(MPC(model, settings, c, None if c == "nominal" else residual))
-        builds.append(time.perf_counter() - t0)
+    for route in routes:
+        for c in CONTROLLERS:
+            if progress:
+                print(f"  building {c} ({route} step) ...", flush=True)
+            t0 = time.perf_counter()
+            mpcs.append(MPC(model, replace(settings, step=route), c, None if c == "nominal" else residual))
+            builds.append(time.perf_counter() - t0)
     if progress:
-        print(f"  flying the three {'one after the other' if sequential else 'in turn'}, "
+        print(f"  flying the {len(mpcs)} {'one after the other' if sequential else 'in turn'}, "
               f"{ref.duration:.1f} s each ...", flush=True)
-    sims = [Simulator(params, noise=noise, seed=seed) for _ in CONTROLLERS]
+    sims = [Simulator(params, noise=noise, seed=seed) for _ in mpcs]
     if sequential:
         results = [fly(m, ref, s) for m, s in zip(mpcs, sims)]
     else:                                     # in turn, so that the machine's load varies alike
@@ -122,12 +131,17 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
         gp_ref.prepare(ref)
         times.append(gp_ref.precompute_time)
     precompute_ms = 1e3 * min(times)
-    for c, mpc, r, build in zip(CONTROLLERS, mpcs, results, builds):
-        st = 1e3 * r.solve_time
-        out.append(ControllerTiming(c, mpc.route, mpc.qp_route, int(st.size), float(np.median(st)), float(np.percentile(st, 95)),
+    for mpc, r, build in zip(mpcs, results, builds):
+        st, c = 1e3 * r.solve_time, mpc.controller
+        out.append(ControllerTiming(c, mpc.route, mpc.qp_route, mpc.step_route, int(st.size), float(np.median(st)), float(np.percentile(st, 95)),
                                     float(st.max()), float(st.mean()), r.failures, r.rms_error, r.mean_error,
                                     build, PAPER_MS[c]))
-    by = {t.controller: t for t in out}
+    by = {t.controller: t for t in out[:len(CONTROLLERS)]}    # the first route's
+    by_route = {}
+    for i, route in enumerate(routes):
+        group = {t.controller: t.median_ms for t in out[i * len(CONTROLLERS):(i + 1) * len(CONTROLLERS)]}
+        by_route[route] = {"gp-ref/nominal": group["gp-ref"] / group["nominal"],
+                           "gp-full/nominal": group["gp-full"] / group["nominal"]}
     return {
         "target": "mpc",
         "reference": {"name": ref.name, "duration_s": ref.duration, "samples": int(ref.t.size),
@@ -136,13 +150,15 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
         "noise": noise,
         "schedule": "sequential" if sequential else "interleaved",
         "settings": {"nodes": settings.nodes, "horizon": settings.horizon, "rate": settings.rate,
-                     "hpipm": dict(settings.hpipm), "compile": settings.compile, "qp_solver": settings.qp_solver},
+                     "hpipm": dict(settings.hpipm), "compile": settings.compile, "qp_solver": settings.qp_solver,
+                     "step": list(routes)},
         "controllers": [asdict(t) for t in out],
         "gp_ref_precompute_ms": precompute_ms,
         "ratios": {"gp-ref/nominal": by["gp-ref"].median_ms / by["nominal"].median_ms,
                    "gp-full/nominal": by["gp-full"].median_ms / by["nominal"].median_ms,
                    "paper gp-ref/nominal": PAPER_MS["gp-ref"] / PAPER_MS["nominal"],
                    "paper gp-full/nominal": PAPER_MS["gp-full"] / PAPER_MS["nominal"]},
+        "ratios_by_step_route": by_route,
     }
 
 
@@ -158,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         res = bench_mpc(args.speed, args.duration, args.residual, args.noise, args.seed, args.settings,
-                        progress=not args.json, sequential=args.sequential)
+                        progress=not args.json, sequential=args.sequential, step=args.step)
     except (MPCError, TrajectoryError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -170,12 +186,12 @@ def run(args: argparse.Namespace) -> int:
     r = res["reference"]
     print(f"MPC per-step time on {r['name']} ({r['duration_s']:.1f} s, peak {r['peak_speed']:.2f} m/s), "
           f"closed loop in the harness ({res['schedule']}), noise {res['noise']}; residual: {res['residual']}")
-    print(f"{'controller':<9} {'route':<5} {'qp':<13} {'median':>8} {'p95':>8} {'max':>8} {'paper':>8} {'x nominal':>10} "
+    print(f"{'controller':<9} {'route':<5} {'qp':<13} {'step':<9} {'median':>8} {'p95':>8} {'max':>8} {'paper':>8} {'x nominal':>10} "
           f"{'fails':>6} {'rms mm':>7} {'mean mm':>8} {'build s':>8}")
-    nom = res["controllers"][0]["median_ms"]
+    noms = {t["step_route"]: t["median_ms"] for t in res["controllers"] if t["controller"] == "nominal"}
     for t in res["controllers"]:
-        ratio = t["median_ms"] / nom
-        print(f"{t['controller']:<9} {t['route']:<5} {t['qp_route']:<13} {t['median_ms']:>7.3f}ms {t['p95_ms']:>6.3f}ms {t['max_ms']:>6.2f}ms "
+        ratio = t["median_ms"] / noms[t["step_route"]]
+        print(f"{t['controller']:<9} {t['route']:<5} {t['qp_route']:<13} {t['step_route']:<9} {t['median_ms']:>7.3f}ms {t['p95_ms']:>6.3f}ms {t['max_ms']:>6.2f}ms "
               f"{t['paper_ms']:>6.3f}ms {ratio:>6.2f} ({t['paper_ms'] / PAPER_MS['nominal']:.2f}) {t['failures']:>5} "
               f"{t['rms_error_m'] * 1e3:>7.1f} {t['mean_error_m'] * 1e3:>8.1f} {t['build_s']:>8.1f}")
     print(f"gp-ref precompute for the whole reference ({r['samples']} samples): {res['gp_ref_precompute_ms']:.2f} ms")
