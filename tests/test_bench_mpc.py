@@ -5,11 +5,16 @@ from tools.cli import main
 
 
 def test_bench_mpc_json(capsys):
-    rc = main(["bench", "mpc", "--json", "--speed", "5", "--duration", "8", "--residual", "analytic", "--noise", "off"])
+    rc = main(["bench", "mpc", "--json", "--speed", "5", "--duration", "8", "--residual", "analytic", "--noise", "off",
+               "--step", "both"])
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
-    names = [c["controller"] for c in res["controllers"]]
-    assert names == ["nominal", "gp-full", "gp-ref"]
+    names = [(c["controller"], c["step_route"]) for c in res["controllers"]]
+    assert names == [(c, s) for s in ("compiled", "python") for c in ("nominal", "gp-full", "gp-ref")]
+    assert set(res["ratios_by_step_route"]) == {"compiled", "python"}
+    # the two step routes fly the same flights (the same commands to rounding): an A/B of time only
+    for a, b in zip(res["controllers"][:3], res["controllers"][3:]):
+        assert abs(a["rms_error_m"] - b["rms_error_m"]) < 1e-9
     for c in res["controllers"]:
         assert c["failures"] == 0 and c["route"] in ("gcc", "vm")
         assert c["qp_route"] in ("hpipm-direct", "casadi-conic")   # named, as the QP-data route is
@@ -18,7 +23,7 @@ def test_bench_mpc_json(capsys):
     assert res["gp_ref_precompute_ms"] > 0
     assert res["ratios"]["paper gp-ref/nominal"] == 3.452 / 1.489
     # the GP corrections help here too (drag law residual, 5 m/s): a behaviour, not a speed
-    errs = {c["controller"]: c["rms_error_m"] for c in res["controllers"]}
+    errs = {c["controller"]: c["rms_error_m"] for c in res["controllers"][:3]}
     assert errs["gp-ref"] < errs["nominal"] and errs["gp-full"] < errs["nominal"]
 
 

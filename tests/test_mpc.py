@@ -293,3 +293,74 @@ def test_residuals_take_the_air_relative_velocity():
     gr.step(x, 0.02, wind=wind + [1.0, 0.0, 0.0])  # further: rebuilt once for the new wind
     assert gr.table_rebuilds == 1 and gr.table_wind == pytest.approx(wind + [1.0, 0.0, 0.0])
     assert gr.d_table[0] == pytest.approx(res.predict(-(wind + [1.0, 0.0, 0.0])), abs=1e-9)
+
+
+# --- the compiled step (issue #15 item 4) ------------------------------------------------------
+
+def _replay_inputs(n_steps: int = 300):
+    """The estimates and times of a closed-loop 8 m/s lemniscate flown with the Python step, then
+    disturbed so that every branch of the step runs: a wind ramp (gp-ref table rebuilds), an
+    offset-free acceleration (one NaN), 0.8 m off the reference (gp-ref's corrections from the
+    prediction), a broken estimate (a failed QP), a time jump back (no shift), the reference's end."""
+    from offboard.reference.trajectory import lemniscate
+    ref = lemniscate(P, 8.0, laps_at_peak=0.5)
+    mpc = MPC(MODEL, MPCSettings.load(step="python"), "nominal")
+    seen = []
+    step = mpc.step
+    mpc.step = lambda x, t, wind=None, accel=None: seen.append((np.array(x), t)) or step(x, t, wind, accel)
+    fly(mpc, ref, Simulator(P, noise="paper", seed=1), duration=n_steps / 50.0)
+    rng = np.random.default_rng(0)
+    inputs = []
+    for k, (x, t) in enumerate(seen):
+        wind = np.array([3.0 * k / len(seen), -1.0, 0.0]) if k % 3 else None
+        accel = rng.normal(0.0, 0.5, 3) if k % 2 else None
+        if k == 41:
+            accel = np.array([np.nan, 0.0, 0.0])
+        if 100 <= k < 115:
+            x = x + np.r_[0.8, 0.0, 0.0, np.zeros(10)]
+        if k == 150:
+            x = np.full(13, np.nan)
+        if k == 200:
+            t = t - 0.5
+        inputs.append((x, t, wind, accel))
+    for j in range(30):                            # the last 0.3 s and past it: the samples are held
+        t = ref.duration - 0.3 + 0.02 * j
+        inputs.append((ref.states_at(np.array([t]))[0] + rng.normal(0.0, 0.01, 13), t, None, None))
+    return ref, inputs
+
+
+def test_compiled_step_gives_the_python_steps_commands():
+    """The compiled step (offboard.mpc_step) and the Python step replay the same inputs to the same
+    commands (1e-9; measured ~1e-13: only the shift's two products are summed in another order)."""
+    ref, inputs = _replay_inputs()
+    res = AnalyticDragResidual(P)
+    for controller in ("nominal", "gp-full", "gp-ref"):
+        pair = [MPC(MODEL, MPCSettings.load(step=s, offset_free=True), controller,
+                    None if controller == "nominal" else res) for s in ("python", "compiled")]
+        assert [m.step_route for m in pair] == ["python", "compiled"]
+        for m in pair:
+            m.prepare(ref)
+        sources, offsets = set(), 0
+        for x, t, wind, accel in inputs:
+            a, b = (m.step(x, t, wind, accel) for m in pair)
+            assert (a.ok, a.status, a.d_source) == (b.ok, b.status, b.d_source)
+            sources.add(a.d_source)
+            offsets += bool(np.any(a.offset != 0.0))
+            for u, v in ((a.rotor_thrusts, b.rotor_thrusts), (a.body_rates, b.body_rates), (a.d, b.d),
+                         (a.offset, b.offset), (a.thrust_collective, b.thrust_collective), (pair[0].w, pair[1].w)):
+                assert np.allclose(u, v, rtol=0.0, atol=1e-9, equal_nan=True)
+            assert pair[0].qp_iterations == pair[1].qp_iterations
+        counters = [(m.steps, m.failures, m.deviation_steps, m.table_rebuilds) for m in pair]
+        assert counters[0] == counters[1]
+        assert counters[0][1] >= 1                                   # the broken estimate failed
+        if controller == "gp-ref":
+            assert sources == {"reference", "prediction"} and counters[0][2] >= 15 and counters[0][3] >= 3
+        assert offsets > 100                                         # the offset was in use
+
+
+def test_step_route_is_a_setting():
+    assert MPCSettings.load().step == "compiled" and MPC(MODEL).step_route == "compiled"
+    with pytest.raises(MPCError, match="step must be"):
+        MPCSettings.load(step="c")
+    conic = MPC(MODEL, MPCSettings.load(qp_solver="casadi"))     # the compiled step needs the direct QP
+    assert conic.step_route == "python"
