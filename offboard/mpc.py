@@ -489,7 +489,7 @@ class _CompiledStep:
 
     def __init__(self, m: "MPC", lib):
         self.lib, D, s = lib, m._direct, m.settings
-        self.x_in, self.accel, self.out, self.d_out = np.zeros(NX), np.zeros(3), np.zeros(4), np.zeros((m.N, ND))
+        self.x_in, self.accel, self.out = np.zeros(NX), np.zeros(3), np.zeros(4 + NU + 3 + ND * m.N)
         outs = [m.g, m.a, m.b, m.lbx, m.ubx] + ([m._d_sym] if m._d_sym is not None else [])
         self._qp = mpc_step.CasadiEntry(m.compiled.function, m.compiled.path, (m.w, m.p), outs)
         self._n0 = mpc_step.CasadiEntry(m._node0.function, m._node0.path) if m._node0 is not None else None
@@ -501,7 +501,7 @@ class _CompiledStep:
         self._keep = [m._direct, m._d_sym]
         for name, arr in (("rows", m._rows), ("Z", m._wpad), ("Zs", m._Zs), ("dw", D.dw), ("p_xr", m._p_xr),
                           ("p_ur", m._p_ur), ("p_dr", m._p_dr), ("p_wind", m._p_wind), ("p_e", m._p_e),
-                          ("x_in", self.x_in), ("accel_in", self.accel), ("d_out", self.d_out), ("out", self.out),
+                          ("x_in", self.x_in), ("accel_in", self.accel), ("out", self.out),
                           ("ab", D.ab), ("gap", D.gap), ("g", D.g), ("lb", D.lb), ("ub", D.ub), ("a", m.a),
                           ("b", m.b), ("a_dest", D.a_dest), ("d_sym", m._d_sym)):
             setattr(d, name, None if arr is None else arr.ctypes.data)
@@ -557,11 +557,10 @@ class _CompiledStep:
         if code in (mpc_step.QP_FAILED, mpc_step.QP_NON_FINITE, mpc_step.QP_DATA_FAILED):
             m.failures += 1
         m.steps += 1
-        out = self.out
-        return Command(t=t, thrust_collective=float(out[0]), body_rates=out[1:4].copy(),
-                       rotor_thrusts=m._W[0, NX:].copy(), ok=code == mpc_step.OK, status=status,
-                       solve_time=time.perf_counter() - t_start, d=self.d_out.copy(), d_source=source,
-                       offset=m._p_e.copy())
+        o = self.out.copy()                       # one copy; the Command's arrays are views of it
+        return Command(t=t, thrust_collective=float(o[0]), body_rates=o[1:4], rotor_thrusts=o[4:4 + NU],
+                       ok=code == mpc_step.OK, status=status, solve_time=time.perf_counter() - t_start,
+                       d=o[7 + NU:].reshape(m.N, ND), d_source=source, offset=o[4 + NU:7 + NU])
 
 
 _STEP_STATUS = {mpc_step.OK: "ok", mpc_step.QP_NON_FINITE: "QP returned non-finite values",

@@ -38,7 +38,7 @@ FIELDS = (
                                "lead_frac")]
     + [(n, "double *") for n in ("table", "node_offsets", "rows", "Z", "Zs", "dw", "p_xr", "p_ur",
                                  "p_dr", "p_wind", "p_e", "x_in", "accel_in", "table_wind",
-                                 "d_sym", "d_out", "out", "ab", "gap", "g", "lb", "ub", "a", "b")]
+                                 "d_sym", "out", "ab", "gap", "g", "lb", "ub", "a", "b")]
     + [("a_dest", "int *")]
     + [(n, "void *") for n in ("qp_data", "qp_arg", "qp_res", "qp_iw", "qp_w", "node0", "n0_arg",
                                "n0_res", "n0_iw", "n0_w", "rti", "hqp", "hsol", "harg", "hws")]
@@ -173,7 +173,8 @@ static void offset(step_data *s, int flags)
     else e[0] = e[1] = e[2] = 0.0;
 }
 
-/* The rest: offset, QP data, HPIPM, the full step, the command (out = thrust, rates[3]). */
+/* The rest: offset, QP data, HPIPM, the full step, the command:
+   out = [thrust, rates (3), rotor thrusts (nu), offset e (3), d (N x nd)], one array to copy. */
 int quadgp_mpc_finish(step_data *s, int flags)
 {
     int N = s->N, nz = s->nx + s->nu, nw = nz * N + s->nx, nd = s->nd, i, code = 0;
@@ -196,8 +197,10 @@ int quadgp_mpc_finish(step_data *s, int flags)
     thrust = ((Z[s->nx] + Z[s->nx + 1]) + Z[s->nx + 2]) + Z[s->nx + 3];
     s->out[0] = thrust; s->out[1] = r0; s->out[2] = r1; s->out[3] = r2;
     if (code == 0 && !isfinite(thrust + ((r0 + r1) + r2))) code = 3;
-    memcpy(s->d_out, s->p_dr, N * nd * sizeof(double));
-    if (s->controller == 1) memcpy(s->d_out + nd, s->d_sym, (N - 1) * nd * sizeof(double));
+    memcpy(s->out + 4, Z + s->nx, s->nu * sizeof(double));
+    memcpy(s->out + 4 + s->nu, s->p_e, 3 * sizeof(double));
+    memcpy(s->out + 7 + s->nu, s->p_dr, N * nd * sizeof(double));
+    if (s->controller == 1) memcpy(s->out + 7 + s->nu + nd, s->d_sym, (N - 1) * nd * sizeof(double));
     return code;
 }
 """
