@@ -48,7 +48,7 @@ from models.residual import ResidualModel
 from .hpipm_direct import STATUS as HPIPM_STATUS
 from . import mpc_step
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
-from .ocp import ND, OCPLayout, build_qp_data, compile_function, hpipm_solver, residual_at
+from .ocp import ND, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver, residual_at
 from .reference.trajectory import Reference
 
 if sys.version_info >= (3, 11):
@@ -479,22 +479,25 @@ class _CompiledStep:
                "the QP data run in CasADi's VM" if m.compiled.path is None or
                (m._node0 is not None and m._node0.path is None) else None)
         try:
-            lib = None if why else mpc_step.step_library(tuple(m.settings.gcc_flags))
+            return None if why else cls(m, mpc_step.step_library(tuple(m.settings.gcc_flags)))
         except mpc_step.CompileError as exc:
             why = str(exc)
-        if why:
-            log.warning("compiled MPC step unavailable (%s): using the Python step (slower)", why)
-            return None
-        return cls(m, lib)
+        log.warning("compiled MPC step unavailable (%s): using the Python step (slower)", why)
+        return None
 
     def __init__(self, m: "MPC", lib):
         self.lib, D, s = lib, m._direct, m.settings
         self.x_in, self.accel, self.out = np.zeros(NX), np.zeros(3), np.zeros(4 + NU + 3 + ND * m.N)
-        outs = [m.g, m.a, m.b, m.lbx, m.ubx] + ([m._d_sym] if m._d_sym is not None else [])
-        self._qp = mpc_step.CasadiEntry(m.compiled.function, m.compiled.path, (m.w, m.p), outs)
+        blocks = compile_function(build_qp_blocks(m.model, m.N, m.dt, np.asarray(s.Q), np.asarray(s.R),
+                                                  np.asarray(s.Q_T), m.residual if m.controller == "gp-full" else None,
+                                                  s.gp_full_in_stages), "gcc", tuple(s.gcc_flags))
+        if blocks.path is None:
+            raise mpc_step.CompileError("the node-wise QP data did not compile")
+        outs = [m.g, D.ab, m.b, m.lbx, m.ubx] + ([m._d_sym] if m._d_sym is not None else [])
+        self._qp = mpc_step.CasadiEntry(blocks.function, blocks.path, (m.w, m.p), outs)
         self._n0 = mpc_step.CasadiEntry(m._node0.function, m._node0.path) if m._node0 is not None else None
         d = self.data = mpc_step.StepData()
-        d.N, d.nx, d.nu, d.nd, d.nnz = m.N, NX, NU, ND, m.a.size
+        d.N, d.nx, d.nu, d.nd, d.nnz = m.N, NX, NU, ND, 0     # ab is written whole: nothing to scatter
         d.controller, d.offset_free = mpc_step.CONTROLLER_CODES[m.controller], int(s.offset_free)
         d.dt, d.horizon, d.dev2, d.lead_frac = m.dt, s.horizon, m._dev2, m._lead_frac
         d.tol2 = s.wind_table_tolerance ** 2

@@ -146,6 +146,65 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     return f, H
 
 
+def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
+                    residual_in_stages: bool = True) -> ca.Function:
+    """The QP data of ``build_qp_data`` for the compiled step, with the Jacobian as HPIPM takes it:
+    ``ab`` = the N dense blocks [A_k | B_k] = d x_{k+1} / d(x_k, u_k), column-major, one after
+    the other (the shim scatters nothing). Built as an MX function calling one SX function per
+    node kind N times, so its compiled code is one node's: the whole-horizon SX function of
+    ``build_qp_data`` is 560 kB of straight-line code for nominal (2.3 MB for gp-full with a GP),
+    more than this machine's 512 kB L2 per core, and ran from L3 on every step. The same
+    expressions node by node (the Jacobian's entries may sum in another order: rounding)."""
+    L = OCPLayout(N)
+    x, u, d = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("d", ND)
+    sw, se = ca.SX.sym("wind", 3), ca.SX.sym("e", 3)
+    F = model.casadi_rk4(dt)
+    z = ca.vertcat(x, u)
+    xn = F(x, u, d + quat.rotate_inv(x[3:7], se))
+    param = ca.Function("node_param", [x, u, d, sw, se], [xn, ca.densify(ca.jacobian(xn, z))])
+    gp = None
+    if residual is not None:
+        dx = residual_at(residual, x, sw)
+        xn = (rk4_with_residual(model, residual, x, u, dt, dx, sw, se) if residual_in_stages
+              else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
+        gp = ca.Function("node_gp", [x, u, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])
+    w = ca.MX.sym("w", L.nw)
+    p = ca.MX.sym("p", L.np_)
+    xs = [w[k * (NX + NU): k * (NX + NU) + NX] for k in range(N + 1)]
+    us = [w[k * (NX + NU) + NX: (k + 1) * (NX + NU)] for k in range(N)]
+    o_u, o_d = NX * (N + 1), NX * (N + 1) + NU * N
+    xr = [p[k * NX:(k + 1) * NX] for k in range(N + 1)]
+    ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
+    ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
+    wind, e = p[L.o_wind:L.o_wind + 3], p[L.o_wind + 3:L.o_wind + 6]
+    gaps, blocks, d_nodes = [], [], []
+    for k in range(N):
+        if gp is not None and k >= 1:
+            xk_next, J, dk = gp(xs[k], us[k], wind, e)
+            d_nodes.append(dk)
+        else:
+            xk_next, J = param(xs[k], us[k], ds[k], wind, e)
+        gaps.append(xk_next - xs[k + 1])
+        blocks.append(ca.vec(J))
+    wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
+    hdiag = np.concatenate([np.concatenate([Q, R])] * N + [Q_T]).astype(float)
+    g = ca.DM(hdiag) * (w - wref)
+    inf = np.inf
+    lo, hi = [], []
+    for k in range(N):
+        lo += [ca.DM.zeros(NX) if k == 0 else -inf * ca.DM.ones(NX), model.u_min - us[k]]
+        hi += [ca.DM.zeros(NX) if k == 0 else inf * ca.DM.ones(NX), model.u_max - us[k]]
+    lo.append(-inf * ca.DM.ones(NX))
+    hi.append(inf * ca.DM.ones(NX))
+    outs = [g, ca.vertcat(*blocks), -ca.vertcat(*gaps), ca.vertcat(*lo), ca.vertcat(*hi)]
+    names = ["g", "ab", "b", "lbx", "ubx"]
+    if residual is not None:
+        outs.append(ca.vertcat(*d_nodes))
+        names.append("d")
+    return ca.Function("qp_blocks_gpfull" if residual is not None else "qp_blocks", [w, p], outs,
+                       ["w", "p"], names)
+
+
 def hpipm_solver(H: ca.DM, A_sp: ca.Sparsity, N: int, hpipm_opts: dict) -> ca.Function:
     opts = {
         "N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1),
