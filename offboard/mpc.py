@@ -202,11 +202,11 @@ class MPC:
         self._direct = _direct_solver(self.N, H, f, s) if s.qp_solver == "direct" else None
         self.qp_route = "hpipm-direct" if self._direct is not None else "casadi-conic"
         self.solver = None if self._direct is not None else hpipm_solver(H, f.sparsity_out("a"), self.N, s.hpipm)
-        self.build_time = time.perf_counter() - t0
         self.qp_iterations = -1            # HPIPM iterations of the last solve (direct route)
         self._bind(H)
         self._cstep = _CompiledStep.build(self) if s.step == "compiled" else None
         self.step_route = "compiled" if self._cstep is not None else "python"
+        self.build_time = time.perf_counter() - t0
         self.reference: Reference | None = None
         self.d_table: np.ndarray | None = None
         self.table_wind = np.zeros(3)      # the wind the gp-ref table was computed for
@@ -478,10 +478,11 @@ class _CompiledStep:
         why = ("the QP is solved by CasADi's conic (qp_solver = 'casadi')" if m._direct is None else
                "the QP data run in CasADi's VM" if m.compiled.path is None or
                (m._node0 is not None and m._node0.path is None) else None)
-        try:
-            return None if why else cls(m, mpc_step.step_library(tuple(m.settings.gcc_flags)))
-        except mpc_step.CompileError as exc:
-            why = str(exc)
+        if why is None:
+            try:
+                return cls(m, mpc_step.step_library(tuple(m.settings.gcc_flags)))
+            except mpc_step.CompileError as exc:
+                why = str(exc)
         log.warning("compiled MPC step unavailable (%s): using the Python step (slower)", why)
         return None
 

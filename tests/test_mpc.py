@@ -358,9 +358,10 @@ def test_compiled_step_gives_the_python_steps_commands():
         assert offsets > 100                                         # the offset was in use
 
 
-def test_step_route_is_a_setting():
+def test_step_route_is_a_setting(caplog):
     assert MPCSettings.load().step == "compiled" and MPC(MODEL).step_route == "compiled"
     with pytest.raises(MPCError, match="step must be"):
         MPCSettings.load(step="c")
     conic = MPC(MODEL, MPCSettings.load(qp_solver="casadi"))     # the compiled step needs the direct QP
     assert conic.step_route == "python"
+    assert "compiled MPC step unavailable" in caplog.text         # said, not silent
