@@ -295,10 +295,10 @@ def _make_filter(params: VehicleParams, s: EstimatorSettings, residual):
     """(filter, its name): the compiled one if asked for and buildable (a warning otherwise), or numpy."""
     if s.implementation == "c":
         from . import estimator_c
-        from .cbuild import BuildError
+        from models.cbuild import CompileError
         try:
             return estimator_c.CFilter(params, s, residual), "c"
-        except BuildError as exc:
+        except CompileError as exc:
             log.warning("the compiled estimator is unavailable (%s): the numpy one runs (slower, "
                         "the same filter to about 1e-13)", exc)
     return NumpyFilter(params, s, residual), "numpy"

@@ -19,7 +19,7 @@ import ctypes as C
 
 import numpy as np
 
-from .cbuild import load_c
+from models.cbuild import load_c
 
 FLAGS = ("-O2", "-ffp-contract=off")
 
@@ -357,7 +357,7 @@ _LIB: C.CDLL | None = None
 
 
 def library() -> C.CDLL:
-    """The compiled routines (built on first use, then from the cache). cbuild.BuildError without gcc."""
+    """The compiled routines (built on first use, then from the cache). models.cbuild.CompileError without gcc."""
     global _LIB
     if _LIB is None:
         lib = load_c("quadgp_estimator", _SOURCE, FLAGS)

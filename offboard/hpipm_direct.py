@@ -23,7 +23,7 @@ import numpy as np
 
 from models.dynamics import NU, NX
 
-from .ocp import CompileError, gcc_shared
+from models.cbuild import CompileError, gcc_shared
 
 MODES = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}    # enum hpipm_mode
 STATUS = {0: "ok", 1: "max iterations reached", 2: "minimum step length reached", 3: "NaN in the computations"}

@@ -5,7 +5,7 @@ measurable) spends about two thirds of a nominal step outside HPIPM: some forty 
 (reference sampling, the shifted warm start, copies into the parameter vector, the node-0
 residual, the offset, unpacking) at 1-5 us each, and two calls through CasADi's buffer and
 ctypes (docs/performance.md, "The MPC step"). Here the same operations, in the same order on the
-same buffers, are one C function compiled with gcc once and cached (``offboard.ocp.gcc_shared``).
+same buffers, are one C function compiled with gcc once and cached (``models.cbuild.gcc_shared``).
 It calls the compiled CasADi functions (QP data, node-0 residual) and the HPIPM shim of
 ``offboard.hpipm_direct`` through their C entry points, so a step is one ctypes call.
 
@@ -23,7 +23,7 @@ from __future__ import annotations
 import ctypes as C
 from pathlib import Path
 
-from .ocp import CompileError, gcc_shared
+from models.cbuild import CompileError, gcc_shared
 
 # return codes of quadgp_mpc_step / quadgp_mpc_finish
 OK, QP_FAILED, QP_NON_FINITE, COMMAND_NON_FINITE, QP_DATA_FAILED = 0, 1, 2, 3, 4

@@ -20,12 +20,7 @@ arrays the HPIPM conic takes, so one call builds the QP and one call solves it.
 """
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
-import shutil
-import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 from models import quaternion as quat
+from models.cbuild import CompileError, gcc_shared
 from models.dynamics import NU, NX, NominalModel
 
 log = logging.getLogger(__name__)
@@ -216,47 +212,12 @@ def hpipm_solver(H: ca.DM, A_sp: ca.Sparsity, N: int, hpipm_opts: dict) -> ca.Fu
 
 
 # Compilation with a disk cache -----------------------------------------------------------------
-def cache_dir() -> Path:
-    root = os.environ.get("QUADGP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "quadgp")
-    return Path(root)
-
-
 @dataclass
 class Compiled:
     function: ca.Function
     route: str           # "gcc" (compiled shared library) or "vm" (CasADi's SX virtual machine)
     path: Path | None
     compile_time: float  # s spent in gcc now (0 on a cache hit)
-
-
-class CompileError(RuntimeError):
-    """gcc is missing or failed on generated C (the message says which, with its stderr)."""
-
-
-def gcc_shared(source: str, stem: str, flags: tuple[str, ...] = ("-O2",), link: tuple[str, ...] = (),
-               key_extra: str = "") -> tuple[Path, bool]:
-    """Compile C source to a shared library under cache_dir(), named by a hash of the source, the
-    flags and ``key_extra``: (path, compiled now). One place for every compiled piece (QP data,
-    the HPIPM shim, the compiled step), so they are cached and replaced alike."""
-    gcc = shutil.which("gcc")
-    if gcc is None:
-        raise CompileError("gcc not found")
-    key = hashlib.sha256((source + " ".join(flags) + key_extra).encode()).hexdigest()[:16]
-    d = cache_dir()
-    d.mkdir(parents=True, exist_ok=True)
-    so = d / f"{stem}_{key}.so"
-    if so.exists():
-        return so, False
-    with tempfile.TemporaryDirectory(dir=d) as tmp:
-        c_file = Path(tmp) / f"{stem}.c"
-        c_file.write_text(source)
-        tmp_so = Path(tmp) / so.name
-        cmd = [gcc, *flags, "-fPIC", "-shared", str(c_file), "-o", str(tmp_so), *link]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise CompileError(f"gcc failed ({' '.join(cmd)}): {res.stderr[-500:]}")
-        os.replace(tmp_so, so)   # atomic: concurrent processes never load a half-written file
-    return so, True
 
 
 def compile_function(f: ca.Function, mode: str = "gcc", flags: tuple[str, ...] = ("-O2",)) -> Compiled:

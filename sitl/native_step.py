@@ -16,57 +16,27 @@ C is a few microseconds plus the copies.
 
 Choice of path: ``[native] step`` in sitl/simulator.toml ("compiled" or "python"), or
 ``Simulator(native_step=...)``. Built with ``-O2 -ffp-contract=off`` (no fused multiply-adds, no
-fast-math: every operation rounds as in Python), cached under $QUADGP_CACHE or ~/.cache/quadgp
-by a hash of the source and flags. Without gcc the Simulator says so once on stderr and runs
+fast-math: every operation rounds as in Python), by models.cbuild (cached by a hash of the source
+and flags). Without gcc the Simulator says so once on stderr and runs
 the Python step (see sitl/simulator.py).
 """
 from __future__ import annotations
 
 import ctypes as C
-import hashlib
 import itertools
-import os
-import shutil
 import struct
-import subprocess
-import tempfile
 from pathlib import Path
+
+from models.cbuild import CompileError, gcc_shared
 
 SOURCE = Path(__file__).with_name("native_step.c")
 FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
 STEPS = ("compiled", "python")
 
 
-class NativeStepError(RuntimeError):
-    """The compiled step cannot be built or loaded here (no gcc, a compiler error)."""
-
-
-def cache_dir() -> Path:
-    """Where compiled artefacts live (the same place as offboard.ocp's, shared by content hash)."""
-    return Path(os.environ.get("QUADGP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "quadgp"))
-
-
 def build(source: str | None = None, flags: tuple[str, ...] = FLAGS, cache: Path | None = None) -> Path:
     """The shared library of the C step, compiled on first use and cached by a hash of the source."""
-    text = SOURCE.read_text() if source is None else source
-    cache = cache_dir() if cache is None else cache
-    key = hashlib.sha256((text + " ".join(flags)).encode()).hexdigest()[:16]
-    so = cache / f"native_step_{key}.so"
-    if so.exists():
-        return so
-    gcc = shutil.which("gcc")
-    if gcc is None:
-        raise NativeStepError("gcc not found: the compiled native physics step needs it")
-    cache.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        c_file = Path(tmp) / "native_step.c"
-        c_file.write_text(text)
-        tmp_so = Path(tmp) / so.name
-        cmd = [gcc, *flags, "-fPIC", "-shared", str(c_file), "-o", str(tmp_so), "-lm"]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise NativeStepError(f"gcc failed ({' '.join(cmd)}): {res.stderr[-500:]}")
-        os.replace(tmp_so, so)       # atomic: concurrent processes never load a half-written file
+    so, _ = gcc_shared(SOURCE.read_text() if source is None else source, "native_step", flags, cache=cache)
     return so
 
 

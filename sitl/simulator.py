@@ -183,10 +183,10 @@ class Simulator:
     def _compiled_step(self):
         """The C step on this simulator's objects; without gcc (or a failed build) the Python
         step, said once per process on stderr, since both give the same flight (sitl/native_step.py)."""
-        from .native_step import NativeStep, NativeStepError
+        from .native_step import CompileError, NativeStep
         try:
             return NativeStep(self.fdm, self.motors, self.rate_controller, self.aero, self._rc_every, self._use_aero)
-        except (NativeStepError, OSError) as exc:
+        except (CompileError, OSError) as exc:
             global _FALLBACK_TOLD
             if not _FALLBACK_TOLD:
                 print(f"sitl.simulator: {exc}; the native physics runs its Python step (the same flight, "

@@ -107,8 +107,9 @@ def test_the_setting_chooses_the_path(tmp_path):
 
 
 def test_without_gcc_the_python_step_runs_and_says_so(monkeypatch, capsys):
-    monkeypatch.setattr(native_step.shutil, "which", lambda name: None)
-    monkeypatch.setattr(native_step, "cache_dir", lambda: native_step.Path("/nonexistent-quadgp-cache"))
+    from models import cbuild
+    monkeypatch.setattr(cbuild.shutil, "which", lambda name: None)
+    monkeypatch.setattr(cbuild, "cache_dir", lambda: native_step.Path("/nonexistent-quadgp-cache"))
     import sitl.simulator as simulator
     monkeypatch.setattr(simulator, "_FALLBACK_TOLD", False)
     sim = Simulator("hummingbird", native_step="compiled")
@@ -123,5 +124,5 @@ def test_build_is_cached_by_source_hash(tmp_path):
     assert so.exists() and native_step.build(cache=tmp_path) == so
     other = native_step.build(native_step.SOURCE.read_text() + "\n/* changed */\n", cache=tmp_path)
     assert other != so
-    with pytest.raises(native_step.NativeStepError, match="gcc failed"):
+    with pytest.raises(native_step.CompileError, match="gcc failed"):
         native_step.build("this is not C", cache=tmp_path)
