@@ -258,6 +258,13 @@ def fly_processes(spec: FlightSpec) -> FlightResult:
                             wind=spec.wind if spec.windy else None, gusts=spec.gusts,
                             settings=spec.option_dict.get("settings"))
         ev, summary = fly_evaluated(setup)
+    code = summary.get("offboard_exit_code")
+    if code != 0 or summary.get("crash"):
+        # a flight that ended early (HOLD after "did not track", a crash) has errors over a cut
+        # window: counted as a failed flight, never as a short good one
+        ended = [e for e in summary.get("events", []) if "ended early" in e or "did not track" in e]
+        raise ExperimentError(f"offboard exit code {code}{', crashed' if summary.get('crash') else ''}"
+                              f"{': ' + ended[-1] if ended else ''}")
     return result_from_arrays(spec, ev.t, ev.p, ev.p_ref, ev.v, ev.solve_times, solver_failures=ev.solver_failures,
                               step_time_median_ms=summary["step_time_ms"]["median"],
                               step_time_p95_ms=summary["step_time_ms"]["p95"])

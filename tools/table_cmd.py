@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -25,6 +25,18 @@ DESCRIPTION = ("Reproduce Table I of Choo & Kayacan: fly the lemniscate to --max
                "times, ours beside the paper's.")
 
 NOISE_TITLES = {"off": "0 (noise-free)", "paper": "0.007 (paper's noise)"}
+
+# The training flights of a GP trained in the run on rotorpy's truth. Collect's default plan opens
+# with the lemniscate at 12 m/s, which the nominal MPC does not fly there: on rotorpy's drag the
+# filter restarts and the flight ends early (exit 5, "did not track"). This plan keeps the
+# speeds the nominal MPC completes on that truth; the drag-shaped prior mean carries the GP
+# beyond them (`quadgp gp-extrapolation --fdm rotorpy`).
+ROTORPY_PLAN = "lemniscate:9,random,lemniscate:7,random,lemniscate:5,random"
+
+# The claims checked under the table, per truth: (gp-ref's least RMS reduction against nominal in
+# %, gp-ref's largest RMS gap to gp-full in mm, paper's noise). Native: the Table I issue's;
+# rotorpy: issue #14's.
+CLAIMS = {"native": (50.0, 20.0), "rotorpy": (65.0, 10.0)}
 
 
 def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) -> None:
@@ -45,6 +57,7 @@ def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) ->
     g.add_argument("--settings", type=Path, default=None, metavar="FILE",
                    help="offboard controller settings TOML for every flight, e.g. a copy of "
                         "offboard/settings/default.toml with another rate_lead (default: that file)")
+    add_gp_options(parser)
     e = parser.add_argument_group("execution")
     e.add_argument("--executor", choices=list(ex.EXECUTORS), default="local",
                    help="local: a process pool on this machine; ray: a Ray cluster")
@@ -56,6 +69,23 @@ def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) ->
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.add_argument("--save", type=Path, default=None,
                    help="also write every flight's result (with solve times) to this JSON file")
+
+
+def add_gp_options(parser: argparse.ArgumentParser) -> None:
+    """Where the GP of gp-full and gp-ref comes from when no --model is given (`table`, `sweep`)."""
+    g = parser.add_argument_group("the GP of the flights (tools.truth_gp)")
+    g.add_argument("--gp-train", choices=("auto", "always", "never"), default="auto",
+                   help="auto: with no --model, collect and train a GP on the flights' truth in this run "
+                        "when the shipped model is another parameter set's (e.g. --fdm rotorpy), else fly "
+                        "the shipped one; always: train in this run; never: never (gp flights of another "
+                        "vehicle are then refused)")
+    g.add_argument("--gp-workdir", type=Path, default=None,
+                   help="where the trained GP and its data go (default runs/table-gp-FDM-PARAMS)")
+    g.add_argument("--gp-samples", type=int, default=10_000, help="training samples of the GP trained in the run")
+    g.add_argument("--gp-plan", default=None,
+                   help="`quadgp collect --plan` of the GP's data (default: collect's own plan, or "
+                        "ROTORPY_PLAN on --fdm rotorpy)")
+    g.add_argument("--reuse-gp", action="store_true", help="reuse the model and data already in --gp-workdir")
 
 
 def parse_list(text: str, allowed: Sequence[str] | None = None) -> list[str]:
@@ -82,6 +112,45 @@ def build_specs(args: argparse.Namespace, speeds: Sequence[float], noises: Seque
                                wind=getattr(args, "wind", None), gusts=getattr(args, "gusts", 0.0),
                                backend=args.backend, options=options)
     return specs
+
+
+def settle_model(args: argparse.Namespace) -> str:
+    """Settle the GP model of the flights before any flight; returns how it was made, for the report.
+
+    A --model (or --model-noisy) trained for another parameter set than the flights' is refused
+    here, with what to do, instead of failing every GP flight in the offboard process. With no
+    --model, --gp-train decides between the shipped model and one trained on this truth in the run
+    (args.model is then set to it)."""
+    from tools import truth_gp  # noqa: PLC0415
+    params = args.params or default_params(args.fdm)
+    controllers = parse_list(args.controllers, ex.CONTROLLERS)
+    if args.backend == "synthetic" or not set(controllers) & set(truth_gp.GP_CONTROLLERS):
+        return "no GP flights" if args.backend != "synthetic" else "none (synthetic backend)"
+    try:
+        name = truth_gp.params_name(params)
+        for flag, model in (("--model", args.model), ("--model-noisy", args.model_noisy)):
+            if model and truth_gp.model_params(model) != name:
+                raise ex.ExperimentError(
+                    f"{flag} {model} was trained for the {truth_gp.model_params(model)!r} parameter set and these "
+                    f"flights fly {name!r} (--fdm {args.fdm}): give a model of this vehicle, or leave --model out "
+                    "to collect and train one in the run (--gp-train auto)")
+        mode = getattr(args, "gp_train", "never")
+        own = mode == "always" and not args.model or mode == "auto" and truth_gp.needs_own_gp(controllers, args.model, params)
+        if not own:
+            if not args.model and truth_gp.needs_own_gp(controllers, None, params):
+                raise ex.ExperimentError(f"the shipped GP model is not for {name!r}: pass --model FILE of this "
+                                         "vehicle, or --gp-train auto to train one on this truth in the run")
+            return f"given: `--model {args.model}`" if args.model else "the shipped model (`quadgp gp-default`)"
+        work = args.gp_workdir or Path("runs") / f"table-gp-{args.fdm}-{name}"
+        plan = args.gp_plan or (ROTORPY_PLAN if args.fdm == "rotorpy" else None)
+        gp = truth_gp.train_on_truth(Path(work), args.fdm, params, "paper", args.backend, args.gp_samples, plan,
+                                     reuse=args.reuse_gp)
+    except truth_gp.TruthGPError as exc:
+        raise ex.ExperimentError(str(exc)) from exc
+    except (OSError, ValueError) as exc:       # an unreadable model or parameter set
+        raise ex.ExperimentError(f"the GP model: {exc}") from exc
+    args.model, args.gp_dataset = str(gp.model), str(gp.dataset)
+    return gp.how()
 
 
 def truth_note(results: Sequence[ex.FlightResult]) -> str:
@@ -142,6 +211,9 @@ class TableReport:
     max_speed: float
     backend: str
     results: list[ex.FlightResult]
+    claims: tuple[float, float] = CLAIMS["native"]   # (least gp-ref reduction %, largest gp-ref - gp-full mm)
+    gp_how: str = ""                                  # how the GP of the flights was made (the report says it)
+    gp_dataset: str = ""                              # its training data, when trained in the run
     groups: dict[tuple[str, float, str], ex.Group] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -191,14 +263,15 @@ class TableReport:
     def checks(self) -> list[Check]:
         out: list[Check] = []
         have = set(self.controllers)
+        least, gap = self.claims
         for noise in self.noises:
             if {"nominal", "gp-ref"} <= have:
                 red = self.reduction("gp-ref", noise)
-                out.append(Check(f"noise {noise}: gp-ref reduces nominal's RMS error by >= 50%",
-                                 bool(red >= 50.0), f"{red:.1f}% (paired per seed: {self.paired('gp-ref', noise).fmt()}%)"))
+                out.append(Check(f"noise {noise}: gp-ref reduces nominal's RMS error by >= {least:g}%",
+                                 bool(red >= least), f"{red:.1f}% (paired per seed: {self.paired('gp-ref', noise).fmt()}%)"))
         if {"gp-ref", "gp-full"} <= have and "paper" in self.noises:
             diff = self.error_mm("gp-ref", "paper") - self.error_mm("gp-full", "paper")
-            out.append(Check("paper's noise: gp-ref within 20 mm of gp-full (RMS)", bool(abs(diff) <= 20.0),
+            out.append(Check(f"paper's noise: gp-ref within {gap:g} mm of gp-full (RMS)", bool(abs(diff) <= gap),
                              f"gp-ref - gp-full = {diff:+.1f} mm"))
         t = {c: self.timing(c)["median"] for c in have}
         if {"nominal", "gp-ref"} <= have:
@@ -279,6 +352,8 @@ class TableReport:
             "%↓ in brackets: the reduction paired per seed, mean ± sd. Optimisation times are wall-clock on "
             "this machine, with the flights run one after another unless --workers > 1.",
         ]
+        if self.gp_how:
+            notes.append(f"GP of gp-full and gp-ref: {self.gp_how}.")
         return notes
 
     def to_dict(self) -> dict[str, Any]:
@@ -294,6 +369,7 @@ class TableReport:
             rows.append(row)
         return {
             "max_speed": self.max_speed, "backend": self.backend, "seeds": self.seeds, "rows": rows,
+            "gp": self.gp_how, "claims": {"min_reduction_pct": self.claims[0], "max_gp_gap_mm": self.claims[1]},
             "timing_s": {c: self.timing(c) for c in self.controllers},
             "paper_opt_time_ms": ex.PAPER_OPT_TIME_MS,
             "checks": [chk.__dict__ for chk in self.checks()],
@@ -301,10 +377,15 @@ class TableReport:
         }
 
 
-def run_table(args: argparse.Namespace) -> TableReport:
+def run_table(args: argparse.Namespace, keep_trace: bool = False) -> TableReport:
     noises = parse_list(args.noise, ex.NOISE_LEVELS)
+    gp_how = settle_model(args)
     specs = build_specs(args, [args.max_speed], noises)
-    return TableReport(max_speed=args.max_speed, backend=args.backend, results=execute(args, specs, "table"))
+    if keep_trace:
+        specs = [replace(s, keep_trace=True) for s in specs]
+    return TableReport(max_speed=args.max_speed, backend=args.backend, results=execute(args, specs, "table"),
+                       claims=CLAIMS.get(args.fdm, CLAIMS["native"]), gp_how=gp_how,
+                       gp_dataset=getattr(args, "gp_dataset", ""))
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
