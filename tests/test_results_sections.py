@@ -164,3 +164,20 @@ def test_a_processes_flight_that_ended_early_is_a_failed_flight(monkeypatch):
     assert not bad.ok and "exit code 5" in bad.error and "did not track" in bad.error
     monkeypatch.setattr(fly_cmd, "fly_evaluated", lambda setup: fake(setup, 0))
     assert ex.run_flight(ex.FlightSpec("nominal", 3.0, backend="processes")).ok
+
+
+def test_results_rotorpy_table_is_rotorpys_set_with_a_gp_trained_there(tmp_path):
+    """The page's rotorpy table never flies the native GP: no --model, its own set, training forced."""
+    from tools import results_cmd
+    p = argparse.ArgumentParser()
+    results_cmd.configure(p)
+    args = p.parse_args(["--out-dir", str(tmp_path), "--model", "native.npz", "--rotorpy-seeds", "2",
+                         "--rotorpy-settings", "x.toml"])
+    t = results_cmd.rotorpy_args(args)
+    assert (t.fdm, t.params, t.model, t.model_noisy, t.gp_train, t.seeds, t.noise) == \
+           ("rotorpy", None, None, None, "always", 2, "paper")
+    assert t.gp_workdir == args.gp_workdir / "rotorpy" and t.settings == Path("x.toml")
+    failed = ex.FlightResult(spec=ex.FlightSpec("nominal", 11.24, "paper", 0, fdm="rotorpy"),
+                             error="ExperimentError: offboard exit code 5: did not track\ntrace")
+    assert results_cmd.failure_lines([failed])[2] == \
+        "- nominal v=11.24 noise=paper seed=0: ExperimentError: offboard exit code 5: did not track"

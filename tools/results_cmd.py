@@ -70,6 +70,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--rotorpy-noise", default="paper", help="noise levels of Table I on rotorpy's truth")
     g.add_argument("--rotorpy-gp-samples", type=int, default=10_000,
                    help="training samples of the GP collected on rotorpy's truth in the run")
+    g.add_argument("--rotorpy-settings", type=Path, default=None, metavar="FILE",
+                   help="offboard settings TOML of the rotorpy table's flights (default: the bundled one); "
+                        "the page names it")
     g.add_argument("--wind-seeds", type=int, default=1, help="seeds of the wind row")
 
 
@@ -330,6 +333,7 @@ def rotorpy_args(args: argparse.Namespace) -> argparse.Namespace:
             "--gp-train", "always", "--gp-workdir", str(args.gp_workdir / "rotorpy"),
             "--gp-samples", str(args.rotorpy_gp_samples), "--save", str(args.out_dir / "results_rotorpy.json")]
     argv += ["--reuse-gp"] if args.reuse_gp else []
+    argv += ["--settings", str(args.rotorpy_settings)] if args.rotorpy_settings else []
     return _sub_args(table_cmd, argv + (["--no-progress"] if args.no_progress else []))
 
 
@@ -368,6 +372,15 @@ def native_lines(table: table_cmd.TableReport | None, gp_how: str) -> list[str]:
             if table.results else "", "", *models_lines(table.results), f"How the model was made: {gp_how}.", ""]
 
 
+def failure_lines(results: list[ex.FlightResult]) -> list[str]:
+    """Why each failed flight failed, in its own words (a failed flight has no numbers above)."""
+    failed = [r for r in results if not r.ok]
+    if not failed:
+        return []
+    return ["Failed flights (left out of the means and checks above):", "",
+            *[f"- {r.spec.label()}: {r.error.splitlines()[0]}" for r in failed], ""]
+
+
 def rotorpy_lines(rp: table_cmd.TableReport | None, fig: Path | None, out_dir: Path) -> list[str]:
     lines = ["## Table I on rotorpy's truth", ""]
     if rp is None:
@@ -376,7 +389,7 @@ def rotorpy_lines(rp: table_cmd.TableReport | None, fig: Path | None, out_dir: P
               "same SITL (`--fdm rotorpy`), the nominal MPC and the filter with the `rotorpy_hummingbird` set "
               "(no drag law), gp-full and gp-ref with a GP collected and trained on rotorpy's truth in this run "
               "(the shipped GP is the native truth's and is refused for this vehicle). What each part is given: "
-              "the next section.", "", rp.markdown(), "", *models_lines(rp.results)]
+              "the next section.", "", rp.markdown(), "", *failure_lines(rp.results), *models_lines(rp.results)]
     return lines + ([f"![Fig. 4 on rotorpy]({_rel(fig, out_dir)})", ""] if fig else [])
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from tools import experiments as ex
 from tools.report import json_default
-from tools.table_cmd import add_flight_options, build_specs, execute, parse_list, settings_note, truth_note
+from tools.table_cmd import add_flight_options, build_specs, execute, parse_list, settings_note, settle_model, truth_note
 
 DESCRIPTION = ("Reproduce Fig. 5 of Choo & Kayacan: fly the lemniscate at several peak speeds with "
                "each controller over several seeds, in parallel (local process pool or Ray), print "
@@ -102,6 +102,9 @@ def run_sweep(args: argparse.Namespace) -> SweepReport:
         raise ex.ExperimentError(f"--speeds needs positive speeds in m/s, got {args.speeds!r}")
     if args.noise not in ex.NOISE_LEVELS:
         raise ex.ExperimentError(f"--noise must be one of {ex.NOISE_LEVELS}")
+    gp_how = settle_model(args)   # refuse another vehicle's model, or train one on this truth (--gp-train)
+    if gp_how.startswith("collected"):
+        print(f"quadgp sweep: GP of gp-full and gp-ref {gp_how}", file=sys.stderr)
     specs = build_specs(args, speeds, [args.noise])
     return SweepReport(speeds=speeds, noise=args.noise, backend=args.backend,
                        results=execute(args, specs, "sweep"))
