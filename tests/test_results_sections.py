@@ -181,3 +181,15 @@ def test_results_rotorpy_table_is_rotorpys_set_with_a_gp_trained_there(tmp_path)
                              error="ExperimentError: offboard exit code 5: did not track\ntrace")
     assert results_cmd.failure_lines([failed])[2] == \
         "- nominal v=11.24 noise=paper seed=0: ExperimentError: offboard exit code 5: did not track"
+
+
+def test_the_page_shows_what_a_settings_file_changed(tmp_path):
+    from offboard.settings import DEFAULT_SETTINGS
+    from tools.results_cmd import settings_diff
+    f = tmp_path / "s.toml"
+    f.write_text(Path(DEFAULT_SETTINGS).read_text().replace("disturbance_noise = 0.5", "disturbance_noise = 3.0"))
+    lines = settings_diff(f)
+    changed = [x.strip() for x in lines if x.startswith("    ")]
+    assert len(changed) == 2 and changed[0].startswith("-disturbance_noise = 0.5")
+    assert changed[1].startswith("+disturbance_noise = 3.0")
+    assert settings_diff(None) == []

@@ -381,7 +381,22 @@ def failure_lines(results: list[ex.FlightResult]) -> list[str]:
             *[f"- {r.spec.label()}: {r.error.splitlines()[0]}" for r in failed], ""]
 
 
-def rotorpy_lines(rp: table_cmd.TableReport | None, fig: Path | None, out_dir: Path) -> list[str]:
+def settings_diff(path: Path | None) -> list[str]:
+    """The lines of a --settings file that differ from the bundled default, for the page: a reader
+    sees what was changed, not only a file name."""
+    if path is None:
+        return []
+    import difflib  # noqa: PLC0415
+    from offboard.settings import DEFAULT_SETTINGS  # noqa: PLC0415
+    old, new = Path(DEFAULT_SETTINGS).read_text().splitlines(), Path(path).read_text().splitlines()
+    changed = [f"    {line}" for line in difflib.unified_diff(old, new, lineterm="", n=0)
+               if line[:1] in "+-" and not line.startswith(("+++", "---"))]
+    return [f"Settings of these flights: `{_repo_rel(str(path))}`, which differs from "
+            "`offboard/settings/default.toml` in (- default, + used):", "", *(changed or ["    (nothing)"]), ""]
+
+
+def rotorpy_lines(rp: table_cmd.TableReport | None, fig: Path | None, out_dir: Path,
+                  settings: Path | None = None) -> list[str]:
     lines = ["## Table I on rotorpy's truth", ""]
     if rp is None:
         return lines + skipped("rotorpy")
@@ -389,13 +404,14 @@ def rotorpy_lines(rp: table_cmd.TableReport | None, fig: Path | None, out_dir: P
               "same SITL (`--fdm rotorpy`), the nominal MPC and the filter with the `rotorpy_hummingbird` set "
               "(no drag law), gp-full and gp-ref with a GP collected and trained on rotorpy's truth in this run "
               "(the shipped GP is the native truth's and is refused for this vehicle). What each part is given: "
-              "the next section.", "", rp.markdown(), "", *failure_lines(rp.results), *models_lines(rp.results)]
+              "the next section.", "", rp.markdown(), "", *settings_diff(settings), *failure_lines(rp.results),
+              *models_lines(rp.results)]
     return lines + ([f"![Fig. 4 on rotorpy]({_rel(fig, out_dir)})", ""] if fig else [])
 
 
 def page(command: str, machine: dict[str, Any], parts: dict[str, Any], figs: dict[str, Path | None],
          gp_note: str, gp_how: str, out_dir: Path, started: str, minutes: float, timer: rs.Timer,
-         run: tuple[str, ...]) -> str:
+         run: tuple[str, ...], rotorpy_settings: Path | None = None) -> str:
     table, sweep, wind = parts.get("table"), parts.get("fig5"), parts.get("wind")
     lines = header(command, machine, table, started, minutes)
     lines += ["## Wall time per section", "", *timer.markdown(run), ""]
@@ -413,7 +429,7 @@ def page(command: str, machine: dict[str, Any], parts: dict[str, Any], figs: dic
     else:
         lines += [f"![flight]({_rel(figs.get('flight'), out_dir)})" if figs.get("flight")
                   else "No flight trace was recorded.", ""]
-    lines += rotorpy_lines(parts.get("rotorpy"), figs.get("fig4_rotorpy"), out_dir)
+    lines += rotorpy_lines(parts.get("rotorpy"), figs.get("fig4_rotorpy"), out_dir, rotorpy_settings)
     lines += [rs.KNOWLEDGE, "## In wind", ""]
     lines += [*wind.markdown(), ""] if wind else skipped("wind")
     lines += ["## Raw data", "",
@@ -490,7 +506,7 @@ def run(args: argparse.Namespace) -> int:
     (args.out_dir / "results_sections.json").write_text(json.dumps(
         {"run": chosen, "wall_s": timer.wall, "main_process_cpu_s": timer.cpu}, indent=1))
     text = page(command, machine, parts, figs, gp_note, gp_how, args.out_dir,
-                started.strftime("%Y-%m-%d %H:%M"), minutes, timer, chosen)
+                started.strftime("%Y-%m-%d %H:%M"), minutes, timer, chosen, args.rotorpy_settings)
     (args.out_dir / "results.md").write_text(text)
     print(f"wrote {args.out_dir / 'results.md'} and its figures")
     failed = [r for part in parts.values() for r in part.results if not r.ok]
