@@ -53,10 +53,13 @@ def needs_own_gp(controllers: Sequence[str], model: str | None, params: str) -> 
     """True when GP controllers are to fly, no model is given and the shipped one is another vehicle's."""
     if model is not None or not set(controllers) & set(GP_CONTROLLERS):
         return False
+    from models.gp import GPModelError, default_model_path  # noqa: PLC0415
+    if not default_model_path().is_file():
+        return True          # nothing shipped: the GP flights need a model of this vehicle anyway
     try:
         return model_params(None) != params_name(params)
-    except Exception:  # no shipped model (or unreadable): the flights need one anyway
-        return True
+    except GPModelError as exc:
+        raise TruthGPError(f"the shipped GP model cannot be read ({exc}): pass --model FILE") from exc
 
 
 def collect_argv(out: Path, fdm: str, params: str, noise: str, backend: str, samples: int, plan: str | None,
