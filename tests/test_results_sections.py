@@ -193,3 +193,8 @@ def test_the_page_shows_what_a_settings_file_changed(tmp_path):
     assert len(changed) == 2 and changed[0].startswith("-disturbance_noise = 0.5")
     assert changed[1].startswith("+disturbance_noise = 3.0")
     assert settings_diff(None) == []
+
+
+def test_the_analytic_stand_in_is_no_model_file_and_fits_every_vehicle():
+    args = _table_args("--fdm", "rotorpy", "--backend", "harness", "--model", "analytic")
+    assert table_cmd.settle_model(args) == "given: `--model analytic`" and args.model == "analytic"

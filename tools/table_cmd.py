@@ -121,6 +121,7 @@ def settle_model(args: argparse.Namespace) -> str:
     here, with what to do, instead of failing every GP flight in the offboard process. With no
     --model, --gp-train decides between the shipped model and one trained on this truth in the run
     (args.model is then set to it)."""
+    from offboard.settings import ANALYTIC_MODEL  # noqa: PLC0415
     from tools import truth_gp  # noqa: PLC0415
     params = args.params or default_params(args.fdm)
     controllers = parse_list(args.controllers, ex.CONTROLLERS)
@@ -129,7 +130,8 @@ def settle_model(args: argparse.Namespace) -> str:
     try:
         name = truth_gp.params_name(params)
         for flag, model in (("--model", args.model), ("--model-noisy", args.model_noisy)):
-            if model and truth_gp.model_params(model) != name:
+            # "analytic" is the parameter set's own drag law, a stand-in of every vehicle: no file
+            if model and model != ANALYTIC_MODEL and truth_gp.model_params(model) != name:
                 raise ex.ExperimentError(
                     f"{flag} {model} was trained for the {truth_gp.model_params(model)!r} parameter set and these "
                     f"flights fly {name!r} (--fdm {args.fdm}): give a model of this vehicle, or leave --model out "
