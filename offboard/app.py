@@ -49,7 +49,8 @@ from .estimator import build_estimator
 from .flightlog import FlightLog
 from .link import LinkError, VehicleLink
 from .session import Session
-from .settings import OffboardError, choose_controller, load_residual, read_settings
+from .settings import (DEFAULT_SETTINGS, OffboardError, bundled_settings, choose_controller, load_residual,
+                       read_settings)
 from .verdict import EXIT_CRASH, FlightVerdict
 
 DEFAULT_URL = "udpin:0.0.0.0:14540"
@@ -97,7 +98,10 @@ class OffboardProcess:
             if opts.controller == "nominal" and not opts.quiet:
                 print(f"offboard: --controller auto: {choice.note}", file=sys.stderr)
         self.opts = opts
-        self.mpc_settings, self.est_settings, self.s = read_settings(opts.settings)
+        self.mpc_settings, self.est_settings, self.s = read_settings(opts.settings, self.params.name)
+        if not opts.settings and bundled_settings(self.params.name) != DEFAULT_SETTINGS and not opts.quiet:
+            print(f"offboard: settings {bundled_settings(self.params.name).name} (bundled for "
+                  f"{self.params.name}; --settings overrides)", file=sys.stderr)
         self.residual, self.model_path = load_residual(
             opts.controller, opts.model, self.params, allow_other_vehicle=opts.allow_model_mismatch,
             warn=None if opts.quiet else lambda text: print(f"offboard: {text}", file=sys.stderr))

@@ -67,11 +67,24 @@ class OffboardSettings:
         return s
 
 
-def read_settings(path: str | Path | None):
-    """(MPCSettings, EstimatorSettings, OffboardSettings) from one TOML file."""
+def bundled_settings(vehicle: str | None = None) -> Path:
+    """The bundled settings of a parameter set: ``settings/<vehicle>.toml`` where the defaults
+    assume something that set lacks (rotorpy_hummingbird: no drag law, see that file), else
+    ``default.toml``. Like PX4's airframe defaults: chosen by the vehicle, overridden by --settings."""
+    own = SETTINGS_DIR / f"{vehicle}.toml" if vehicle else None
+    return own if own is not None and own.is_file() else DEFAULT_SETTINGS
+
+
+def settings_file(path: str | Path | None, vehicle: str | None = None) -> Path:
+    """The settings a flight reads: the file given, else the vehicle's bundled one."""
+    return Path(path) if path else bundled_settings(vehicle)
+
+
+def read_settings(path: str | Path | None, vehicle: str | None = None):
+    """(MPCSettings, EstimatorSettings, OffboardSettings) from one TOML file (``settings_file``)."""
     from .estimator import EstimatorSettings
     from .mpc import MPCError, MPCSettings
-    path = Path(path) if path else SETTINGS_DIR / "default.toml"
+    path = settings_file(path, vehicle)
     if not path.is_file():
         raise OffboardError(f"no settings file {path}; the bundled one is {SETTINGS_DIR / 'default.toml'}")
     try:

@@ -20,6 +20,23 @@ def test_default_settings_have_all_sections():
     assert mpc.rate == 50.0 and est.sigma_p == pytest.approx(0.007) and off.link_timeout == 0.5
 
 
+def test_a_vehicle_s_bundled_settings_differ_from_the_default_only_where_they_say():
+    # rotorpy_hummingbird has no drag law: its bundled settings loosen the disturbance drift, and
+    # nothing else (every other value must follow default.toml when that changes)
+    import tomllib
+    from offboard.settings import SETTINGS_DIR, bundled_settings, settings_file
+    own = bundled_settings("rotorpy_hummingbird")
+    assert own == SETTINGS_DIR / "rotorpy_hummingbird.toml"
+    assert bundled_settings("hummingbird") == DEFAULT_SETTINGS and bundled_settings(None) == DEFAULT_SETTINGS
+    assert settings_file("x.toml", "rotorpy_hummingbird").name == "x.toml"
+    base, mine = (tomllib.loads(f.read_text()) for f in (DEFAULT_SETTINGS, own))
+    changed = {(sec, k) for sec in base for k in base[sec] if base[sec][k] != mine[sec].get(k)}
+    assert changed == {("estimator", "disturbance_noise")}
+    assert {sec: set(v) for sec, v in base.items()} == {sec: set(v) for sec, v in mine.items()}
+    assert read_settings(None, "rotorpy_hummingbird")[1].disturbance_noise == 3.0
+    assert read_settings(None, "hummingbird")[1].disturbance_noise == 0.5
+
+
 def test_bad_settings_say_what_is_wrong(tmp_path):
     f = tmp_path / "s.toml"
     f.write_text((DEFAULT_SETTINGS).read_text() + "\n[offboard.extra]\n")

@@ -227,20 +227,21 @@ def fly_harness(spec: FlightSpec) -> FlightResult:
     from models.params import load_params  # noqa: PLC0415
     from offboard.mpc import MPC  # noqa: PLC0415
     from offboard.reference.trajectory import lemniscate  # noqa: PLC0415
-    from offboard.settings import load_residual  # noqa: PLC0415
+    from offboard.settings import load_residual, settings_file  # noqa: PLC0415
     from sitl.simulator import Simulator  # noqa: PLC0415
     from tools.harness import fly  # noqa: PLC0415
 
     params = load_params(spec.params)
     opts = spec.option_dict
+    settings = settings_file(opts.get("settings"), params.name)    # the offboard process's rule
     residual, _ = load_residual(spec.controller, spec.model, params)
-    mpc = MPC(NominalModel(params), settings=opts.get("settings"), controller=spec.controller, residual=residual)
+    mpc = MPC(NominalModel(params), settings=settings, controller=spec.controller, residual=residual)
     ref = lemniscate(params, spec.max_speed, **{k: opts[k] for k in TRAJECTORY_OPTIONS if k in opts})
     estimator = None
     if spec.windy:
         from offboard.estimator import build_estimator  # noqa: PLC0415
         from offboard.settings import read_settings  # noqa: PLC0415
-        estimator = build_estimator(params, read_settings(opts.get("settings"))[1])
+        estimator = build_estimator(params, read_settings(settings)[1])
     sim = Simulator(params, fdm=spec.fdm, noise=spec.noise, seed=spec.seed, wind=spec.wind_config())
     r = fly(mpc, ref, sim, estimator=estimator)
     return result_from_arrays(spec, r.t, r.x_true[:, 0:3], r.x_ref[:, 0:3], r.x_true[:, 7:10], r.solve_time,

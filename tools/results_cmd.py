@@ -384,10 +384,10 @@ def failure_lines(results: list[ex.FlightResult]) -> list[str]:
 def settings_diff(path: Path | None) -> list[str]:
     """The lines of a --settings file that differ from the bundled default, for the page: a reader
     sees what was changed, not only a file name."""
-    if path is None:
-        return []
     import difflib  # noqa: PLC0415
     from offboard.settings import DEFAULT_SETTINGS  # noqa: PLC0415
+    if path is None or Path(path).resolve() == Path(DEFAULT_SETTINGS).resolve():
+        return []
     old, new = Path(DEFAULT_SETTINGS).read_text().splitlines(), Path(path).read_text().splitlines()
     changed = [f"    {line}" for line in difflib.unified_diff(old, new, lineterm="", n=0)
                if line[:1] in "+-" and not line.startswith(("+++", "---"))]
@@ -429,6 +429,10 @@ def page(command: str, machine: dict[str, Any], parts: dict[str, Any], figs: dic
     else:
         lines += [f"![flight]({_rel(figs.get('flight'), out_dir)})" if figs.get("flight")
                   else "No flight trace was recorded.", ""]
+    if rotorpy_settings is None:   # what the offboard process reads for that vehicle without --settings
+        from offboard.settings import bundled_settings  # noqa: PLC0415
+        from sitl.simulator import default_params  # noqa: PLC0415
+        rotorpy_settings = bundled_settings(default_params("rotorpy"))
     lines += rotorpy_lines(parts.get("rotorpy"), figs.get("fig4_rotorpy"), out_dir, rotorpy_settings)
     lines += [rs.KNOWLEDGE, "## In wind", ""]
     lines += [*wind.markdown(), ""] if wind else skipped("wind")
