@@ -82,9 +82,13 @@ class LockstepClock:
 
     def timed_out(self, t_us: int) -> bool:
         """True once, when the peer has been silent for the timeout while we wait on it; from then on
-        the clock runs in real time. The timeout starts with the first ack, so a peer that takes a
-        while to start (compiling its solver) still gets a deterministic run."""
+        the clock runs in real time. The timeout starts with the first ack that moves time on: a
+        peer that takes a while to start (compiling its solver) still gets a deterministic run,
+        even if its keep-alives (acks of t = 0) stall meanwhile, as they can on a loaded machine
+        while a C extension holds the peer's GIL."""
         if self.fallback is not None or self._last_ack_wall is None or self.timeout_s <= 0:
+            return False
+        if self.t_ack_us <= 0:
             return False
         if t_us < self.t_ack_us + self.period_us:
             return False
@@ -96,7 +100,7 @@ class LockstepClock:
     def wait_hint(self, t_next_us: int) -> float:
         if self.fallback is not None:
             return self.fallback.wait_hint(t_next_us)
-        if self._last_ack_wall is None or self.timeout_s <= 0:
+        if self._last_ack_wall is None or self.timeout_s <= 0 or self.t_ack_us <= 0:
             return 0.05
         return max(0.0, min(0.05, self._last_ack_wall + self.timeout_s - self._wall()))
 

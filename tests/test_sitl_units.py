@@ -69,6 +69,9 @@ def test_lockstep_clock_runs_to_ack_plus_period_then_falls_back():
     assert not c.timed_out(20_000)          # no ack yet: wait for the peer indefinitely
     wall.t += 100
     assert not c.timed_out(20_000)
+    c.ack(0)                                # keep-alives of a peer still starting (t = 0)...
+    wall.t += 100
+    assert not c.timed_out(20_000)          # ...never arm the timeout: its solver build may stall them
     c.ack(20_000)
     assert c.allowed_until(20_000) == 40_000
     c.ack(10_000)                           # stale acks never move time back
