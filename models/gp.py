@@ -10,7 +10,10 @@ flattening to a constant (version 1's constant mean predicted -1.6 m/s^2 at 10 m
 rotorpy's truth is -5.5). The coefficients are fitted WITH the hyperparameters: for given
 (l, sf2, sn2) the marginal likelihood's maximiser over c is the generalised least-squares
 estimate c = (H' K^-1 H)^-1 H' K^-1 y, so c is profiled out in closed form and L-BFGS maximises
-the profile likelihood over (l, sf2, sn2) only. Joint, not "least squares first, GP on the
+the profile likelihood over (l, sf2, sn2) only. The drag terms are sign-constrained, c1 <= 0 and
+c2 <= 0 (drag cannot push along the velocity; `_signed_gls` solves the constrained GLS exactly):
+unconstrained, the shipped model's x axis fitted c2 = +0.023, a mean that peaked at 8.3 m/s
+and fell beyond, the opposite of drag where the GP extrapolates. Joint, not "least squares first, GP on the
 residual": an ordinary least-squares fit ignores the kernel's correlations and would hand the
 kernel a trend it then fights; the profile likelihood splits the signal between the trend and
 the RBF consistently with the noise model.
@@ -55,6 +58,8 @@ DEFAULT_MODEL = "hummingbird_gp.npz"  # the shipped default (docs/gp.md says how
 MODEL_FORMAT = "quadgp-gp-residual"
 MODEL_VERSION = 2   # 2: drag-shaped prior mean c0 + c1 v + c2 v|v| ("mean_coef"); 1: constant mean
 MEAN_TERMS = ("1", "v", "v|v|")
+# the drag terms c1 v, c2 v|v| (indices into MEAN_TERMS) are fitted with c <= 0: drag opposes velocity
+DRAG_TERMS = (1, 2)
 MEAN_CHOICES = {"drag": 3, "constant": 1}   # FitSettings.mean -> how many of MEAN_TERMS are fitted
 AXES = ("x", "y", "z")
 
@@ -150,6 +155,9 @@ class FitSettings:
     # the prior mean's terms: "drag" = c0 + c1 v + c2 v|v| (the default), "constant" = c0 only
     # (version 1's model, kept for ablations: it flattens to c0 outside the data)
     mean: str = "drag"
+    # fit the drag terms with c1 <= 0, c2 <= 0 (drag opposes the velocity; see `_signed_gls`);
+    # False: unconstrained (the first version-2 models, for ablations)
+    signed_drag: bool = True
 
 
 def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(),
@@ -200,14 +208,16 @@ def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(
 
         def closure():
             opt.zero_grad()
-            loss = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio, n_terms)[0]
+            loss = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio, n_terms,
+                         settings.signed_drag)[0]
             loss.backward()
             return loss
 
         try:
             opt.step(closure)
             with torch.no_grad():
-                loss, beta = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio, n_terms)
+                loss, beta = _nlml(raw, X, Xu, Y, R, floor, lb, ub, settings.dense_jitter_ratio, n_terms,
+                                   settings.signed_drag)
                 loss = float(loss)
         except RuntimeError:  # a Cholesky failure in a bad start: try the next start
             continue
@@ -241,9 +251,10 @@ def _bounded(raw, lb, ub):
     return lb + (ub - lb) / (1.0 + math.exp(-raw))
 
 
-def _nlml(raw, X, Xu, Y, R, floor, lb, ub, jitter, n_terms=len(MEAN_TERMS)):
+def _nlml(raw, X, Xu, Y, R, floor, lb, ub, jitter, n_terms=len(MEAN_TERMS), signed=True):
     """Negative log marginal likelihood (standardised units) with the prior mean's coefficients
-    at their GLS optimum for these hyperparameters; returns (nlml, coefficients)."""
+    at their GLS optimum for these hyperparameters (drag terms sign-constrained if `signed`);
+    returns (nlml, coefficients)."""
     import torch
 
     l = _bounded(raw[0], lb, ub)
@@ -254,14 +265,43 @@ def _nlml(raw, X, Xu, Y, R, floor, lb, ub, jitter, n_terms=len(MEAN_TERMS)):
     eye = torch.eye(len(MEAN_TERMS), dtype=torch.float64)
     H = torch.stack([prior_mean(e, Xu, torch.abs) for e in eye[:n_terms]], dim=1)   # (n,terms): basis
     KH = torch.cholesky_solve(H, L)
-    # a tiny ridge keeps H'K^-1H invertible when the data barely span a term (an axis at rest)
-    b = torch.linalg.solve(H.T @ KH + 1e-9 * eye[:n_terms, :n_terms], KH.T @ Y)
-    beta = torch.cat([b, torch.zeros(len(MEAN_TERMS) - n_terms, dtype=torch.float64)])
+    beta = _signed_gls(H.T @ KH, KH.T @ Y, n_terms, DRAG_TERMS if signed else ())
     r = (Y - prior_mean(beta, Xu, torch.abs))[:, None]
     a = torch.cholesky_solve(r, L)
     n = len(X)
     nlml = 0.5 * (r * a).sum() + torch.log(torch.diagonal(L)).sum() + 0.5 * n * math.log(2 * math.pi)
     return nlml, beta.detach()
+
+
+def _signed_gls(G, g, n_terms, signed_terms=DRAG_TERMS):
+    """The GLS coefficients c = argmin (y - Hc)' K^-1 (y - Hc) with the drag terms' signs
+    constrained: c1 <= 0 and c2 <= 0 (`signed_terms`, default `DRAG_TERMS`), i.e. neither drag
+    term can push along the velocity. G = H'K^-1H, g = H'K^-1y. The objective is the convex
+    quadratic c'Gc - 2g'c, so the constrained optimum is the unconstrained optimum of the best feasible active set: every
+    subset of the sign-constrained terms is tried fixed at zero (at most four solves of <= 3x3)
+    and the feasible solution with the lowest objective kept. Without this the shipped model's
+    x axis fitted c2 = +0.023 (its mean peaked at 8.3 m/s and fell beyond: drag pushing forward).
+    Returns the (len(MEAN_TERMS),) coefficients, zero beyond n_terms."""
+    import itertools
+
+    import torch
+
+    signed = [i for i in signed_terms if i < n_terms]
+    best, best_obj = None, None
+    for k in range(len(signed) + 1):
+        for fixed in itertools.combinations(signed, k):
+            free = [i for i in range(n_terms) if i not in fixed]
+            Gf = G[free][:, free]
+            # a tiny ridge keeps G invertible when the data barely span a term (an axis at rest)
+            cf = torch.linalg.solve(Gf + 1e-9 * torch.eye(len(free), dtype=G.dtype), g[free])
+            c = torch.zeros(len(MEAN_TERMS), dtype=G.dtype)
+            c[free] = cf
+            if any(float(c[i].detach()) > 0.0 for i in signed):
+                continue
+            obj = float((c[:n_terms] @ G @ c[:n_terms] - 2.0 * g @ c[:n_terms]).detach())
+            if best is None or obj < best_obj:
+                best, best_obj = c, obj
+    return best   # never None: all signed terms fixed at zero is always feasible
 
 
 # ----------------------------------------------------------------------------------------------

@@ -143,6 +143,31 @@ def test_extrapolates_linear_drag_where_the_constant_mean_does_not():
     assert err["constant"] > TOL, err
 
 
+def test_drag_terms_of_the_mean_never_push_along_the_velocity():
+    """Labels that grow less than linearly with speed (a = -0.5 v + 0.02 v|v| on |v| <= 8: an
+    unconstrained fit gives c2 > 0, a mean that peaks at 12.5 m/s and turns to push forward
+    beyond). The fit keeps c1 <= 0 and c2 <= 0, so the mean's magnitude grows with speed
+    beyond the data; and labels that really are linear with an opposing quadratic keep their
+    (negative) c2."""
+    from models.gp import prior_mean
+
+    rng = np.random.default_rng(3)
+    v = rng.uniform(-8, 8, (3000, 3))
+    a = np.stack([-0.5 * v[:, 0] + 0.02 * v[:, 0] * np.abs(v[:, 0]),     # sub-linear: c2 -> 0
+                  0.3 * v[:, 1],                                          # pushes along: c1 -> 0
+                  -0.2 * v[:, 2] - 0.03 * v[:, 2] * np.abs(v[:, 2])], axis=1)
+    m = train_gp_residual(v, a + NOISE * rng.standard_normal(v.shape), FAST)
+    assert np.all(m.mean_coef[:, 1:] <= 0.0), m.mean_coef
+    assert m.mean_coef[0, 2] == 0.0 and m.mean_coef[1, 1] == 0.0
+    assert abs(m.mean_coef[2, 2] + 0.03) < 0.01 and abs(m.mean_coef[2, 1] + 0.2) < 0.05, m.mean_coef
+    far = np.array([[20.0, 20.0, 20.0], [30.0, 30.0, 30.0]])
+    mean = np.array([[prior_mean(m.mean_coef[i], f[i]) for i in range(3)] for f in far])
+    assert np.all(mean[1, [0, 2]] < mean[0, [0, 2]])    # x, z: ever more opposing with speed
+    free = train_gp_residual(v, a + NOISE * rng.standard_normal(v.shape),
+                             FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100, signed_drag=False))
+    assert free.mean_coef[0, 2] > 0.005 and free.mean_coef[1, 1] > 0.1   # the ablation: unconstrained
+
+
 def test_variance_small_near_data_and_prior_far_away(model):
     near = model.variance_batch(interior_grid(20))
     far = model.variance_batch(100 * model.lengthscale[None, :])

@@ -6,7 +6,7 @@ import sys
 
 DESCRIPTION = (
     "Train the GP residual model (paper Sec. IV-B): per body axis a dense exact GP with an RBF "
-    "kernel and a drag-shaped prior mean c0 + c1 v + c2 v|v| on the medians of --n-dense velocity bins (hyperparameters by maximum marginal "
+    "kernel and a drag-shaped prior mean c0 + c1 v + c2 v|v| (c1, c2 <= 0: drag opposes the velocity) on the medians of --n-dense velocity bins (hyperparameters by maximum marginal "
     "likelihood, torch float64), then a sparse GP with --n-inducing inducing points at the means "
     "of as many bins, its targets predicted by the dense GP. Writes a plain-npz model file."
 )
@@ -23,6 +23,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="the GP's prior mean: drag = c0 + c1 v + c2 v|v| (fitted with the "
                         "hyperparameters; extrapolates like drag), constant = c0 (the version-1 "
                         "model, for ablations: it flattens outside the data)")
+    p.add_argument("--unsigned-drag", action="store_true",
+                   help="fit the drag terms c1, c2 of the mean without their sign constraint (c1, c2 <= 0); "
+                        "for ablations: the first version-2 models were fitted so")
     p.add_argument("--labels", choices=("estimate", "truth"), default="estimate",
                    help="train on labels from the offboard estimate (as on a real drone) or, for "
                         "analysis only, from the SITL's ground truth")
@@ -56,10 +59,11 @@ def run(args: argparse.Namespace) -> int:
         noise=str(meta.get("noise", "unknown")),
         dataset_sha256=",".join(file_sha256(p) for p in args.datasets),
         dataset_path=",".join(str(p) for p in args.datasets),
-        notes=(args.notes + f" labels={args.labels} holdout={args.holdout} mean={args.mean}").strip(),
+        notes=(args.notes + f" labels={args.labels} holdout={args.holdout} mean={args.mean}"
+               + (" unsigned-drag" if args.unsigned_drag else "")).strip(),
     )
     settings = FitSettings(n_dense=args.n_dense, n_inducing=args.n_inducing, restarts=args.restarts, seed=args.seed,
-                           mean=args.mean)
+                           mean=args.mean, signed_drag=not args.unsigned_drag)
     print(f"training on {len(train)} samples ({args.labels} labels) from {len(args.datasets)} file(s)")
     model = train_gp_residual(src.v_body, src.label, settings, info, progress=True)
     print(describe(model))
