@@ -103,13 +103,7 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     L = OCPLayout(N)
     w = ca.SX.sym("w", L.nw)
     p = ca.SX.sym("p", L.np_)
-    xs = [w[k * (NX + NU): k * (NX + NU) + NX] for k in range(N + 1)]
-    us = [w[k * (NX + NU) + NX: (k + 1) * (NX + NU)] for k in range(N)]
-    o_u, o_d = NX * (N + 1), NX * (N + 1) + NU * N
-    xr = [p[k * NX:(k + 1) * NX] for k in range(N + 1)]
-    ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
-    ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
-    wind, e = p[L.o_wind:L.o_wind + 3], p[L.o_wind + 3:L.o_wind + 6]
+    xs, us, xr, ur, ds, wind, e = _split(L, N, w, p)
     F = model.casadi_rk4(dt)
     gaps, d_nodes = [], []
     for k in range(N):
@@ -142,6 +136,18 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     return f, H
 
 
+def _split(L: "OCPLayout", N: int, w, p):
+    """w and p (SX or MX) cut into their parts: states, inputs, reference states and inputs, the
+    held residuals, the wind estimate and the offset (the layout of OCPLayout)."""
+    xs = [w[k * (NX + NU): k * (NX + NU) + NX] for k in range(N + 1)]
+    us = [w[k * (NX + NU) + NX: (k + 1) * (NX + NU)] for k in range(N)]
+    o_u, o_d = NX * (N + 1), NX * (N + 1) + NU * N
+    xr = [p[k * NX:(k + 1) * NX] for k in range(N + 1)]
+    ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
+    ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
+    return xs, us, xr, ur, ds, p[L.o_wind:L.o_wind + 3], p[L.o_wind + 3:L.o_wind + 6]
+
+
 def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
                     residual_in_stages: bool = True) -> ca.Function:
     """The QP data of ``build_qp_data`` for the compiled step, with the Jacobian as HPIPM takes it:
@@ -166,13 +172,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
         gp = ca.Function("node_gp", [x, u, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])
     w = ca.MX.sym("w", L.nw)
     p = ca.MX.sym("p", L.np_)
-    xs = [w[k * (NX + NU): k * (NX + NU) + NX] for k in range(N + 1)]
-    us = [w[k * (NX + NU) + NX: (k + 1) * (NX + NU)] for k in range(N)]
-    o_u, o_d = NX * (N + 1), NX * (N + 1) + NU * N
-    xr = [p[k * NX:(k + 1) * NX] for k in range(N + 1)]
-    ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
-    ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
-    wind, e = p[L.o_wind:L.o_wind + 3], p[L.o_wind + 3:L.o_wind + 6]
+    xs, us, xr, ur, ds, wind, e = _split(L, N, w, p)
     gaps, blocks, d_nodes = [], [], []
     for k in range(N):
         if gp is not None and k >= 1:
