@@ -121,6 +121,18 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     H = ca.DM(ca.Sparsity.diag(L.nw), hdiag)
     g = ca.DM(hdiag) * (w - wref)
     A = ca.jacobian(G, w)
+    lo, hi = _bounds(model, N, us)
+    outs, names = [g, A, -G, lo, hi], ["g", "a", "b", "lbx", "ubx"]
+    if residual is not None:
+        outs.append(ca.vertcat(*d_nodes))
+        names.append("d")
+    f = ca.Function("qp_data", [w, p], outs, ["w", "p"], names)
+    return f, H
+
+
+def _bounds(model: NominalModel, N: int, us):
+    """The step's bounds in w layout: dx_0 fixed (the estimate), the rotor thrusts within the
+    vehicle's range, every other state free."""
     inf = np.inf
     lo, hi = [], []
     for k in range(N):
@@ -128,12 +140,7 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
         hi += [ca.DM.zeros(NX) if k == 0 else inf * ca.DM.ones(NX), model.u_max - us[k]]
     lo.append(-inf * ca.DM.ones(NX))
     hi.append(inf * ca.DM.ones(NX))
-    outs, names = [g, A, -G, ca.vertcat(*lo), ca.vertcat(*hi)], ["g", "a", "b", "lbx", "ubx"]
-    if residual is not None:
-        outs.append(ca.vertcat(*d_nodes))
-        names.append("d")
-    f = ca.Function("qp_data", [w, p], outs, ["w", "p"], names)
-    return f, H
+    return ca.vertcat(*lo), ca.vertcat(*hi)
 
 
 def _split(L: "OCPLayout", N: int, w, p):
@@ -185,14 +192,8 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
     hdiag = np.concatenate([np.concatenate([Q, R])] * N + [Q_T]).astype(float)
     g = ca.DM(hdiag) * (w - wref)
-    inf = np.inf
-    lo, hi = [], []
-    for k in range(N):
-        lo += [ca.DM.zeros(NX) if k == 0 else -inf * ca.DM.ones(NX), model.u_min - us[k]]
-        hi += [ca.DM.zeros(NX) if k == 0 else inf * ca.DM.ones(NX), model.u_max - us[k]]
-    lo.append(-inf * ca.DM.ones(NX))
-    hi.append(inf * ca.DM.ones(NX))
-    outs = [g, ca.vertcat(*blocks), -ca.vertcat(*gaps), ca.vertcat(*lo), ca.vertcat(*hi)]
+    lo, hi = _bounds(model, N, us)
+    outs = [g, ca.vertcat(*blocks), -ca.vertcat(*gaps), lo, hi]
     names = ["g", "ab", "b", "lbx", "ubx"]
     if residual is not None:
         outs.append(ca.vertcat(*d_nodes))
