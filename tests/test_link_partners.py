@@ -225,8 +225,9 @@ def fly(tmp: Path, name: str, lockstep: bool, spray: bool) -> dict:
             # vehicle would win a udpin link, as it would with PX4 and MAVSDK (docs/offboard.md)
             _wait_text(flight.paths.offboard_log, "vehicle found", flight.offboard)
             targets = sitl_sockets(flight.sitl.pid) + [("127.0.0.1", p_off)]
-            # paced to last about the flight (lockstep flies faster than real time)
-            stranger.start(targets, SPRAY_PER_PORT, pause=0.008 if lockstep else 0.04)
+            # paced to end within the flight (lockstep flies faster than real time: about 6x since the
+            # compiled per-tick paths, when a 0.008 s pause outlasted the flight)
+            stranger.start(targets, SPRAY_PER_PORT, pause=0.003 if lockstep else 0.04)
         try:
             code = flight.wait(setup.timeout)
         finally:
