@@ -106,7 +106,8 @@ def test_table_command_synthetic_markdown_and_json(capsys):
     assert "SYNTHETIC" in out and "127.7" in out and "GPy-MPC" in out and "mean Eucl." in out
     assert main(["table", "--backend", "synthetic", "--seeds", "2", "--no-progress", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
-    assert data["seeds"] == [0, 1] and len(data["flights"]) == 2 * 3 * 2
+    # noise off: one flight per controller (the seed enters nothing); the paper's noise: 2 seeds
+    assert data["seeds"] == [0, 1] and len(data["flights"]) == 3 + 2 * 3
     assert {c["name"] for c in data["checks"]} and "gp-ref" in data["timing_s"]
 
 
@@ -133,7 +134,7 @@ def test_results_command_writes_page_and_figures(tmp_path):
     for png in ("fig5_sweep.png", "flight.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
     flights = json.loads((out / "results_table.json").read_text())
-    assert len(flights) == 2 * 3 * 2 and flights[0]["solve_times"]
+    assert len(flights) == 3 + 2 * 3 and flights[0]["solve_times"]   # noise off: one flight per controller
 
 
 # ----------------------------------------------------------------------------- real flights (harness)
@@ -219,3 +220,24 @@ def test_table_flies_a_settings_file(tmp_path, capsys):
     bad.write_text("[mpc]\nrate_lead = 5.0\n")
     assert main(base + ["--settings", str(bad)]) != 0
     assert "rate_lead" in capsys.readouterr().err
+
+
+def test_grid_flies_a_flight_the_seed_does_not_enter_once():
+    specs = ex.specs_grid(["nominal", "gp-ref"], [3.0], ["off", "paper"], [4, 5, 6], backend="synthetic")
+    off = [s for s in specs if s.noise == "off"]
+    assert [(s.controller, s.seed) for s in off] == [("nominal", 4), ("gp-ref", 4)]
+    assert len([s for s in specs if s.noise == "paper"]) == 6
+    gusty = ex.specs_grid(["nominal"], [3.0], ["off"], [0, 1], backend="synthetic", wind=(3.0, 0.0, 0.0), gusts=1.0)
+    assert [s.seed for s in gusty] == [0, 1]          # the gusts are drawn from the seed
+
+
+@pytest.mark.skipif(not _harness_available(), reason="needs tools/harness.py and offboard/mpc.py")
+def test_without_noise_or_gusts_the_seed_changes_nothing():
+    """The premise of flying a noise-free flight once: two seeds give the same flight, bit for bit
+    (in-process harness: the same SITL physics, sensors and MPC as the processes)."""
+    a, b = (ex.run_flight(ex.FlightSpec(controller="nominal", max_speed=2.0, noise="off", seed=s, backend="harness"))
+            for s in (0, 9))
+    assert a.ok and b.ok and a.n_steps > 100
+    assert [getattr(a, k) for k in NUMBER_FIELDS] == [getattr(b, k) for k in NUMBER_FIELDS]
+    c = ex.run_flight(ex.FlightSpec(controller="nominal", max_speed=2.0, noise="paper", seed=9, backend="harness"))
+    assert c.rms_error != a.rms_error                  # and with noise it does (the test can fail)

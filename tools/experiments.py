@@ -100,6 +100,13 @@ class FlightSpec:
             raise ExperimentError(f"gusts must be a standard deviation >= 0 m/s, got {self.gusts!r}")
 
     @property
+    def seeded(self) -> bool:
+        """Whether the seed enters the flight: it draws the SITL's sensor noise and its gusts, and
+        nothing else (the lockstep clock makes the rest deterministic). A flight without either is
+        the same flight, bit for bit, for every seed (tests/test_experiments.py flies two)."""
+        return self.noise != "off" or self.gusts > 0
+
+    @property
     def windy(self) -> bool:
         return bool(self.gusts) or (self.wind is not None and any(self.wind))
 
@@ -473,7 +480,13 @@ def paired_reduction(results: Sequence[FlightResult], controller: str, noise: st
 def specs_grid(controllers: Sequence[str], speeds: Sequence[float], noises: Sequence[str],
                seeds: Sequence[int], **common: Any) -> list[FlightSpec]:
     """Every combination, ordered noise > speed > seed > controller (so one seed's controllers
-    fly side by side in time, and share whatever load the machine had then)."""
-    return [FlightSpec(controller=c, max_speed=float(v), noise=n, seed=int(s), **common)
-            for n in noises for v in speeds for s in seeds for c in controllers]
+    fly side by side in time, and share whatever load the machine had then).
+
+    A flight the seed does not enter (no noise, no gusts: ``FlightSpec.seeded``) is flown for the
+    first seed only: the other seeds would repeat it bit for bit, so its group has one flight and
+    its spread over seeds is none, which the tables say."""
+    specs = [FlightSpec(controller=c, max_speed=float(v), noise=n, seed=int(s), **common)
+             for n in noises for v in speeds for s in seeds for c in controllers]
+    first = min((int(s) for s in seeds), default=0)
+    return [s for s in specs if s.seeded or s.seed == first]
 

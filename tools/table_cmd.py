@@ -34,9 +34,9 @@ NOISE_TITLES = {"off": "0 (noise-free)", "paper": "0.007 (paper's noise)"}
 ROTORPY_PLAN = "lemniscate:9,random,lemniscate:7,random,lemniscate:5,random"
 
 # The claims checked under the table, per truth: (gp-ref's least RMS reduction against nominal in
-# %, gp-ref's largest RMS gap to gp-full in mm, paper's noise). Native: the Table I issue's;
-# rotorpy: issue #14's.
-CLAIMS = {"native": (50.0, 20.0), "rotorpy": (65.0, 10.0)}
+# %, gp-ref's largest RMS gap to gp-full in mm, paper's noise). Native: issue #14's reduction (it
+# raised the Table I issue's 50 %) with the Table I issue's gap; rotorpy: issue #14's.
+CLAIMS = {"native": (65.0, 20.0), "rotorpy": (65.0, 10.0)}
 
 
 def add_flight_options(parser: argparse.ArgumentParser, workers_default: int) -> None:
@@ -297,6 +297,8 @@ class TableReport:
     def _error_table(self) -> list[str]:
         n = len(self.seeds)
         spread = f"mean ± sd over {n} seeds" if n > 1 else "1 seed"
+        if n > 1 and any(not r.spec.seeded for r in self.results):
+            spread += "; noise-free rows: one flight each, the seed enters nothing there (FlightSpec.seeded)"
         lines = [
             f"Tracking error on the lemniscate to {self.max_speed:g} m/s ({spread}; backend `{self.backend}`"
             f"{truth_note(self.results)}{settings_note(self.results)}).",
