@@ -28,7 +28,6 @@ from pathlib import Path
 
 def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
     """One flight; its timings (wall s) and what identifies it (rms error, simulated time)."""
-    from sitl.truth_log import load_truth_log
     from tools.evaluation import evaluate_flight, read_offboard_summary
     from tools.fly_cmd import FlightSetup, open_flight
 
@@ -42,13 +41,12 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
     t_end = time.perf_counter()
     if code != 0:
         raise RuntimeError(f"the benchmark flight failed (offboard exit {code}); see {pair.paths.offboard_log}")
-    truth = load_truth_log(pair.paths.truth)
     sitl = _sitl_timing(pair.paths.sitl_log)
-    fallbacks = sum("running in real time" in e["text"] for e in truth["events"])
     off = read_offboard_summary(pair.paths.offboard_out).get("timing")
     if sitl is None or off is None:
         raise RuntimeError("a process wrote no stage timers (timing): is this tree's sitl/offboard on PYTHONPATH?")
-    rms = evaluate_flight(pair.paths.log, pair.paths.truth, pair.paths.offboard_out).summary()["rms_error"]
+    flown = evaluate_flight(pair.paths.log, pair.paths.truth, pair.paths.offboard_out)
+    rms, fallbacks = flown.summary()["rms_error"], flown.lockstep_fallbacks
     sim_t = sitl["sim_time_s"]
     command = t_end - t0
     flight = sitl["flight_wall_s"]

@@ -87,6 +87,12 @@ class EvaluatedFlight:
         return bool(self.truth_summary.get("crash"))
 
     @property
+    def lockstep_fallbacks(self) -> int:
+        """How often the SITL gave up waiting for its lockstep partner and ran in real time (its
+        "Lockstep: no ack ..." event): a flight with one is not reproducible from its seed."""
+        return sum("running in real time" in str(e.get("text", "")) for e in self.truth_events)
+
+    @property
     def peak_speed(self) -> float:
         return float(np.max(np.linalg.norm(self.v, axis=1)))
 
@@ -111,6 +117,7 @@ class EvaluatedFlight:
             "truth_events": list(self.truth_events),
             "crash": self.crash, "impact": self.truth_summary.get("impact"),
             "max_tilt_deg": self.truth_summary.get("max_tilt_deg"),
+            "lockstep_fallbacks": self.lockstep_fallbacks,
         }
 
 

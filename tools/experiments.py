@@ -275,7 +275,8 @@ def fly_processes(spec: FlightSpec) -> FlightResult:
                               f"{': ' + ended[-1] if ended else ''}")
     return result_from_arrays(spec, ev.t, ev.p, ev.p_ref, ev.v, ev.solve_times, solver_failures=ev.solver_failures,
                               step_time_median_ms=summary["step_time_ms"]["median"],
-                              step_time_p95_ms=summary["step_time_ms"]["p95"])
+                              step_time_p95_ms=summary["step_time_ms"]["p95"],
+                              lockstep_fallbacks=summary["lockstep_fallbacks"])
 
 
 # The backends by name: how one flight is flown (FlightSpec.backend).
