@@ -92,6 +92,8 @@ class Companion:
             self._fallback_since, self._fallback_steps = None, 0
         else:
             thrust, rates, fb = self._fallback(t, t_ref, cmd.status if not cmd.ok else "non-finite command")
+        if self.mpc.settings.offset_free and hasattr(self.est, "rate_feedforward") and not on_ground:
+            rates = rates + self.est.rate_feedforward()
         self.est.set_input(thrust, rates, on_ground=on_ground)
         return Step(x, thrust, rates, ok, fb, cmd)
 

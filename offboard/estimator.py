@@ -81,6 +81,9 @@ class EstimatorSettings:
     rate_tau: float = 0.03                 # s, time constant of the vehicle's rate loop
     thrust_tau: float = 0.01               # s, lag of the produced thrust behind the command (motors)
     rate_noise: float = 2.0                # rad/s^2/sqrt(Hz): rate changes the lag model misses
+    rate_disturbance_noise: float = 0.0    # rad/s^3/sqrt(Hz): drift of the angular-acceleration
+                                           # disturbance d_w of the rate loop (0: no such state)
+    rate_disturbance_init: float = 2.0     # rad/s^2, initial standard deviation of d_w
     attitude_gain: float = 0.2             # 0..1, share of the measured attitude taken per sample
     gate_chi2: float = 22.46               # chi-square gate, 6 dof, 99.9 %
     attitude_gate: float = math.radians(10.0)  # rad, largest accepted attitude innovation
@@ -212,6 +215,7 @@ class StateEstimator(Estimator):
             f.P[6:10, :] = 0.0
             f.P[:, 6:10] = 0.0
             f.P[6:10, 6:10] = np.diag([self.s.disturbance_init**2] * 3 + [self.s.thrust_error_init**2])
+            f.reset_rate_disturbance(self.s.rate_disturbance_init**2)
         self._known, self._on_ground = bool(known), bool(on_ground)
         self._push_input()
 
@@ -254,6 +258,17 @@ class StateEstimator(Estimator):
     def disturbance(self) -> np.ndarray:
         """The estimated world-frame acceleration disturbance b (m/s^2)."""
         return self._f.x[6:9, 0].copy()
+
+    @property
+    def rate_disturbance(self) -> np.ndarray:
+        """The rate loop's estimated angular-acceleration disturbance d_w (body, rad/s^2)."""
+        return self._f.rate_disturbance
+
+    def rate_feedforward(self) -> np.ndarray:
+        """What to add to the commanded body rates so the rate loop (w_dot = (w_sp - w)/tau + d_w)
+        settles on the commanded rate despite d_w (its steady state is w = w_sp + tau d_w): -tau d_w
+        (rad/s)."""
+        return -self.s.rate_tau * self._f.rate_disturbance
 
     @property
     def wind(self) -> np.ndarray:
@@ -324,6 +339,21 @@ class NumpyFilter:
         self.wind = np.zeros(3)            # world ENU m/s, horizontal (z stays 0)
         self._wind_on = (self.s.wind_time_constant > 0 and residual is not None
                          and hasattr(residual, "linear"))
+        self._rate_dist = self.s.rate_disturbance_noise > 0
+
+    @property
+    def rate_disturbance(self) -> np.ndarray:
+        """(3,) rad/s^2 body: the rate loop's unmodelled angular acceleration d_w (zeros without it)."""
+        return self._kf_w.x[3:6, 0].copy() if self._rate_dist else np.zeros(3)
+
+    def reset_rate_disturbance(self, var: float) -> None:
+        """d_w afresh: zero, variance var, uncorrelated (lift-off, touch-down)."""
+        if self._rate_dist:
+            kw = self._kf_w
+            kw.x[3:6, 0] = 0.0
+            kw.P[3:6, :] = 0.0
+            kw.P[:, 3:6] = 0.0
+            kw.P[3:6, 3:6] = np.eye(3) * var
 
     @property
     def x(self) -> np.ndarray:
@@ -342,19 +372,23 @@ class NumpyFilter:
         kf.H = np.hstack([np.eye(6), np.zeros((6, 4))])
         kf.R = np.diag([s.sigma_p**2] * 3 + [s.sigma_v**2] * 3)
         self._kf_pv = kf
-        kw = KalmanFilter(dim_x=3, dim_z=3, dim_u=3)
-        kw.x = np.asarray(w, dtype=float).reshape(3, 1).copy()
-        kw.P = Pw0
-        kw.H = np.eye(3)
+        nw = 6 if self._rate_dist else 3
+        kw = KalmanFilter(dim_x=nw, dim_z=3, dim_u=3)
+        kw.x = np.zeros((nw, 1))
+        kw.x[0:3, 0] = np.asarray(w, dtype=float)
+        kw.P = np.zeros((nw, nw))
+        kw.P[0:3, 0:3] = Pw0
+        kw.H = np.hstack([np.eye(3), np.zeros((3, nw - 3))])
         kw.R = np.eye(3) * s.sigma_w**2
         self._kf_w = kw
+        self.reset_rate_disturbance(s.rate_disturbance_init**2)
         self.q = q
 
     def set_input(self, thrust: float, rates: np.ndarray, known: bool, on_ground: bool) -> None:
         self._thrust, self._rates_cmd, self._known, self._on_ground = thrust, rates, known, on_ground
 
     def estimate(self, dt: float) -> np.ndarray:
-        x_pv, q, w = self._kf_pv.x[:, 0], self.q, self._kf_w.x[:, 0]
+        x_pv, q, w = self._kf_pv.x[:, 0], self.q, self._kf_w.x[0:3, 0]
         if dt > 0.0:
             F, B, _ = self._matrices(dt)
             x_pv = F @ x_pv + B @ self._accel_cmd(q)
@@ -429,18 +463,31 @@ class NumpyFilter:
 
     def _predict(self, dt: float) -> None:
         # the thrust direction at the middle of the step: at 4 rad/s it turns 2 deg in 10 ms
-        q_mid = quat.normalize(self.q + 0.5 * dt * quat.q_dot(self.q, self._kf_w.x[:, 0]))
+        q_mid = quat.normalize(self.q + 0.5 * dt * quat.q_dot(self.q, self._kf_w.x[0:3, 0]))
         F, B, Q = self._matrices(dt, q_mid)
         self._kf_pv.predict(u=self._accel_cmd(q_mid).reshape(3, 1), B=B, F=F, Q=Q)
         if self.s.thrust_tau > 0:
             self.thrust_eff += (1.0 - math.exp(-dt / self.s.thrust_tau)) * (self._thrust - self.thrust_eff)
         else:
             self.thrust_eff = self._thrust
-        a = math.exp(-dt / self.s.rate_tau)
-        self._kf_w.predict(u=self._rates_cmd.reshape(3, 1), B=np.eye(3) * (1 - a), F=np.eye(3) * a,
-                           Q=np.eye(3) * self.s.rate_noise**2 * dt)
-        w = self._kf_w.x[:, 0]
+        self._kf_w.predict(u=self._rates_cmd.reshape(3, 1), **self._rate_matrices(dt))
+        w = self._kf_w.x[0:3, 0]
         self.q = quat.normalize(self.q + dt * quat.q_dot(self.q, w))
+
+    def _rate_matrices(self, dt: float) -> dict:
+        """F, B, Q of the rate filter over dt: w_dot = (w_cmd - w)/tau + d_w per axis, d_w a random
+        walk (when rate_disturbance_noise > 0), exact for the lag; d_w's noise to first order."""
+        tau = self.s.rate_tau
+        a = math.exp(-dt / tau)
+        if not self._rate_dist:
+            return dict(B=np.eye(3) * (1 - a), F=np.eye(3) * a, Q=np.eye(3) * self.s.rate_noise**2 * dt)
+        I, Z = np.eye(3), np.zeros((3, 3))
+        qd = self.s.rate_disturbance_noise**2
+        F = np.block([[a * I, tau * (1 - a) * I], [Z, I]])
+        B = np.vstack([(1 - a) * I, Z])
+        Q = np.block([[(self.s.rate_noise**2 * dt + qd * dt**3 / 3) * I, qd * dt**2 / 2 * I],
+                      [qd * dt**2 / 2 * I, qd * dt * I]])
+        return dict(B=B, F=F, Q=Q)
 
     def _wind_transfer(self, dt: float) -> None:
         """Move the share dt/tau of b's horizontal part into the wind estimate (see the module doc)."""

@@ -10,7 +10,8 @@ demands 1e-9. Each path is deterministic by itself: the library is built with -O
 -ffp-contract=off (no fused multiply-adds, whatever the compiler's default) and nothing else.
 
 State buffer (float64, see the offsets below): x [p v b c] (10), P (10x10 row-major), the rate
-filter's x (3) and P (3x3), the attitude q (4), the wind (3), the thrust the motors have reached,
+filter's x [w d_w] (6) and P (6x6; without the rate disturbance d_w stays 0 with no variance, which
+is the 3-state filter: every added term is an exact zero), the attitude q (4), the wind (3), the thrust the motors have reached,
 the commanded thrust, the commanded rates (3), known, on_ground (the input: one slice, one store). Settings buffer: see ``_config``.
 """
 from __future__ import annotations
@@ -24,17 +25,17 @@ from models.cbuild import load_c
 FLAGS = ("-O2", "-ffp-contract=off")
 
 # offsets in the state buffer (must match the enum in _SOURCE)
-X, P, XW, PW, Q, WIND, THR_EFF, THR, RATES, KNOWN, GROUND, NST = 0, 10, 110, 113, 122, 126, 129, 130, 131, 134, 135, 136
+X, P, XW, PW, Q, WIND, THR_EFF, THR, RATES, KNOWN, GROUND, NST = 0, 10, 110, 116, 152, 156, 159, 160, 161, 164, 165, 166
 
 _SOURCE = r"""
 #include <math.h>
 #include <string.h>
 
-enum { X = 0, P = 10, XW = 110, PW = 113, Q = 122, WIND = 126, THR_EFF = 129, THR = 130, RATES = 131,
-       KNOWN = 134, GROUND = 135 };
+enum { X = 0, P = 10, XW = 110, PW = 116, Q = 152, WIND = 156, THR_EFF = 159, THR = 160, RATES = 161,
+       KNOWN = 164, GROUND = 165 };
 enum { C_MASS = 0, C_G = 1, C_LIN = 2, C_QUAD = 5, C_RESID = 8, C_WIND_ON = 9, C_SP2 = 10, C_SV2 = 11,
        C_SW2 = 12, C_QA = 13, C_QA_UNK = 14, C_QB = 15, C_QC = 16, C_RATE_TAU = 17, C_THRUST_TAU = 18,
-       C_RATE_Q = 19, C_ATT_GAIN = 20, C_GATE = 21, C_ATT_GATE = 22, C_WTC = 23, C_MAX_WIND = 24 };
+       C_RATE_Q = 19, C_ATT_GAIN = 20, C_GATE = 21, C_ATT_GATE = 22, C_WTC = 23, C_MAX_WIND = 24, C_RATE_QD = 25 };
 
 static void rot(const double *q, double *R)   /* body-to-world, models.quaternion.rot_matrix */
 {
@@ -188,6 +189,31 @@ static void transition(const double *F, const double *B, const double *x, const 
     }
 }
 
+/* the rate filter [w d_w] per axis: w_dot = (w_cmd - w)/tau + d_w, d_w a random walk
+   (NumpyFilter._rate_matrices) */
+static void rate_predict(double *st, const double *cfg, double dt)
+{
+    double tau = cfg[C_RATE_TAU], a = exp(-dt / tau), g = tau * (1 - a), qd = cfg[C_RATE_QD];
+    double F[36], T[36], xn[3];
+    int i;
+    for (i = 0; i < 36; i++) F[i] = 0.0;
+    for (i = 0; i < 3; i++) {
+        F[i * 6 + i] = a;
+        F[i * 6 + 3 + i] = g;
+        F[(3 + i) * 6 + 3 + i] = 1.0;
+    }
+    for (i = 0; i < 3; i++) xn[i] = a * st[XW + i] + g * st[XW + 3 + i] + (1 - a) * st[RATES + i];
+    memcpy(st + XW, xn, sizeof xn);
+    mul_sparse_left(6, 6, F, st + PW, T);
+    mul_sparse_right_t(6, 6, T, F, st + PW);
+    for (i = 0; i < 3; i++) {
+        st[PW + i * 6 + i] += cfg[C_RATE_Q] * dt + qd * dt * dt * dt / 3;
+        st[PW + i * 6 + 3 + i] += qd * dt * dt / 2;
+        st[PW + (3 + i) * 6 + i] += qd * dt * dt / 2;
+        st[PW + (3 + i) * 6 + 3 + i] += qd * dt;
+    }
+}
+
 static void est_predict(double *st, const double *cfg, double dt)
 {
     double qm[4], F[100], B[30], Qm[100], u[3], xn[10], FP[100];
@@ -203,9 +229,7 @@ static void est_predict(double *st, const double *cfg, double dt)
     for (i = 0; i < 100; i++) st[P + i] = st[P + i] + Qm[i];
     if (cfg[C_THRUST_TAU] > 0) st[THR_EFF] += (1.0 - exp(-dt / cfg[C_THRUST_TAU])) * (st[THR] - st[THR_EFF]);
     else st[THR_EFF] = st[THR];
-    double a = exp(-dt / cfg[C_RATE_TAU]);
-    for (i = 0; i < 3; i++) st[XW + i] = a * st[XW + i] + (1 - a) * st[RATES + i];
-    for (i = 0; i < 9; i++) st[PW + i] = a * st[PW + i] * a + (i % 4 == 0 ? cfg[C_RATE_Q] * dt : 0.0);
+    rate_predict(st, cfg, dt);
     propagate(st + Q, st + XW, dt);
 }
 
@@ -265,7 +289,7 @@ static void est_correct(double *st, const double *cfg, const double *z, const do
     double qm[4], *q = st + Q, k = cfg[C_ATT_GAIN], dot = 0.0;
     int i;
     kf_update(10, 6, st + X, st + P, z, r6);
-    kf_update(3, 3, st + XW, st + PW, w, r3);
+    kf_update(6, 3, st + XW, st + PW, w, r3);
     memcpy(qm, q_meas, sizeof qm);
     normalize4(qm);
     for (i = 0; i < 4; i++) dot += q[i] * qm[i];
@@ -378,7 +402,8 @@ def _config(params, s, residual) -> np.ndarray:
     return np.array([params.mass, params.gravity, *lin, *quad, float(residual is not None), float(wind_on),
                      s.sigma_p**2, s.sigma_v**2, s.sigma_w**2, s.accel_noise**2, s.accel_noise_unknown**2,
                      s.disturbance_noise**2, s.thrust_error_noise**2, s.rate_tau, s.thrust_tau, s.rate_noise**2,
-                     s.attitude_gain, s.gate_chi2, s.attitude_gate, s.wind_time_constant or 1.0, s.max_wind],
+                     s.attitude_gain, s.gate_chi2, s.attitude_gate, s.wind_time_constant or 1.0, s.max_wind,
+                     s.rate_disturbance_noise**2],
                     dtype=float)
 
 
@@ -407,6 +432,22 @@ class CFilter:
         self.q = self.st[Q:Q + 4]
         self.wind = self.st[WIND:WIND + 3]
         self.x_w = self.st[XW:XW + 3]
+        self._rs = settings
+        self._rate_dist = settings.rate_disturbance_noise > 0
+
+    @property
+    def rate_disturbance(self) -> np.ndarray:
+        """(3,) rad/s^2 body: the rate loop's unmodelled angular acceleration d_w (zeros without it)."""
+        return self.st[XW + 3:XW + 6].copy()
+
+    def reset_rate_disturbance(self, var: float) -> None:
+        """d_w afresh: zero, variance var, uncorrelated (lift-off, touch-down)."""
+        Pw = self.st[PW:PW + 36].reshape(6, 6)
+        self.st[XW + 3:XW + 6] = 0.0
+        Pw[3:6, :] = 0.0
+        Pw[:, 3:6] = 0.0
+        if self._rate_dist:
+            Pw[3:6, 3:6] = np.eye(3) * var
 
     def __reduce_ex__(self, protocol):
         # the C calls hold raw addresses of this object's buffers: a copy would update the original
@@ -417,8 +458,11 @@ class CFilter:
         st[X:X + 10] = 0.0
         st[X:X + 3], st[X + 3:X + 6] = p, v
         st[P:P + 100] = P0.ravel()
+        st[XW:XW + 6] = 0.0
         st[XW:XW + 3] = w
-        st[PW:PW + 9] = Pw0.ravel()
+        st[PW:PW + 36] = 0.0
+        st[PW:PW + 36].reshape(6, 6)[0:3, 0:3] = Pw0
+        self.reset_rate_disturbance(self._rs.rate_disturbance_init**2)
         st[Q:Q + 4] = q
 
     def set_input(self, thrust: float, rates, known: bool, on_ground: bool) -> None:
