@@ -10,8 +10,13 @@ Three small filters, each matched to what is known about its part of the state:
   gravity, so the filter knows how the vehicle was pushed between two measurements and can
   smooth the noise without lagging behind manoeuvres; b and c soak up what that model leaves out,
   each along its own direction, so one fast thrust error does not loosen all three axes.
-* body rates: a Kalman filter per axis driven by the commanded rates through a first-order lag
-  (the vehicle's rate loop).
+* body rates: a Kalman filter per axis on [w, d_w] driven by the commanded rates through a
+  first-order lag (the vehicle's rate loop): w_dot = (w_cmd - w)/rate_tau + d_w, d_w a random walk
+  (``rate_disturbance_noise``; 0 drops it): the angular acceleration the lag model misses, chiefly
+  the aerodynamic moments (RotorS rolling moment and hub forces follow the air velocity, so gusts
+  move them) and the motors' lag. Under d_w a proportional rate loop settles at
+  w = w_cmd + rate_tau d_w; ``rate_feedforward()`` (-rate_tau d_w) is what the companion adds to the
+  sent rates with ``[mpc] offset_free`` (the rotational half of the offset-free correction).
 * attitude: propagated with the estimated rates and pulled towards the measured attitude with a
   fixed gain (a complementary filter), renormalised.
 * wind (``drag_model = "analytic"``): the drag law acts on the air-relative velocity v - w. The
@@ -81,7 +86,7 @@ class EstimatorSettings:
     rate_tau: float = 0.03                 # s, time constant of the vehicle's rate loop
     thrust_tau: float = 0.01               # s, lag of the produced thrust behind the command (motors)
     rate_noise: float = 2.0                # rad/s^2/sqrt(Hz): rate changes the lag model misses
-    rate_disturbance_noise: float = 0.0    # rad/s^3/sqrt(Hz): drift of the angular-acceleration
+    rate_disturbance_noise: float = 5.0    # rad/s^3/sqrt(Hz): drift of the angular-acceleration
                                            # disturbance d_w of the rate loop (0: no such state)
     rate_disturbance_init: float = 2.0     # rad/s^2, initial standard deviation of d_w
     attitude_gain: float = 0.2             # 0..1, share of the measured attitude taken per sample

@@ -228,19 +228,20 @@ def _replay(est, events):
             est.set_input(e[1], e[2], known=e[3], on_ground=e[4])
         elif est.initialised:
             rows.append(np.concatenate([est.estimate(e[1]), est.estimate(), est.wind, est.disturbance,
-                                        est.unmodelled_acceleration(), est.covariance_pv.ravel()]))
+                                        est.unmodelled_acceleration(), est.covariance_pv.ravel(),
+                                        est.rate_disturbance]))
     return outcomes, np.array(rows)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_compiled_filter_agrees_with_numpy_to_1e_9(seed):
+@pytest.mark.parametrize("seed, rate_disturbance", [(0, 5.0), (1, 5.0), (0, 0.0)])
+def test_compiled_filter_agrees_with_numpy_to_1e_9(seed, rate_disturbance):
     """The same filter in C and in numpy: the same outcome for every packet, estimates (now and
-    13 ms ahead), wind, b, unmodelled acceleration and covariance within 1e-9 (the rounding
-    differs: BLAS/LAPACK against plain loops)."""
+    13 ms ahead), wind, b, unmodelled acceleration, covariance and the rate disturbance d_w within
+    1e-9 (the rounding differs: BLAS/LAPACK against plain loops), with and without d_w."""
     events = _eventful(seed)
     runs = {}
     for impl in ("numpy", "c"):
-        est = build_estimator(PARAMS, EstimatorSettings(implementation=impl))
+        est = build_estimator(PARAMS, EstimatorSettings(implementation=impl, rate_disturbance_noise=rate_disturbance))
         assert est.implementation == impl                  # the C path really ran (gcc present)
         runs[impl] = (_replay(est, events), est.stats)
     (out_n, x_n), stats_n = runs["numpy"]
@@ -249,6 +250,45 @@ def test_compiled_filter_agrees_with_numpy_to_1e_9(seed):
     assert stats_n.restarts >= 2 and stats_n.outliers >= 10 and stats_n.stale > 0 and stats_n.nonfinite == 1
     assert np.abs(x_n[:, 26:29]).max() > 0.05              # the wind estimate moved (the law is off)
     assert x_c.shape == x_n.shape and np.abs(x_c - x_n).max() <= 1e-9
+    d_w = np.abs(x_n[:, -3:]).max()
+    assert (d_w > 0.1) if rate_disturbance else (d_w == 0.0)   # d_w moved (the commands lag nothing)
+
+
+@pytest.mark.parametrize("implementation", ["numpy", "c"])
+def test_rate_disturbance_is_estimated_and_the_feedforward_cancels_it(implementation):
+    """A hovering vehicle whose rate loop (w_dot = K (w_sp - w) + d, K = 30/s as the SITL's) is
+    pushed by a constant aerodynamic angular acceleration d: the filter's d_w converges to d, and
+    sending w_des + rate_feedforward() instead of w_des removes the loop's steady rate error (d/K)."""
+    d, K, dt = np.array([0.8, -0.5, 0.3]), 30.0, 0.01
+    rng = np.random.default_rng(3)
+
+    def fly(feedforward: bool):
+        est = build_estimator(PARAMS, EstimatorSettings(implementation=implementation))
+        assert est.implementation == implementation
+        w, q, err, dw = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), [], None
+        hover = PARAMS.mass * PARAMS.gravity
+        for k in range(500):
+            t = k * dt
+            est.update(Odometry(t=t, p=np.array([0.0, 0.0, 2.0]) + rng.normal(0, SIG_P, 3),
+                                q=quat.q_mul(q, _small_rotation(rng, SIG_A)), v=rng.normal(0, SIG_V, 3),
+                                w=w + rng.normal(0, SIG_W, 3)))
+            w_sp = np.zeros(3) + (est.rate_feedforward() if feedforward else 0.0)
+            est.set_input(hover, w_sp)
+            for _ in range(10):                              # the vehicle's rate loop at 1 kHz
+                w = w + 0.001 * (K * (w_sp - w) + d)
+                q = quat.normalize(q + 0.001 * quat.q_dot(q, w))
+            if k >= 300:
+                err.append(w.copy())
+            dw = est.rate_disturbance
+        return np.sqrt(np.mean(np.square(err), axis=0)), dw
+
+    err_off, dw_off = fly(False)
+    err_on, dw_on = fly(True)
+    # the filter's lag model (rate_tau 0.03 s) is not the loop's (1/30 s): d_w holds d and the
+    # difference of the two lags, within 15 %
+    assert np.allclose(dw_off, d, rtol=0.15, atol=0.05) and np.allclose(dw_on, d, rtol=0.15, atol=0.05)
+    assert np.allclose(err_off, np.abs(d) / K, rtol=0.1)    # without: the loop's steady error d/K
+    assert np.all(err_on < 0.25 * err_off)                   # with: (nearly) gone
 
 
 def test_compiled_filter_is_deterministic():
