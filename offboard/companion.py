@@ -11,7 +11,9 @@ One object does what happens at 50 Hz, for the offboard process and the in-proce
 3. never a non-finite command: a failed or non-finite solve is replaced by the shifted last good
    solution for at most ``fallback_max`` s; after that :class:`HoldRequired` is raised and the
    caller asks the vehicle for HOLD (it has no setpoint to send this tick);
-4. the command goes to the estimator as the input in force from now on.
+4. with ``offset_free``, the filter's rate feedforward (-rate_tau d_w: the rotational half of the
+   offset-free correction, docs/mpc.md) is added to the body rates while airborne;
+5. the command goes to the estimator as the input in force from now on (the rates as sent).
 
 Sending the command and logging it stay with the caller (the link and the flight log for the
 process, the simulator and the record for the harness), so the step knows nothing of MAVLink.
@@ -92,6 +94,8 @@ class Companion:
             self._fallback_since, self._fallback_steps = None, 0
         else:
             thrust, rates, fb = self._fallback(t, t_ref, cmd.status if not cmd.ok else "non-finite command")
+        # the proportional rate loop settles off the planned rates under the filter's d_w; here,
+        # not in MPC.step, so the Python and compiled steps stay one computation
         if self.mpc.settings.offset_free and hasattr(self.est, "rate_feedforward") and not on_ground:
             rates = rates + self.est.rate_feedforward()
         self.est.set_input(thrust, rates, on_ground=on_ground)

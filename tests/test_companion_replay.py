@@ -11,6 +11,7 @@ sent, to the float32 of the wire (SET_ATTITUDE_TARGET carries float32 normalised
 rates).
 """
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,7 +34,8 @@ OUTCOME_OF = {v: k for k, v in OUTCOMES.items()}
 
 
 def _replay(log: dict):
-    """Every control step of the flight log, recomputed: (thrust (n,), rates (n,3), x_est (n,13))."""
+    """Every control step of the flight log, recomputed: (thrust (n,), rates (n,3), x_est (n,13),
+    params, the MPC's own rates (n,3): what it planned before the companion's rate feedforward)."""
     meta = log["meta"]
     params = load_params(meta["params"])
     mpc_settings, est_settings, offboard = read_settings(None if meta["settings"] == "default" else meta["settings"])
@@ -47,6 +49,7 @@ def _replay(log: dict):
                    + [(s, "step", i) for i, s in enumerate(log["seq"])])
     n = log["t"].size
     thrust, rates, x_est = np.full(n, np.nan), np.full((n, 3), np.nan), np.full((n, 13), np.nan)
+    planned = np.full((n, 3), np.nan)
     for _, kind, i in order:
         if kind == "meas":
             outcome = OUTCOME_OF[int(log["meas_outcome"][i])]
@@ -61,7 +64,9 @@ def _replay(log: dict):
         else:
             s = companion.step(log["t"][i], log["t_ref"][i], bool(log["on_ground"][i]))
             thrust[i], rates[i], x_est[i] = s.thrust, s.rates, s.x_est
-    return thrust, rates, x_est, params
+            if s.ok:
+                planned[i] = s.command.body_rates
+    return thrust, rates, x_est, params, planned
 
 
 def _filter_replay(log: dict, implementation: str):
@@ -95,14 +100,23 @@ def _wire(thrust, rates, params):
     return t.astype(np.float32), r.astype(np.float32)
 
 
-def test_the_harness_companion_replays_a_process_flight(tmp_path):
+@pytest.mark.parametrize("offset_free", [False, True])
+def test_the_harness_companion_replays_a_process_flight(tmp_path, offset_free):
+    """Default settings in calm air; offset-free in wind and gusts (the companion then also adds
+    the filter's rate feedforward to the rates it sends: the replay must send the same)."""
     controller = "gp-ref" if default_model_path().is_file() else "nominal"
-    summary = fly(FlightSetup(out=tmp_path / "flight", max_speed=3.0, controller=controller, seed=1, timeout=240.0),
-                  plot=None)
+    extra = {}
+    if offset_free:
+        default = Path(__file__).resolve().parents[1] / "offboard" / "settings" / "default.toml"
+        of = tmp_path / "of.toml"
+        of.write_text(default.read_text().replace("offset_free = false", "offset_free = true"))
+        extra = dict(settings=str(of), wind=(3.0, 0.0, 0.0), gusts=1.0)
+    summary = fly(FlightSetup(out=tmp_path / "flight", max_speed=3.0, controller=controller, seed=1, timeout=240.0,
+                              **extra), plot=None)
     assert summary["offboard_exit_code"] == 0, summary
     log = load_flight_log(tmp_path / "flight" / "flight.npz")
     assert log["meta"]["controller"] == controller and log["t"].size > 500
-    thrust, rates, x_est, params = _replay(log)
+    thrust, rates, x_est, params, planned = _replay(log)
     np.testing.assert_array_equal(x_est, log["x_est"])              # the same estimates, exactly
     sent_thrust, sent_rates = _wire(log["cmd_thrust"], log["cmd_rates"], params)
     replay_thrust, replay_rates = _wire(thrust, rates, params)
@@ -115,3 +129,9 @@ def test_the_harness_companion_replays_a_process_flight(tmp_path):
     outcomes, x_numpy = _filter_replay(log, "numpy")
     assert outcomes == flown
     assert np.abs(x_numpy - log["x_est"]).max() <= 1e-9
+    # the rate feedforward (-rate_tau d_w) is sent with offset-free only, on every airborne step
+    ff = np.abs(rates - planned)[np.isfinite(planned[:, 0]) & ~log["on_ground"]]
+    if offset_free:
+        assert np.percentile(ff.max(axis=1), 50) > 1e-3
+    else:
+        assert ff.max() == 0.0
