@@ -48,7 +48,7 @@ from .companion import Companion, HoldRequired
 from .estimator import build_estimator
 from .flightlog import FlightLog
 from .link import LinkError, VehicleLink
-from .session import Session
+from .session import Background, Session
 from .settings import (DEFAULT_SETTINGS, OffboardError, bundled_settings, choose_controller, load_residual,
                        read_settings)
 from .verdict import EXIT_CRASH, FlightVerdict
@@ -167,8 +167,11 @@ class OffboardProcess:
         return code
 
     def _fly(self) -> int:
+        # the MPC needs no vehicle: built while we wait for it (the SITL starting meanwhile), not
+        # inside the lockstep flight with the SITL frozen at its first sync instant
+        building = Background(self._build_mpc, "MPC built")
         self.session.wait_vehicle(self.opts.connect)
-        self.mpc = self.session.busy(self._build_mpc, "MPC built")
+        self.mpc = self.session.finish(building)
         self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)
         items = self.session.mission(self.upload_items, self.opts.mission, self.opts.mission_timeout)
         self.mission = FlightMission(self.session, self.params, self.est, self.session.home(), self.opts.mission_timeout)

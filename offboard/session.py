@@ -126,25 +126,19 @@ class Session:
 
     def busy(self, work, what: str):
         """Run work() in a thread while the main thread keeps a lockstep SITL frozen and alive."""
-        result: dict = {}
+        return self.finish(Background(work, what))
 
-        def target():
-            try:
-                result["value"] = work()
-            except BaseException as exc:  # noqa: BLE001 -- handed back to the main thread
-                result["error"] = exc
-
-        th = threading.Thread(target=target, name=what, daemon=True)
-        t0 = time.monotonic()
-        th.start()
-        while th.is_alive():
-            th.join(self.s.keepalive)
+    def finish(self, job: "Background"):
+        """Wait for a background job, keeping a lockstep SITL frozen and alive meanwhile (polling
+        the link and sending keep-alives); its result, or its exception raised here."""
+        while job.thread.is_alive():
+            job.thread.join(self.s.keepalive)
             self.link.poll()
             self.link.send_keepalive()   # the last acked time: no advance
-        if "error" in result:
-            raise result["error"]
-        self.say(f"{what}: {time.monotonic() - t0:.1f} s")
-        return result.get("value")
+        if "error" in job.result:
+            raise job.result["error"]
+        self.say(f"{job.what}: {time.monotonic() - job.t0:.1f} s")
+        return job.result.get("value")
 
     # -- before flight ---------------------------------------------------------------------------
     def timing_summary(self, mpc) -> dict:
@@ -279,6 +273,26 @@ class Session:
     def set_mode(self, mode: px4.Mode, what: str) -> None:
         """DO_SET_MODE, retried until the vehicle accepts it (OffboardError otherwise)."""
         self.command(px4.Cmd.DO_SET_MODE, px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub, what=what)
+
+
+class Background:
+    """work() in a daemon thread, started at once; ``Session.finish`` waits for it. Work that
+    needs no vehicle (the MPC build) starts before the vehicle is found, so it overlaps the
+    SITL's start-up instead of keeping a lockstep SITL frozen (docs/performance.md)."""
+
+    def __init__(self, work, what: str):
+        self.what = what
+        self.result: dict = {}
+        self.t0 = time.monotonic()
+
+        def target():
+            try:
+                self.result["value"] = work()
+            except BaseException as exc:  # noqa: BLE001 -- handed back to the main thread
+                self.result["error"] = exc
+
+        self.thread = threading.Thread(target=target, name=what, daemon=True)
+        self.thread.start()
 
 
 def _x13(o) -> np.ndarray:
