@@ -167,9 +167,7 @@ class OffboardProcess:
         return code
 
     def _fly(self) -> int:
-        # the MPC needs no vehicle: built while we wait for it (the SITL starting meanwhile), not
-        # inside the lockstep flight with the SITL frozen at its first sync instant
-        building = Background(self._build_mpc, "MPC built")
+        building = Background(self._build_mpc, "MPC built")   # needs no vehicle: not with the SITL frozen
         self.session.wait_vehicle(self.opts.connect)
         self.mpc = self.session.finish(building)
         self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)

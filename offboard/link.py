@@ -210,7 +210,7 @@ class VehicleSocket:
         if allowed is not None and sender != allowed:
             self.strangers += 1
             return []
-        msgs = wire.parse_datagram(data, self.mav.parse_buffer)   # ODOMETRY without pymavlink's parser
+        msgs = wire.parse_datagram(data, self.mav)   # the tick's messages without pymavlink's parser
         if self.vehicle_address is None:
             if not any(_is_vehicle_heartbeat(m) for m in msgs):
                 self.strangers += 1

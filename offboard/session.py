@@ -29,7 +29,7 @@ from .settings import OffboardError, OffboardSettings
 
 
 MISSION_POLL_S = 2.0     # wall s between downloads while waiting on a vehicle that sends no MISSION_CURRENT
-TIMING_STAGES = ("decode", "wait", "estimator", "mission")
+TIMING_STAGES = ("decode", "wait", "estimator", "mission", "busy")
 
 
 class Session:
@@ -47,6 +47,7 @@ class Session:
         self.t = 0.0                     # simulated time of the current tick
         # cumulative wall seconds per stage, in the JSON summary (quadgp bench flight, docs/performance.md)
         self.timing = dict.fromkeys(TIMING_STAGES, 0.0)
+        self._flight0: tuple[float, float] | None = None    # wall and CPU s at the vehicle's first tick
         self._wall0: float | None = None
 
     # -- messages ------------------------------------------------------------------------------
@@ -131,10 +132,12 @@ class Session:
     def finish(self, job: "Background"):
         """Wait for a background job, keeping a lockstep SITL frozen and alive meanwhile (polling
         the link and sending keep-alives); its result, or its exception raised here."""
+        t0 = time.perf_counter()
         while job.thread.is_alive():
             job.thread.join(self.s.keepalive)
             self.link.poll()
             self.link.send_keepalive()   # the last acked time: no advance
+        self.timing["busy"] += time.perf_counter() - t0
         if "error" in job.result:
             raise job.result["error"]
         self.say(f"{job.what}: {time.monotonic() - job.t0:.1f} s")
@@ -142,11 +145,19 @@ class Session:
 
     # -- before flight ---------------------------------------------------------------------------
     def timing_summary(self, mpc) -> dict:
-        """Wall seconds per stage (docs/performance.md): ours, the sends (all sendto: setpoints, acks,
-        commands), the control steps (estimate, corrections, solve, send; from the log), the MPC's
-        build and gp-ref preparation, and this process's CPU seconds."""
-        out = dict(self.timing, send=getattr(getattr(self.link, "udp", None), "send_s", 0.0),
-                   control_step=float(sum(self.log.arrays()["step_time"])),
+        """Wall seconds per stage (docs/performance.md): ours (``busy``: waiting for background work
+        in the flight, the MPC build's rest and the references), the sends (all sendto: setpoints,
+        acks, commands), the control steps (estimate, corrections, solve, send; from the log), the
+        flight's untimed rest, the MPC's build and gp-ref preparation, and this process's CPU
+        seconds, whole and since the vehicle's first tick (``flight_cpu``)."""
+        steps = float(sum(self.log.arrays()["step_time"]))
+        wall0, cpu0 = self._flight0 or (time.perf_counter(), time.process_time())
+        flight_wall = time.perf_counter() - wall0
+        out = dict(self.timing, send=getattr(getattr(self.link, "udp", None), "send_s", 0.0), control_step=steps,
+                   # the flight (the vehicle's first tick to now) outside the stages above: loop Python,
+                   # idle-tick acks, the flight log, the verdict (send is inside control_step and these)
+                   untimed=max(0.0, flight_wall - steps - sum(self.timing.values())),
+                   flight_wall=flight_wall, flight_cpu=time.process_time() - cpu0,
                    mpc_build=getattr(mpc, "build_time", None) or 0.0, prepare=getattr(mpc, "precompute_time", None) or 0.0,
                    process_cpu=time.process_time())
         return {k: round(v, 6) for k, v in out.items()}
@@ -173,6 +184,7 @@ class Session:
                 raise OffboardError(f"no HEARTBEAT and telemetry from the vehicle on {connect} within "
                                     f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
             self.link.select(0.05)
+        self._flight0 = (time.perf_counter(), time.process_time())
         self.event(f"vehicle found: mode {st.mode}, {'armed' if st.armed else 'disarmed'}")
         self.link.stop_unread_streams()      # in this turn: lands at the frozen instant (deterministic)
 

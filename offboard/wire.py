@@ -22,6 +22,9 @@ import struct
 from pymavlink.dialects.v20 import common as mavlink
 from pymavlink.generator.mavcrc import x25crc
 
+from models import mavdecode, mavlink_ext
+from models.mavdecode import MAGIC_V2
+
 ODOMETRY_ID = mavlink.MAVLINK_MSG_ID_ODOMETRY
 _ODO = mavlink.MAVLink_odometry_message
 # the wire layout this decoder knows (pymavlink's, fields sorted by size): a change fails here, loudly
@@ -31,8 +34,7 @@ _HEAD = struct.Struct("<Qfff4fffffff")          # time_usec, x y z, q[4], vx vy 
 _PAYLOAD = _ODO.unpacker.size                   # 233 bytes; MAVLink 2 drops trailing zeros on the wire
 _FRAME_ID_AT, _CHILD_AT = 228, 229              # after the two 21-float covariances
 _CRC_EXTRA = bytes([_ODO.crc_extra])
-MAGIC_V2 = mavlink.PROTOCOL_MARKER_V2           # 0xFD
-HEADER, CRC, SIGNATURE = 10, 2, 13
+HEADER, CRC = mavdecode.HEADER, mavdecode.CRC
 
 
 class OdometryFrame:
@@ -65,20 +67,13 @@ class OdometryFrame:
         return self._buf
 
 
-def split(data: bytes) -> list[tuple[int, int, int, int]] | None:
-    """(start, end, msg id, incompat flags) of each MAVLink 2 frame filling ``data`` exactly, or
-    None if it is not such a sequence (then pymavlink's parser takes the datagram whole)."""
-    out, i, n = [], 0, len(data)
-    while i < n:
-        if data[i] != MAGIC_V2 or i + HEADER > n:
-            return None
-        flags = data[i + 2]
-        end = i + HEADER + data[i + 1] + CRC + (SIGNATURE if flags & mavlink.MAVLINK_IFLAG_SIGNED else 0)
-        if end > n:
-            return None
-        out.append((i, end, data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16, flags))
-        i = end
-    return out
+def _odometry(frame: bytes, msg_id: int, flags: int):
+    """models.mavdecode.parse_frames' special decoder: a clean ODOMETRY decoded here, False for
+    an ODOMETRY that is not (the datagram then goes to pymavlink whole), None for other frames."""
+    if msg_id != ODOMETRY_ID:
+        return None
+    m = decode_odometry_frame(frame) if flags == 0 else None
+    return False if m is None else m
 
 
 def decode_odometry_frame(frame: bytes) -> OdometryFrame | None:
@@ -89,29 +84,18 @@ def decode_odometry_frame(frame: bytes) -> OdometryFrame | None:
     return OdometryFrame(frame)
 
 
-def parse_datagram(data: bytes, parse_buffer) -> list:
-    """The messages of one datagram: clean ODOMETRY frames decoded here, every other frame by
-    ``parse_buffer`` (pymavlink's ``MAVLink.parse_buffer``); the whole datagram by it when it does
-    not split into frames or an ODOMETRY frame is not clean (so its errors are pymavlink's)."""
-    frames = split(data)
-    if frames is None:
-        return parse_buffer(data) or []
-    msgs: list = []
-    decoded = []
-    for start, end, msg_id, flags in frames:
-        if msg_id == ODOMETRY_ID:
-            m = decode_odometry_frame(data[start:end]) if flags == 0 else None
-            if m is None:
-                return parse_buffer(data) or []
-            decoded.append(m)
-        else:
-            decoded.append((start, end))
-    for item in decoded:
-        if isinstance(item, tuple):
-            msgs.extend(parse_buffer(data[item[0]:item[1]]) or [])
-        else:
-            msgs.append(item)
-    return msgs
+# the other messages of a tick (TIMESYNC replies, MISSION_CURRENT, MISSION_ITEM_REACHED, ...) and
+# of the mission transfer, decoded as pymavlink's MAVLink.decode (with models.mavlink_ext's
+# MISSION_CURRENT, as offboard.link's parser) without its byte-at-a-time parser
+_DECODER = mavdecode.FrameDecoder(mavdecode.OFFBOARD_IDS, mavlink_ext.EXTENDED)
+
+
+def parse_datagram(data: bytes, mav) -> list:
+    """The messages of one datagram: clean ODOMETRY frames decoded here, the other messages of
+    models.mavdecode.OFFBOARD_IDS by it, every other frame by ``mav`` (pymavlink's
+    ``MAVLink.parse_buffer``); the whole datagram by it when it does not split into frames or
+    an ODOMETRY frame is not clean (so its errors are pymavlink's)."""
+    return mavdecode.parse_frames(data, mav, _DECODER, _odometry)
 
 
 # -- sending -------------------------------------------------------------------------------------

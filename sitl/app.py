@@ -486,8 +486,8 @@ class Sitl:
             nxt = self.t_us + self.tick_us
             if nxt <= clock.allowed_until(self.t_us):
                 self.step_tick()
-                if not lockstep or not clock.in_lockstep:
-                    self.flush()   # in lockstep the frames of a period leave together at the sync
+                if not lockstep or not clock.in_lockstep or self.t_us + self.tick_us > clock.allowed_until(self.t_us):
+                    self.flush()   # in lockstep the frames of a period leave together at the sync, at once
                 continue
             self.flush()
             if isinstance(clock, LockstepClock):

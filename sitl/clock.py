@@ -112,7 +112,8 @@ class StageTimes:
     (Simulator.advance), vehicle (Vehicle.update), telemetry (the snapshot and Telemetry.tick),
     truth_log, serve (poll, decode, dispatch), send (flushing the links); ``wait_other`` is the rest
     of the loop's wall time (select while frozen, loop overhead). ``summary`` adds the ticks, the
-    flight phase (first to last tick), its real-time factor and the process's CPU seconds; sitl.app
+    flight phase (first to last tick), its real-time factor, the process's CPU seconds and those
+    of the flight phase; sitl.app
     prints it at exit as ``sitl: timing {json}`` (not in the truth log: identical runs keep identical files)."""
 
     STAGES = ("physics", "vehicle", "telemetry", "truth_log", "serve", "send")
@@ -122,6 +123,7 @@ class StageTimes:
         self.ticks = 0
         self.first: float | None = None
         self.last: float | None = None
+        self.cpu_first = self.cpu_last = 0.0     # process CPU s at the first and last tick
         self.t0 = time.perf_counter()
 
     def timed(self, fn, stage: str):
@@ -138,12 +140,15 @@ class StageTimes:
     def ticked(self, fn):
         perf = time.perf_counter
 
+        cpu = time.process_time
+
         def call():
             t0 = perf()
-            fn()
             if self.first is None:
-                self.first = t0
+                self.first, self.cpu_first = t0, cpu()
+            fn()
             self.last = perf()
+            self.cpu_last = cpu()
             self.ticks += 1
         return call
 
@@ -166,6 +171,6 @@ class StageTimes:
         out = {k: round(v, 6) for k, v in self.acc.items()}
         out.update(wait_other=round(max(0.0, total - sum(self.acc.values())), 6), ticks=self.ticks,
                    sim_time_s=round(sim_time_s, 6), flight_wall_s=round(flight, 6), process_wall_s=round(total, 6),
-                   process_cpu_s=round(time.process_time(), 6),
+                   process_cpu_s=round(time.process_time(), 6), flight_cpu_s=round(self.cpu_last - self.cpu_first, 6),
                    realtime_factor=round(sim_time_s / flight, 3) if flight > 0 else None)
         return out

@@ -33,6 +33,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (after MAVLINK20)
 
 from models import frames  # noqa: E402
+from models import mavdecode  # noqa: E402
 from models import quaternion as quat  # noqa: E402
 from models.mission import Home  # noqa: E402
 from models.px4 import Severity  # noqa: E402
@@ -51,6 +52,9 @@ AUTOPILOT_COMPID = 1           # MAV_COMP_ID_AUTOPILOT1: a vehicle, never a grou
 # and MAVSDK's companion mode say ONBOARD_CONTROLLER)
 PARTNER_TYPES = {"gcs": (mavlink.MAV_TYPE_GCS,),
                  "offboard": (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER)}
+
+
+_DECODER = mavdecode.FrameDecoder(mavdecode.SITL_IDS)
 
 
 class LinkError(ValueError):
@@ -297,7 +301,9 @@ class Endpoint:
     def _parse(self, data: bytes) -> list:
         mav = self.mav
         try:
-            msgs = mav.parse_buffer(data) or []
+            # the offboard's setpoints and acks (and the mission transfer) without pymavlink's
+            # byte-at-a-time parser, decoded as it decodes them (models.mavdecode)
+            msgs = mavdecode.parse_frames(data, mav, _DECODER)
         except Exception:  # noqa: BLE001  -- any parser failure is one bad packet, never a crash
             msgs = []
             self.stats.bad += 1

@@ -324,7 +324,7 @@ def test_fast_odometry_decode_matches_pymavlink_bit_for_bit():
                                 nan_q=k % 50 == 0)
         short += len(frame) < 12 + 233                     # MAVLink 2 trims trailing zero bytes
         (ref,) = pm.parse_buffer(frame)
-        (fast,) = wire.parse_datagram(frame, _parser().parse_buffer)
+        (fast,) = wire.parse_datagram(frame, _parser())
         assert isinstance(fast, wire.OdometryFrame)
         for f in ODO_FIELDS:
             assert _same(getattr(fast, f), getattr(ref, f)), f
@@ -354,17 +354,17 @@ def test_datagrams_give_pymavlink_messages_in_order():
              "garbage": b"\xfd\x09garbage-not-mavlink\x00\xff" * 3, "v1": b"\xfe" + good[1:]}
     for name, data in cases.items():
         ref = _parser().parse_buffer(data) or []
-        got = wire.parse_datagram(data, _parser().parse_buffer)
+        got = wire.parse_datagram(data, _parser())
         assert [m.get_type() for m in got] == [m.get_type() for m in ref], name
         for g, r in zip(got, ref):
             if r.get_type() == "ODOMETRY":
                 assert all(_same(getattr(g, f), getattr(r, f)) for f in ODO_FIELDS), name
             elif r.get_type() != "BAD_DATA":
                 assert g.to_dict() == r.to_dict(), name
-    fast = wire.parse_datagram(good, _parser().parse_buffer)
+    fast = wire.parse_datagram(good, _parser())
     assert [type(m).__name__ for m in fast] == ["MAVLink_heartbeat_message", "OdometryFrame",
                                                 "MAVLink_timesync_message", "OdometryFrame"]
-    assert "BAD_DATA" in [m.get_type() for m in wire.parse_datagram(bad_crc, _parser().parse_buffer)]
+    assert "BAD_DATA" in [m.get_type() for m in wire.parse_datagram(bad_crc, _parser())]
 
 
 def test_fast_encoders_send_pymavlink_bytes():

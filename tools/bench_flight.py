@@ -4,8 +4,9 @@ The flight is `quadgp fly`'s (tools.fly_cmd: SITL + offboard processes over UDP,
 numbers are the ones a researcher waits for. Both processes keep cumulative stage timers
 (time.perf_counter sums, always on): the SITL's in its exit line ``sitl: timing {json}`` (physics,
 vehicle logic, telemetry snapshot + encode, truth log, serving the links, sending, the rest: waiting),
-the offboard's in its JSON summary (``timing``: decode, wait, estimator, mission transfer, sends,
-control steps, MPC build, gp-ref preparation). This command adds the launcher's view: the offboard process's start-up until
+the offboard's in its JSON summary (``timing``: decode, wait, estimator, mission transfer, busy
+(waiting for background work: the MPC build's rest, the references), sends, control steps, the
+flight's untimed rest, MPC build, gp-ref preparation). This command adds the launcher's view: the offboard process's start-up until
 it listens (interpreter, imports, settings, GP model), the whole command, and the real-time factors
 
     realtime_factor          simulated time / wall time of the flight phase (SITL's first to last tick)
@@ -58,10 +59,12 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
         "wall_s": {"command": round(command, 3), "offboard_start_and_imports": round(t_ready - t0, 3),
                    "flight_phase": round(flight, 3)},
         "sitl_s": {k: sitl[k] for k in ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait_other")},
-        "offboard_s": {k: v for k, v in off.items() if k != "process_cpu"},
-        # CPU seconds of each whole process (start-up included): robust on a shared machine, where
-        # wall time also counts the other processes' turns
-        "cpu_s": {"sitl": sitl["process_cpu_s"], "offboard": off["process_cpu"]},
+        "offboard_s": {k: v for k, v in off.items() if k not in ("process_cpu", "flight_cpu", "flight_wall")},
+        # CPU seconds of each whole process (start-up included) and of its flight phase (the SITL's
+        # first to last tick; the offboard's first tick to its summary): robust on a shared
+        # machine, where wall time also counts the other processes' turns
+        "cpu_s": {"sitl": sitl["process_cpu_s"], "offboard": off["process_cpu"],
+                  "sitl_flight": sitl["flight_cpu_s"], "offboard_flight": off["flight_cpu"]},
         "per_tick_ms": {
             "ticks": sitl["ticks"],
             "sitl_physics": round(1e3 * sitl["physics"] / sitl["ticks"], 4),
