@@ -163,6 +163,18 @@ class MissionClient:
                              f"({self.retries + 1} x {self.timeout:g} s): is the vehicle running and the connection right?")
 
 
+def as_sent(items: Sequence[MissionItem], target_system: int = 1, target_component: int = 1) -> list[MissionItem]:
+    """The items as a vehicle receives them from ``MissionClient.upload``: each through its
+    MISSION_ITEM_INT frame, packed and decoded by pymavlink (float32 params and z, integer x/y),
+    so they are the items a download of that stored plan returns."""
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=191)
+    out = []
+    for it in items:
+        frame = item_to_message(it, target_system, target_component, int_variant=True).pack(enc)
+        out.append(item_from_message(enc.decode(bytearray(frame))))
+    return out
+
+
 class PlanWatch:
     """Has the vehicle's stored mission changed since we downloaded it?
 

@@ -16,6 +16,7 @@ import math
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -222,8 +223,30 @@ class Session:
         if upload_items is not None:
             self._transfer(lambda c: c.upload(upload_items), "upload")
             self.event(f"mission {label} uploaded ({len(upload_items)} items)")
+            stored = self.stored_as_uploaded(upload_items)
+            if stored is not None:
+                return stored
         items = self.download()
         return items if items else self.wait_for_mission(wait_timeout)
+
+    def stored_as_uploaded(self, upload_items) -> list | None:
+        """The uploaded items as the vehicle stores them (offboard.mission_client.as_sent), if its
+        MISSION_CURRENT announces that plan now (PX4's mission_id, a CRC32 of the items, and their
+        number); None otherwise (then they are downloaded). The vehicle announces a stored plan
+        with the upload's MISSION_ACK (the SITL in the same datagram, so whether it has arrived
+        does not depend on wall-clock time): the download of the same plan, as a ground station
+        that has the plan skips it (QGC's plan id), costs 0.2 s of a frozen lockstep flight."""
+        from models.mavlink_ext import plan_id
+        from .mission_client import as_sent
+        st = self.link.status
+        announced = st.mission
+        # the current item marked as a download marks it: the one MISSION_CURRENT names
+        items = [replace(it, current=int(it.seq == st.mission_seq)) for it in as_sent(upload_items)]
+        if not items or announced != (plan_id(items), len(items)):
+            return None
+        self.plans.downloaded(items, announced)
+        self.event(f"mission stored as uploaded: {len(items)} items (plan id 0x{announced[0]:08x}), not downloaded")
+        return items
 
     def download(self) -> list:
         """The vehicle's mission items, now; recorded in ``plans`` (what the vehicle announces next is

@@ -707,3 +707,22 @@ def test_progress_restarts_from_item_0_and_stops_when_abandoned(rig):
     f.at((5, 0, 2), px4.HOLD)
     prog.update(f)
     assert prog.reached == []                                           # not flying the mission
+
+
+def test_a_download_returns_the_uploaded_items_as_sent(rig):
+    """What the offboard process flies without downloading after an upload whose plan the vehicle
+    announces (offboard.session.Session.stored_as_uploaded): offboard.mission_client.as_sent of
+    the items, with the current item the vehicle names, must be the download, field for field
+    (values that float32 and degE7 cannot carry exactly, local and global items)."""
+    from dataclasses import replace
+
+    from models.mavlink_ext import plan_id
+    from offboard.mission_client import as_sent
+    server, gcs, _, _ = rig
+    for make in (mission_global, mission_local):
+        items = [replace(it, param2=0.231 + it.seq / 3, z=it.z + 1 / 3) for it in make()]
+        assert gcs.upload(items).type == MissionResult.ACCEPTED
+        sent = [replace(it, current=int(it.seq == server.current_seq)) for it in as_sent(items)]
+        got = gcs.download()
+        assert got == sent and [repr(a) for a in got] == [repr(b) for b in sent]   # every field, NaN too
+        assert plan_id(sent) == plan_id(got)
