@@ -20,9 +20,12 @@ def test_bench_flight_json_shape(tmp_path):
     # the flight is the lemniscate of `quadgp fly`, landed: about 29 s simulated at 100 Hz ticks
     assert 20.0 < r["sim_time_s"] < 60.0 and run["per_tick_ms"]["ticks"] == round(r["sim_time_s"] * 100)
     assert r["rms_error"] < 0.1
-    assert set(run["cpu_s"]) == {"sitl", "offboard"} and all(v > 0 for v in run["cpu_s"].values())
+    assert set(run["cpu_s"]) == {"sitl", "offboard", "sitl_flight", "offboard_flight"}
+    assert all(v > 0 for v in run["cpu_s"].values())
+    assert run["cpu_s"]["sitl_flight"] < run["cpu_s"]["sitl"] and run["cpu_s"]["offboard_flight"] < run["cpu_s"]["offboard"]
     assert set(run["sitl_s"]) == {"physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait_other"}
-    assert set(run["offboard_s"]) == {"decode", "wait", "estimator", "mission", "send", "control_step", "mpc_build", "prepare"}
+    assert set(run["offboard_s"]) == {"decode", "wait", "estimator", "mission", "busy", "send", "control_step", "untimed",
+                                      "mpc_build", "prepare"}
     assert all(v >= 0.0 for v in [*run["sitl_s"].values(), *run["offboard_s"].values()])
     w = run["wall_s"]
     # consistency of the clocks, not speed: stages fit in the flight phase, the phase in the command
