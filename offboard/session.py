@@ -12,6 +12,7 @@ also written to the flight log in the order it happened, so a flight can be repl
 """
 from __future__ import annotations
 
+import gc
 import math
 import sys
 import threading
@@ -141,6 +142,9 @@ class Session:
         self.timing["busy"] += time.perf_counter() - t0
         if "error" in job.result:
             raise job.result["error"]
+        # what start-up built (modules, the MPC, the reference) stays: the flight's collections
+        # need not scan it again (gc.freeze; collections never change a result)
+        gc.freeze()
         self.say(f"{job.what}: {time.monotonic() - job.t0:.1f} s")
         return job.result.get("value")
 

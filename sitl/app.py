@@ -8,6 +8,7 @@ run on, wait in select() on the sockets, so the links are served while the simul
 from __future__ import annotations
 
 import argparse
+import gc
 import hashlib
 import json
 import math
@@ -539,6 +540,7 @@ def run(args) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     timing = StageTimes.attach(sitl)     # stage timers (docs/performance.md)
+    gc.freeze()    # the start-up's objects stay: the loop's collections need not scan them again
     try:
         return sitl.run()
     finally:
