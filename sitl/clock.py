@@ -113,7 +113,8 @@ class StageTimes:
     truth_log, serve (poll, decode, dispatch), send (flushing the links); ``wait_other`` is the rest
     of the loop's wall time (select while frozen, loop overhead). ``summary`` adds the ticks, the
     flight phase (first to last tick), its real-time factor, the process's CPU seconds and those
-    of the flight phase; sitl.app
+    of the flight phase, and the longest wall gap between two ticks (in lockstep the offboard's
+    start-up turn: MPC, mission, reference, with the SITL frozen at its first sync instant); sitl.app
     prints it at exit as ``sitl: timing {json}`` (not in the truth log: identical runs keep identical files)."""
 
     STAGES = ("physics", "vehicle", "telemetry", "truth_log", "serve", "send")
@@ -124,6 +125,7 @@ class StageTimes:
         self.first: float | None = None
         self.last: float | None = None
         self.cpu_first = self.cpu_last = 0.0     # process CPU s at the first and last tick
+        self.longest_gap = 0.0    # wall s between two ticks, longest: in lockstep the start-up turn
         self.t0 = time.perf_counter()
 
     def timed(self, fn, stage: str):
@@ -146,6 +148,8 @@ class StageTimes:
             t0 = perf()
             if self.first is None:
                 self.first, self.cpu_first = t0, cpu()
+            elif t0 - self.last > self.longest_gap:
+                self.longest_gap = t0 - self.last
             fn()
             self.last = perf()
             self.cpu_last = cpu()
@@ -172,5 +176,6 @@ class StageTimes:
         out.update(wait_other=round(max(0.0, total - sum(self.acc.values())), 6), ticks=self.ticks,
                    sim_time_s=round(sim_time_s, 6), flight_wall_s=round(flight, 6), process_wall_s=round(total, 6),
                    process_cpu_s=round(time.process_time(), 6), flight_cpu_s=round(self.cpu_last - self.cpu_first, 6),
+                   longest_gap_s=round(self.longest_gap, 6),
                    realtime_factor=round(sim_time_s / flight, 3) if flight > 0 else None)
         return out

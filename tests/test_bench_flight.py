@@ -30,6 +30,7 @@ def test_bench_flight_json_shape(tmp_path):
     w = run["wall_s"]
     # consistency of the clocks, not speed: stages fit in the flight phase, the phase in the command
     assert sum(run["sitl_s"].values()) <= w["command"] and w["flight_phase"] <= w["command"]
+    assert 0.0 < w["start_up_turn"] < w["flight_phase"]
     assert abs(r["realtime_factor"] - r["sim_time_s"] / w["flight_phase"]) < 0.01 * r["realtime_factor"]
     assert abs(r["realtime_factor_command"] - r["sim_time_s"] / w["command"]) < 0.01 * r["realtime_factor_command"]
     assert (tmp_path / "run0" / "truth.npz").is_file()

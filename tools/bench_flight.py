@@ -11,6 +11,8 @@ it listens (interpreter, imports, settings, GP model), the whole command, and th
 
     realtime_factor          simulated time / wall time of the flight phase (SITL's first to last tick)
     realtime_factor_command  simulated time / wall time of the whole flight command (start to stop)
+    wall_s.start_up_turn     of the flight phase, the longest wall wait between two SITL ticks: the
+                             offboard's start-up turn (MPC build's rest, mission transfer, reference)
 
 With --repeats N the flight is flown N times (same seed: the same flight; ``deterministic`` says whether
 it was, ``lockstep_fallbacks`` counts real-time fallbacks of a starved process, which break that)
@@ -57,7 +59,10 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
         "rms_error": rms, "lockstep_fallbacks": fallbacks, "sim_time_s": sim_t, "load_average_1min": round(load0, 2),
         "realtime_factor": round(sim_t / flight, 2), "realtime_factor_command": round(sim_t / command, 2),
         "wall_s": {"command": round(command, 3), "offboard_start_and_imports": round(t_ready - t0, 3),
-                   "flight_phase": round(flight, 3)},
+                   "flight_phase": round(flight, 3),
+                   # of the flight phase: the longest wait between two SITL ticks, the offboard's
+                   # start-up turn (the rest of the MPC build, mission transfer, reference)
+                   "start_up_turn": round(sitl["longest_gap_s"], 3)},
         "sitl_s": {k: sitl[k] for k in ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait_other")},
         "offboard_s": {k: v for k, v in off.items() if k not in ("process_cpu", "flight_cpu", "flight_wall")},
         # CPU seconds of each whole process (start-up included) and of its flight phase (the SITL's
