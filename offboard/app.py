@@ -169,9 +169,10 @@ class OffboardProcess:
     def _fly(self) -> int:
         building = Background(self._build_mpc, "MPC built")   # needs no vehicle: not with the SITL frozen
         self.session.wait_vehicle(self.opts.connect)
+        self.session.upload(self.upload_items, self.opts.mission)   # this first turn, as the MPC build ends
         self.mpc = self.session.finish(building)
         self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)
-        items = self.session.mission(self.upload_items, self.opts.mission, self.opts.mission_timeout)
+        items = self.session.mission(self.upload_items, self.opts.mission_timeout)
         self.mission = FlightMission(self.session, self.params, self.est, self.session.home(), self.opts.mission_timeout)
         self.mission.plan(items)
         self._arm()

@@ -221,13 +221,27 @@ class Session:
         finally:
             self.timing["mission"] += time.perf_counter() - t0
 
-    def mission(self, upload_items, label: str | None, wait_timeout: float | None = None):
-        """Upload ``upload_items`` (from the file ``label``) if given, then the vehicle's mission
-        items; with none stored, wait for a ground station to upload some (:meth:`wait_for_mission`)."""
-        if upload_items is not None:
-            self._transfer(lambda c: c.upload(upload_items), "upload")
-            self.event(f"mission {label} uploaded ({len(upload_items)} items)")
-            stored = self.stored_as_uploaded(upload_items)
+    def upload(self, items, label: str | None) -> None:
+        """Upload ``items`` (from the file ``label``; None: nothing to upload). Called in the turn the vehicle was found in,
+        before any ack (the SITL frozen, its lockstep timeout not yet running), while the MPC
+        build's rest runs in its thread: a short GIL switch interval meanwhile, so that each of
+        the transfer's round trips waits at most that long for the builder's bytecode."""
+        if items is None:
+            return
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(interval, 0.0005))
+        try:
+            self._transfer(lambda c: c.upload(items), "upload")
+        finally:
+            sys.setswitchinterval(interval)
+        self.event(f"mission {label} uploaded ({len(items)} items)")
+
+    def mission(self, uploaded=None, wait_timeout: float | None = None):
+        """The vehicle's mission items: the ``uploaded`` ones as stored if the vehicle announces
+        them (:meth:`stored_as_uploaded`), else downloaded; with none stored, wait for a ground
+        station to upload some (:meth:`wait_for_mission`)."""
+        if uploaded is not None:
+            stored = self.stored_as_uploaded(uploaded)
             if stored is not None:
                 return stored
         items = self.download()
