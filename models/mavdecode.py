@@ -103,7 +103,10 @@ class FrameDecoder:
                 for tip, count in kind.fields]
         if kind.strings:
             args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
-        m = kind.cls(*args)
+        try:
+            m = kind.cls(*args)
+        except Exception:  # noqa: BLE001 -- a value the class refuses: pymavlink's BAD_DATA verdict
+            return None
         msgbuf = bytearray(frame)
         _, mlen, incompat, compat, seq, sysid, compid, _, _ = _HEADER.unpack_from(frame)
         m._signed = False

@@ -71,9 +71,10 @@ def test_every_table_message_decodes_as_pymavlink_bit_for_bit():
                 frame = _frame(msg_id, bytes(payload), seq=k % 256)
                 ref_mav, fast_mav = _parser(ext), _parser(ext)
                 (ref,) = ref_mav.parse_buffer(frame)
-                if ref.get_type() == "BAD_DATA":
-                    continue      # e.g. a value the message constructor refuses: pymavlink's verdict
                 (got,) = mavdecode.parse_frames(frame, fast_mav, decoder)
+                if ref.get_type() == "BAD_DATA":      # a value the message class refuses: pymavlink's verdict
+                    assert got.get_type() == "BAD_DATA" and bytes(got.data) == bytes(ref.data)
+                    continue
                 _check_equal(got, ref)
                 assert (fast_mav.total_packets_received, fast_mav.total_bytes_received) == \
                        (ref_mav.total_packets_received, ref_mav.total_bytes_received)
