@@ -48,7 +48,7 @@ from .companion import Companion, HoldRequired
 from .estimator import build_estimator
 from .flightlog import FlightLog
 from .link import LinkError, VehicleLink
-from .session import Session
+from .session import Background, Session
 from .settings import (DEFAULT_SETTINGS, OffboardError, bundled_settings, choose_controller, load_residual,
                        read_settings)
 from .verdict import EXIT_CRASH, FlightVerdict
@@ -167,10 +167,12 @@ class OffboardProcess:
         return code
 
     def _fly(self) -> int:
+        building = Background(self._build_mpc, "MPC built")   # needs no vehicle: not with the SITL frozen
         self.session.wait_vehicle(self.opts.connect)
-        self.mpc = self.session.busy(self._build_mpc, "MPC built")
+        self.session.upload(self.upload_items, self.opts.mission)   # this first turn, as the MPC build ends
+        self.mpc = self.session.finish(building)
         self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)
-        items = self.session.mission(self.upload_items, self.opts.mission, self.opts.mission_timeout)
+        items = self.session.mission(self.upload_items, self.opts.mission_timeout)
         self.mission = FlightMission(self.session, self.params, self.est, self.session.home(), self.opts.mission_timeout)
         self.mission.plan(items)
         self._arm()

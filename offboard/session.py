@@ -12,10 +12,12 @@ also written to the flight log in the order it happened, so a flight can be repl
 """
 from __future__ import annotations
 
+import gc
 import math
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -29,7 +31,7 @@ from .settings import OffboardError, OffboardSettings
 
 
 MISSION_POLL_S = 2.0     # wall s between downloads while waiting on a vehicle that sends no MISSION_CURRENT
-TIMING_STAGES = ("decode", "wait", "estimator", "mission")
+TIMING_STAGES = ("decode", "wait", "estimator", "mission", "busy")
 
 
 class Session:
@@ -47,6 +49,7 @@ class Session:
         self.t = 0.0                     # simulated time of the current tick
         # cumulative wall seconds per stage, in the JSON summary (quadgp bench flight, docs/performance.md)
         self.timing = dict.fromkeys(TIMING_STAGES, 0.0)
+        self._flight0: tuple[float, float] | None = None    # wall and CPU s at the vehicle's first tick
         self._wall0: float | None = None
 
     # -- messages ------------------------------------------------------------------------------
@@ -126,33 +129,40 @@ class Session:
 
     def busy(self, work, what: str):
         """Run work() in a thread while the main thread keeps a lockstep SITL frozen and alive."""
-        result: dict = {}
+        return self.finish(Background(work, what))
 
-        def target():
-            try:
-                result["value"] = work()
-            except BaseException as exc:  # noqa: BLE001 -- handed back to the main thread
-                result["error"] = exc
-
-        th = threading.Thread(target=target, name=what, daemon=True)
-        t0 = time.monotonic()
-        th.start()
-        while th.is_alive():
-            th.join(self.s.keepalive)
+    def finish(self, job: "Background"):
+        """Wait for a background job, keeping a lockstep SITL frozen and alive meanwhile (polling
+        the link and sending keep-alives); its result, or its exception raised here."""
+        t0 = time.perf_counter()
+        while job.thread.is_alive():
+            job.thread.join(self.s.keepalive)
             self.link.poll()
             self.link.send_keepalive()   # the last acked time: no advance
-        if "error" in result:
-            raise result["error"]
-        self.say(f"{what}: {time.monotonic() - t0:.1f} s")
-        return result.get("value")
+        self.timing["busy"] += time.perf_counter() - t0
+        if "error" in job.result:
+            raise job.result["error"]
+        # what start-up built (modules, the MPC, the reference) stays: the flight's collections
+        # need not scan it again (gc.freeze; collections never change a result)
+        gc.freeze()
+        self.say(f"{job.what}: {time.monotonic() - job.t0:.1f} s")
+        return job.result.get("value")
 
     # -- before flight ---------------------------------------------------------------------------
     def timing_summary(self, mpc) -> dict:
-        """Wall seconds per stage (docs/performance.md): ours, the sends (all sendto: setpoints, acks,
-        commands), the control steps (estimate, corrections, solve, send; from the log), the MPC's
-        build and gp-ref preparation, and this process's CPU seconds."""
-        out = dict(self.timing, send=getattr(getattr(self.link, "udp", None), "send_s", 0.0),
-                   control_step=float(sum(self.log.arrays()["step_time"])),
+        """Wall seconds per stage (docs/performance.md): ours (``busy``: waiting for background work
+        in the flight, the MPC build's rest and the references), the sends (all sendto: setpoints,
+        acks, commands), the control steps (estimate, corrections, solve, send; from the log), the
+        flight's untimed rest, the MPC's build and gp-ref preparation, and this process's CPU
+        seconds, whole and since the vehicle's first tick (``flight_cpu``)."""
+        steps = float(sum(self.log.arrays()["step_time"]))
+        wall0, cpu0 = self._flight0 or (time.perf_counter(), time.process_time())
+        flight_wall = time.perf_counter() - wall0
+        out = dict(self.timing, send=getattr(getattr(self.link, "udp", None), "send_s", 0.0), control_step=steps,
+                   # the flight (the vehicle's first tick to now) outside the stages above: loop Python,
+                   # idle-tick acks, the flight log, the verdict (send is inside control_step and these)
+                   untimed=max(0.0, flight_wall - steps - sum(self.timing.values())),
+                   flight_wall=flight_wall, flight_cpu=time.process_time() - cpu0,
                    mpc_build=getattr(mpc, "build_time", None) or 0.0, prepare=getattr(mpc, "precompute_time", None) or 0.0,
                    process_cpu=time.process_time())
         return {k: round(v, 6) for k, v in out.items()}
@@ -179,6 +189,7 @@ class Session:
                 raise OffboardError(f"no HEARTBEAT and telemetry from the vehicle on {connect} within "
                                     f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")
             self.link.select(0.05)
+        self._flight0 = (time.perf_counter(), time.process_time())
         self.event(f"vehicle found: mode {st.mode}, {'armed' if st.armed else 'disarmed'}")
         self.link.stop_unread_streams()      # in this turn: lands at the frozen instant (deterministic)
 
@@ -210,14 +221,50 @@ class Session:
         finally:
             self.timing["mission"] += time.perf_counter() - t0
 
-    def mission(self, upload_items, label: str | None, wait_timeout: float | None = None):
-        """Upload ``upload_items`` (from the file ``label``) if given, then the vehicle's mission
-        items; with none stored, wait for a ground station to upload some (:meth:`wait_for_mission`)."""
-        if upload_items is not None:
-            self._transfer(lambda c: c.upload(upload_items), "upload")
-            self.event(f"mission {label} uploaded ({len(upload_items)} items)")
+    def upload(self, items, label: str | None) -> None:
+        """Upload ``items`` (from the file ``label``; None: nothing to upload). Called in the turn the vehicle was found in,
+        before any ack (the SITL frozen, its lockstep timeout not yet running), while the MPC
+        build's rest runs in its thread: a short GIL switch interval meanwhile, so that each of
+        the transfer's round trips waits at most that long for the builder's bytecode."""
+        if items is None:
+            return
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(interval, 0.0005))
+        try:
+            self._transfer(lambda c: c.upload(items), "upload")
+        finally:
+            sys.setswitchinterval(interval)
+        self.event(f"mission {label} uploaded ({len(items)} items)")
+
+    def mission(self, uploaded=None, wait_timeout: float | None = None):
+        """The vehicle's mission items: the ``uploaded`` ones as stored if the vehicle announces
+        them (:meth:`stored_as_uploaded`), else downloaded; with none stored, wait for a ground
+        station to upload some (:meth:`wait_for_mission`)."""
+        if uploaded is not None:
+            stored = self.stored_as_uploaded(uploaded)
+            if stored is not None:
+                return stored
         items = self.download()
         return items if items else self.wait_for_mission(wait_timeout)
+
+    def stored_as_uploaded(self, upload_items) -> list | None:
+        """The uploaded items as the vehicle stores them (offboard.mission_client.as_sent), if its
+        MISSION_CURRENT announces that plan now (PX4's mission_id, a CRC32 of the items, and their
+        number); None otherwise (then they are downloaded). The vehicle announces a stored plan
+        with the upload's MISSION_ACK (the SITL in the same datagram, so whether it has arrived
+        does not depend on wall-clock time): the download of the same plan, as a ground station
+        that has the plan skips it (QGC's plan id), costs 0.2 s of a frozen lockstep flight."""
+        from models.mavlink_ext import plan_id
+        from .mission_client import as_sent
+        st = self.link.status
+        announced = st.mission
+        # the current item marked as a download marks it: the one MISSION_CURRENT names
+        items = [replace(it, current=int(it.seq == st.mission_seq)) for it in as_sent(upload_items)]
+        if not items or announced != (plan_id(items), len(items)):
+            return None
+        self.plans.downloaded(items, announced)
+        self.event(f"mission stored as uploaded: {len(items)} items (plan id 0x{announced[0]:08x}), not downloaded")
+        return items
 
     def download(self) -> list:
         """The vehicle's mission items, now; recorded in ``plans`` (what the vehicle announces next is
@@ -279,6 +326,26 @@ class Session:
     def set_mode(self, mode: px4.Mode, what: str) -> None:
         """DO_SET_MODE, retried until the vehicle accepts it (OffboardError otherwise)."""
         self.command(px4.Cmd.DO_SET_MODE, px4.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub, what=what)
+
+
+class Background:
+    """work() in a daemon thread, started at once; ``Session.finish`` waits for it. Work that
+    needs no vehicle (the MPC build) starts before the vehicle is found, so it overlaps the
+    SITL's start-up instead of keeping a lockstep SITL frozen (docs/performance.md)."""
+
+    def __init__(self, work, what: str):
+        self.what = what
+        self.result: dict = {}
+        self.t0 = time.monotonic()
+
+        def target():
+            try:
+                self.result["value"] = work()
+            except BaseException as exc:  # noqa: BLE001 -- handed back to the main thread
+                self.result["error"] = exc
+
+        self.thread = threading.Thread(target=target, name=what, daemon=True)
+        self.thread.start()
 
 
 def _x13(o) -> np.ndarray:

@@ -8,6 +8,7 @@ run on, wait in select() on the sockets, so the links are served while the simul
 from __future__ import annotations
 
 import argparse
+import gc
 import hashlib
 import json
 import math
@@ -486,8 +487,8 @@ class Sitl:
             nxt = self.t_us + self.tick_us
             if nxt <= clock.allowed_until(self.t_us):
                 self.step_tick()
-                if not lockstep or not clock.in_lockstep:
-                    self.flush()   # in lockstep the frames of a period leave together at the sync
+                if not lockstep or not clock.in_lockstep or self.t_us + self.tick_us > clock.allowed_until(self.t_us):
+                    self.flush()   # in lockstep the frames of a period leave together at the sync, at once
                 continue
             self.flush()
             if isinstance(clock, LockstepClock):
@@ -539,6 +540,7 @@ def run(args) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     timing = StageTimes.attach(sitl)     # stage timers (docs/performance.md)
+    gc.freeze()    # the start-up's objects stay: the loop's collections need not scan them again
     try:
         return sitl.run()
     finally:

@@ -20,13 +20,17 @@ def test_bench_flight_json_shape(tmp_path):
     # the flight is the lemniscate of `quadgp fly`, landed: about 29 s simulated at 100 Hz ticks
     assert 20.0 < r["sim_time_s"] < 60.0 and run["per_tick_ms"]["ticks"] == round(r["sim_time_s"] * 100)
     assert r["rms_error"] < 0.1
-    assert set(run["cpu_s"]) == {"sitl", "offboard"} and all(v > 0 for v in run["cpu_s"].values())
+    assert set(run["cpu_s"]) == {"sitl", "offboard", "sitl_flight", "offboard_flight"}
+    assert all(v > 0 for v in run["cpu_s"].values())
+    assert run["cpu_s"]["sitl_flight"] < run["cpu_s"]["sitl"] and run["cpu_s"]["offboard_flight"] < run["cpu_s"]["offboard"]
     assert set(run["sitl_s"]) == {"physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait_other"}
-    assert set(run["offboard_s"]) == {"decode", "wait", "estimator", "mission", "send", "control_step", "mpc_build", "prepare"}
+    assert set(run["offboard_s"]) == {"decode", "wait", "estimator", "mission", "busy", "send", "control_step", "untimed",
+                                      "mpc_build", "prepare"}
     assert all(v >= 0.0 for v in [*run["sitl_s"].values(), *run["offboard_s"].values()])
     w = run["wall_s"]
     # consistency of the clocks, not speed: stages fit in the flight phase, the phase in the command
     assert sum(run["sitl_s"].values()) <= w["command"] and w["flight_phase"] <= w["command"]
+    assert 0.0 < w["start_up_turn"] < w["flight_phase"]
     assert abs(r["realtime_factor"] - r["sim_time_s"] / w["flight_phase"]) < 0.01 * r["realtime_factor"]
     assert abs(r["realtime_factor_command"] - r["sim_time_s"] / w["command"]) < 0.01 * r["realtime_factor_command"]
     assert (tmp_path / "run0" / "truth.npz").is_file()
