@@ -35,6 +35,20 @@ Training (`train_gp_residual`), as the paper's Section IV-B:
    pseudo-noise is small and the sparse mean reproduces the dense one; away from the data the
    variance grows to sf2 and the mean returns to m, as the dense GP does.
 
+Output scaling by rotor speed (model file version 3, `FitSettings.output_scaling`): rotor drag
+is proportional to rotor speed (RotorS / sitl/aero.py: -sum_i |w_i| c_d v_perp / m; rotorpy's
+rotor drag likewise), and rotor speed goes as sqrt(thrust). A GP of v alone averages over the
+thrusts that went with each velocity in the training mix, which need not be the mission's. So
+with "rotor_speed" (the default) the GP learns g(v) on the labels divided by
+    s(T) = sqrt(clip(T, T_floor, T_max) / (m g))                   (`rotor_speed_factor`)
+T the collective thrust commanded with the sample (sum of the dataset's u), m g and T_max
+the parameter set's hover and maximum collective thrust, stored in the model file
+("thrust_scale"), and the residual is d(v, T) = s(T) g(v). The floor T_floor = 1 % of hover
+(s >= 0.1) only keeps ds/dT finite for gp-full's Jacobians at zero thrust (sqrt's slope is
+infinite there); the reference can ask for negative thrust, which is clipped. "none" is the
+paper's form d(v) = g(v) (thrust ignored). Without a thrust (thrust=None) a scaled model gives
+g(v), its residual at the hover rotor speed.
+
 Evaluation (`GPResidual`, the ResidualModel protocol of docs/interfaces.md): numpy single point
 (node 0, all three axes in one vectorised expression), numpy batched (the gp-ref precompute)
 and a CasADi expression (gp-full), all the same arithmetic on the same stored arrays.
@@ -56,12 +70,16 @@ import numpy as np
 DATA_DIR = Path(__file__).parent / "data"
 DEFAULT_MODEL = "hummingbird_gp.npz"  # the shipped default (docs/gp.md says how it is made)
 MODEL_FORMAT = "quadgp-gp-residual"
-MODEL_VERSION = 2   # 2: drag-shaped prior mean c0 + c1 v + c2 v|v| ("mean_coef"); 1: constant mean
+# 3: output scaling by rotor speed ("output_scaling", "thrust_scale"); 2: drag-shaped prior mean
+# c0 + c1 v + c2 v|v| ("mean_coef"); 1: constant mean
+MODEL_VERSION = 3
 MEAN_TERMS = ("1", "v", "v|v|")
 # the drag terms c1 v, c2 v|v| (indices into MEAN_TERMS) are fitted with c <= 0: drag opposes velocity
 DRAG_TERMS = (1, 2)
 MEAN_CHOICES = {"drag": 3, "constant": 1}   # FitSettings.mean -> how many of MEAN_TERMS are fitted
 AXES = ("x", "y", "z")
+SCALINGS = ("rotor_speed", "none")   # FitSettings.output_scaling: d = s(T) g(v), or d = g(v)
+THRUST_FLOOR_RATIO = 0.01            # of hover thrust: keeps ds/dT finite at T <= 0 (module doc)
 
 
 class GPModelError(ValueError):
@@ -86,6 +104,13 @@ def prior_mean(c, v, absf=np.abs):
     library's absolute value (np.abs, torch.abs, casadi.fabs), so numpy, torch and CasADi all
     evaluate this one expression. v|v| is C^1 (derivative 2|v|), fine for the SQP's Jacobians."""
     return c[0] + c[1] * v + c[2] * v * absf(v)
+
+
+def rotor_speed_factor(thrust, hover: float, maximum: float, fmin=np.minimum, fmax=np.maximum, sqrt=np.sqrt):
+    """s(T) = sqrt(clip(T, T_floor, T_max) / T_hover): the rotor speed relative to hover for a
+    collective thrust T (N), THE scaling of every evaluator and of the training labels. As
+    `prior_mean`, the library's min/max/sqrt are passed (numpy, casadi.fmin/fmax/sqrt)."""
+    return sqrt(fmin(fmax(thrust, THRUST_FLOOR_RATIO * hover), maximum) / hover)
 
 
 def rbf(a: np.ndarray, b: np.ndarray, h: RBFHyper) -> np.ndarray:
@@ -146,7 +171,14 @@ class FitSettings:
     # velocity bin in one stretch of time, so neighbouring bins share errors) otherwise lets
     # the marginal likelihood prefer such fine wiggles on an axis with little signal (z).
     min_lengthscale_bins: float = 1.0
-    max_lengthscale: float = 2.0
+    # 0.5 std of the binned velocities (~1/7 of their range) since the rotor-speed scaling: on
+    # the scaled labels, which are near-linear with a slight flattening at the range's ends,
+    # the likelihood's optimum under a bound of 2.0 was a global RBF bump (l = 5.5 m/s,
+    # sf = 14.5 m/s^2) that carried the drag slope while the mean took c0 = +4.8, c1 = 0: in the
+    # data it fitted as well (held-out truth R^2 0.999), beyond them it predicted +5.6 m/s^2 at
+    # 12 m/s body-x (drag pushing forward). An RBF that long is a second trend term the mean
+    # and the kernel cannot be told apart by; kept local, the mean takes the trend (c1 = -0.19)
+    max_lengthscale: float = 0.5
     jitter_ratio: float = 1e-8      # jitter on the sparse Gram matrix, relative to sf2
     # jitter on the dense Gram matrix, relative to sf2: with (near-)noise-free data on a linear
     # trend sn2 falls to its floor while sf2 and l grow, and the Cholesky factorisation fails
@@ -158,6 +190,9 @@ class FitSettings:
     # fit the drag terms with c1 <= 0, c2 <= 0 (drag opposes the velocity; see `_signed_gls`);
     # False: unconstrained (the first version-2 models, for ablations)
     signed_drag: bool = True
+    # "rotor_speed": learn g(v) on label / s(T) and predict s(T) g(v) (module doc); "none": the
+    # paper's d = g(v)
+    output_scaling: str = "rotor_speed"
 
 
 def fit_hyper(x: np.ndarray, y: np.ndarray, settings: FitSettings = FitSettings(),
@@ -388,16 +423,37 @@ class TrainInfo:
 
 
 def train_gp_residual(v_body: np.ndarray, label: np.ndarray, settings: FitSettings = FitSettings(),
-                      info: TrainInfo | None = None, progress: bool = False) -> "GPResidual":
-    """Train the three axis GPs on body velocities (n,3) and body acceleration errors (n,3)."""
+                      info: TrainInfo | None = None, progress: bool = False, thrust: np.ndarray | None = None,
+                      thrust_scale: tuple[float, float] | None = None) -> "GPResidual":
+    """Train the three axis GPs on body velocities (n,3) and body acceleration errors (n,3).
+
+    ``output_scaling = "rotor_speed"`` needs the collective thrust commanded with each sample
+    (``thrust``, (n,) N) and the parameter set's (hover m g, maximum) collective thrust
+    (``thrust_scale``): the GPs learn label / s(T) (module doc)."""
     v_body = np.asarray(v_body, float)
     label = np.asarray(label, float)
     if v_body.ndim != 2 or v_body.shape[1] != 3 or label.shape != v_body.shape:
         raise ValueError(f"train needs v_body and label of shape (n,3), got {v_body.shape}, {label.shape}")
+    if settings.output_scaling not in SCALINGS:
+        raise ValueError(f"FitSettings.output_scaling must be one of {SCALINGS}, got {settings.output_scaling!r}")
+    scaled = settings.output_scaling == "rotor_speed"
     ok = np.all(np.isfinite(v_body), axis=1) & np.all(np.isfinite(label), axis=1)
+    if scaled:
+        if thrust is None or thrust_scale is None:
+            raise ValueError("output_scaling 'rotor_speed' needs the samples' thrust and the set's thrust_scale "
+                             "(hover m g, maximum); or train with output_scaling 'none'")
+        thrust = np.asarray(thrust, float).reshape(-1)
+        if thrust.shape != (len(v_body),):
+            raise ValueError(f"thrust must have one value per sample, got {thrust.shape} for {len(v_body)}")
+        hover, tmax = (float(t) for t in thrust_scale)
+        if not (0.0 < hover < tmax and math.isfinite(tmax)):
+            raise ValueError(f"thrust_scale must be 0 < hover < maximum, got {thrust_scale}")
+        ok &= np.isfinite(thrust)
     if ok.sum() < 3 * settings.n_inducing:
         raise ValueError(f"only {int(ok.sum())} finite samples: too few to train")
     v_body, label = v_body[ok], label[ok]
+    if scaled:
+        label = label / rotor_speed_factor(thrust[ok], hover, tmax)[:, None]
     axes = []
     it = range(3)
     if progress:
@@ -409,7 +465,8 @@ def train_gp_residual(v_body: np.ndarray, label: np.ndarray, settings: FitSettin
     info.settings = asdict(settings)
     info.n_samples = int(len(v_body))
     info.created = info.created or datetime.now(timezone.utc).isoformat(timespec="seconds")
-    model = GPResidual.from_axes(axes, info)
+    model = GPResidual.from_axes(axes, info, settings.output_scaling,
+                                 (hover, tmax) if scaled else (0.0, 0.0))
     info.summary = [fit_summary(ax, v_body[:, i], label[:, i]) | {"axis": AXES[i]} for i, ax in enumerate(axes)]
     model.info = info
     return model
@@ -463,12 +520,23 @@ class GPResidual:
     dense_count: np.ndarray       # (3,) dense points per axis
     pseudo_targets: np.ndarray    # (3,M) dense posterior mean and variance at Z
     pseudo_noise: np.ndarray
+    # the residual is s(T) g(v) ("rotor_speed") or g(v) ("none"); thrust_scale (2,) = the
+    # parameter set's collective hover thrust m g and maximum T_max (N) of s(T), zeros for "none"
+    output_scaling: str
+    thrust_scale: np.ndarray
     info: TrainInfo = field(default_factory=TrainInfo)
     content_sha256: str = ""      # the file's content hash, when loaded from one
 
     def __post_init__(self) -> None:
         self.count = self.count.astype(int)
         self.dense_count = self.dense_count.astype(int)
+        self.output_scaling = str(self.output_scaling)
+        if self.output_scaling not in SCALINGS:
+            raise GPModelError(f"output_scaling {self.output_scaling!r} unknown: one of {SCALINGS}")
+        self.thrust_scale = np.asarray(self.thrust_scale, float).reshape(2)
+        self.scaled = self.output_scaling == "rotor_speed"
+        if self.scaled and not 0.0 < self.thrust_scale[0] < self.thrust_scale[1]:
+            raise GPModelError(f"thrust_scale {self.thrust_scale.tolist()} must be 0 < hover < maximum")
         self._dense_chol: dict[int, np.ndarray] = {}  # built when first needed (plots, checks)
         # precomputed for the single-point evaluator: one vectorised expression for 3 axes
         self._nhl2 = (-0.5 / self.lengthscale**2)[:, None]        # (3,1)
@@ -476,7 +544,8 @@ class GPResidual:
         self._c = self.mean_coef.T.copy()                          # (3 terms, 3 axes) for prior_mean
 
     @classmethod
-    def from_axes(cls, axes: list[AxisModel], info: TrainInfo | None = None) -> "GPResidual":
+    def from_axes(cls, axes: list[AxisModel], info: TrainInfo | None = None, output_scaling: str = "none",
+                  thrust_scale=(0.0, 0.0)) -> "GPResidual":
         M = max(len(a.Z) for a in axes)
         Nd = max(len(a.dense.x) for a in axes)
         Z, alpha, A_chol = np.zeros((3, M)), np.zeros((3, M)), np.zeros((3, M, M))
@@ -495,26 +564,42 @@ class GPResidual:
                    mean_coef=np.array([h.mean for h in hs], float).reshape(3, len(MEAN_TERMS)),
                    dense_x=dx, dense_y=dy, dense_noise=dn, dense_alpha=da,
                    dense_count=np.array([len(a.dense.x) for a in axes]),
-                   pseudo_targets=tz, pseudo_noise=nz, info=info or TrainInfo())
+                   pseudo_targets=tz, pseudo_noise=nz, output_scaling=output_scaling,
+                   thrust_scale=np.asarray(thrust_scale, float), info=info or TrainInfo())
 
     # ---- the three evaluators (ResidualModel) ---------------------------------------------
-    def predict(self, v_body: np.ndarray) -> np.ndarray:
+    # ``thrust``: the collective thrust (N) the residual goes with (a scaled model multiplies
+    # g(v) by s(T)); None: g(v), the residual at hover rotor speed. "none" models ignore it.
+    def scale(self, thrust):
+        """s(T) for numpy thrusts (scalar or (n,)); 1 for an unscaled model or thrust None."""
+        if not self.scaled or thrust is None:
+            return 1.0
+        return rotor_speed_factor(np.asarray(thrust, float), float(self.thrust_scale[0]), float(self.thrust_scale[1]))
+
+    def predict(self, v_body: np.ndarray, thrust: float | None = None) -> np.ndarray:
         """Node 0: (3,) body velocity -> (3,) body acceleration error. ~ a few microseconds."""
         v = np.asarray(v_body, float).reshape(3)
         d = v[:, None] - self.Z                                    # (3,M)
-        return (np.exp(d * d * self._nhl2) * self._w).sum(axis=1) + prior_mean(self._c, v)
+        return ((np.exp(d * d * self._nhl2) * self._w).sum(axis=1) + prior_mean(self._c, v)) * self.scale(thrust)
 
-    def predict_batch(self, v_body: np.ndarray) -> np.ndarray:
-        """(n,3) -> (n,3), same arithmetic as `predict`, vectorised over points."""
+    def predict_batch(self, v_body: np.ndarray, thrust: np.ndarray | None = None) -> np.ndarray:
+        """(n,3) [and thrusts (n,)] -> (n,3), same arithmetic as `predict`, vectorised over points."""
         v = np.asarray(v_body, float)
         if v.ndim != 2 or v.shape[1] != 3:
             raise ValueError(f"predict_batch needs shape (n,3), got {v.shape}")
         d = v[:, :, None] - self.Z[None]                        # (n,3,M)
         k = np.exp(d * d * self._nhl2[None])
-        return np.einsum("nam,am->na", k, self._w) + prior_mean(self._c, v)
+        g = np.einsum("nam,am->na", k, self._w) + prior_mean(self._c, v)
+        return g if not self.scaled or thrust is None else g * self._scale_rows(thrust, len(v))
 
-    def casadi(self, v_body):
-        """Symbolic (3,1) -> (3,1) for the gp-full MPC (SX or MX)."""
+    def _scale_rows(self, thrust, n: int) -> np.ndarray:
+        s = np.asarray(self.scale(thrust), float).reshape(-1)
+        if s.shape != (n,):
+            raise ValueError(f"thrust must have one value per point: {s.shape} for {n} points")
+        return s[:, None]
+
+    def casadi(self, v_body, thrust=None):
+        """Symbolic (3,1) [and the collective thrust, scalar] -> (3,1) for the gp-full MPC (SX or MX)."""
         import casadi as ca
 
         out = []
@@ -524,10 +609,16 @@ class GPResidual:
             k = ca.exp(d * d * float(self._nhl2[i, 0]))
             c = [float(ci) for ci in self.mean_coef[i]]
             out.append(ca.dot(k, ca.DM(self._w[i, :m])) + prior_mean(c, v_body[i], ca.fabs))
-        return ca.vertcat(*out)
+        g = ca.vertcat(*out)
+        if not self.scaled or thrust is None:
+            return g
+        return g * rotor_speed_factor(thrust, float(self.thrust_scale[0]), float(self.thrust_scale[1]),
+                                      ca.fmin, ca.fmax, ca.sqrt)
 
-    def variance_batch(self, v_body: np.ndarray, include_noise: bool = False) -> np.ndarray:
-        """(n,3) latent predictive variance of the sparse GP (plus the label noise sn2 if asked)."""
+    def variance_batch(self, v_body: np.ndarray, include_noise: bool = False,
+                       thrust: np.ndarray | None = None) -> np.ndarray:
+        """(n,3) latent predictive variance of the sparse GP (plus the label noise sn2 if asked);
+        with a scaled model and thrusts, of s(T) g(v): times s^2."""
         v = np.asarray(v_body, float)
         if v.ndim != 2 or v.shape[1] != 3:
             raise ValueError(f"variance_batch needs shape (n,3), got {v.shape}")
@@ -539,7 +630,8 @@ class GPResidual:
             w = np.linalg.solve(self.A_chol[i, :m, :m], k.T)     # L^-1 k: stable, unlike A^-1
             out[:, i] = self.signal_var[i] - np.sum(w * w, axis=0)
         out = np.maximum(out, 0.0)
-        return out + self.noise_var if include_noise else out
+        out = out + self.noise_var if include_noise else out
+        return out if not self.scaled or thrust is None else out * self._scale_rows(thrust, len(v)) ** 2
 
     # ---- the dense GP, for plots and checks ------------------------------------------------
     def dense_mean(self, axis: int, v: np.ndarray) -> np.ndarray:
@@ -574,6 +666,7 @@ class GPResidual:
             "pseudo_targets": self.pseudo_targets, "pseudo_noise": self.pseudo_noise,
             "dense_x": self.dense_x, "dense_y": self.dense_y, "dense_noise": self.dense_noise,
             "dense_alpha": self.dense_alpha, "dense_count": self.dense_count,
+            "output_scaling": np.array(self.output_scaling), "thrust_scale": self.thrust_scale,
         }
 
     @classmethod
@@ -586,21 +679,23 @@ class GPResidual:
 # ----------------------------------------------------------------------------------------------
 # Model file: npz, plain arrays + a JSON metadata string; verified on load
 # ----------------------------------------------------------------------------------------------
-# Schema (version 2; version 1 had a constant "prior_mean" (3,) instead of "mean_coef"). M = inducing points (padded), Nd = dense points (padded), per axis x, y, z:
+# Schema (version 3; version 2 had no output scaling (d = g(v)), version 1 a constant "prior_mean"
+# (3,) instead of "mean_coef"). M = inducing points (padded), Nd = dense points (padded), per axis x, y, z:
 #   format (str), version (int), metadata (str, JSON: TrainInfo + content_sha256)
 #   Z (3,M), alpha (3,M), count (3,) int, A_chol (3,M,M)       sparse GP: mean; Cholesky of A for var
 #   lengthscale, signal_var, noise_var (3,)                    shared hyperparameters
 #   mean_coef (3,3)                                             per axis c0, c1, c2 of the prior mean
 #   pseudo_targets, pseudo_noise (3,M)                          dense posterior at Z
 #   dense_x, dense_y, dense_noise, dense_alpha (3,Nd), dense_count (3,)   the dense GP
-#   check_v (K,3), check_mean (K,3), check_var (K,3)            reference predictions
+#   output_scaling (str) "rotor_speed" | "none", thrust_scale (2,)  d = s(T) g(v): hover m g, T_max (N)
+#   check_v (K,3), check_thrust (K,), check_mean (K,3), check_var (K,3)   reference predictions
 _SHAPES = {  # name -> shape pattern; "M", "N", "K" are consistent symbols
     "Z": (3, "M"), "alpha": (3, "M"), "count": (3,), "A_chol": (3, "M", "M"),
     "lengthscale": (3,), "signal_var": (3,), "noise_var": (3,), "mean_coef": (3, 3),
     "pseudo_targets": (3, "M"), "pseudo_noise": (3, "M"),
     "dense_x": (3, "N"), "dense_y": (3, "N"), "dense_noise": (3, "N"), "dense_alpha": (3, "N"),
-    "dense_count": (3,),
-    "check_v": ("K", 3), "check_mean": ("K", 3), "check_var": ("K", 3),
+    "dense_count": (3,), "thrust_scale": (2,),
+    "check_v": ("K", 3), "check_thrust": ("K",), "check_mean": ("K", 3), "check_var": ("K", 3),
 }
 CHECK_TOL = 1e-9
 
@@ -623,11 +718,20 @@ def check_points(model: GPResidual, n: int = 16) -> np.ndarray:
     return lo + s * (hi - lo)
 
 
+def check_thrusts(model: GPResidual, n: int = 16) -> np.ndarray:
+    """Check thrusts from below zero to beyond the maximum (the clip), hover-based; arbitrary
+    but deterministic for an unscaled model (ignored there)."""
+    hover = float(model.thrust_scale[0]) if model.scaled else 1.0
+    top = float(model.thrust_scale[1]) if model.scaled else 2.0
+    return np.linspace(-0.1 * hover, 1.1 * top, n)
+
+
 def save_model(model: GPResidual, path: str | Path) -> Path:
     path = Path(path)
     arrays = dict(model.arrays())
-    cv = check_points(model)
-    arrays.update(check_v=cv, check_mean=model.predict_batch(cv), check_var=model.variance_batch(cv))
+    cv, ct = check_points(model), check_thrusts(model)
+    arrays.update(check_v=cv, check_thrust=ct, check_mean=model.predict_batch(cv, ct),
+                  check_var=model.variance_batch(cv, thrust=ct))
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     meta = asdict(model.info) | {"content_sha256": _content_hash(arrays)}
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -656,7 +760,8 @@ def load_model(path: str | Path) -> GPResidual:
     except (TypeError, ValueError):
         version = -1
     if version != MODEL_VERSION:
-        old = " (version 1: a constant prior mean, which does not extrapolate like drag)" if version == 1 else ""
+        old = {1: " (version 1: a constant prior mean, which does not extrapolate like drag)",
+               2: " (version 2: no rotor-speed output scaling, its residual ignores the thrust)"}.get(version, "")
         raise GPModelError(f"{path}: GP model file version {version}{old}, this quadgp reads version "
                            f"{MODEL_VERSION}; regenerate it: `quadgp gp-default` for the shipped model, "
                            f"`quadgp train DATASET -o MODEL` for your own")
@@ -665,14 +770,18 @@ def load_model(path: str | Path) -> GPResidual:
     except (KeyError, json.JSONDecodeError) as exc:
         raise GPModelError(f"{path}: metadata missing or not JSON ({exc}); {redo}") from exc
     _check_shapes(path, data)
+    scaling = str(data.get("output_scaling", ""))
+    if scaling not in SCALINGS:
+        raise GPModelError(f"{path}: output_scaling {scaling!r} missing or unknown (one of {SCALINGS}); {redo}")
     if _content_hash(data) != meta.get("content_sha256"):
         raise GPModelError(f"{path}: arrays do not match the file's content hash (corrupted or edited); {redo}")
     stored_hash = meta.pop("content_sha256")
     known = {f for f in TrainInfo.__dataclass_fields__}
     info = TrainInfo(**{k: v for k, v in meta.items() if k in known})
     model = GPResidual.from_arrays(data, info, stored_hash)
-    err_m = np.max(np.abs(model.predict_batch(data["check_v"]) - data["check_mean"]))
-    err_v = np.max(np.abs(model.variance_batch(data["check_v"]) - data["check_var"]))
+    cv, ct = data["check_v"], data["check_thrust"]
+    err_m = np.max(np.abs(model.predict_batch(cv, ct) - data["check_mean"]))
+    err_v = np.max(np.abs(model.variance_batch(cv, thrust=ct) - data["check_var"]))
     if not (err_m <= CHECK_TOL and err_v <= CHECK_TOL):
         raise GPModelError(f"{path}: predictions differ from the stored checks by {max(err_m, err_v):.3g} "
                            f"(> {CHECK_TOL}); the file or this code is inconsistent; {redo}")
@@ -710,7 +819,8 @@ def default_model_path() -> Path:
 
 def describe(model: GPResidual) -> str:
     """A short human-readable summary (for `quadgp train` and logs)."""
-    lines = []
+    lines = [f"  output: {'s(T) g(v), s = sqrt(T / %.4g N)' % model.thrust_scale[0] if model.scaled else 'g(v)'}"
+             f" (output_scaling {model.output_scaling!r})"]
     for i, ax in enumerate(AXES):
         c = model.mean_coef[i]
         lines.append(f"  {ax}: l={model.lengthscale[i]:.3g} m/s  sf={math.sqrt(model.signal_var[i]):.3g}  "

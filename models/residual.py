@@ -5,6 +5,11 @@ Every residual model (the analytic drag law here, the GP in ``models.gp``) imple
 ``predict_batch`` along the reference before flight (gp-ref) and ``casadi`` inside the dynamics
 (gp-full). Input: body-frame velocity (FLU, m/s). Output: body-frame acceleration error (m/s^2),
 which the dynamics add to v_dot as R(q) d (``models.dynamics``).
+
+Every evaluator also takes the collective thrust T (N) the residual goes with (``thrust``:
+a float at node 0, (n,) in a batch, a symbolic scalar in CasADi): rotor drag scales with rotor
+speed, so a model may use it (the GP with ``output_scaling = "rotor_speed"``, models.gp). The
+MPC always passes it (docs/mpc.md: where T comes from); None means "at hover rotor speed".
 """
 from __future__ import annotations
 
@@ -18,10 +23,10 @@ from .params import VehicleParams
 
 @runtime_checkable
 class ResidualModel(Protocol):
-    def predict(self, v_body: np.ndarray) -> np.ndarray: ...            # (3,) -> (3,)
-    def predict_batch(self, v_body: np.ndarray) -> np.ndarray: ...      # (n,3) -> (n,3)
-    def casadi(self, v_body): ...                                        # symbolic (3,1)
-    def variance_batch(self, v_body: np.ndarray) -> np.ndarray: ...     # (n,3)
+    def predict(self, v_body: np.ndarray, thrust=None) -> np.ndarray: ...        # (3,) -> (3,)
+    def predict_batch(self, v_body: np.ndarray, thrust=None) -> np.ndarray: ...  # (n,3), (n,) -> (n,3)
+    def casadi(self, v_body, thrust=None): ...                                    # symbolic (3,1)
+    def variance_batch(self, v_body: np.ndarray) -> np.ndarray: ...              # (n,3)
 
 
 def rotor_drag_rate(params: VehicleParams) -> float:
@@ -43,7 +48,8 @@ class AnalyticDragResidual:
     a_b = -k_rotor [v_x, v_y, 0] - (c_lin * v + c_quad * v |v|) / m   (body frame, per axis)
 
     It is exact for the torrente set (linear + quadratic body drag) and the near-hover
-    approximation for RotorS rotor drag, whose rotor speed actually varies with thrust. The
+    approximation for RotorS rotor drag, whose rotor speed actually varies with thrust (the
+    thrust argument is accepted and not used: this is the law the nominal filter knows). The
     variance is zero: the law is taken as known.
     """
 
@@ -53,15 +59,15 @@ class AnalyticDragResidual:
         self.linear = np.array([k, k, 0.0]) + np.asarray(params.linear_drag, float) / params.mass
         self.quadratic = np.asarray(params.quadratic_drag, float) / params.mass
 
-    def predict(self, v_body: np.ndarray) -> np.ndarray:
+    def predict(self, v_body: np.ndarray, thrust=None) -> np.ndarray:
         v = np.asarray(v_body, dtype=float).reshape(3)
         return -self.linear * v - self.quadratic * v * np.abs(v)
 
-    def predict_batch(self, v_body: np.ndarray) -> np.ndarray:
+    def predict_batch(self, v_body: np.ndarray, thrust=None) -> np.ndarray:
         v = np.asarray(v_body, dtype=float).reshape(-1, 3)
         return -self.linear * v - self.quadratic * v * np.abs(v)
 
-    def casadi(self, v_body):
+    def casadi(self, v_body, thrust=None):
         lin, quad = ca.DM(self.linear), ca.DM(self.quadratic)
         return -lin * v_body - quad * v_body * ca.fabs(v_body)
 

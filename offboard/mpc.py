@@ -9,7 +9,8 @@ Jacobian, gaps, bounds) come from one compiled CasADi function (``offboard.ocp``
 The three controllers differ only in the per-node corrections d_k (body-frame accelerations):
 - ``nominal``: d = 0;
 - ``gp-ref`` (paper eq. 10): d_0 = mu(measured v_body), d_1..d_{N-1} from a table computed
-  before flight by one batched prediction along the whole reference. Extension the paper
+  before flight by one batched prediction along the whole reference (at the reference's
+  feed-forward thrust, for a residual that takes the thrust: models.gp's rotor-speed scaling). Extension the paper
   proposed but never tested: when the position is further than ``gp_ref_deviation`` from the
   reference, d_1..d_{N-1} come from the previous solution's predicted trajectory instead
   (counted in ``MPC.deviation_steps``);
@@ -274,7 +275,8 @@ class MPC:
         self._lead_frac = self.settings.rate_lead / self.settings.dt
         if self._node0 is not None:          # reads x_0 in the iterate, writes d_0 in p
             self._n0_buf, self._n0_run = self._node0.function.buffer()
-            self._n0_buf.set_arg(0, memoryview(self._W[0, :NX]))
+            # [x_0, u_0] of the iterate, contiguous (the compiled step passes Z the same way)
+            self._n0_buf.set_arg(0, memoryview(self._W[0, :NX + NU]))
             self._n0_buf.set_arg(1, memoryview(self._p_wind))
             self._n0_buf.set_res(0, memoryview(self._p_dr[0]))
 
@@ -591,7 +593,7 @@ def _hpipm_failure(status: int, iterations: int) -> str:
 def _predicted_corrections(residual, W: np.ndarray, N: int, wind: np.ndarray) -> np.ndarray:
     """gp-ref off the reference: d_1..d_{N-1} at the iterate's (shifted prediction's) nodes."""
     Xn = W[1:N, :NX]
-    return residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10] - wind))
+    return residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10] - wind), W[1:N, NX:].sum(axis=1))
 
 
 def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, has_d0: bool) -> None:
@@ -607,19 +609,24 @@ def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, ha
 
 
 def _table_corrections(residual, reference: Reference, wind: np.ndarray) -> np.ndarray:
-    """gp-ref's table: the residual along the reference at the air-relative v_ref - wind."""
-    d = residual.predict_batch(_rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind))
+    """gp-ref's table: the residual along the reference at the air-relative v_ref - wind and the
+    reference's feed-forward collective thrust sum(u_ref) (a scaled model clips it to [floor, T_max])."""
+    d = residual.predict_batch(_rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind),
+                               reference.u_ref.sum(axis=1))
     if not np.all(np.isfinite(d)):
         raise MPCError("the residual model gave non-finite corrections along the reference")
     return d
 
 
 def _node0_function(residual):
-    """x_0 (13), wind (3) -> d_0 (3): the residual at the air-relative body velocity of the
-    current state."""
+    """[x_0, u_0] (13 + 4), wind (3) -> d_0 (3): the residual at the air-relative body velocity of
+    the current state and the thrust sum(u_0) of the iterate's node 0, i.e. the previous
+    solution's plan for now (the reference's after a restart). Not the node-0 decision variable:
+    d_0 stays a parameter, so the measured-state trigger and the QP's node-0 structure stay."""
     import casadi as ca
-    x0, wind = ca.SX.sym("x0", NX), ca.SX.sym("wind", 3)
-    return ca.Function("node0_residual", [x0, wind], [residual_at(residual, x0, wind)], ["x0", "wind"], ["d0"])
+    xu0, wind = ca.SX.sym("xu0", NX + NU), ca.SX.sym("wind", 3)
+    d0 = residual_at(residual, xu0[:NX], wind, xu0[NX:])
+    return ca.Function("node0_residual", [xu0, wind], [d0], ["xu0", "wind"], ["d0"])
 
 
 def _renamed(f, name: str):

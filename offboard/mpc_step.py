@@ -142,7 +142,7 @@ int quadgp_mpc_step(step_data *s, double t, int flags)
     for (k = 0; k < N; k++) memcpy(s->p_ur + k * s->nu, R + k * nc + s->nx, s->nu * sizeof(double));
     if (s->controller != 0) {
         const double **arg = (const double **)s->n0_arg;
-        arg[0] = x0;
+        arg[0] = x0;                          /* [x_0, u_0]: the iterate, contiguous */
         arg[1] = s->p_wind;
         ((double **)s->n0_res)[0] = s->p_dr;
         if (((casadi_fn)s->node0)(arg, (double **)s->n0_res, s->n0_iw, s->n0_w, 0)) return 4;

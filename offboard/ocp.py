@@ -4,8 +4,8 @@ Multiple shooting over N nodes, w = [x_0, u_0, x_1, u_1, ..., u_{N-1}, x_N]. The
 the RK4 step of ``models.dynamics.NominalModel`` with the correction d_k held over the interval:
 x_{k+1} = f_RK4(x_k, u_k, dt) with R(q) d_k added to v_dot. d_k is a parameter per node (nominal
 and gp-ref fill it; nominal with zeros) or, for gp-full, the residual model's symbolic expression
-at the predicted node state for k >= 1 (node 0 stays a parameter: the measured-state trigger of
-Torrente et al.).
+at the predicted node state and the node's own thrust decision variable sum(u_k) for k >= 1
+(node 0 stays a parameter: the measured-state trigger of Torrente et al.).
 
 Two more parameters, the same for every node: the estimated wind w (world, m/s), so gp-full's
 residual is evaluated at the air-relative body velocity R(q)^T (v - w), and the offset-free
@@ -66,20 +66,22 @@ class OCPLayout:
         return np.array([[k * (NX + NU) + NX + i for i in range(NU)] for k in range(self.N)])
 
 
-def residual_at(residual, x, wind=None):
-    """The residual model's correction at a state: d(R(q)^T (v - wind)), body frame (the
-    air-relative body velocity; ``wind`` None: still air)."""
+def residual_at(residual, x, wind=None, u=None):
+    """The residual model's correction at a state: d(R(q)^T (v - wind), T), body frame (the
+    air-relative body velocity; ``wind`` None: still air) with T = sum(u) the node's collective
+    thrust (``u`` its rotor thrusts: the decision variable; None: no thrust given, hover)."""
     v = x[7:10] if wind is None else x[7:10] - wind
-    return residual.casadi(quat.rotate_inv(x[3:7], v))
+    return residual.casadi(quat.rotate_inv(x[3:7], v), None if u is None else ca.sum1(u))
 
 
 def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None, wind=None, e=None):
     """One RK4 step of the nominal model with d = residual(R(q)^T (v - wind)) re-evaluated at every
-    stage: the GP inside the dynamics, as Torrente et al.'s ERK integrator has it. ``d_x``: the
+    stage: the GP inside the dynamics, as Torrente et al.'s ERK integrator has it; the thrust
+    sum(u) is held over the interval as u is. ``d_x``: the
     residual at x already built (the same expression, so it is evaluated once). ``e``: a world
     acceleration added at every stage (the offset-free correction)."""
     def f(xs, d=None):
-        d = residual_at(residual, xs, wind) if d is None else d
+        d = residual_at(residual, xs, wind, u) if d is None else d
         if e is not None:
             d = d + quat.rotate_inv(xs[3:7], e)
         return model.f(xs, u, d)
@@ -108,7 +110,7 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     gaps, d_nodes = [], []
     for k in range(N):
         if residual is not None and k >= 1:
-            d_nodes.append(residual_at(residual, xs[k], wind))
+            d_nodes.append(residual_at(residual, xs[k], wind, us[k]))
             if residual_in_stages:
                 gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1], wind, e)
                             - xs[k + 1])
@@ -173,7 +175,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     param = ca.Function("node_param", [x, u, d, sw, se], [xn, ca.densify(ca.jacobian(xn, z))])
     gp = None
     if residual is not None:
-        dx = residual_at(residual, x, sw)
+        dx = residual_at(residual, x, sw, u)
         xn = (rk4_with_residual(model, residual, x, u, dt, dx, sw, se) if residual_in_stages
               else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
         gp = ca.Function("node_gp", [x, u, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])

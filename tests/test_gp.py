@@ -15,7 +15,8 @@ torch.set_num_threads(1)
 # three different shapes, so a mixed-up axis cannot pass
 TRUE = (lambda v: -0.4 * v, lambda v: 0.6 * np.sin(0.8 * v), lambda v: 0.05 * v**2 - 0.3)
 NOISE = 0.15
-FAST = FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100)
+# the paper's form d = g(v) (the rotor-speed scaled form has its own tests below)
+FAST = FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100, output_scaling="none")
 
 
 def truth(v):
@@ -137,7 +138,8 @@ def test_extrapolates_linear_drag_where_the_constant_mean_does_not():
     q = np.array([[9.0, -9.0, 9.0], [-9.0, 9.0, -9.0]])
     err = {}
     for mean in ("drag", "constant"):
-        m = train_gp_residual(v, a, FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100, mean=mean))
+        m = train_gp_residual(v, a, FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100, mean=mean,
+                                                     output_scaling="none"))
         err[mean] = np.abs(m.predict_batch(q) + 0.35 * q).max()
     assert err["drag"] < TOL, err
     assert err["constant"] > TOL, err
@@ -164,7 +166,8 @@ def test_drag_terms_of_the_mean_never_push_along_the_velocity():
     mean = np.array([[prior_mean(m.mean_coef[i], f[i]) for i in range(3)] for f in far])
     assert np.all(mean[1, [0, 2]] < mean[0, [0, 2]])    # x, z: ever more opposing with speed
     free = train_gp_residual(v, a + NOISE * rng.standard_normal(v.shape),
-                             FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100, signed_drag=False))
+                             FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100, signed_drag=False,
+                                         output_scaling="none"))
     assert free.mean_coef[0, 2] > 0.005 and free.mean_coef[1, 1] > 0.1   # the ablation: unconstrained
 
 
@@ -247,10 +250,14 @@ def test_rejects_edited_wrong_version_and_wrong_shape(model, tmp_path):
     alpha[0, 3] += 1e-3  # a plausible, silent edit: only the content hash can see it
     with pytest.raises(GPModelError, match="content hash"):
         load_model(_rewrite(path, tmp_path / "edit.npz", alpha=alpha))
-    with pytest.raises(GPModelError, match="version 7.*reads version 2.*quadgp gp-default"):
+    with pytest.raises(GPModelError, match="version 7.*reads version 3.*quadgp gp-default"):
         load_model(_rewrite(path, tmp_path / "v7.npz", version=np.array(7)))
     with pytest.raises(GPModelError, match="version 1 .*constant prior mean.*`quadgp gp-default`.*`quadgp train"):
         load_model(_rewrite(path, tmp_path / "v1.npz", version=np.array(1)))
+    with pytest.raises(GPModelError, match="version 2 .*no rotor-speed output scaling.*`quadgp gp-default`"):
+        load_model(_rewrite(path, tmp_path / "v2.npz", version=np.array(2)))
+    with pytest.raises(GPModelError, match="output_scaling 'linear' missing or unknown"):
+        load_model(_rewrite(path, tmp_path / "sc.npz", output_scaling=np.array("linear")))
     with pytest.raises(GPModelError, match="version -1"):
         load_model(_rewrite(path, tmp_path / "vs.npz", version=np.array("one")))
     with pytest.raises(GPModelError, match="'Z' has shape"):
@@ -302,13 +309,18 @@ def test_shipped_model_loads_and_matches_its_checks():
     path = default_model_path()
     model = load_model(path)  # verifies the content hash and the stored checks
     with np.load(path, allow_pickle=False) as z:
-        cv, cm, cvar = z["check_v"], z["check_mean"], z["check_var"]
-    assert np.abs(model.predict_batch(cv) - cm).max() <= CHECK_TOL
-    assert np.abs(np.array([model.predict(v) for v in cv]) - cm).max() <= CHECK_TOL
-    sym = ca.SX.sym("v", 3)
-    f = ca.Function("f", [sym], [model.casadi(sym)])
-    assert np.abs(np.array([np.array(f(v)).ravel() for v in cv]) - cm).max() <= CHECK_TOL
-    assert np.abs(model.variance_batch(cv) - cvar).max() <= CHECK_TOL
+        cv, ct, cm, cvar = z["check_v"], z["check_thrust"], z["check_mean"], z["check_var"]
+    assert np.abs(model.predict_batch(cv, ct) - cm).max() <= CHECK_TOL
+    assert np.abs(np.array([model.predict(v, t) for v, t in zip(cv, ct)]) - cm).max() <= CHECK_TOL
+    sym, tsym = ca.SX.sym("v", 3), ca.SX.sym("T")
+    f = ca.Function("f", [sym, tsym], [model.casadi(sym, tsym)])
+    assert np.abs(np.array([np.array(f(v, t)).ravel() for v, t in zip(cv, ct)]) - cm).max() <= CHECK_TOL
+    assert np.abs(model.variance_batch(cv, thrust=ct) - cvar).max() <= CHECK_TOL
+    # the shipped form: rotor drag scales with rotor speed, s(T) from the hummingbird's thrusts
+    from models.params import load_params
+    p = load_params("hummingbird")
+    assert model.output_scaling == "rotor_speed"
+    assert model.thrust_scale.tolist() == pytest.approx([p.mass * p.gravity, p.max_collective_thrust])
     assert model.info.params == "hummingbird" and model.info.noise == "paper"
     assert model.info.n_samples >= 9000 and "gp-default" in model.info.notes
     # what it learned is rotor drag: along x and y it opposes the body velocity
@@ -327,3 +339,73 @@ def test_extrapolation_band_is_past_the_training_range_only():
     v = np.array([-9.0, -7.3, -7.0, -6.5, 0.0, 5.0, 5.1, 6.0, 6.1])
     # training range [-6.5, 5.0], 20 %: (5.0, 6.0] and [-7.8, -6.5)
     assert band_mask(v, -6.5, 5.0, 0.2).tolist() == [False, True, True, False, False, False, True, True, False]
+
+
+# --- the rotor-speed scaled residual d = s(T) g(v) (model file version 3) ----------------------
+HOVER, TMAX = 6.0, 24.0      # a vehicle's collective hover and maximum thrust (N)
+
+
+def _scaled_data(n=4000, seed=2):
+    """Rotor drag as RotorS has it: proportional to rotor speed, s(T) = sqrt(T / hover), with the
+    thrust varying independently of the velocity (so a GP of v alone cannot explain it)."""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(-6, 6, (n, 3))
+    T = rng.uniform(0.4, 2.0, n) * HOVER
+    return v, T, truth(v) * np.sqrt(T / HOVER)[:, None] + NOISE * rng.standard_normal(v.shape)
+
+
+@pytest.fixture(scope="module")
+def scaled():
+    from dataclasses import replace
+    v, T, a = _scaled_data()
+    return train_gp_residual(v, a, replace(FAST, output_scaling="rotor_speed"), TrainInfo(params="test"),
+                             thrust=T, thrust_scale=(HOVER, TMAX))
+
+
+def test_scaled_model_learns_g_and_predicts_s_times_g(scaled):
+    from dataclasses import replace
+    v, T, a = _scaled_data(2000, seed=3)
+    G = interior_grid()
+    assert scaled.output_scaling == "rotor_speed" and scaled.thrust_scale.tolist() == [HOVER, TMAX]
+    # without a thrust: g(v), the residual at hover rotor speed
+    assert np.sqrt(np.mean((scaled.predict_batch(G) - truth(G)) ** 2, axis=0)).max() < 0.05
+    Tg = np.linspace(0.5, 2.0, len(G)) * HOVER
+    want = truth(G) * np.sqrt(Tg / HOVER)[:, None]
+    assert np.sqrt(np.mean((scaled.predict_batch(G, Tg) - want) ** 2, axis=0)).max() < 0.06
+    # on fresh data the scaled form explains more than the paper's g(v) trained on the same labels
+    v0, T0, a0 = _scaled_data()
+    plain = train_gp_residual(v0, a0, FAST)
+    r2_scaled = explained_variance(scaled.predict_batch(v, T), a)
+    r2_plain = explained_variance(plain.predict_batch(v, T), a)     # "none": the thrust is ignored
+    assert np.all(r2_scaled > r2_plain + 0.02), (r2_scaled, r2_plain)
+    assert np.array_equal(plain.predict_batch(v, T), plain.predict_batch(v))
+    with pytest.raises(ValueError, match="needs the samples' thrust"):
+        train_gp_residual(v0, a0, replace(FAST, output_scaling="rotor_speed"))
+
+
+def test_scaled_model_clips_the_thrust_and_all_evaluators_agree(scaled):
+    from models.gp import THRUST_FLOOR_RATIO, rotor_speed_factor
+    V = interior_grid(25)
+    T = np.linspace(-0.5, 1.3, 25) * TMAX                  # negative, inside, beyond the maximum
+    s = rotor_speed_factor(T, HOVER, TMAX)
+    assert s.min() == pytest.approx(np.sqrt(THRUST_FLOOR_RATIO)) and s.max() == pytest.approx(2.0)
+    batch = scaled.predict_batch(V, T)
+    assert np.allclose(batch, scaled.predict_batch(V) * s[:, None], rtol=0, atol=1e-12)
+    one = np.array([scaled.predict(v, t) for v, t in zip(V, T)])
+    vs, ts = ca.SX.sym("v", 3), ca.SX.sym("T")
+    f = ca.Function("f", [vs, ts], [scaled.casadi(vs, ts)])
+    sym = np.array([np.array(f(v, t)).ravel() for v, t in zip(V, T)])
+    assert np.abs(one - batch).max() < 1e-12 and np.abs(sym - batch).max() < 1e-12
+    # the Jacobian in T stays finite at and below zero thrust (gp-full's QP needs it)
+    J = ca.Function("J", [vs, ts], [ca.jacobian(scaled.casadi(vs, ts), ts)])
+    for t in (-1.0, 0.0, 1e-9, HOVER):
+        assert np.all(np.isfinite(np.array(J(V[3], t))))
+    var = scaled.variance_batch(V, thrust=T)
+    assert np.allclose(var, scaled.variance_batch(V) * s[:, None] ** 2, rtol=0, atol=1e-15)
+
+
+def test_scaled_model_roundtrip(scaled, tmp_path):
+    back = load_model(save_model(scaled, tmp_path / "s.npz"))
+    V, T = interior_grid(30), np.linspace(-1.0, 30.0, 30)
+    assert back.output_scaling == "rotor_speed" and back.thrust_scale.tolist() == [HOVER, TMAX]
+    assert np.array_equal(back.predict_batch(V, T), scaled.predict_batch(V, T))

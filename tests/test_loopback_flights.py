@@ -62,7 +62,7 @@ def drag_gp(tmp_path_factory):
     rng = np.random.default_rng(0)
     v = rng.uniform(-8.0, 8.0, (2000, 3))
     y = AnalyticDragResidual(load_params("hummingbird")).predict_batch(v) + 0.05 * rng.standard_normal(v.shape)
-    model = train_gp_residual(v, y, FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100),
+    model = train_gp_residual(v, y, FitSettings(n_dense=150, n_inducing=20, restarts=2, max_iter=100, output_scaling="none"),
                               TrainInfo(params="hummingbird", noise="drag law + 0.05"))
     return str(save_model(model, tmp_path_factory.mktemp("gp") / "drag_gp.npz"))
 

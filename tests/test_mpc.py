@@ -197,6 +197,54 @@ def test_every_step_solves_its_own_qp(nominal):
         previous = nominal.dw.copy()
 
 
+_SCALED = []
+
+
+def scaled_gp():
+    """A small rotor-speed scaled GP (models.gp, output_scaling "rotor_speed") of the drag law
+    times s(T), trained once here: the residual that needs each node's thrust."""
+    if not _SCALED:
+        import torch
+        from models.gp import FitSettings, rotor_speed_factor, train_gp_residual
+        torch.set_num_threads(1)
+        rng = np.random.default_rng(5)
+        v = rng.uniform(-10.0, 10.0, (2000, 3))
+        T = rng.uniform(0.3, 2.0, 2000) * P.mass * P.gravity
+        scale = (P.mass * P.gravity, P.max_collective_thrust)
+        a = AnalyticDragResidual(P).predict_batch(v) * rotor_speed_factor(T, *scale)[:, None]
+        _SCALED.append(train_gp_residual(v, a + 0.05 * rng.standard_normal(v.shape),
+                                         FitSettings(n_dense=100, restarts=1, max_iter=60),
+                                         thrust=T, thrust_scale=scale))
+    return _SCALED[0]
+
+
+def test_scaled_residual_takes_each_nodes_thrust():
+    """docs/mpc.md: gp-ref's table at the reference's feed-forward thrust, d_0 at the iterate's
+    node-0 thrust, gp-full's d_1.. at each node's thrust decision variable."""
+    from offboard.mpc import _rotate_inv_batch
+    from offboard.reference.trajectory import lemniscate
+    res = scaled_gp()
+    ref = lemniscate(P, 8.0, laps_at_peak=0.5)
+    body = lambda X: _rotate_inv_batch(X[:, 3:7], X[:, 7:10])     # noqa: E731
+    gr = MPC(MODEL, controller="gp-ref", residual=res)
+    gr.prepare(ref)
+    T_ref = ref.u_ref.sum(axis=1)
+    assert np.abs(gr.d_table - res.predict_batch(body(ref.x_ref), T_ref)).max() < 1e-12
+    assert np.abs(gr.d_table - res.predict_batch(body(ref.x_ref))).max() > 0.05   # the thrust matters
+    fu = MPC(MODEL, controller="gp-full", residual=res)
+    fu.prepare(ref)
+    for m in (gr, fu):
+        for k in range(3):
+            t = 2.0 + 0.02 * k
+            x = ref.states_at(np.array([t]))[0] + np.r_[0.05, 0.0, 0.0, np.zeros(7), 0.1, 0.0, 0.0]
+            cmd = m.step(x, t)
+            assert cmd.ok
+            W = (m.w - m.dw)[:(13 + 4) * m.N].reshape(m.N, 17)     # the iterate the QP was built at
+            assert cmd.d[0] == pytest.approx(res.predict(body(W[:1, :13])[0], W[0, 13:].sum()), abs=1e-12)
+            if m is fu:
+                assert np.abs(cmd.d[1:] - res.predict_batch(body(W[1:, :13]), W[1:, 13:].sum(axis=1))).max() < 1e-9
+
+
 def test_gp_full_reports_the_residual_its_dynamics_used():
     """gp-full's corrections come out of the compiled QP data (no batched GP call after the
     solve): d_0 at the estimate, d_1.. the residual at the nodes of the iterate the QP was built at."""
@@ -333,10 +381,12 @@ def test_compiled_step_gives_the_python_steps_commands():
     """The compiled step (offboard.mpc_step) and the Python step replay the same inputs to the same
     commands (1e-9; measured ~1e-13: only the shift's two products are summed in another order)."""
     ref, inputs = _replay_inputs()
-    res = AnalyticDragResidual(P)
-    for controller in ("nominal", "gp-full", "gp-ref"):
-        pair = [MPC(MODEL, MPCSettings.load(step=s, offset_free=True), controller,
-                    None if controller == "nominal" else res) for s in ("python", "compiled")]
+    analytic = AnalyticDragResidual(P)
+    cases = [("nominal", None), ("gp-full", analytic), ("gp-ref", analytic),
+             ("gp-full", scaled_gp()), ("gp-ref", scaled_gp())]     # the GP's s(T) at each node's thrust
+    for controller, res in cases:
+        pair = [MPC(MODEL, MPCSettings.load(step=s, offset_free=True), controller, res)
+                for s in ("python", "compiled")]
         assert [m.step_route for m in pair] == ["python", "compiled"]
         for m in pair:
             m.prepare(ref)

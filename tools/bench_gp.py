@@ -24,7 +24,7 @@ def load(model: str | None):
         rng = np.random.default_rng(0)
         v = rng.uniform(-10, 10, (4000, 3))
         a = -0.3 * v + 0.02 * v * np.abs(v) + 0.2 * rng.standard_normal(v.shape)
-        return train_gp_residual(v, a, FitSettings(restarts=2)), "synthetic"
+        return train_gp_residual(v, a, FitSettings(restarts=2, output_scaling="none")), "synthetic"
     path = default_model_path() if model is None else model
     return load_model(path), str(path)
 

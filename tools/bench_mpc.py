@@ -82,7 +82,7 @@ def make_residual(name: str, params, seed: int = 0):
         law = AnalyticDragResidual(params)
         v = rng.uniform(-12.0, 12.0, (2000, 3))
         a = law.predict_batch(v) + 0.05 * rng.standard_normal(v.shape)
-        return (gp.train_gp_residual(v, a, gp.FitSettings(restarts=1)),
+        return (gp.train_gp_residual(v, a, gp.FitSettings(restarts=1, output_scaling="none")),
                 "sparse GP (20 inducing points per axis) fitted here to the drag law, seed %d" % seed)
     return gp.load_model(name), f"GP model file {name}"
 

@@ -113,7 +113,7 @@ def evaluate(model_paths: dict, train_path, test_path, beyond: float) -> dict:
                 continue
             y = src.label[sel, i]
             for name, m in models.items():
-                pred = m.predict_batch(src.v_body[sel])[:, i]
+                pred = m.predict_batch(src.v_body[sel], test.u[sel].sum(axis=1))[:, i]
                 key = f"{which}" if name == "drag" else f"{which}_{name}_mean"
                 row[f"r2_{key}"] = round(float(explained_variance(pred[:, None], y[:, None])[0]), 4)
                 row[f"rmse_{key}"] = round(float(np.sqrt(np.mean((pred - y) ** 2))), 4)

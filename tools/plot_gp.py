@@ -42,8 +42,10 @@ def run(args: argparse.Namespace) -> int:
     fig, axs = plt.subplots(1, 3, figsize=(15, 4.2))
     for i, ax in enumerate(axs):
         if ds is not None:
-            v, a = src.v_body[idx, i], src.label[idx, i]
-            what = f"data ({args.labels}, n={len(ds)})"
+            # a scaled model's g(v) is the residual at hover rotor speed: its labels / s(T)
+            v = src.v_body[idx, i]
+            a = src.label[idx, i] / np.broadcast_to(model.scale(ds.u[idx].sum(axis=1)), v.shape)
+            what = f"data ({args.labels}, n={len(ds)})" + (" / s(T)" if model.scaled else "")
         else:
             n = int(model.dense_count[i])
             v, a = model.dense_x[i, :n], model.dense_y[i, :n]
@@ -67,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
         pad = 0.2 * (hi - lo + 1e-9)
         ax.set_ylim(min(lo, mean.min()) - pad, max(hi, mean.max()) + pad)
         ax.set_xlabel(f"body velocity $v_{AXES[i]}$ [m/s]")
-        ax.set_ylabel(f"acceleration error $a_{{e,{AXES[i]}}}$ [m/s$^2$]")
+        ax.set_ylabel(f"acceleration error $a_{{e,{AXES[i]}}}$" + (" / s(T)" if model.scaled else "")
+                      + " [m/s$^2$]")
         ax.grid(alpha=0.3)
     axs[0].legend(fontsize=7, loc="best")
     meta = model.info

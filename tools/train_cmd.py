@@ -26,6 +26,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--unsigned-drag", action="store_true",
                    help="fit the drag terms c1, c2 of the mean without their sign constraint (c1, c2 <= 0); "
                         "for ablations: the first version-2 models were fitted so")
+    p.add_argument("--output-scaling", choices=("rotor_speed", "none"), default="rotor_speed",
+                   help="rotor_speed: the GP learns g(v) on label / s(T), s = sqrt(T / m g) with T the "
+                        "sample's commanded collective thrust, and the residual is s(T) g(v) (rotor drag "
+                        "scales with rotor speed); none: the paper's residual g(v)")
     p.add_argument("--labels", choices=("estimate", "truth"), default="estimate",
                    help="train on labels from the offboard estimate (as on a real drone) or, for "
                         "analysis only, from the SITL's ground truth")
@@ -42,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
     from models.dataset import DatasetError, concatenate, file_sha256, load_dataset
     from models.gp import FitSettings, TrainInfo, describe, save_model, train_gp_residual
+    from models.params import load_params
 
     torch.set_num_threads(1)  # shared machine; the problem is tiny anyway
     try:
@@ -60,12 +65,23 @@ def run(args: argparse.Namespace) -> int:
         dataset_sha256=",".join(file_sha256(p) for p in args.datasets),
         dataset_path=",".join(str(p) for p in args.datasets),
         notes=(args.notes + f" labels={args.labels} holdout={args.holdout} mean={args.mean}"
+               + f" output-scaling={args.output_scaling}"
                + (" unsigned-drag" if args.unsigned_drag else "")).strip(),
     )
     settings = FitSettings(n_dense=args.n_dense, n_inducing=args.n_inducing, restarts=args.restarts, seed=args.seed,
-                           mean=args.mean, signed_drag=not args.unsigned_drag)
+                           mean=args.mean, signed_drag=not args.unsigned_drag, output_scaling=args.output_scaling)
+    scale = None
+    if args.output_scaling == "rotor_speed":   # s(T) needs the vehicle's hover and maximum thrust
+        try:
+            vp = load_params(info.params)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"error: --output-scaling rotor_speed needs the data's parameter set {info.params!r} "
+                  f"({exc}); or train with --output-scaling none", file=sys.stderr)
+            return 2
+        scale = (vp.mass * vp.gravity, vp.max_collective_thrust)
     print(f"training on {len(train)} samples ({args.labels} labels) from {len(args.datasets)} file(s)")
-    model = train_gp_residual(src.v_body, src.label, settings, info, progress=True)
+    model = train_gp_residual(src.v_body, src.label, settings, info, progress=True,
+                              thrust=train.u.sum(axis=1), thrust_scale=scale)
     print(describe(model))
     print(_table(model.info.summary))
     scored = []
@@ -98,9 +114,10 @@ def score(model, ds) -> dict[str, "np.ndarray"]:
     """R^2 of the sparse GP per axis against the estimate labels and (if known) the truth labels."""
     from models.gp import explained_variance
 
-    out = {"estimate": explained_variance(model.predict_batch(ds.est.v_body), ds.est.label)}
+    T = ds.u.sum(axis=1)   # the commanded collective thrust of each sample (a scaled model's s(T))
+    out = {"estimate": explained_variance(model.predict_batch(ds.est.v_body, T), ds.est.label)}
     if ds.truth is not None:
-        out["truth"] = explained_variance(model.predict_batch(ds.truth.v_body), ds.truth.label)
+        out["truth"] = explained_variance(model.predict_batch(ds.truth.v_body, T), ds.truth.label)
     return out
 
 
