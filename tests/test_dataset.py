@@ -128,7 +128,7 @@ def test_train_and_plot_commands_recover_the_drag(tmp_path):
     r2 = model.info.evaluation["held-out flights 3"]["truth"]  # the held-out score is stored
     assert len(r2) == 3 and min(r2) > 0.9
     held = ds.select(ds.flight == 3)
-    pred = model.predict_batch(held.v_body)
+    pred = model.predict_batch(held.v_body, held.u.sum(axis=1))   # the shipped form scales by s(T)
     assert np.abs(pred - held.label).max() < 0.05 * np.abs(held.label).max() + 0.02
     png = tmp_path / "fig4.png"
     assert main(["plot", "gp", str(out), str(path), "-o", str(png)]) == 0
