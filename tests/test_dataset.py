@@ -125,6 +125,14 @@ def test_train_and_plot_commands_recover_the_drag(tmp_path):
     assert rc == 0
     model = load_model(out)
     assert model.info.params == "hummingbird" and len(model.info.dataset_sha256) == 64
+    # the default form scales by rotor speed, s(T) from the data's parameter set; the paper's on request
+    p = load_params("hummingbird")
+    assert model.output_scaling == "rotor_speed"
+    assert model.thrust_scale.tolist() == pytest.approx([p.mass * p.gravity, p.max_collective_thrust])
+    plain = tmp_path / "plain.npz"
+    assert main(["train", str(path), "-o", str(plain), "--n-dense", "100", "--restarts", "1",
+                 "--output-scaling", "none"]) == 0
+    assert load_model(plain).output_scaling == "none"
     r2 = model.info.evaluation["held-out flights 3"]["truth"]  # the held-out score is stored
     assert len(r2) == 3 and min(r2) > 0.9
     held = ds.select(ds.flight == 3)
