@@ -535,6 +535,7 @@ class GPResidual:
             raise GPModelError(f"output_scaling {self.output_scaling!r} unknown: one of {SCALINGS}")
         self.thrust_scale = np.asarray(self.thrust_scale, float).reshape(2)
         self.scaled = self.output_scaling == "rotor_speed"
+        self._hover, self._tmax = float(self.thrust_scale[0]), float(self.thrust_scale[1])
         if self.scaled and not 0.0 < self.thrust_scale[0] < self.thrust_scale[1]:
             raise GPModelError(f"thrust_scale {self.thrust_scale.tolist()} must be 0 < hover < maximum")
         self._dense_chol: dict[int, np.ndarray] = {}  # built when first needed (plots, checks)
@@ -574,7 +575,9 @@ class GPResidual:
         """s(T) for numpy thrusts (scalar or (n,)); 1 for an unscaled model or thrust None."""
         if not self.scaled or thrust is None:
             return 1.0
-        return rotor_speed_factor(np.asarray(thrust, float), float(self.thrust_scale[0]), float(self.thrust_scale[1]))
+        if np.ndim(thrust) == 0:     # node 0's scalar: the same function with math's min/max/sqrt (~1 us)
+            return rotor_speed_factor(float(thrust), self._hover, self._tmax, min, max, math.sqrt)
+        return rotor_speed_factor(np.asarray(thrust, float), self._hover, self._tmax)
 
     def predict(self, v_body: np.ndarray, thrust: float | None = None) -> np.ndarray:
         """Node 0: (3,) body velocity -> (3,) body acceleration error. ~ a few microseconds."""

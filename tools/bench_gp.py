@@ -38,28 +38,31 @@ def measure(model, n: int, repeat: int, seed: int = 0) -> dict:
     hi = np.array([model.Z[i, : model.count[i]].max() for i in range(3)])
     span = hi - lo
     V = lo - 0.2 * span + rng.random((n, 3)) * 1.4 * span  # the data range and some way beyond
-    v0 = V[0].copy()
+    # collective thrusts from below zero to beyond the maximum (a scaled model's s(T) and its clip)
+    top = float(model.thrust_scale[1]) if getattr(model, "scaled", False) else 20.0
+    T = (rng.random(n) * 1.3 - 0.1) * top
+    v0, t0_ = V[0].copy(), float(T[0])
     calls = 20_000
     single = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         for _ in range(calls):
-            model.predict(v0)
+            model.predict(v0, t0_)
         single.append((time.perf_counter() - t0) / calls)
     batch = []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        model.predict_batch(V)
+        model.predict_batch(V, T)
         batch.append(time.perf_counter() - t0)
-    sym = ca.SX.sym("v", 3)
-    f = ca.Function("gp", [sym], [model.casadi(sym)])
+    sym, tsym = ca.SX.sym("v", 3), ca.SX.sym("T")
+    f = ca.Function("gp", [sym, tsym], [model.casadi(sym, tsym)])
     t0 = time.perf_counter()
     for _ in range(2000):
-        f(v0)
+        f(v0, t0_)
     cas_call = (time.perf_counter() - t0) / 2000
-    ref = model.predict_batch(V)
-    one = np.array([model.predict(v) for v in V])
-    cas = np.array(f.map(n)(V.T)).T
+    ref = model.predict_batch(V, T)
+    one = np.array([model.predict(v, t) for v, t in zip(V, T)])
+    cas = np.array(f.map(n)(V.T, T[None, :])).T
     return {
         "single_us": 1e6 * min(single),
         "batch_ms": 1e3 * min(batch),
