@@ -43,36 +43,79 @@ void d_ocp_qp_ipm_get_iter(void *ws, int *iter);
 void d_ocp_qp_sol_get_x(int stage, void *sol, double *vec);
 void d_ocp_qp_sol_get_u(int stage, void *sol, double *vec);
 
-/* w layout [x_0 u_0 x_1 u_1 ... u_{N-1} x_N] (stage stride nx+nu); x_0 is fixed (dw_x0 = 0).
-   a: the sparse constraint Jacobian's nonzeros, a_dest[i] their place in ab (per stage the
-   dense [A_k | B_k], column-major; -1: the -I of x_{k+1}); b = -G (the gaps, negated);
-   g, lb, ub, dw in w layout. Returns HPIPM's status. */
-int quadgp_hpipm_rti(void *qp, void *sol, void *arg, void *ws, int N, int nx, int nu,
-                     const double *a, const int *a_dest, int nnz, double *ab, const double *b,
-                     double *gap, double *g, double *lb, double *ub, double *dw, int *iter)
+/* The stage data of one QP (dynamics [A_k | B_k], gaps, gradient) into an HPIPM qp struct. */
+static void set_stages(void *qp, int N, int nx, int nu, double *ab, double *gap, double *g)
 {
-    int k, i, s = nx + nu, blk = nx * s, status = -1;
-    for (i = 0; i < nnz; i++) if (a_dest[i] >= 0) ab[a_dest[i]] = a[i];
-    for (i = 0; i < N * nx; i++) gap[i] = -b[i];
+    int k, s = nx + nu, blk = nx * s;
     for (k = 0; k < N; k++) {
         if (k > 0) d_ocp_qp_set_A(k, ab + k * blk, qp);
         d_ocp_qp_set_B(k, ab + k * blk + nx * nx, qp);
         d_ocp_qp_set_b(k, gap + k * nx, qp);
         if (k > 0) d_ocp_qp_set_q(k, g + k * s, qp);
         d_ocp_qp_set_r(k, g + k * s + nx, qp);
-        d_ocp_qp_set_lbu(k, lb + k * s + nx, qp);
-        d_ocp_qp_set_ubu(k, ub + k * s + nx, qp);
     }
     d_ocp_qp_set_q(N, g + N * s, qp);
-    d_ocp_qp_ipm_solve(qp, sol, arg, ws);
-    d_ocp_qp_ipm_get_status(ws, &status);
-    d_ocp_qp_ipm_get_iter(ws, iter);
+}
+
+/* The solution's x_1..x_N and u_0..u_{N-1} into dw (w layout, dw_x0 = 0). */
+static void get_solution(void *sol, int N, int nx, int nu, double *dw)
+{
+    int k, i, s = nx + nu;
     for (i = 0; i < nx; i++) dw[i] = 0.0;
     for (k = 0; k < N; k++) {
         if (k > 0) d_ocp_qp_sol_get_x(k, sol, dw + k * s);
         d_ocp_qp_sol_get_u(k, sol, dw + k * s + nx);
     }
     d_ocp_qp_sol_get_x(N, sol, dw + N * s);
+}
+
+/* The fast path: the same QP without its bounds (HPIPM: no inequality, one Riccati
+   factorisation and solve). The QP is convex, so if that minimiser satisfies every rotor bound
+   it is the bounded QP's optimum (KKT with no active constraint, exact). unc: the unbounded
+   QP's qp, sol, arg, ws. Returns 1 if it applies (dw written), 0 if not (bound violated, NaN
+   included, or HPIPM not ok): the caller then runs the interior point. */
+static int unconstrained(void *const *unc, int N, int nx, int nu, double *ab, double *gap, double *g,
+                         const double *lb, const double *ub, double *dw, int *iter)
+{
+    int k, i, s = nx + nu, status = -1;
+    set_stages(unc[0], N, nx, nu, ab, gap, g);
+    d_ocp_qp_ipm_solve(unc[0], unc[1], unc[2], unc[3]);
+    d_ocp_qp_ipm_get_status(unc[3], &status);
+    if (status != 0) return 0;
+    for (k = 0; k < N; k++) {
+        double *u = dw + k * s + nx;
+        d_ocp_qp_sol_get_u(k, unc[1], u);
+        for (i = 0; i < nu; i++) if (!(u[i] >= lb[k * s + nx + i] && u[i] <= ub[k * s + nx + i])) return 0;
+    }
+    get_solution(unc[1], N, nx, nu, dw);
+    d_ocp_qp_ipm_get_iter(unc[3], iter);
+    return 1;
+}
+
+/* w layout [x_0 u_0 x_1 u_1 ... u_{N-1} x_N] (stage stride nx+nu); x_0 is fixed (dw_x0 = 0).
+   a: the sparse constraint Jacobian's nonzeros, a_dest[i] their place in ab (per stage the
+   dense [A_k | B_k], column-major; -1: the -I of x_{k+1}); b = -G (the gaps, negated);
+   g, lb, ub, dw in w layout. unc: NULL (no fast path) or the unbounded QP's four structs;
+   *fast = 1 where the unbounded minimiser was feasible (and so the solution). Returns HPIPM's
+   status. */
+int quadgp_hpipm_rti(void *qp, void *sol, void *arg, void *ws, void *const *unc, int N, int nx, int nu,
+                     const double *a, const int *a_dest, int nnz, double *ab, const double *b,
+                     double *gap, double *g, double *lb, double *ub, double *dw, int *iter, int *fast)
+{
+    int k, i, s = nx + nu, status = -1;
+    for (i = 0; i < nnz; i++) if (a_dest[i] >= 0) ab[a_dest[i]] = a[i];
+    for (i = 0; i < N * nx; i++) gap[i] = -b[i];
+    *fast = unc != 0 && unconstrained(unc, N, nx, nu, ab, gap, g, lb, ub, dw, iter);
+    if (*fast) return 0;
+    set_stages(qp, N, nx, nu, ab, gap, g);
+    for (k = 0; k < N; k++) {
+        d_ocp_qp_set_lbu(k, lb + k * s + nx, qp);
+        d_ocp_qp_set_ubu(k, ub + k * s + nx, qp);
+    }
+    d_ocp_qp_ipm_solve(qp, sol, arg, ws);
+    d_ocp_qp_ipm_get_status(ws, &status);
+    d_ocp_qp_ipm_get_iter(ws, iter);
+    get_solution(sol, N, nx, nu, dw);
     return status;
 }
 """
@@ -108,79 +151,88 @@ _SIZES = ("d_ocp_qp_dim_strsize", "d_ocp_qp_dim_memsize", "d_ocp_qp_strsize", "d
 @dataclass
 class SolveResult:
     status: int          # HPIPM's: 0 ok, 1 max iterations, 2 min step, 3 NaN
-    iterations: int
+    iterations: int      # the interior point's (0 where the fast path applied)
+    fast: bool           # the unbounded minimiser satisfied every bound: it is the solution
 
 
 class DirectHPIPM:
     """The RTI QP of ``offboard.ocp`` (N stages, x_0 fixed, rotor-thrust bounds), solved by HPIPM.
+
+    ``fast_path``: first the same QP without its bounds (HPIPM's unconstrained route: one
+    Riccati recursion); where its minimiser satisfies every bound it is the exact optimum of
+    the bounded convex QP, and the interior point runs only where a bound is violated.
 
     Buffers (numpy, padded to (N+1)*(nx+nu) in w layout so every stage has its slice): ``g``,
     ``lb``, ``ub`` (the QP data function writes them), ``a`` is the caller's, ``dw`` the step.
     """
 
     def __init__(self, N: int, h_diag: np.ndarray, a_rows: np.ndarray, a_cols: np.ndarray,
-                 options: dict, flags: tuple[str, ...] = ("-O2",)):
+                 options: dict, flags: tuple[str, ...] = ("-O2",), fast_path: bool = True):
         self.N = N
         L = C.CDLL(str(hpipm_library()), mode=C.RTLD_GLOBAL)
         shim = C.CDLL(str(_shim_library(flags)))
         for name in _SIZES:
             getattr(L, name).restype = C.c_size_t
         self._mem: list = []
-        self._create(L, N, options)
-        self._set_constants(L, N, np.asarray(h_diag, float))
+        h = np.asarray(h_diag, float)
+        self._check_options(options)
+        self.qp, self.sol, self.arg, self.ws = self._create(L, N, options, bounded=True, h=h)
+        self.fast_path = bool(fast_path)
+        self._unc = ((C.c_void_p * 4)(*(C.addressof(b) for b in self._create(L, N, options, False, h)))
+                     if self.fast_path else None)
+        self.unconstrained_address = C.addressof(self._unc) if self._unc is not None else None
         S = NX + NU
         self.ab = np.zeros(N * NX * S)
         self.gap = np.zeros(N * NX)
         self.g, self.lb, self.ub, self.dw = (np.zeros((N + 1) * S) for _ in range(4))
         self.a_dest = _jacobian_map(N, np.asarray(a_rows), np.asarray(a_cols))
-        self._iter = C.c_int(0)
+        self._iter, self._fast = C.c_int(0), C.c_int(0)
         self._fn = shim.quadgp_hpipm_rti
         self._fn.restype = C.c_int
         self.solve_address = C.cast(self._fn, C.c_void_p).value   # for a C caller (offboard.mpc_step)
-        self._a_ptr: C.c_void_p | None = None
 
     def _buf(self, size: int):
         b = C.create_string_buffer(int(size) + 64)
         self._mem.append(b)
         return b
 
-    def _create(self, L, N: int, options: dict) -> None:
-        self.dim = self._buf(L.d_ocp_qp_dim_strsize())
-        L.d_ocp_qp_dim_create(N, self.dim, self._buf(L.d_ocp_qp_dim_memsize(N)))
-        for k in range(N + 1):
-            L.d_ocp_qp_dim_set_nx(k, 0 if k == 0 else NX, self.dim)     # x_0 eliminated: it is fixed
-            L.d_ocp_qp_dim_set_nu(k, NU if k < N else 0, self.dim)
-            L.d_ocp_qp_dim_set_nbu(k, NU if k < N else 0, self.dim)     # rotor-thrust bounds only
-        self.qp = self._buf(L.d_ocp_qp_strsize())
-        L.d_ocp_qp_create(self.dim, self.qp, self._buf(L.d_ocp_qp_memsize(self.dim)))
-        self.sol = self._buf(L.d_ocp_qp_sol_strsize())
-        L.d_ocp_qp_sol_create(self.dim, self.sol, self._buf(L.d_ocp_qp_sol_memsize(self.dim)))
-        self.arg = self._buf(L.d_ocp_qp_ipm_arg_strsize())
-        L.d_ocp_qp_ipm_arg_create(self.dim, self.arg, self._buf(L.d_ocp_qp_ipm_arg_memsize(self.dim)))
+    @staticmethod
+    def _check_options(options: dict) -> None:
         mode = options.get("mode", "speed_abs")
         if mode not in MODES:
             raise DirectHPIPMError(f"hpipm mode {mode!r}: use one of {', '.join(MODES)}")
-        L.d_ocp_qp_ipm_arg_set_default(MODES[mode], self.arg)
-        setters = {"mu0": (C.c_double, L.d_ocp_qp_ipm_arg_set_mu0),
-                   "iter_max": (C.c_int, L.d_ocp_qp_ipm_arg_set_iter_max),
-                   "tol_stat": (C.c_double, L.d_ocp_qp_ipm_arg_set_tol_stat),
-                   "tol_eq": (C.c_double, L.d_ocp_qp_ipm_arg_set_tol_eq),
-                   "tol_ineq": (C.c_double, L.d_ocp_qp_ipm_arg_set_tol_ineq),
-                   "tol_comp": (C.c_double, L.d_ocp_qp_ipm_arg_set_tol_comp)}
-        unknown = set(options) - set(setters) - {"mode"}
+        unknown = set(options) - set(_SETTERS) - {"mode"}
         if unknown:
             raise DirectHPIPMError(f"hpipm options {sorted(unknown)} are not known to the direct route; "
-                                   f"known: mode, {', '.join(setters)}")
+                                   f"known: mode, {', '.join(_SETTERS)}")
+
+    def _create(self, L, N: int, options: dict, bounded: bool, h: np.ndarray) -> tuple:
+        """HPIPM's qp, sol, arg and ws of the QP, with (``bounded``) or without the rotor bounds."""
+        dim = self._buf(L.d_ocp_qp_dim_strsize())
+        L.d_ocp_qp_dim_create(N, dim, self._buf(L.d_ocp_qp_dim_memsize(N)))
+        for k in range(N + 1):
+            L.d_ocp_qp_dim_set_nx(k, 0 if k == 0 else NX, dim)     # x_0 eliminated: it is fixed
+            L.d_ocp_qp_dim_set_nu(k, NU if k < N else 0, dim)
+            L.d_ocp_qp_dim_set_nbu(k, NU if k < N and bounded else 0, dim)   # rotor-thrust bounds only
+        qp = self._buf(L.d_ocp_qp_strsize())
+        L.d_ocp_qp_create(dim, qp, self._buf(L.d_ocp_qp_memsize(dim)))
+        sol = self._buf(L.d_ocp_qp_sol_strsize())
+        L.d_ocp_qp_sol_create(dim, sol, self._buf(L.d_ocp_qp_sol_memsize(dim)))
+        arg = self._buf(L.d_ocp_qp_ipm_arg_strsize())
+        L.d_ocp_qp_ipm_arg_create(dim, arg, self._buf(L.d_ocp_qp_ipm_arg_memsize(dim)))
+        L.d_ocp_qp_ipm_arg_set_default(MODES[options.get("mode", "speed_abs")], arg)
         for key, value in options.items():
-            if key in setters:
-                ctype, fn = setters[key]
+            if key in _SETTERS:
+                ctype, name = _SETTERS[key]
                 v = ctype(value)
                 self._mem.append(v)
-                fn(C.byref(v), self.arg)
-        self.ws = self._buf(L.d_ocp_qp_ipm_ws_strsize())
-        L.d_ocp_qp_ipm_ws_create(self.dim, self.arg, self.ws, self._buf(L.d_ocp_qp_ipm_ws_memsize(self.dim, self.arg)))
+                getattr(L, name)(C.byref(v), arg)
+        ws = self._buf(L.d_ocp_qp_ipm_ws_strsize())
+        L.d_ocp_qp_ipm_ws_create(dim, arg, ws, self._buf(L.d_ocp_qp_ipm_ws_memsize(dim, arg)))
+        self._set_constants(L, N, h, qp, bounded)
+        return qp, sol, arg, ws
 
-    def _set_constants(self, L, N: int, h: np.ndarray) -> None:
+    def _set_constants(self, L, N: int, h: np.ndarray, qp, bounded: bool) -> None:
         """The Hessian (constant: the cost is quadratic) and the bound indices, set once."""
         hpad = np.concatenate([h, np.zeros(NU)]).reshape(N + 1, NX + NU)
         idx = np.arange(NU, dtype=np.int32)
@@ -193,11 +245,12 @@ class DirectHPIPM:
                 mats.append((L.d_ocp_qp_set_R, np.diag(hpad[k, NX:])))
                 if k > 0:
                     mats.append((L.d_ocp_qp_set_S, np.zeros((NU, NX))))
-                L.d_ocp_qp_set_idxbu(k, idx.ctypes.data_as(C.c_void_p), self.qp)
+                if bounded:
+                    L.d_ocp_qp_set_idxbu(k, idx.ctypes.data_as(C.c_void_p), qp)
             for fn, m in mats:
                 col = np.asfortranarray(m).ravel(order="F").copy()
                 self._mem.append(col)
-                fn(k, col.ctypes.data_as(C.c_void_p), self.qp)
+                fn(k, col.ctypes.data_as(C.c_void_p), qp)
 
     def bind(self, a: np.ndarray, b: np.ndarray) -> None:
         """The caller's arrays of the Jacobian nonzeros and of -G (written by the QP-data function)."""
@@ -205,17 +258,27 @@ class DirectHPIPM:
         self._keep = (a, b)
         self._args = (C.c_void_p(C.addressof(self.qp)), C.c_void_p(C.addressof(self.sol)),
                       C.c_void_p(C.addressof(self.arg)), C.c_void_p(C.addressof(self.ws)),
+                      C.c_void_p(self.unconstrained_address),
                       C.c_int(self.N), C.c_int(NX), C.c_int(NU), vp(a), vp(self.a_dest),
                       C.c_int(a.size), vp(self.ab), vp(b), vp(self.gap), vp(self.g), vp(self.lb),
-                      vp(self.ub), vp(self.dw), C.byref(self._iter))
+                      vp(self.ub), vp(self.dw), C.byref(self._iter), C.byref(self._fast))
 
-    def handles(self) -> tuple[int, int, int, int]:
-        """Addresses of HPIPM's qp, sol, arg and ws structs (the shim's first four arguments)."""
-        return tuple(C.addressof(b) for b in (self.qp, self.sol, self.arg, self.ws))
+    def handles(self) -> tuple[int, int, int, int, int | None]:
+        """Addresses of HPIPM's qp, sol, arg and ws structs and of the fast path's four (None
+        without it): the shim's first five arguments."""
+        return tuple(C.addressof(b) for b in (self.qp, self.sol, self.arg, self.ws)) + (self.unconstrained_address,)
 
     def solve(self) -> SolveResult:
         status = self._fn(*self._args)
-        return SolveResult(status, self._iter.value)
+        return SolveResult(status, self._iter.value, bool(self._fast.value))
+
+
+_SETTERS = {"mu0": (C.c_double, "d_ocp_qp_ipm_arg_set_mu0"),
+            "iter_max": (C.c_int, "d_ocp_qp_ipm_arg_set_iter_max"),
+            "tol_stat": (C.c_double, "d_ocp_qp_ipm_arg_set_tol_stat"),
+            "tol_eq": (C.c_double, "d_ocp_qp_ipm_arg_set_tol_eq"),
+            "tol_ineq": (C.c_double, "d_ocp_qp_ipm_arg_set_tol_ineq"),
+            "tol_comp": (C.c_double, "d_ocp_qp_ipm_arg_set_tol_comp")}
 
 
 def _jacobian_map(N: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:

@@ -83,6 +83,7 @@ class MPCSettings:
     qp_solver: str = "direct"          # "direct" (offboard.hpipm_direct) | "casadi" (the HPIPM conic)
     step: str = "compiled"             # "compiled" (offboard.mpc_step, one C call) | "python" (numpy)
     hpipm: dict = field(default_factory=lambda: {"mode": "speed_abs", "mu0": 0.01, "iter_max": 50})
+    qp_fast_path: bool = True          # direct route: the unbounded QP first, the IPM only if a bound is hit
 
     @property
     def dt(self) -> float:
@@ -122,6 +123,8 @@ class MPCSettings:
                            f"got {self.rate_lead}")
         if self.qp_solver not in ("direct", "casadi"):
             raise MPCError(f"{where}: qp_solver must be 'direct' or 'casadi', got {self.qp_solver!r}")
+        if not isinstance(self.qp_fast_path, bool):
+            raise MPCError(f"{where}: qp_fast_path must be true or false, got {self.qp_fast_path!r}")
         if not isinstance(self.offset_free, bool):
             raise MPCError(f"{where}: offset_free must be true or false, got {self.offset_free!r}")
         if not (self.wind_table_tolerance > 0 and math.isfinite(self.wind_table_tolerance)):
@@ -174,6 +177,25 @@ def _rotate_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v + 2.0 * w * c + 2.0 * np.cross(r, c)
 
 
+@dataclass
+class QPFastPath:
+    """The QP solves of a flight (direct route): ``solves``, ``fast`` (the unbounded minimiser
+    satisfied every bound, so it was the solution and no interior point ran) and the interior
+    point's iterations over the others; all visible, nothing folded into another count."""
+    solves: int = 0
+    fast: int = 0
+    ipm_iterations: int = 0
+
+    def count(self, fast: bool, iterations: int) -> None:
+        self.solves += 1
+        self.fast += fast
+        self.ipm_iterations += 0 if fast else iterations
+
+    @property
+    def share(self) -> float:
+        return self.fast / self.solves if self.solves else 0.0
+
+
 class MPC:
     def __init__(self, model: NominalModel, settings: MPCSettings | str | Path | None = None,
                  controller: str = "nominal", residual: ResidualModel | None = None):
@@ -203,6 +225,7 @@ class MPC:
         self.qp_route = "hpipm-direct" if self._direct is not None else "casadi-conic"
         self.solver = None if self._direct is not None else hpipm_solver(H, f.sparsity_out("a"), self.N, s.hpipm)
         self.qp_iterations = -1            # HPIPM iterations of the last solve (direct route)
+        self.qp_fast = QPFastPath()        # how often the unbounded minimiser was the solution
         self._bind(H)
         self._cstep = _CompiledStep.build(self) if s.step == "compiled" else None
         self.step_route = "compiled" if self._cstep is not None else "python"
@@ -294,6 +317,7 @@ class MPC:
         if self._direct is not None:
             r = self._direct.solve()
             self.qp_iterations = r.iterations
+            self.qp_fast.count(r.fast, r.iterations)
             if r.status != 0:
                 raise RuntimeError(_hpipm_failure(r.status, r.iterations))
             return
@@ -330,6 +354,7 @@ class MPC:
         if self._cstep is not None:
             self._cstep.restart(self)
         self.deviation_steps = self.steps = self.failures = self.table_rebuilds = 0
+        self.qp_fast = QPFastPath()
 
     def _follow_wind(self, wind: np.ndarray) -> None:
         """gp-ref: rebuild the table when the wind estimate left the table's wind by more than
@@ -513,7 +538,7 @@ class _CompiledStep:
         if self._n0 is not None:
             d.node0, d.n0_arg, d.n0_res, d.n0_iw, d.n0_w = self._entry(self._n0)
         d.rti = D.solve_address
-        d.hqp, d.hsol, d.harg, d.hws = D.handles()
+        d.hqp, d.hsol, d.harg, d.hws, d.hunc = D.handles()
         self._ref = C.byref(d)
         self._run, self._finish = lib.quadgp_mpc_step, lib.quadgp_mpc_finish
         self._offset_free = s.offset_free
@@ -557,6 +582,8 @@ class _CompiledStep:
             code = self._finish(self._ref, flags)
         d = self.data
         m.qp_iterations = d.iterations
+        if code != mpc_step.QP_DATA_FAILED:
+            m.qp_fast.count(bool(d.qp_fast), d.iterations)
         status = _STEP_STATUS.get(code) or f"QP failed: {_hpipm_failure(d.status, d.iterations)[:120]}"
         if code in (mpc_step.QP_FAILED, mpc_step.QP_NON_FINITE, mpc_step.QP_DATA_FAILED):
             m.failures += 1
@@ -578,7 +605,7 @@ def _direct_solver(N: int, H, f, settings: MPCSettings) -> "DirectHPIPM | None":
     try:
         rows, cols = f.sparsity_out("a").get_triplet()
         return DirectHPIPM(N, np.asarray(H.nonzeros(), float), np.array(rows), np.array(cols),
-                           dict(settings.hpipm), tuple(settings.gcc_flags))
+                           dict(settings.hpipm), tuple(settings.gcc_flags), settings.qp_fast_path)
     except DirectHPIPMError as exc:
         log.warning("direct HPIPM route unavailable (%s): using CasADi's HPIPM conic (slower)", exc)
         return None

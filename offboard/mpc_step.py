@@ -33,7 +33,7 @@ CONTROLLER_CODES = {"nominal": 0, "gp-full": 1, "gp-ref": 2}
 # (name, C type): ints, doubles, then pointers (ctypes passes every pointer as c_void_p)
 FIELDS = (
     [(n, "int") for n in ("N", "nx", "nu", "nd", "controller", "stride", "i_max", "has_last",
-                          "offset_free", "nnz", "status", "iterations")]
+                          "offset_free", "nnz", "status", "iterations", "qp_fast")]
     + [(n, "double") for n in ("t0", "inv_dt", "f_max", "dt", "horizon", "t_last", "tol2", "dev2",
                                "lead_frac")]
     + [(n, "double *") for n in ("table", "node_offsets", "rows", "Z", "Zs", "dw", "p_xr", "p_ur",
@@ -41,7 +41,7 @@ FIELDS = (
                                  "d_sym", "out", "ab", "gap", "g", "lb", "ub", "a", "b")]
     + [("a_dest", "int *")]
     + [(n, "void *") for n in ("qp_data", "qp_arg", "qp_res", "qp_iw", "qp_w", "node0", "n0_arg",
-                               "n0_res", "n0_iw", "n0_w", "rti", "hqp", "hsol", "harg", "hws")]
+                               "n0_res", "n0_iw", "n0_w", "rti", "hqp", "hsol", "harg", "hws", "hunc")]
 )
 _CTYPES = {"int": C.c_int, "double": C.c_double}
 
@@ -56,9 +56,9 @@ _SOURCE = r"""
 #include <math.h>
 #include <string.h>
 typedef int (*casadi_fn)(const double **arg, double **res, void *iw, double *w, int mem);
-typedef int (*rti_fn)(void *qp, void *sol, void *arg, void *ws, int N, int nx, int nu,
+typedef int (*rti_fn)(void *qp, void *sol, void *arg, void *ws, void *unc, int N, int nx, int nu,
                       const double *a, const int *a_dest, int nnz, double *ab, const double *b,
-                      double *gap, double *g, double *lb, double *ub, double *dw, int *iter);
+                      double *gap, double *g, double *lb, double *ub, double *dw, int *iter, int *fast);
 """ + _STRUCT + r"""
 /* Every formula below is the numpy one of offboard/mpc.py, operation for operation. */
 static void unit_q(double *q)
@@ -180,11 +180,13 @@ int quadgp_mpc_finish(step_data *s, int flags)
     int N = s->N, nz = s->nx + s->nu, nw = nz * N + s->nx, nd = s->nd, i, code = 0;
     double *Z = s->Z, *w0, *w1, thrust, r0, r1, r2;
     offset(s, flags);
+    s->qp_fast = 0;
     if (((casadi_fn)s->qp_data)((const double **)s->qp_arg, (double **)s->qp_res, s->qp_iw, s->qp_w, 0)) {
         code = 4;
     } else {
-        s->status = ((rti_fn)s->rti)(s->hqp, s->hsol, s->harg, s->hws, N, s->nx, s->nu, s->a, s->a_dest,
-                                     s->nnz, s->ab, s->b, s->gap, s->g, s->lb, s->ub, s->dw, &s->iterations);
+        s->status = ((rti_fn)s->rti)(s->hqp, s->hsol, s->harg, s->hws, s->hunc, N, s->nx, s->nu, s->a,
+                                     s->a_dest, s->nnz, s->ab, s->b, s->gap, s->g, s->lb, s->ub, s->dw,
+                                     &s->iterations, &s->qp_fast);
         if (s->status != 0) code = 1;
         else for (i = 0; i < nw; i++) if (!isfinite(s->dw[i])) { code = 2; break; }
     }

@@ -60,6 +60,9 @@ class ControllerTiming:
     mean_error_m: float
     build_s: float             # construction incl. compilation (0-ish on a cache hit)
     paper_ms: float
+    qp_fast_path_share: float  # QPs solved by the unbounded minimiser (no bound hit: exact, no IPM)
+    ipm_solves: int            # QPs that needed HPIPM's interior point
+    ipm_iterations_mean: float # its iterations per such QP
 
 
 def make_residual(name: str, params, seed: int = 0):
@@ -125,17 +128,19 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
         results = [fly(m, ref, s) for m, s in zip(mpcs, sims)]
     else:                                     # in turn, so that the machine's load varies alike
         results = fly_together(mpcs, ref, sims)
+    qp_counts = [replace(m.qp_fast) for m in mpcs]     # before prepare() below resets them
     gp_ref = mpcs[CONTROLLERS.index("gp-ref")]
     times = []
     for _ in range(5):                        # the precompute on its own, best of 5
         gp_ref.prepare(ref)
         times.append(gp_ref.precompute_time)
     precompute_ms = 1e3 * min(times)
-    for mpc, r, build in zip(mpcs, results, builds):
+    for mpc, r, build, qc in zip(mpcs, results, builds, qp_counts):
         st, c = 1e3 * r.solve_time, mpc.controller
         out.append(ControllerTiming(c, mpc.route, mpc.qp_route, mpc.step_route, int(st.size), float(np.median(st)), float(np.percentile(st, 95)),
                                     float(st.max()), float(st.mean()), r.failures, r.rms_error, r.mean_error,
-                                    build, PAPER_MS[c]))
+                                    build, PAPER_MS[c], qc.share, qc.solves - qc.fast,
+                                    qc.ipm_iterations / max(1, qc.solves - qc.fast)))
     by = {t.controller: t for t in out[:len(CONTROLLERS)]}    # the first route's
     by_route = {}
     for i, route in enumerate(routes):
@@ -151,6 +156,7 @@ def bench_mpc(speed: float, duration: float, residual_name: str, noise: str, see
         "schedule": "sequential" if sequential else "interleaved",
         "settings": {"nodes": settings.nodes, "horizon": settings.horizon, "rate": settings.rate,
                      "hpipm": dict(settings.hpipm), "compile": settings.compile, "qp_solver": settings.qp_solver,
+                     "qp_fast_path": settings.qp_fast_path,
                      "step": list(routes)},
         "controllers": [asdict(t) for t in out],
         "gp_ref_precompute_ms": precompute_ms,
@@ -187,13 +193,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"MPC per-step time on {r['name']} ({r['duration_s']:.1f} s, peak {r['peak_speed']:.2f} m/s), "
           f"closed loop in the harness ({res['schedule']}), noise {res['noise']}; residual: {res['residual']}")
     print(f"{'controller':<9} {'route':<5} {'qp':<13} {'step':<9} {'median':>8} {'p95':>8} {'max':>8} {'paper':>8} {'x nominal':>10} "
-          f"{'fails':>6} {'rms mm':>7} {'mean mm':>8} {'build s':>8}")
+          f"{'fails':>6} {'rms mm':>7} {'mean mm':>8} {'build s':>8} {'qp fast':>8} {'ipm it':>7}")
     noms = {t["step_route"]: t["median_ms"] for t in res["controllers"] if t["controller"] == "nominal"}
     for t in res["controllers"]:
         ratio = t["median_ms"] / noms[t["step_route"]]
         print(f"{t['controller']:<9} {t['route']:<5} {t['qp_route']:<13} {t['step_route']:<9} {t['median_ms']:>7.3f}ms {t['p95_ms']:>6.3f}ms {t['max_ms']:>6.2f}ms "
               f"{t['paper_ms']:>6.3f}ms {ratio:>6.2f} ({t['paper_ms'] / PAPER_MS['nominal']:.2f}) {t['failures']:>5} "
-              f"{t['rms_error_m'] * 1e3:>7.1f} {t['mean_error_m'] * 1e3:>8.1f} {t['build_s']:>8.1f}")
+              f"{t['rms_error_m'] * 1e3:>7.1f} {t['mean_error_m'] * 1e3:>8.1f} {t['build_s']:>8.1f} "
+              f"{t['qp_fast_path_share']:>8.1%} {t['ipm_iterations_mean']:>7.2f}")
     print(f"gp-ref precompute for the whole reference ({r['samples']} samples): {res['gp_ref_precompute_ms']:.2f} ms")
     if any(t["route"] == "vm" for t in res["controllers"]):
         print("note: route 'vm' = the QP data ran in CasADi's virtual machine (no working gcc), slower "
