@@ -30,6 +30,7 @@ STATUS = {0: "ok", 1: "max iterations reached", 2: "minimum step length reached"
 
 _SHIM = r"""
 /* One RTI QP solve through HPIPM's per-stage setters (opaque structs, no headers needed). */
+#include <math.h>
 void d_ocp_qp_set_A(int stage, double *mat, void *qp);
 void d_ocp_qp_set_B(int stage, double *mat, void *qp);
 void d_ocp_qp_set_b(int stage, double *vec, void *qp);
@@ -69,44 +70,125 @@ static void get_solution(void *sol, int N, int nx, int nu, double *dw)
     d_ocp_qp_sol_get_x(N, sol, dw + N * s);
 }
 
-/* The fast path: the same QP without its bounds (HPIPM: no inequality, one Riccati
-   factorisation and solve). The QP is convex, so if that minimiser satisfies every rotor bound
-   it is the bounded QP's optimum (KKT with no active constraint, exact). unc: the unbounded
-   QP's qp, sol, arg, ws. Returns 1 if it applies (dw written), 0 if not (bound violated, NaN
-   included, or HPIPM not ok): the caller then runs the interior point. */
-static int unconstrained(void *const *unc, int N, int nx, int nu, double *ab, double *gap, double *g,
-                         const double *lb, const double *ub, double *dw, int *iter)
+/* The fast path: the same QP without its bounds, solved by a Riccati recursion (the value
+   function V_k(x) = x'P x / 2 + p'x backwards, then the feedback forwards from dx_0 = 0). The QP
+   is convex, so if that minimiser satisfies every rotor bound it is the bounded QP's optimum
+   (KKT with no active constraint: exact, not to an IPM tolerance). h: the Hessian's diagonal in
+   w layout (the cost has no cross terms). Returns 1 if it applies (dw written), 0 if not (a
+   bound violated, NaN included, or R + B'PB not positive definite): the caller then runs the
+   interior point. */
+static int unconstrained(const double *h, int N, int nx, int nu, const double *ab, const double *gap,
+                         const double *g, const double *lb, const double *ub, double *dw)
 {
-    int k, i, s = nx + nu, status = -1;
-    set_stages(unc[0], N, nx, nu, ab, gap, g);
-    d_ocp_qp_ipm_solve(unc[0], unc[1], unc[2], unc[3]);
-    d_ocp_qp_ipm_get_status(unc[3], &status);
-    if (status != 0) return 0;
-    for (k = 0; k < N; k++) {
-        double *u = dw + k * s + nx;
-        d_ocp_qp_sol_get_u(k, unc[1], u);
-        for (i = 0; i < nu; i++) if (!(u[i] >= lb[k * s + nx + i] && u[i] <= ub[k * s + nx + i])) return 0;
+    int k, i, j, l, s = nx + nu, blk = nx * s;
+    double P[nx * nx], p[nx], M[nx * s], T[nx * s], H[s * s], hv[s], pc[nx], Lc[nu * nu];
+    double K[N * nu * nx], kf[N * nu], *x, *u;
+    for (i = 0; i < nx * nx; i++) P[i] = 0.0;
+    for (i = 0; i < nx; i++) { P[i * nx + i] = h[N * s + i]; p[i] = g[N * s + i]; }
+    for (k = N - 1; k >= 0; k--) {
+        const double *AB = ab + k * blk, *c = gap + k * nx;        /* column-major nx x s */
+        double *Kk = K + k * nu * nx, *kk = kf + k * nu;
+        /* Loops in axpy order (independent accumulators, the inner index contiguous) rather than
+           dot products: a dot product's one dependent chain of adds ran ~3x slower here. */
+        for (i = 0; i < nx; i++) pc[i] = p[i];                       /* pc = P c + p (P symmetric) */
+        for (l = 0; l < nx; l++) for (i = 0; i < nx; i++) pc[i] += P[l * nx + i] * c[l];
+        for (j = 0; j < s; j++) {                                    /* M = P [A B] */
+            double *Mj = M + j * nx;
+            for (i = 0; i < nx; i++) Mj[i] = 0.0;
+            for (l = 0; l < nx; l++) {
+                double a = AB[j * nx + l];
+                for (i = 0; i < nx; i++) Mj[i] += P[l * nx + i] * a;
+            }
+        }
+        for (l = 0; l < nx; l++) for (i = 0; i < s; i++) T[l * s + i] = AB[i * nx + l];
+        for (j = 0; j < s; j++) {                                    /* H = [A B]' M + diag, hv = [A B]' pc + [q r] */
+            double *Hj = H + j * s;
+            for (i = 0; i < s; i++) Hj[i] = 0.0;
+            for (l = 0; l < nx; l++) {
+                double a = M[j * nx + l];
+                for (i = 0; i < s; i++) Hj[i] += T[l * s + i] * a;
+            }
+            Hj[j] += h[k * s + j];
+        }
+        for (i = 0; i < s; i++) hv[i] = g[k * s + i];
+        for (l = 0; l < nx; l++) for (i = 0; i < s; i++) hv[i] += T[l * s + i] * pc[l];
+        for (j = 0; j < s; j++) for (i = j + 1; i < s; i++) H[i * s + j] = H[j * s + i] = 0.5 * (H[i * s + j] + H[j * s + i]);
+        for (j = 0; j < nu; j++) {                                   /* Cholesky of H_uu = Lc Lc' */
+            double d = H[(nx + j) * s + nx + j];
+            for (l = 0; l < j; l++) d -= Lc[j * nu + l] * Lc[j * nu + l];
+            if (!(d > 0.0)) return 0;
+            d = sqrt(d);
+            Lc[j * nu + j] = d;
+            for (i = j + 1; i < nu; i++) {
+                double t = H[(nx + i) * s + nx + j];
+                for (l = 0; l < j; l++) t -= Lc[i * nu + l] * Lc[j * nu + l];
+                Lc[i * nu + j] = t / d;
+            }
+        }
+        /* K = -H_uu^-1 H_ux, kf = -H_uu^-1 h_u: two triangular solves per column */
+        for (j = 0; j <= nx; j++) {
+            double y[nu];
+            for (i = 0; i < nu; i++) {
+                double t = j < nx ? H[(nx + i) * s + j] : hv[nx + i];
+                for (l = 0; l < i; l++) t -= Lc[i * nu + l] * y[l];
+                y[i] = t / Lc[i * nu + i];
+            }
+            for (i = nu - 1; i >= 0; i--) {
+                double t = y[i];
+                for (l = i + 1; l < nu; l++) t -= Lc[l * nu + i] * y[l];
+                y[i] = t / Lc[i * nu + i];
+            }
+            for (i = 0; i < nu; i++) { if (j < nx) Kk[i * nx + j] = -y[i]; else kk[i] = -y[i]; }
+        }
+        if (k == 0) break;                                           /* x_0 is fixed: no V_0 needed */
+        for (i = 0; i < nx; i++) {                                   /* P = H_xx + H_ux' K, p = h_x + H_ux' kf */
+            double *Pi = P + i * nx, t = hv[i];
+            for (j = 0; j < nx; j++) Pi[j] = H[i * s + j];
+            for (l = 0; l < nu; l++) {
+                double a = H[(nx + l) * s + i];
+                t += a * kk[l];
+                for (j = 0; j < nx; j++) Pi[j] += a * Kk[l * nx + j];
+            }
+            p[i] = t;
+        }
+        for (i = 0; i < nx; i++)                                     /* symmetric to rounding: make it exact */
+            for (j = i + 1; j < nx; j++) P[i * nx + j] = P[j * nx + i] = 0.5 * (P[i * nx + j] + P[j * nx + i]);
     }
-    get_solution(unc[1], N, nx, nu, dw);
-    d_ocp_qp_ipm_get_iter(unc[3], iter);
+    for (i = 0; i < nx; i++) dw[i] = 0.0;                            /* forwards from dx_0 = 0 */
+    for (k = 0; k < N; k++) {
+        const double *AB = ab + k * blk, *c = gap + k * nx, *Kk = K + k * nu * nx;
+        double *xn = dw + (k + 1) * s;
+        x = dw + k * s; u = x + nx;
+        for (i = 0; i < nu; i++) {
+            double t = kf[k * nu + i];
+            for (l = 0; l < nx; l++) t += Kk[i * nx + l] * x[l];
+            u[i] = t;
+            if (!(t >= lb[k * s + nx + i] && t <= ub[k * s + nx + i])) return 0;
+        }
+        for (i = 0; i < nx; i++) {
+            double t = c[i];
+            for (l = 0; l < s; l++) t += AB[l * nx + i] * x[l];
+            xn[i] = t;
+        }
+    }
     return 1;
 }
 
 /* w layout [x_0 u_0 x_1 u_1 ... u_{N-1} x_N] (stage stride nx+nu); x_0 is fixed (dw_x0 = 0).
    a: the sparse constraint Jacobian's nonzeros, a_dest[i] their place in ab (per stage the
    dense [A_k | B_k], column-major; -1: the -I of x_{k+1}); b = -G (the gaps, negated);
-   g, lb, ub, dw in w layout. unc: NULL (no fast path) or the unbounded QP's four structs;
+   g, lb, ub, dw in w layout. h: NULL (no fast path) or the Hessian's diagonal (w layout);
    *fast = 1 where the unbounded minimiser was feasible (and so the solution). Returns HPIPM's
    status. */
-int quadgp_hpipm_rti(void *qp, void *sol, void *arg, void *ws, void *const *unc, int N, int nx, int nu,
+int quadgp_hpipm_rti(void *qp, void *sol, void *arg, void *ws, const double *h, int N, int nx, int nu,
                      const double *a, const int *a_dest, int nnz, double *ab, const double *b,
                      double *gap, double *g, double *lb, double *ub, double *dw, int *iter, int *fast)
 {
     int k, i, s = nx + nu, status = -1;
     for (i = 0; i < nnz; i++) if (a_dest[i] >= 0) ab[a_dest[i]] = a[i];
     for (i = 0; i < N * nx; i++) gap[i] = -b[i];
-    *fast = unc != 0 && unconstrained(unc, N, nx, nu, ab, gap, g, lb, ub, dw, iter);
-    if (*fast) return 0;
+    *fast = h != 0 && unconstrained(h, N, nx, nu, ab, gap, g, lb, ub, dw);
+    if (*fast) { *iter = 0; return 0; }
     set_stages(qp, N, nx, nu, ab, gap, g);
     for (k = 0; k < N; k++) {
         d_ocp_qp_set_lbu(k, lb + k * s + nx, qp);
@@ -137,7 +219,7 @@ def _shim_library(flags: tuple[str, ...]) -> Path:
     lib = hpipm_library()
     try:
         so, _ = gcc_shared(_SHIM, "hpipm_rti", flags, (f"-L{lib.parent}", f"-l:{lib.name}",
-                           f"-Wl,-rpath,{lib.parent}"), str(lib))
+                           f"-Wl,-rpath,{lib.parent}", "-lm"), str(lib))
     except CompileError as exc:
         raise DirectHPIPMError(f"the direct HPIPM route needs gcc for its small C shim: {exc}") from exc
     return so
@@ -158,9 +240,9 @@ class SolveResult:
 class DirectHPIPM:
     """The RTI QP of ``offboard.ocp`` (N stages, x_0 fixed, rotor-thrust bounds), solved by HPIPM.
 
-    ``fast_path``: first the same QP without its bounds (HPIPM's unconstrained route: one
-    Riccati recursion); where its minimiser satisfies every bound it is the exact optimum of
-    the bounded convex QP, and the interior point runs only where a bound is violated.
+    ``fast_path``: first the same QP without its bounds (a Riccati recursion in the shim);
+    where its minimiser satisfies every bound it is the exact optimum of the bounded convex QP,
+    and HPIPM's interior point runs only where a bound is violated.
 
     Buffers (numpy, padded to (N+1)*(nx+nu) in w layout so every stage has its slice): ``g``,
     ``lb``, ``ub`` (the QP data function writes them), ``a`` is the caller's, ``dw`` the step.
@@ -176,12 +258,11 @@ class DirectHPIPM:
         self._mem: list = []
         h = np.asarray(h_diag, float)
         self._check_options(options)
-        self.qp, self.sol, self.arg, self.ws = self._create(L, N, options, bounded=True, h=h)
+        self.qp, self.sol, self.arg, self.ws = self._create(L, N, options, h)
         self.fast_path = bool(fast_path)
-        self._unc = ((C.c_void_p * 4)(*(C.addressof(b) for b in self._create(L, N, options, False, h)))
-                     if self.fast_path else None)
-        self.unconstrained_address = C.addressof(self._unc) if self._unc is not None else None
         S = NX + NU
+        self.h = np.concatenate([h, np.zeros(NU)])                # w layout, padded like g
+        self.unconstrained_address = self.h.ctypes.data if self.fast_path else None
         self.ab = np.zeros(N * NX * S)
         self.gap = np.zeros(N * NX)
         self.g, self.lb, self.ub, self.dw = (np.zeros((N + 1) * S) for _ in range(4))
@@ -206,14 +287,14 @@ class DirectHPIPM:
             raise DirectHPIPMError(f"hpipm options {sorted(unknown)} are not known to the direct route; "
                                    f"known: mode, {', '.join(_SETTERS)}")
 
-    def _create(self, L, N: int, options: dict, bounded: bool, h: np.ndarray) -> tuple:
-        """HPIPM's qp, sol, arg and ws of the QP, with (``bounded``) or without the rotor bounds."""
+    def _create(self, L, N: int, options: dict, h: np.ndarray) -> tuple:
+        """HPIPM's qp, sol, arg and ws of the QP (dims, options, the constant Hessian)."""
         dim = self._buf(L.d_ocp_qp_dim_strsize())
         L.d_ocp_qp_dim_create(N, dim, self._buf(L.d_ocp_qp_dim_memsize(N)))
         for k in range(N + 1):
             L.d_ocp_qp_dim_set_nx(k, 0 if k == 0 else NX, dim)     # x_0 eliminated: it is fixed
             L.d_ocp_qp_dim_set_nu(k, NU if k < N else 0, dim)
-            L.d_ocp_qp_dim_set_nbu(k, NU if k < N and bounded else 0, dim)   # rotor-thrust bounds only
+            L.d_ocp_qp_dim_set_nbu(k, NU if k < N else 0, dim)   # rotor-thrust bounds only
         qp = self._buf(L.d_ocp_qp_strsize())
         L.d_ocp_qp_create(dim, qp, self._buf(L.d_ocp_qp_memsize(dim)))
         sol = self._buf(L.d_ocp_qp_sol_strsize())
@@ -229,10 +310,10 @@ class DirectHPIPM:
                 getattr(L, name)(C.byref(v), arg)
         ws = self._buf(L.d_ocp_qp_ipm_ws_strsize())
         L.d_ocp_qp_ipm_ws_create(dim, arg, ws, self._buf(L.d_ocp_qp_ipm_ws_memsize(dim, arg)))
-        self._set_constants(L, N, h, qp, bounded)
+        self._set_constants(L, N, h, qp)
         return qp, sol, arg, ws
 
-    def _set_constants(self, L, N: int, h: np.ndarray, qp, bounded: bool) -> None:
+    def _set_constants(self, L, N: int, h: np.ndarray, qp) -> None:
         """The Hessian (constant: the cost is quadratic) and the bound indices, set once."""
         hpad = np.concatenate([h, np.zeros(NU)]).reshape(N + 1, NX + NU)
         idx = np.arange(NU, dtype=np.int32)
@@ -245,8 +326,7 @@ class DirectHPIPM:
                 mats.append((L.d_ocp_qp_set_R, np.diag(hpad[k, NX:])))
                 if k > 0:
                     mats.append((L.d_ocp_qp_set_S, np.zeros((NU, NX))))
-                if bounded:
-                    L.d_ocp_qp_set_idxbu(k, idx.ctypes.data_as(C.c_void_p), qp)
+                L.d_ocp_qp_set_idxbu(k, idx.ctypes.data_as(C.c_void_p), qp)
             for fn, m in mats:
                 col = np.asfortranarray(m).ravel(order="F").copy()
                 self._mem.append(col)
@@ -264,8 +344,8 @@ class DirectHPIPM:
                       vp(self.ub), vp(self.dw), C.byref(self._iter), C.byref(self._fast))
 
     def handles(self) -> tuple[int, int, int, int, int | None]:
-        """Addresses of HPIPM's qp, sol, arg and ws structs and of the fast path's four (None
-        without it): the shim's first five arguments."""
+        """Addresses of HPIPM's qp, sol, arg and ws structs and of the Hessian diagonal for the
+        fast path (None without it): the shim's first five arguments."""
         return tuple(C.addressof(b) for b in (self.qp, self.sol, self.arg, self.ws)) + (self.unconstrained_address,)
 
     def solve(self) -> SolveResult:

@@ -538,7 +538,7 @@ class _CompiledStep:
         if self._n0 is not None:
             d.node0, d.n0_arg, d.n0_res, d.n0_iw, d.n0_w = self._entry(self._n0)
         d.rti = D.solve_address
-        d.hqp, d.hsol, d.harg, d.hws, d.hunc = D.handles()
+        d.hqp, d.hsol, d.harg, d.hws, d.hfast = D.handles()
         self._ref = C.byref(d)
         self._run, self._finish = lib.quadgp_mpc_step, lib.quadgp_mpc_finish
         self._offset_free = s.offset_free

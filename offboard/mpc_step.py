@@ -41,7 +41,7 @@ FIELDS = (
                                  "d_sym", "out", "ab", "gap", "g", "lb", "ub", "a", "b")]
     + [("a_dest", "int *")]
     + [(n, "void *") for n in ("qp_data", "qp_arg", "qp_res", "qp_iw", "qp_w", "node0", "n0_arg",
-                               "n0_res", "n0_iw", "n0_w", "rti", "hqp", "hsol", "harg", "hws", "hunc")]
+                               "n0_res", "n0_iw", "n0_w", "rti", "hqp", "hsol", "harg", "hws", "hfast")]
 )
 _CTYPES = {"int": C.c_int, "double": C.c_double}
 
@@ -56,7 +56,7 @@ _SOURCE = r"""
 #include <math.h>
 #include <string.h>
 typedef int (*casadi_fn)(const double **arg, double **res, void *iw, double *w, int mem);
-typedef int (*rti_fn)(void *qp, void *sol, void *arg, void *ws, void *unc, int N, int nx, int nu,
+typedef int (*rti_fn)(void *qp, void *sol, void *arg, void *ws, const double *h, int N, int nx, int nu,
                       const double *a, const int *a_dest, int nnz, double *ab, const double *b,
                       double *gap, double *g, double *lb, double *ub, double *dw, int *iter, int *fast);
 """ + _STRUCT + r"""
@@ -184,7 +184,7 @@ int quadgp_mpc_finish(step_data *s, int flags)
     if (((casadi_fn)s->qp_data)((const double **)s->qp_arg, (double **)s->qp_res, s->qp_iw, s->qp_w, 0)) {
         code = 4;
     } else {
-        s->status = ((rti_fn)s->rti)(s->hqp, s->hsol, s->harg, s->hws, s->hunc, N, s->nx, s->nu, s->a,
+        s->status = ((rti_fn)s->rti)(s->hqp, s->hsol, s->harg, s->hws, s->hfast, N, s->nx, s->nu, s->a,
                                      s->a_dest, s->nnz, s->ab, s->b, s->gap, s->g, s->lb, s->ub, s->dw,
                                      &s->iterations, &s->qp_fast);
         if (s->status != 0) code = 1;
