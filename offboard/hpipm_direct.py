@@ -12,6 +12,10 @@ The library is the ``libhpipm.so`` that ships inside the casadi wheel. Only HPIP
 per-stage setters and getters are used (``d_ocp_qp_set_A(stage, ptr, qp)`` ...), from C, so a
 solve is one ctypes call; the ``*_set_all`` entry points differ between HPIPM versions and are
 avoided. The shim is compiled with gcc once and cached like the QP data (``offboard.ocp``).
+
+The fast path (``fast_path``, ``[mpc] qp_fast_path``): the shim first solves the QP without its
+bounds by a Riccati recursion; the QP is convex, so where that minimiser keeps every rotor bound
+it is the exact optimum and the interior point is skipped (docs/mpc.md, "The QP's fast path").
 """
 from __future__ import annotations
 

@@ -15,11 +15,16 @@ def test_bench_mpc_json(capsys):
     # the two step routes fly the same flights (the same commands to rounding): an A/B of time only
     for a, b in zip(res["controllers"][:3], res["controllers"][3:]):
         assert abs(a["rms_error_m"] - b["rms_error_m"]) < 1e-9
+        # the same QPs, so the same ones on the QP's fast path (the shim is shared)
+        assert (a["qp_fast_path_share"], a["ipm_solves"]) == (b["qp_fast_path_share"], b["ipm_solves"])
     for c in res["controllers"]:
         assert c["failures"] == 0 and c["route"] in ("gcc", "vm")
         assert c["qp_route"] in ("hpipm-direct", "casadi-conic")   # named, as the QP-data route is
         assert 0 < c["median_ms"] <= c["p95_ms"] <= c["max_ms"]
         assert c["steps"] == round(res["reference"]["duration_s"] * 50)
+        # every QP either took the fast path or went to the IPM, which then iterated
+        assert c["ipm_solves"] == round(c["steps"] * (1.0 - c["qp_fast_path_share"]))
+        assert c["ipm_solves"] == 0 or c["ipm_iterations_mean"] >= 1
     assert res["gp_ref_precompute_ms"] > 0
     assert res["ratios"]["paper gp-ref/nominal"] == 3.452 / 1.489
     # the GP corrections help here too (drag law residual, 5 m/s): a behaviour, not a speed
