@@ -9,10 +9,12 @@ Jacobian, gaps, bounds) come from one compiled CasADi function (``offboard.ocp``
 The three controllers differ only in the per-node corrections d_k (body-frame accelerations):
 - ``nominal``: d = 0;
 - ``gp-ref`` (paper eq. 10): d_0 = mu(measured v_body), d_1..d_{N-1} from a table computed
-  before flight by one batched prediction along the whole reference (at the reference's
-  feed-forward thrust, for a residual that takes the thrust: models.gp's rotor-speed scaling). Extension the paper
+  before flight by one batched prediction along the whole reference. For a residual
+  d = s(T) g(v) (models.gp's rotor-speed scaling) the table holds the GP part g(v_ref) and each
+  node multiplies it by s(sum(u_k)) of its own thrust decision variable inside the OCP (a square
+  root, no GP evaluation: ``offboard.ocp.thrust_factor``). Extension the paper
   proposed but never tested: when the position is further than ``gp_ref_deviation`` from the
-  reference, d_1..d_{N-1} come from the previous solution's predicted trajectory instead
+  reference, the table's part comes from the previous solution's predicted trajectory instead
   (counted in ``MPC.deviation_steps``);
 - ``gp-full`` (Torrente et al.): the residual's symbolic mean inside the dynamics at nodes
   1..N-1, at every RK4 stage (``gp_full_in_stages``; its own compiled QP data), node 0 at the
@@ -49,7 +51,8 @@ from models.residual import ResidualModel
 from .hpipm_direct import STATUS as HPIPM_STATUS
 from . import mpc_step
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
-from .ocp import ND, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver, residual_at
+from .ocp import (ND, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver, residual_at,
+                  thrust_factor)
 from .reference.trajectory import Reference
 
 if sys.version_info >= (3, 11):
@@ -190,10 +193,15 @@ class MPC:
         self.N, self.dt = s.nodes, s.dt
         self.layout = OCPLayout(self.N)
         t0 = time.perf_counter()
+        # gp-ref with a scaled residual: s(T) of each node's thrust applied to the table's g
+        self.table_scaling = thrust_factor(residual) if controller == "gp-ref" else None
         f, H = build_qp_data(model, self.N, self.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
-                             residual if controller == "gp-full" else None, s.gp_full_in_stages)
+                             residual if controller == "gp-full" else None, s.gp_full_in_stages,
+                             self.table_scaling)
         if controller == "gp-full":     # its own name: its own compiled library in the cache
             f = _renamed(f, "qp_data_gpfull")
+        elif self.table_scaling is not None:
+            f = _renamed(f, "qp_data_gpref")
         self.compiled = compile_function(f, s.compile, tuple(s.gcc_flags))
         self.route = self.compiled.route
         # d_0 = residual(R(q_0)^T v_0) of the current state, compiled like the QP data: a call
@@ -241,8 +249,9 @@ class MPC:
         self.b = np.zeros(L.nc)
         self.lbx = D.lb[:L.nw] if D else np.zeros(L.nw)
         self.ubx = D.ub[:L.nw] if D else np.zeros(L.nw)
-        # gp-full's function also returns the residual at the nodes 1..N-1 of the iterate (the
-        # values its dynamics use, shared subexpressions): the reported corrections cost nothing
+        # gp-full's function (and gp-ref's with a scaled residual) also returns the correction at
+        # the nodes 1..N-1 of the iterate (the values its dynamics use, shared subexpressions):
+        # the reported corrections cost nothing
         self._d_sym = np.zeros(ND * (N - 1)) if f.n_out() > 5 else None
         self._qp_buf, self._qp_run = f.buffer()
         for i, arr in enumerate((self.w, self.p)):
@@ -313,7 +322,7 @@ class MPC:
         if self.controller == "gp-ref":
             t0 = time.perf_counter()
             self.table_wind = np.zeros(3) if wind is None else np.asarray(wind, float).reshape(3).copy()
-            self.d_table = _table_corrections(self.residual, reference, self.table_wind)
+            self.d_table = _table_corrections(self.residual, reference, self.table_wind, self._table_thrust())
             self.precompute_time = time.perf_counter() - t0
         ref = reference
         d_tab = self.d_table if self.d_table is not None else np.zeros((ref.t.size, ND))
@@ -333,6 +342,11 @@ class MPC:
             self._cstep.restart(self)
         self.deviation_steps = self.steps = self.failures = self.table_rebuilds = 0
 
+    def _table_thrust(self) -> np.ndarray | None:
+        """The thrust gp-ref's table is computed at: none (the GP part g alone) when the OCP
+        scales each node by s(sum(u_k)); else the reference's feed-forward sum(u_ref)."""
+        return None if self.table_scaling is not None else self.reference.u_ref.sum(axis=1)
+
     def _follow_wind(self, wind: np.ndarray) -> None:
         """gp-ref: rebuild the table when the wind estimate left the table's wind by more than
         wind_table_tolerance (one batched prediction, a few ms; counted in table_rebuilds)."""
@@ -340,7 +354,7 @@ class MPC:
         if dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2] <= self.settings.wind_table_tolerance ** 2:
             return
         self.table_wind[:] = wind           # in place: the compiled step reads this array
-        self.d_table = _table_corrections(self.residual, self.reference, self.table_wind)
+        self.d_table = _table_corrections(self.residual, self.reference, self.table_wind, self._table_thrust())
         self._table[:, NX + NU:] = self.d_table
         self.table_rebuilds += 1
 
@@ -393,7 +407,7 @@ class MPC:
         if not math.isfinite(thrust + float(rates.sum())):   # NaN and inf propagate through sums
             ok, status = False, status if status != "ok" else "non-finite command"
         d = self._p_dr.copy()
-        if self._d_sym is not None:              # gp-full: the residual its dynamics used
+        if self._d_sym is not None:              # gp-full, scaled gp-ref: the corrections its dynamics used
             d[1:] = self._d_sym.reshape(N - 1, ND)
         self.steps += 1
         return Command(t=t, thrust_collective=thrust, body_rates=rates, rotor_thrusts=u0, ok=ok,
@@ -458,7 +472,7 @@ class MPC:
         if e0 * e0 + e1 * e1 + e2 * e2 > self._dev2:
             # off the reference: the table no longer describes where the vehicle will be
             self.deviation_steps += 1
-            d[1:] = _predicted_corrections(self.residual, self._W, N, self._p_wind)
+            d[1:] = _predicted_corrections(self.residual, self._W, N, self._p_wind, self.table_scaling is None)
             return "prediction"
         d[1:] = rows[1:N, NX + NU:]
         return "reference"
@@ -493,7 +507,7 @@ class _CompiledStep:
         self.x_in, self.accel, self.out = np.zeros(NX), np.zeros(3), np.zeros(4 + NU + 3 + ND * m.N)
         blocks = compile_function(build_qp_blocks(m.model, m.N, m.dt, np.asarray(s.Q), np.asarray(s.R),
                                                   np.asarray(s.Q_T), m.residual if m.controller == "gp-full" else None,
-                                                  s.gp_full_in_stages), "gcc", tuple(s.gcc_flags))
+                                                  s.gp_full_in_stages, m.table_scaling), "gcc", tuple(s.gcc_flags))
         if blocks.path is None:
             raise mpc_step.CompileError("the node-wise QP data did not compile")
         outs = [m.g, D.ab, m.b, m.lbx, m.ubx] + ([m._d_sym] if m._d_sym is not None else [])
@@ -554,7 +568,7 @@ class _CompiledStep:
         source = self._source
         if code == mpc_step.NEED_PREDICTION:
             m.deviation_steps += 1
-            m._p_dr[1:] = _predicted_corrections(m.residual, m._W, m.N, m._p_wind)
+            m._p_dr[1:] = _predicted_corrections(m.residual, m._W, m.N, m._p_wind, m.table_scaling is None)
             source = "prediction"
             code = self._finish(self._ref, flags)
         d = self.data
@@ -590,10 +604,12 @@ def _hpipm_failure(status: int, iterations: int) -> str:
     return f"HPIPM status {status}: {HPIPM_STATUS.get(status, 'unknown')} after {iterations} iterations"
 
 
-def _predicted_corrections(residual, W: np.ndarray, N: int, wind: np.ndarray) -> np.ndarray:
-    """gp-ref off the reference: d_1..d_{N-1} at the iterate's (shifted prediction's) nodes."""
+def _predicted_corrections(residual, W: np.ndarray, N: int, wind: np.ndarray, with_thrust: bool) -> np.ndarray:
+    """gp-ref off the reference: the table's part at the iterate's (shifted prediction's) nodes
+    1..N-1, at their thrusts (``with_thrust``) or without (g: the OCP applies s(sum(u_k)))."""
     Xn = W[1:N, :NX]
-    return residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10] - wind), W[1:N, NX:].sum(axis=1))
+    return residual.predict_batch(_rotate_inv_batch(Xn[:, 3:7], Xn[:, 7:10] - wind),
+                                  W[1:N, NX:].sum(axis=1) if with_thrust else None)
 
 
 def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, has_d0: bool) -> None:
@@ -608,11 +624,11 @@ def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, ha
     out[:] = e if np.all(np.isfinite(e)) else 0.0
 
 
-def _table_corrections(residual, reference: Reference, wind: np.ndarray) -> np.ndarray:
-    """gp-ref's table: the residual along the reference at the air-relative v_ref - wind and the
-    reference's feed-forward collective thrust sum(u_ref) (a scaled model clips it to [floor, T_max])."""
+def _table_corrections(residual, reference: Reference, wind: np.ndarray, thrust) -> np.ndarray:
+    """gp-ref's table: the residual along the reference at the air-relative v_ref - wind, at the
+    collective thrusts ``thrust`` (n,), or None: the GP part g(v) whose s(T) the OCP applies."""
     d = residual.predict_batch(_rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind),
-                               reference.u_ref.sum(axis=1))
+                               thrust)
     if not np.all(np.isfinite(d)):
         raise MPCError("the residual model gave non-finite corrections along the reference")
     return d

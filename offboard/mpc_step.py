@@ -200,7 +200,7 @@ int quadgp_mpc_finish(step_data *s, int flags)
     memcpy(s->out + 4, Z + s->nx, s->nu * sizeof(double));
     memcpy(s->out + 4 + s->nu, s->p_e, 3 * sizeof(double));
     memcpy(s->out + 7 + s->nu, s->p_dr, N * nd * sizeof(double));
-    if (s->controller == 1) memcpy(s->out + 7 + s->nu + nd, s->d_sym, (N - 1) * nd * sizeof(double));
+    if (s->d_sym) memcpy(s->out + 7 + s->nu + nd, s->d_sym, (N - 1) * nd * sizeof(double));
     return code;
 }
 """

@@ -5,7 +5,10 @@ the RK4 step of ``models.dynamics.NominalModel`` with the correction d_k held ov
 x_{k+1} = f_RK4(x_k, u_k, dt) with R(q) d_k added to v_dot. d_k is a parameter per node (nominal
 and gp-ref fill it; nominal with zeros) or, for gp-full, the residual model's symbolic expression
 at the predicted node state and the node's own thrust decision variable sum(u_k) for k >= 1
-(node 0 stays a parameter: the measured-state trigger of Torrente et al.).
+(node 0 stays a parameter: the measured-state trigger of Torrente et al.). gp-ref with a residual
+d = s(T) g(v) (the rotor-speed scaled GP, ``thrust_factor``): the parameter at k >= 1 is g_k, the
+GP part from its precomputed table, and d_k = s(sum(u_k)) g_k, the node's own thrust again; s is
+a square root of the node's collective thrust, no GP evaluation.
 
 Two more parameters, the same for every node: the estimated wind w (world, m/s), so gp-full's
 residual is evaluated at the air-relative body velocity R(q)^T (v - w), and the offset-free
@@ -74,6 +77,17 @@ def residual_at(residual, x, wind=None, u=None):
     return residual.casadi(quat.rotate_inv(x[3:7], v), None if u is None else ca.sum1(u))
 
 
+def thrust_factor(residual):
+    """The symbolic rotor-speed factor s(T) of a residual d = s(T) g(v) (models.gp.GPResidual with
+    ``output_scaling = "rotor_speed"``: its ``scaled`` and ``thrust_scale``), for gp-ref's nodes;
+    None for a residual without one (unscaled GP, the analytic law): its table is d itself."""
+    if not getattr(residual, "scaled", False):
+        return None
+    from models.gp import rotor_speed_factor
+    hover, tmax = (float(v) for v in residual.thrust_scale)
+    return lambda T: rotor_speed_factor(T, hover, tmax, ca.fmin, ca.fmax, ca.sqrt)
+
+
 def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None, wind=None, e=None):
     """One RK4 step of the nominal model with d = residual(R(q)^T (v - wind)) re-evaluated at every
     stage: the GP inside the dynamics, as Torrente et al.'s ERK integrator has it; the thrust
@@ -93,7 +107,7 @@ def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None, 
 
 
 def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
-                  residual_in_stages: bool = True) -> tuple[ca.Function, ca.DM]:
+                  residual_in_stages: bool = True, table_scaling=None) -> tuple[ca.Function, ca.DM]:
     """SX function qp_data(w, p) -> (g, A, b, lbx, ubx) and the constant Hessian H.
 
     ``residual`` given: gp-full, for k >= 1 the residual of the predicted state inside the
@@ -101,6 +115,10 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     and held over the interval (eq. 3's d(x_k)). Its function has a sixth output ``d``: the
     residual at the iterate's nodes 1..N-1 (the node value the dynamics use, the same
     expression, so reporting it costs no second evaluation).
+
+    ``table_scaling`` given (gp-ref, ``thrust_factor``): for k >= 1 the node's parameter is g_k
+    and its correction s(sum(u_k)) g_k, held over the interval; the sixth output ``d`` is that
+    product at the iterate's nodes 1..N-1, as gp-full's.
     """
     L = OCPLayout(N)
     w = ca.SX.sym("w", L.nw)
@@ -115,7 +133,9 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
                 gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1], wind, e)
                             - xs[k + 1])
                 continue
-        d = d_nodes[-1] if residual is not None and k >= 1 else ds[k]
+        elif table_scaling is not None and k >= 1:
+            d_nodes.append(table_scaling(ca.sum1(us[k])) * ds[k])
+        d = d_nodes[-1] if d_nodes and k >= 1 else ds[k]
         gaps.append(F(xs[k], us[k], d + quat.rotate_inv(xs[k][3:7], e)) - xs[k + 1])
     G = ca.vertcat(*gaps)
     wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
@@ -125,7 +145,7 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     A = ca.jacobian(G, w)
     lo, hi = _bounds(model, N, us)
     outs, names = [g, A, -G, lo, hi], ["g", "a", "b", "lbx", "ubx"]
-    if residual is not None:
+    if d_nodes:
         outs.append(ca.vertcat(*d_nodes))
         names.append("d")
     f = ca.Function("qp_data", [w, p], outs, ["w", "p"], names)
@@ -158,7 +178,7 @@ def _split(L: "OCPLayout", N: int, w, p):
 
 
 def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
-                    residual_in_stages: bool = True) -> ca.Function:
+                    residual_in_stages: bool = True, table_scaling=None) -> ca.Function:
     """The QP data of ``build_qp_data`` for the compiled step, with the Jacobian as HPIPM takes it:
     ``ab`` = the N dense blocks [A_k | B_k] = d x_{k+1} / d(x_k, u_k), column-major, one after
     the other (the shim scatters nothing). Built as an MX function calling one SX function per
@@ -179,6 +199,11 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
         xn = (rk4_with_residual(model, residual, x, u, dt, dx, sw, se) if residual_in_stages
               else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
         gp = ca.Function("node_gp", [x, u, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])
+    scaled = None
+    if table_scaling is not None:      # gp-ref, nodes 1..N-1: d = s(sum(u)) g, g the table's
+        dx = table_scaling(ca.sum1(u)) * d
+        xn = F(x, u, dx + quat.rotate_inv(x[3:7], se))
+        scaled = ca.Function("node_scaled", [x, u, d, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])
     w = ca.MX.sym("w", L.nw)
     p = ca.MX.sym("p", L.np_)
     xs, us, xr, ur, ds, wind, e = _split(L, N, w, p)
@@ -186,6 +211,9 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     for k in range(N):
         if gp is not None and k >= 1:
             xk_next, J, dk = gp(xs[k], us[k], wind, e)
+            d_nodes.append(dk)
+        elif scaled is not None and k >= 1:
+            xk_next, J, dk = scaled(xs[k], us[k], ds[k], wind, e)
             d_nodes.append(dk)
         else:
             xk_next, J = param(xs[k], us[k], ds[k], wind, e)
@@ -197,11 +225,11 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     lo, hi = _bounds(model, N, us)
     outs = [g, ca.vertcat(*blocks), -ca.vertcat(*gaps), lo, hi]
     names = ["g", "ab", "b", "lbx", "ubx"]
-    if residual is not None:
+    if d_nodes:
         outs.append(ca.vertcat(*d_nodes))
         names.append("d")
-    return ca.Function("qp_blocks_gpfull" if residual is not None else "qp_blocks", [w, p], outs,
-                       ["w", "p"], names)
+    name = "qp_blocks_gpfull" if residual is not None else "qp_blocks_gpref" if scaled is not None else "qp_blocks"
+    return ca.Function(name, [w, p], outs, ["w", "p"], names)
 
 
 def hpipm_solver(H: ca.DM, A_sp: ca.Sparsity, N: int, hpipm_opts: dict) -> ca.Function:

@@ -219,8 +219,9 @@ def scaled_gp():
 
 
 def test_scaled_residual_takes_each_nodes_thrust():
-    """docs/mpc.md: gp-ref's table at the reference's feed-forward thrust, d_0 at the iterate's
-    node-0 thrust, gp-full's d_1.. at each node's thrust decision variable."""
+    """docs/mpc.md: d_0 at the iterate's node-0 thrust; d_1.. at each node's thrust decision
+    variable: gp-full's GP inside the dynamics, gp-ref's table of the GP part g(v_ref) times
+    s(sum(u_k)) inside the dynamics (the QP's input Jacobian has it)."""
     from offboard.mpc import _rotate_inv_batch
     from offboard.reference.trajectory import lemniscate
     res = scaled_gp()
@@ -228,21 +229,39 @@ def test_scaled_residual_takes_each_nodes_thrust():
     body = lambda X: _rotate_inv_batch(X[:, 3:7], X[:, 7:10])     # noqa: E731
     gr = MPC(MODEL, controller="gp-ref", residual=res)
     gr.prepare(ref)
-    T_ref = ref.u_ref.sum(axis=1)
-    assert np.abs(gr.d_table - res.predict_batch(body(ref.x_ref), T_ref)).max() < 1e-12
-    assert np.abs(gr.d_table - res.predict_batch(body(ref.x_ref))).max() > 0.05   # the thrust matters
+    assert np.abs(gr.d_table - res.predict_batch(body(ref.x_ref))).max() < 1e-12    # g, no thrust
     fu = MPC(MODEL, controller="gp-full", residual=res)
     fu.prepare(ref)
+    nominal = MPC(MODEL, MPCSettings.load(step="python"), controller="nominal")
+    nominal.prepare(ref)
     for m in (gr, fu):
         for k in range(3):
             t = 2.0 + 0.02 * k
             x = ref.states_at(np.array([t]))[0] + np.r_[0.05, 0.0, 0.0, np.zeros(7), 0.1, 0.0, 0.0]
             cmd = m.step(x, t)
             assert cmd.ok
-            W = (m.w - m.dw)[:(13 + 4) * m.N].reshape(m.N, 17)     # the iterate the QP was built at
+            w_it = m.w - m.dw
+            W = w_it[:(13 + 4) * m.N].reshape(m.N, 17)     # the iterate the QP was built at
+            T = W[1:, 13:].sum(axis=1)
             assert cmd.d[0] == pytest.approx(res.predict(body(W[:1, :13])[0], W[0, 13:].sum()), abs=1e-12)
             if m is fu:
-                assert np.abs(cmd.d[1:] - res.predict_batch(body(W[1:, :13]), W[1:, 13:].sum(axis=1))).max() < 1e-9
+                assert np.abs(cmd.d[1:] - res.predict_batch(body(W[1:, :13]), T)).max() < 1e-9
+                continue
+            tk = t + m.dt * np.arange(1, m.N)
+            g = np.stack([np.interp(tk, ref.t, gr.d_table[:, i]) for i in range(3)], axis=1)
+            assert np.abs(cmd.d[1:] - res.scale(T)[:, None] * g).max() < 1e-9
+            assert np.abs(res.scale(T) - 1.0).max() > 0.05          # the thrust matters here
+            # the QP: nominal's with d_k = s(T_k) g_k as parameters has the same state Jacobian;
+            # gp-ref's input Jacobian adds d's dependence on u_k
+            p = m.p.copy()
+            o_d = 13 * (m.N + 1) + 4 * m.N
+            p[o_d + 3:o_d + 3 * m.N] = cmd.d[1:].ravel()
+            a_ref = np.array(m.compiled.function(w_it, m.p)[1].full())
+            a_nom = np.array(nominal.compiled.function(w_it, p)[1].full())
+            xcols = np.ravel(nominal.layout.x_idx())
+            ucols = np.ravel(nominal.layout.u_idx()[1:])
+            assert np.abs(a_ref[:, xcols] - a_nom[:, xcols]).max() < 1e-12
+            assert np.abs(a_ref[:, ucols] - a_nom[:, ucols]).max() > 1e-4
 
 
 def test_gp_full_reports_the_residual_its_dynamics_used():
