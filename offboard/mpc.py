@@ -322,7 +322,8 @@ class MPC:
         if self.controller == "gp-ref":
             t0 = time.perf_counter()
             self.table_wind = np.zeros(3) if wind is None else np.asarray(wind, float).reshape(3).copy()
-            self.d_table = _table_corrections(self.residual, reference, self.table_wind, self._table_thrust())
+            self.d_table = _table_corrections(self.residual, reference, self.table_wind,
+                                              self.table_scaling is None)
             self.precompute_time = time.perf_counter() - t0
         ref = reference
         d_tab = self.d_table if self.d_table is not None else np.zeros((ref.t.size, ND))
@@ -342,11 +343,6 @@ class MPC:
             self._cstep.restart(self)
         self.deviation_steps = self.steps = self.failures = self.table_rebuilds = 0
 
-    def _table_thrust(self) -> np.ndarray | None:
-        """The thrust gp-ref's table is computed at: none (the GP part g alone) when the OCP
-        scales each node by s(sum(u_k)); else the reference's feed-forward sum(u_ref)."""
-        return None if self.table_scaling is not None else self.reference.u_ref.sum(axis=1)
-
     def _follow_wind(self, wind: np.ndarray) -> None:
         """gp-ref: rebuild the table when the wind estimate left the table's wind by more than
         wind_table_tolerance (one batched prediction, a few ms; counted in table_rebuilds)."""
@@ -354,7 +350,8 @@ class MPC:
         if dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2] <= self.settings.wind_table_tolerance ** 2:
             return
         self.table_wind[:] = wind           # in place: the compiled step reads this array
-        self.d_table = _table_corrections(self.residual, self.reference, self.table_wind, self._table_thrust())
+        self.d_table = _table_corrections(self.residual, self.reference, self.table_wind,
+                                          self.table_scaling is None)
         self._table[:, NX + NU:] = self.d_table
         self.table_rebuilds += 1
 
@@ -624,11 +621,12 @@ def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, ha
     out[:] = e if np.all(np.isfinite(e)) else 0.0
 
 
-def _table_corrections(residual, reference: Reference, wind: np.ndarray, thrust) -> np.ndarray:
+def _table_corrections(residual, reference: Reference, wind: np.ndarray, with_thrust: bool) -> np.ndarray:
     """gp-ref's table: the residual along the reference at the air-relative v_ref - wind, at the
-    collective thrusts ``thrust`` (n,), or None: the GP part g(v) whose s(T) the OCP applies."""
+    reference's feed-forward thrust sum(u_ref) (``with_thrust``: a residual that does not factor)
+    or without (the GP part g(v) of d = s(T) g(v): the OCP applies each node's s(sum(u_k)))."""
     d = residual.predict_batch(_rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind),
-                               thrust)
+                               reference.u_ref.sum(axis=1) if with_thrust else None)
     if not np.all(np.isfinite(d)):
         raise MPCError("the residual model gave non-finite corrections along the reference")
     return d
