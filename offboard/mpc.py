@@ -305,12 +305,8 @@ class MPC:
         self._shift: dict[float, np.ndarray] = {}
         self._dev2 = self.settings.gp_ref_deviation ** 2
         self._lead_frac = self.settings.rate_lead / self.settings.dt
-        if self._node0 is not None:          # reads x_0 in the iterate, writes d_0 in p
-            self._n0_buf, self._n0_run = self._node0.function.buffer()
-            # [x_0, u_0] of the iterate, contiguous (the compiled step passes Z the same way)
-            self._n0_buf.set_arg(0, memoryview(self._W[0, :NX + NU]))
-            self._n0_buf.set_arg(1, memoryview(self._p_wind))
-            self._n0_buf.set_res(0, memoryview(self._p_dr[0]))
+        if self._node0 is not None:
+            self._n0_buf, self._n0_run = _bind_node0(self._node0.function, self._W, self._p_wind, self._p_dr)
 
     def _bind_conic(self) -> None:
         bind_in = {"h": self.h, "g": self.g, "a": self.a, "lba": self.b, "uba": self.b,
@@ -610,6 +606,16 @@ class _CompiledStep:
 _STEP_STATUS = {mpc_step.OK: "ok", mpc_step.QP_NON_FINITE: "QP returned non-finite values",
                 mpc_step.COMMAND_NON_FINITE: "non-finite command",
                 mpc_step.QP_DATA_FAILED: "QP data evaluation failed"}
+
+
+def _bind_node0(function, W: np.ndarray, p_wind: np.ndarray, p_dr: np.ndarray):
+    """The node-0 residual bound once: it reads [x_0, u_0] of the iterate (contiguous, as the
+    compiled step passes Z) and the wind, and writes d_0 into the parameter vector."""
+    buf, run = function.buffer()
+    buf.set_arg(0, memoryview(W[0, :NX + NU]))
+    buf.set_arg(1, memoryview(p_wind))
+    buf.set_res(0, memoryview(p_dr[0]))
+    return buf, run
 
 
 def _direct_solver(N: int, H, f, settings: MPCSettings) -> "DirectHPIPM | None":
