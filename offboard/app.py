@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from models import px4
+from models.codeid import code_digest
 from models.params import ParamsError, VehicleParams, load_params
 
 from .companion import Companion, HoldRequired
@@ -112,7 +113,7 @@ class OffboardProcess:
         self.log = FlightLog(horizon=self.mpc_settings.nodes, meta={
             "controller": opts.controller, "model": self.model_path, "settings": opts.settings or "default",
             "params": self.params.name, "dt": self.period, "horizon": self.mpc_settings.nodes,
-            "drop_telemetry": opts.drop_telemetry, "seed": opts.seed})
+            "drop_telemetry": opts.drop_telemetry, "seed": opts.seed, "code": code_digest()})
         self.session = Session(self.s, self.log, self.est, opts.quiet)
         self.mpc = None
         self.companion: Companion | None = None

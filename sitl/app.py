@@ -26,6 +26,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from models import px4
+from models.codeid import code_digest
 from models.mission import Home
 from models.params import ParamsError, available_params, load_params
 from models.px4 import LandedState, Severity
@@ -519,7 +520,8 @@ class Sitl:
     def close(self) -> None:
         if self.truth is not None:
             meta = {"vehicle": self.params.name, "fdm": self.args.fdm, "seed": self.args.seed,
-                    "noise": self.args.noise, "sensor_rate": self.sensor_rate, "lockstep": self.cfg.lockstep}
+                    "noise": self.args.noise, "sensor_rate": self.sensor_rate, "lockstep": self.cfg.lockstep,
+                    "code": code_digest()}     # computed at start-up (run): the code that flew
             path = self.truth.save(meta)
             self._log(f"truth log {path} ({len(self.truth)} rows)")
         self._log("stopped: " + stats_line(self.t_us, self.vehicle, self.links))
@@ -528,6 +530,7 @@ class Sitl:
 
 
 def run(args) -> int:
+    code_digest()    # the tree's digest now, before any flight: the truth log's meta "code"
     try:
         sitl = Sitl(args, load_config(args))
     except SitlError as exc:

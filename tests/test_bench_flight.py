@@ -34,6 +34,10 @@ def test_bench_flight_json_shape(tmp_path):
     assert abs(r["realtime_factor"] - r["sim_time_s"] / w["flight_phase"]) < 0.01 * r["realtime_factor"]
     assert abs(r["realtime_factor_command"] - r["sim_time_s"] / w["command"]) < 0.01 * r["realtime_factor_command"]
     assert (tmp_path / "run0" / "truth.npz").is_file()
+    # both logs record the code that flew, this tree's (models.codeid): runs of a tree that changed
+    # between them are reported as such, not as a non-determinism
+    from models.codeid import digest_of
+    assert run["code"] == {"offboard": digest_of(REPO), "sitl": digest_of(REPO)} and r["code"] == [run["code"]]
     # the SITL says which native step it ran: the compiled one wherever gcc is (docs/sitl-physics.md)
     sitl_log = (tmp_path / "run0" / "sitl.log").read_text()
     assert "(native, compiled step)" in sitl_log or (shutil.which("gcc") is None and "(native, python step)" in sitl_log)

@@ -179,6 +179,9 @@ def test_table_through_real_processes_same_numbers_on_ray(capsys):
         assert rc == 0, [f["error"] for f in data["flights"]]
         runs.append(data["flights"][0])
     local, on_ray = runs
+    # the same code flew both (a tree that changed between them is a different flight), in both processes
+    assert local["extra"]["code"] == on_ray["extra"]["code"]
+    assert local["extra"]["code"]["offboard"] == local["extra"]["code"]["sitl"]
     # a SITL that gave up waiting for its partner ran part of the flight in real time: say so first
     assert (local["extra"]["lockstep_fallbacks"], on_ray["extra"]["lockstep_fallbacks"]) == (0, 0)
     assert local["n_steps"] > 500 and local["solver_failures"] == 0

@@ -54,7 +54,7 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
     command = t_end - t0
     flight = sitl["flight_wall_s"]
     return {
-        "rms_error": rms, "lockstep_fallbacks": fallbacks, "sim_time_s": sim_t, "load_average_1min": round(load0, 2),
+        "rms_error": rms, "lockstep_fallbacks": fallbacks, "code": flown.code, "sim_time_s": sim_t, "load_average_1min": round(load0, 2),
         "realtime_factor": round(sim_t / flight, 2), "realtime_factor_command": round(sim_t / command, 2),
         "wall_s": {"command": round(command, 3), "offboard_start_and_imports": round(t_ready - t0, 3),
                    "flight_phase": round(flight, 3),
@@ -104,13 +104,16 @@ def bench_flight(repeats: int = 1, max_speed: float = 8.0, seed: int = 0, contro
             runs.append(fly_once(base / f"run{i}", max_speed, seed, controller))
     # the same seed must give the same flight; a lockstep fallback to real time (a process starved
     # for --lockstep-timeout wall seconds on an overloaded machine) breaks that, and is reported
+    # (and only flights of the same code can be: a tree that changed between runs says so here)
     deterministic = len({r["rms_error"] for r in runs}) == 1
+    codes = sorted({json.dumps(r["code"], sort_keys=True) for r in runs})
     med = {"realtime_factor": _median_of(runs, "realtime_factor"),
            "realtime_factor_command": _median_of(runs, "realtime_factor_command")}
     for group in ("wall_s", "cpu_s", "sitl_s", "offboard_s", "per_tick_ms"):
         med[group] = {k: _median_of(runs, group, k) for k in runs[0][group]}
     return {"target": "flight", "mission": f"lemniscate {max_speed:g} m/s", "seed": seed, "repeats": repeats,
             "deterministic": deterministic, "lockstep_fallbacks": sum(r["lockstep_fallbacks"] for r in runs),
+            "code": [json.loads(c) for c in codes],
             "rms_error": runs[0]["rms_error"], "sim_time_s": runs[0]["sim_time_s"],
             "realtime_factor": med["realtime_factor"], "realtime_factor_command": med["realtime_factor_command"],
             "median": med, "runs": runs}
@@ -123,6 +126,9 @@ def print_table(r: dict) -> None:
     if not r["deterministic"] or r["lockstep_fallbacks"]:
         print(f"WARNING: {r['lockstep_fallbacks']} lockstep fallback(s) to real time (a process starved on a loaded "
               f"machine); rms errors {[x['rms_error'] for x in r['runs']]}: not the deterministic flight")
+    if len(r["code"]) > 1 or any(c["offboard"] != c["sitl"] for c in r["code"]):
+        print(f"WARNING: the processes flew different code (models.codeid digests {r['code']}): the tree changed "
+              "between or during the runs, so they are not the same flight")
     print(f"real-time factor: flight phase {r['realtime_factor']:.2f}x, whole command {r['realtime_factor_command']:.2f}x "
           f"(medians; load averages {[x['load_average_1min'] for x in r['runs']]})")
     for group, title in (("wall_s", "wall (s)"), ("cpu_s", "process CPU (s)"), ("sitl_s", "SITL stages (s)"), ("offboard_s", "offboard stages (s)"),

@@ -80,6 +80,7 @@ class EvaluatedFlight:
     events: list[str]
     truth_events: list[dict]
     truth_summary: dict           # the truth log's summary: crash flag, impact, max tilt
+    code: dict[str, Any]          # the digest of the code each process flew (models.codeid): offboard, sitl
 
     @property
     def crash(self) -> bool:
@@ -118,6 +119,7 @@ class EvaluatedFlight:
             "crash": self.crash, "impact": self.truth_summary.get("impact"),
             "max_tilt_deg": self.truth_summary.get("max_tilt_deg"),
             "lockstep_fallbacks": self.lockstep_fallbacks,
+            "code": dict(self.code),
         }
 
 
@@ -182,4 +184,5 @@ def evaluate_flight(flight_log: Path, truth_log: Path, offboard_out: Path) -> Ev
         control_steps=int(track.sum()), solver_failures=int(np.sum(~f["cmd_ok"][track])),
         offboard=offboard, meta=meta, events=[e["text"] for e in f["events"]], truth_events=list(tr["events"]),
         truth_summary=dict(tr.get("summary") or {}),
+        code={"offboard": meta.get("code"), "sitl": tr["meta"].get("code")},
     )

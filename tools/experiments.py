@@ -276,7 +276,7 @@ def fly_processes(spec: FlightSpec) -> FlightResult:
     return result_from_arrays(spec, ev.t, ev.p, ev.p_ref, ev.v, ev.solve_times, solver_failures=ev.solver_failures,
                               step_time_median_ms=summary["step_time_ms"]["median"],
                               step_time_p95_ms=summary["step_time_ms"]["p95"],
-                              lockstep_fallbacks=summary["lockstep_fallbacks"])
+                              lockstep_fallbacks=summary["lockstep_fallbacks"], code=summary["code"])
 
 
 # The backends by name: how one flight is flown (FlightSpec.backend).
