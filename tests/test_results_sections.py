@@ -157,7 +157,8 @@ def test_a_processes_flight_that_ended_early_is_a_failed_flight(monkeypatch):
 
     def fake(setup, code=5):
         return Ev(), {"offboard_exit_code": code, "crash": False, "step_time_ms": {"median": 1.0, "p95": 1.0},
-                      "lockstep_fallbacks": 0, "events": ["flight ended early: did not track: 4 estimator restarts"]}
+                      "lockstep_fallbacks": 0, "code": {"offboard": "0" * 16, "sitl": "0" * 16},
+                      "events": ["flight ended early: did not track: 4 estimator restarts"]}
 
     monkeypatch.setattr(fly_cmd, "fly_evaluated", fake)
     bad = ex.run_flight(ex.FlightSpec("nominal", 3.0, backend="processes"))
