@@ -10,7 +10,7 @@ record this digest (meta ``code``), and whatever compares flights compares it fi
 The digest covers every source and settings file of the packages the processes import from this
 tree (models, offboard, sitl: ``.py``, ``.toml``, ``.c``, ``.h``) by relative path and content; not
 the installed libraries, not the model files (their paths are in the logs). Computed once per
-process, before any vehicle is found (about 3 ms for the 0.8 MB).
+process, before any vehicle is found (about 11 ms CPU for its 75 files, 0.8 MB).
 """
 from __future__ import annotations
 
