@@ -159,3 +159,4 @@ def test_table_and_sweep_take_wind(command):
     assert specs and all(s.wind == (3.0, 0.0, 0.0) and s.gusts == 1.0 for s in specs)
     with pytest.raises(SystemExit):
         p.parse_args(["--wind", "3,0"])
+

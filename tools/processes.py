@@ -143,6 +143,14 @@ def wait_for_text(path: Path, text: str, proc: subprocess.Popen, name: str, time
     raise ProcessError(f"the {name} process was not ready within {timeout:g} s (see {path})")
 
 
+def _as_file(name: str | None, suffixes: tuple[str, ...]) -> str | None:
+    """A file argument as an absolute path; a bundled name (a parameter set, "analytic") as given."""
+    if name is None:
+        return None
+    path = Path(name)
+    return str(path.resolve()) if path.exists() or path.suffix in suffixes else name
+
+
 @dataclass
 class PairSetup:
     """What the two processes of one flight are started with."""
@@ -164,6 +172,14 @@ class PairSetup:
     offboard_args: list[str] = field(default_factory=list)
     offboard_port: int | None = None     # None: a free port
     gcs_port: int | None = None
+
+    def __post_init__(self) -> None:
+        # the processes run in the repository (cwd=REPO): a file named relative to where the
+        # user typed the command is made absolute here, or it would be looked for there
+        self.out = Path(self.out).resolve()
+        self.settings = _as_file(self.settings, (".toml",))
+        self.model = _as_file(self.model, (".npz", ".json"))
+        self.params = _as_file(self.params, (".toml",))
 
 
 @dataclass(frozen=True)
