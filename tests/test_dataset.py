@@ -108,7 +108,7 @@ def test_file_roundtrip_and_errors(tmp_path):
         load_dataset(tmp_path / "v2.npz")
 
 
-def test_train_and_plot_commands_recover_the_drag(tmp_path):
+def test_train_and_plot_commands_recover_the_drag(tmp_path, capsys):
     """End to end: flights of a vehicle with known drag -> file -> `quadgp train` -> `plot gp`."""
     from models.dataset import concatenate
     from models.gp import load_model
@@ -123,6 +123,7 @@ def test_train_and_plot_commands_recover_the_drag(tmp_path):
     out = tmp_path / "m.npz"
     rc = main(["train", str(path), "-o", str(out), "--n-dense", "100", "--restarts", "1", "--holdout", "3"])
     assert rc == 0
+    assert "GP axes" in capsys.readouterr().err           # a progress bar by default
     model = load_model(out)
     assert model.info.params == "hummingbird" and len(model.info.dataset_sha256) == 64
     # the default form scales by rotor speed, s(T) from the data's parameter set; the paper's on request
@@ -131,7 +132,8 @@ def test_train_and_plot_commands_recover_the_drag(tmp_path):
     assert model.thrust_scale.tolist() == pytest.approx([p.mass * p.gravity, p.max_collective_thrust])
     plain = tmp_path / "plain.npz"
     assert main(["train", str(path), "-o", str(plain), "--n-dense", "100", "--restarts", "1",
-                 "--output-scaling", "none"]) == 0
+                 "--output-scaling", "none", "--no-progress"]) == 0
+    assert "GP axes" not in capsys.readouterr().err       # and none when asked (logs, `results --no-progress`)
     assert load_model(plain).output_scaling == "none"
     r2 = model.info.evaluation["held-out flights 3"]["truth"]  # the held-out score is stored
     assert len(r2) == 3 and min(r2) > 0.9
@@ -199,14 +201,15 @@ def test_collect_flies_the_real_processes(tmp_path):
         assert np.corrcoef(ds.est.label[:, i], ds.truth.label[:, i])[0, 1] > 0.8
 
 
-def test_collect_in_process_backend(tmp_path):
+def test_collect_in_process_backend(tmp_path, capsys):
     """--backend harness: the same simulator, filter and MPC in one process, same file format."""
     from tools.cli import main
 
     out = tmp_path / "h.npz"
     rc = main(["collect", "-o", str(out), "--backend", "harness", "--plan", "lemniscate:4", "--laps-at-peak", "0.5",
-               "--samples", "50", "--max-flights", "1", "--noise", "off", "--seed", "2"])
+               "--samples", "50", "--max-flights", "1", "--noise", "off", "--seed", "2", "--no-progress"])
     assert rc == 0
+    assert "samples:" not in capsys.readouterr().err     # --no-progress: no bar
     ds = load_dataset(out)
     assert ds.metadata["backend"] == "harness" and len(ds) > 200
     assert np.abs(ds.truth.v_body[:, :2]).max() > 2.0

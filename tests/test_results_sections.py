@@ -116,7 +116,7 @@ def test_never_training_refuses_the_shipped_model_of_another_vehicle():
 def test_auto_trains_only_when_the_shipped_model_is_another_vehicles(monkeypatch, tmp_path):
     calls = []
 
-    def fake_train(workdir, fdm, params, noise, backend, samples, plan=None, seed=0, reuse=False):
+    def fake_train(workdir, fdm, params, noise, backend, samples, plan=None, seed=0, reuse=False, progress=True):
         calls.append((fdm, params, noise, backend, samples, plan))
         return truth_gp.TruthGP(workdir / "model.npz", workdir / "train.npz", ("quadgp collect ...",))
 

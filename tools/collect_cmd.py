@@ -74,6 +74,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="keep each flight's folder (mission, flight log, truth log, process logs) here "
                         "(default: a temp dir)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall seconds allowed per flight")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (logs and scripts)")
     p.add_argument("--backend", choices=("processes", "harness"), default="processes",
                    help="the real SITL + offboard processes, or the in-process harness (development)")
 
@@ -201,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
         tmp = tempfile.TemporaryDirectory(prefix="quadgp-collect-")
         logdir = Path(tmp.name)
     parts, flown, n = [], [], 0
-    bar = tqdm(total=args.samples, desc="samples", unit="sample")
+    bar = tqdm(total=args.samples, desc="samples", unit="sample", disable=getattr(args, "no_progress", False))
     started = time.time()
     try:
         for i in range(args.max_flights):

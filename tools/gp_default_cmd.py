@@ -27,6 +27,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="hummingbird", help="vehicle parameter set")
     p.add_argument("--seed", type=int, default=0, help="first seed of the training flights")
     p.add_argument("--test-seed", type=int, default=1000, help="first seed of the held-out flights")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars in the steps (logs and scripts)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,9 +46,10 @@ def run(args: argparse.Namespace) -> int:
                     f"--seed {args.seed} --test-seed {args.test_seed}`"],
         ["plot", "gp", args.output, str(train), "-o", str(work / "fig4.png")],
     ]
+    quiet = ["--no-progress"] if args.no_progress else []
     for argv in steps:
         print("$ quadgp " + " ".join(argv), flush=True)
-        rc = main(argv)
+        rc = main(argv + (quiet if argv[0] in ("collect", "train") else []))
         if rc != 0:
             print(f"error: `quadgp {argv[0]}` failed (exit {rc}); the shipped model was not changed"
                   if argv[0] != "plot" else f"error: the figure failed (exit {rc})")

@@ -190,7 +190,7 @@ def prepare_gp(args: argparse.Namespace) -> str:
     if not (args.reuse_gp and model.is_file() and data.is_file()):
         from tools.cli import main  # noqa: PLC0415
         argv = ["gp-default", "-o", str(model), "--workdir", str(work), "--samples", str(args.gp_samples),
-                "--params", args.params]
+                "--params", args.params] + (["--no-progress"] if args.no_progress else [])
         print("$ quadgp " + " ".join(argv), flush=True)
         if main(argv) != 0:
             raise ex.ExperimentError(f"`quadgp {' '.join(argv)}` failed: see its output above")

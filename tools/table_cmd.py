@@ -146,7 +146,7 @@ def settle_model(args: argparse.Namespace) -> str:
         work = args.gp_workdir or Path("runs") / f"table-gp-{args.fdm}-{name}"
         plan = args.gp_plan or (ROTORPY_PLAN if args.fdm == "rotorpy" else None)
         gp = truth_gp.train_on_truth(Path(work), args.fdm, params, "paper", args.backend, args.gp_samples, plan,
-                                     reuse=args.reuse_gp)
+                                     reuse=args.reuse_gp, progress=not getattr(args, "no_progress", False))
     except truth_gp.TruthGPError as exc:
         raise ex.ExperimentError(str(exc)) from exc
     except (OSError, ValueError) as exc:       # an unreadable model or parameter set

@@ -38,6 +38,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval", nargs="*", default=[], metavar="DATASET",
                    help="held-out dataset file(s) to score the model on (explained label variance)")
     p.add_argument("--notes", default="", help="free text stored in the model's metadata")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (logs and scripts)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         scale = (vp.mass * vp.gravity, vp.max_collective_thrust)
     print(f"training on {len(train)} samples ({args.labels} labels) from {len(args.datasets)} file(s)")
-    model = train_gp_residual(src.v_body, src.label, settings, info, progress=True,
+    model = train_gp_residual(src.v_body, src.label, settings, info, progress=not args.no_progress,
                               thrust=train.u.sum(axis=1), thrust_scale=scale)
     print(describe(model))
     print(_table(model.info.summary))

@@ -70,7 +70,8 @@ def collect_argv(out: Path, fdm: str, params: str, noise: str, backend: str, sam
 
 
 def train_on_truth(workdir: Path, fdm: str, params: str, noise: str, backend: str, samples: int,
-                   plan: str | None = None, seed: int = 0, reuse: bool = False) -> TruthGP:
+                   plan: str | None = None, seed: int = 0, reuse: bool = False,
+                   progress: bool = True) -> TruthGP:
     """Collect a data set on the truth ``fdm`` with the parameter set ``params`` and train a GP on
     it, into ``workdir`` (train.npz, model.npz); ``reuse`` keeps files already there. The
     commands' output goes to stderr."""
@@ -87,6 +88,7 @@ def train_on_truth(workdir: Path, fdm: str, params: str, noise: str, backend: st
               "--notes", f"trained in the run on the {fdm} truth ({params}, noise {noise}, backend {backend})"]]
     done = []
     for argv in steps:
+        argv = argv if progress else [*argv, "--no-progress"]
         line = "quadgp " + " ".join(argv)
         print("$ " + line, file=sys.stderr, flush=True)
         with contextlib.redirect_stdout(sys.stderr):    # stdout is the caller's report (--json)
