@@ -12,7 +12,11 @@ The three controllers differ only in the per-node corrections d_k (body-frame ac
   before flight by one batched prediction along the whole reference. For a residual
   d = s(T) g(v) (models.gp's rotor-speed scaling) the table holds the GP part g(v_ref) and each
   node multiplies it by s(sum(u_k)) of its own thrust decision variable inside the OCP (a square
-  root, no GP evaluation: ``offboard.ocp.thrust_factor``). Extension the paper
+  root, no GP evaluation: ``offboard.ocp.thrust_factor``). ``gp_ref_table = "linear"``: each
+  table row also holds the GP's (diagonal) Jacobian J = dg/dv_body and the body velocity vb_ref
+  it was taken at, and node k's g is g_k + J_k (R(q_k)^T (v_k - w) - vb_ref,k): the GP
+  linearised around the reference, so the QP sees the correction change as the plan leaves the
+  reference (``offboard.ocp.table_correction``; no GP evaluation online). Extension the paper
   proposed but never tested: when the position is further than ``gp_ref_deviation`` from the
   reference, the table's part comes from the previous solution's predicted trajectory instead
   (counted in ``MPC.deviation_steps``);
@@ -51,7 +55,7 @@ from models.residual import ResidualModel
 from .hpipm_direct import STATUS as HPIPM_STATUS
 from . import mpc_step
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
-from .ocp import (ND, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver, residual_at,
+from .ocp import (ND, NL, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver, residual_at,
                   thrust_factor)
 from .reference.trajectory import Reference
 
@@ -82,6 +86,7 @@ class MPCSettings:
     gp_full_in_stages: bool = True
     offset_free: bool = False          # the filter's unexplained acceleration held over the horizon
     wind_table_tolerance: float = 0.5  # m/s: gp-ref rebuilds its table when the wind moved this much
+    gp_ref_table: str = "linear"       # "linear" (g + J (vb - vb_ref), each RK4 stage) | "value" (g at the reference)
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
     qp_solver: str = "direct"          # "direct" (offboard.hpipm_direct) | "casadi" (the HPIPM conic)
@@ -134,6 +139,8 @@ class MPCSettings:
         if not (self.wind_table_tolerance > 0 and math.isfinite(self.wind_table_tolerance)):
             raise MPCError(f"{where}: wind_table_tolerance must be a positive number of m/s, "
                            f"got {self.wind_table_tolerance!r}")
+        if self.gp_ref_table not in ("value", "linear"):
+            raise MPCError(f"{where}: gp_ref_table must be 'value' or 'linear', got {self.gp_ref_table!r}")
         if self.step not in ("compiled", "python"):
             raise MPCError(f"{where}: step must be 'compiled' or 'python', got {self.step!r}")
         if self.compile not in ("gcc", "vm"):
@@ -213,16 +220,19 @@ class MPC:
         self.model, self.settings, self.controller, self.residual = model, settings, controller, residual
         s = settings
         self.N, self.dt = s.nodes, s.dt
-        self.layout = OCPLayout(self.N)
         t0 = time.perf_counter()
         # gp-ref with a scaled residual: s(T) of each node's thrust applied to the table's g
         self.table_scaling = thrust_factor(residual) if controller == "gp-ref" else None
+        # gp-ref's linear table: dg/dv_body along the reference too (None: the value table)
+        self._table_jac = _table_jacobian(residual, self.table_scaling is None) if (
+            controller == "gp-ref" and s.gp_ref_table == "linear") else None
+        self.layout = OCPLayout(self.N, self._table_jac is not None)
         f, H = build_qp_data(model, self.N, self.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
                              residual if controller == "gp-full" else None, s.gp_full_in_stages,
-                             self.table_scaling)
+                             self.table_scaling, self.layout.lin)
         if controller == "gp-full":     # its own name: its own compiled library in the cache
             f = _renamed(f, "qp_data_gpfull")
-        elif self.table_scaling is not None:
+        elif self.table_scaling is not None or self.layout.lin:
             f = _renamed(f, "qp_data_gpref")
         self.compiled = compile_function(f, s.compile, tuple(s.gcc_flags))
         self.route = self.compiled.route
@@ -287,7 +297,7 @@ class MPC:
         if D:
             D.bind(self.a, self.b)
         else:
-            self._bind_conic()
+            _bind_conic(self)
         o_u = NX * (N + 1)
         o_d = o_u + NU * N
         o_w = L.o_wind
@@ -297,26 +307,17 @@ class MPC:
         self._p_xr = self.p[:o_u].reshape(N + 1, NX)
         self._p_ur = self.p[o_u:o_d].reshape(N, NU)
         self._p_dr = self.p[o_d:o_d + ND * N].reshape(N, ND)
+        self._p_lin = self.p[L.o_lin:L.o_lin + NL * N].reshape(N, NL) if L.lin else None   # gp-ref linear
         self._Z = self._wpad.reshape(N + 1, NX + NU)
         self._W = self._Z[:N]
         self._XN = self.w[(NX + NU) * N:]
         self._Zs = np.empty_like(self._Z)
-        self._rows = np.empty((N + 1, NX + NU + ND))
+        self._rows = np.empty((N + 1, NX + NU + ND + (NL if L.lin else 0)))
         self._shift: dict[float, np.ndarray] = {}
         self._dev2 = self.settings.gp_ref_deviation ** 2
         self._lead_frac = self.settings.rate_lead / self.settings.dt
         if self._node0 is not None:
             self._n0_buf, self._n0_run = _bind_node0(self._node0.function, self._W, self._p_wind, self._p_dr)
-
-    def _bind_conic(self) -> None:
-        bind_in = {"h": self.h, "g": self.g, "a": self.a, "lba": self.b, "uba": self.b,
-                   "lbx": self.lbx, "ubx": self.ubx}
-        names_in, names_out = self.solver.name_in(), self.solver.name_out()
-        self._sv_in = [bind_in.get(n, np.zeros(self.solver.nnz_in(n))) for n in names_in]
-        self._sv_out = [memoryview(self.dw if n == "x" else np.zeros(self.solver.nnz_out(n))) for n in names_out]
-        self._sv_buf, self._sv_run = self.solver.buffer()
-        for i, arr in enumerate(self._sv_in):
-            self._sv_buf.set_arg(i, memoryview(arr))
 
     def _solve(self) -> None:
         """QP data, then the QP; a failed QP raises RuntimeError (the step reports it)."""
@@ -343,7 +344,7 @@ class MPC:
             t0 = time.perf_counter()
             self.table_wind = np.zeros(3) if wind is None else np.asarray(wind, float).reshape(3).copy()
             self.d_table = _table_corrections(self.residual, reference, self.table_wind,
-                                              self.table_scaling is None)
+                                              self.table_scaling is None, self._table_jac)
             self.precompute_time = time.perf_counter() - t0
         ref = reference
         d_tab = self.d_table if self.d_table is not None else np.zeros((ref.t.size, ND))
@@ -372,7 +373,7 @@ class MPC:
             return
         self.table_wind[:] = wind           # in place: the compiled step reads this array
         self.d_table = _table_corrections(self.residual, self.reference, self.table_wind,
-                                          self.table_scaling is None)
+                                          self.table_scaling is None, self._table_jac)
         self._table[:, NX + NU:] = self.d_table
         self.table_rebuilds += 1
 
@@ -490,9 +491,9 @@ class MPC:
         if e0 * e0 + e1 * e1 + e2 * e2 > self._dev2:
             # off the reference: the table no longer describes where the vehicle will be
             self.deviation_steps += 1
-            d[1:] = _predicted_corrections(self.residual, self._W, N, self._p_wind, self.table_scaling is None)
+            _off_reference(self)
             return "prediction"
-        d[1:] = rows[1:N, NX + NU:]
+        _from_table(d, self._p_lin, rows)
         return "reference"
 
     # Introspection --------------------------------------------------------------------------
@@ -525,7 +526,8 @@ class _CompiledStep:
         self.x_in, self.accel, self.out = np.zeros(NX), np.zeros(3), np.zeros(4 + NU + 3 + ND * m.N)
         blocks = compile_function(build_qp_blocks(m.model, m.N, m.dt, np.asarray(s.Q), np.asarray(s.R),
                                                   np.asarray(s.Q_T), m.residual if m.controller == "gp-full" else None,
-                                                  s.gp_full_in_stages, m.table_scaling), "gcc", tuple(s.gcc_flags))
+                                                  s.gp_full_in_stages, m.table_scaling, m.layout.lin),
+                                  "gcc", tuple(s.gcc_flags))
         if blocks.path is None:
             raise mpc_step.CompileError("the node-wise QP data did not compile")
         outs = [m.g, D.ab, m.b, m.lbx, m.ubx] + ([m._d_sym] if m._d_sym is not None else [])
@@ -533,6 +535,7 @@ class _CompiledStep:
         self._n0 = mpc_step.CasadiEntry(m._node0.function, m._node0.path) if m._node0 is not None else None
         d = self.data = mpc_step.StepData()
         d.N, d.nx, d.nu, d.nd, d.nnz = m.N, NX, NU, ND, 0     # ab is written whole: nothing to scatter
+        d.nlin = NL if m.layout.lin else 0                      # gp-ref's linear table: [J, vb_ref] columns
         d.controller, d.offset_free = mpc_step.CONTROLLER_CODES[m.controller], int(s.offset_free)
         d.dt, d.horizon, d.dev2, d.lead_frac = m.dt, s.horizon, m._dev2, m._lead_frac
         d.tol2 = s.wind_table_tolerance ** 2
@@ -541,7 +544,7 @@ class _CompiledStep:
                           ("p_ur", m._p_ur), ("p_dr", m._p_dr), ("p_wind", m._p_wind), ("p_e", m._p_e),
                           ("x_in", self.x_in), ("accel_in", self.accel), ("out", self.out),
                           ("ab", D.ab), ("gap", D.gap), ("g", D.g), ("lb", D.lb), ("ub", D.ub), ("a", m.a),
-                          ("b", m.b), ("a_dest", D.a_dest), ("d_sym", m._d_sym)):
+                          ("b", m.b), ("a_dest", D.a_dest), ("d_sym", m._d_sym), ("p_lin", m._p_lin)):
             setattr(d, name, None if arr is None else arr.ctypes.data)
         d.qp_data, d.qp_arg, d.qp_res, d.qp_iw, d.qp_w = self._entry(self._qp)
         if self._n0 is not None:
@@ -586,7 +589,7 @@ class _CompiledStep:
         source = self._source
         if code == mpc_step.NEED_PREDICTION:
             m.deviation_steps += 1
-            m._p_dr[1:] = _predicted_corrections(m.residual, m._W, m.N, m._p_wind, m.table_scaling is None)
+            _off_reference(m)
             source = "prediction"
             code = self._finish(self._ref, flags)
         d = self.data
@@ -634,6 +637,34 @@ def _hpipm_failure(status: int, iterations: int) -> str:
     return f"HPIPM status {status}: {HPIPM_STATUS.get(status, 'unknown')} after {iterations} iterations"
 
 
+def _bind_conic(m: "MPC") -> None:
+    """The CasADi HPIPM conic's arguments bound once (the route without the direct solver)."""
+    bind_in = {"h": m.h, "g": m.g, "a": m.a, "lba": m.b, "uba": m.b, "lbx": m.lbx, "ubx": m.ubx}
+    names_in, names_out = m.solver.name_in(), m.solver.name_out()
+    m._sv_in = [bind_in.get(n, np.zeros(m.solver.nnz_in(n))) for n in names_in]
+    m._sv_out = [memoryview(m.dw if n == "x" else np.zeros(m.solver.nnz_out(n))) for n in names_out]
+    m._sv_buf, m._sv_run = m.solver.buffer()
+    for i, arr in enumerate(m._sv_in):
+        m._sv_buf.set_arg(i, memoryview(arr))
+
+
+def _from_table(p_dr: np.ndarray, p_lin, rows: np.ndarray) -> None:
+    """gp-ref on the reference: nodes 1..N-1 take their sampled table rows, g (and with the linear
+    table its [J, vb_ref] columns); node 0 stays d_0 (and no linear part)."""
+    N = p_dr.shape[0]
+    p_dr[1:] = rows[1:N, NX + NU:NX + NU + ND]
+    if p_lin is not None:
+        p_lin[1:] = rows[1:N, NX + NU + ND:]
+
+
+def _off_reference(m: "MPC") -> None:
+    """gp-ref off the reference: the corrections from the prediction (``_predicted_corrections``),
+    and no linear part: that g is already at the predicted state."""
+    m._p_dr[1:] = _predicted_corrections(m.residual, m._W, m.N, m._p_wind, m.table_scaling is None)
+    if m._p_lin is not None:
+        m._p_lin[:] = 0.0
+
+
 def _predicted_corrections(residual, W: np.ndarray, N: int, wind: np.ndarray, with_thrust: bool) -> np.ndarray:
     """gp-ref off the reference: the table's part at the iterate's (shifted prediction's) nodes
     1..N-1, at their thrusts (``with_thrust``) or without (g: the OCP applies s(sum(u_k)))."""
@@ -654,15 +685,36 @@ def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, ha
     out[:] = e if np.all(np.isfinite(e)) else 0.0
 
 
-def _table_corrections(residual, reference: Reference, wind: np.ndarray, with_thrust: bool) -> np.ndarray:
+def _table_corrections(residual, reference: Reference, wind: np.ndarray, with_thrust: bool,
+                       jacobian=None) -> np.ndarray:
     """gp-ref's table: the residual along the reference at the air-relative v_ref - wind, at the
     reference's feed-forward thrust sum(u_ref) (``with_thrust``: a residual that does not factor)
-    or without (the GP part g(v) of d = s(T) g(v): the OCP applies each node's s(sum(u_k)))."""
-    d = residual.predict_batch(_rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind),
-                               reference.u_ref.sum(axis=1) if with_thrust else None)
+    or without (the GP part g(v) of d = s(T) g(v): the OCP applies each node's s(sum(u_k))).
+    ``jacobian`` (``_table_jacobian``, the linear table): the columns [g, J, vb_ref], J the
+    diagonal of dg/dv_body at vb_ref = R(q_ref)^T (v_ref - wind); else g alone."""
+    vb = _rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind)
+    thrust = reference.u_ref.sum(axis=1)
+    d = residual.predict_batch(vb, thrust if with_thrust else None)
+    if jacobian is not None:
+        d = np.hstack([d, np.asarray(jacobian.map(len(vb))(vb.T, thrust[None]).full()).T, vb])
     if not np.all(np.isfinite(d)):
         raise MPCError("the residual model gave non-finite corrections along the reference")
     return d
+
+
+def _table_jacobian(residual, with_thrust: bool):
+    """CasADi function (vb (3), T) -> diag(dg/dvb) (3) of the residual's own symbolic expression
+    (the one gp-full flies), at thrust T (``with_thrust``) or without. A GP per axis, g_i(v_i),
+    has a diagonal Jacobian: checked on the expression's structure, refused otherwise (the table
+    stores the diagonal only)."""
+    import casadi as ca
+    v, T = ca.SX.sym("vb", 3), ca.SX.sym("T")
+    J = ca.jacobian(residual.casadi(v, T if with_thrust else None), v)
+    rows, cols = J.sparsity().get_triplet()
+    if any(r != c for r, c in zip(rows, cols)):
+        raise MPCError("gp_ref_table = 'linear' needs a residual per axis (g_i of v_i alone): "
+                       f"{type(residual).__name__}'s Jacobian has off-diagonal entries")
+    return ca.Function("table_jacobian", [v, T], [ca.diag(J)], ["vb", "T"], ["J"])
 
 
 def _node0_function(residual):

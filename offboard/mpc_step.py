@@ -33,12 +33,12 @@ CONTROLLER_CODES = {"nominal": 0, "gp-full": 1, "gp-ref": 2}
 # (name, C type): ints, doubles, then pointers (ctypes passes every pointer as c_void_p)
 FIELDS = (
     [(n, "int") for n in ("N", "nx", "nu", "nd", "controller", "stride", "i_max", "has_last",
-                          "offset_free", "nnz", "status", "iterations", "qp_fast")]
+                          "offset_free", "nnz", "status", "iterations", "qp_fast", "nlin")]
     + [(n, "double") for n in ("t0", "inv_dt", "f_max", "dt", "horizon", "t_last", "tol2", "dev2",
                                "lead_frac")]
     + [(n, "double *") for n in ("table", "node_offsets", "rows", "Z", "Zs", "dw", "p_xr", "p_ur",
                                  "p_dr", "p_wind", "p_e", "x_in", "accel_in", "table_wind",
-                                 "d_sym", "out", "ab", "gap", "g", "lb", "ub", "a", "b")]
+                                 "d_sym", "out", "ab", "gap", "g", "lb", "ub", "a", "b", "p_lin")]
     + [("a_dest", "int *")]
     + [(n, "void *") for n in ("qp_data", "qp_arg", "qp_res", "qp_iw", "qp_w", "node0", "n0_arg",
                                "n0_res", "n0_iw", "n0_w", "rti", "hqp", "hsol", "harg", "hws", "hfast")]
@@ -70,7 +70,7 @@ static void unit_q(double *q)
 /* MPC._sample: reference rows (x, u, d) at the node times, linear on the uniform grid */
 static void sample(step_data *s, double t)
 {
-    int N = s->N, nc = s->nx + s->nu + s->nd, k, j, span = s->stride * N;
+    int N = s->N, nc = s->nx + s->nu + s->nd + s->nlin, k, j, span = s->stride * N;
     const double *T = s->table;
     double *R = s->rows, f0 = (t - s->t0) * s->inv_dt;
     long i0 = (long)f0;
@@ -97,7 +97,7 @@ static void sample(step_data *s, double t)
 /* MPC._warm_start: the previous solution shifted by the elapsed time, or the reference */
 static void warm_start(step_data *s, double t)
 {
-    int N = s->N, nz = s->nx + s->nu, nc = nz + s->nd, k, j;
+    int N = s->N, nz = s->nx + s->nu, nc = nz + s->nd + s->nlin, k, j;
     double *Z = s->Z, *Zs = s->Zs, el = t - s->t_last;
     if (!s->has_last || !(0.0 <= el && el < s->horizon)) {
         for (k = 0; k <= N; k++) memcpy(Z + k * nz, s->rows + k * nc, nz * sizeof(double));
@@ -126,7 +126,7 @@ static void warm_start(step_data *s, double t)
    quadgp_mpc_finish), else quadgp_mpc_finish's code. */
 int quadgp_mpc_step(step_data *s, double t, int flags)
 {
-    int N = s->N, nz = s->nx + s->nu, nc = nz + s->nd, k, j;
+    int N = s->N, nz = s->nx + s->nu, nc = nz + s->nd + s->nlin, k, j;
     double *x0 = s->Z, *R = s->rows, *q0 = x0 + 3, *qr = R + 3;
     if (s->controller == 2 && (flags & 1)) {
         double d0 = s->p_wind[0] - s->table_wind[0], d1 = s->p_wind[1] - s->table_wind[1],
@@ -151,6 +151,8 @@ int quadgp_mpc_step(step_data *s, double t, int flags)
         double e0 = x0[0] - R[0], e1 = x0[1] - R[1], e2 = x0[2] - R[2];
         if (e0 * e0 + e1 * e1 + e2 * e2 > s->dev2) return 11;
         for (k = 1; k < N; k++) memcpy(s->p_dr + k * s->nd, R + k * nc + nz, s->nd * sizeof(double));
+        for (k = 1; k < N && s->nlin; k++)    /* _from_table: the linear table's [J, vb_ref] */
+            memcpy(s->p_lin + k * s->nlin, R + k * nc + nz + s->nd, s->nlin * sizeof(double));
     }
     return quadgp_mpc_finish(s, flags);
 }

@@ -8,7 +8,11 @@ at the predicted node state and the node's own thrust decision variable sum(u_k)
 (node 0 stays a parameter: the measured-state trigger of Torrente et al.). gp-ref with a residual
 d = s(T) g(v) (the rotor-speed scaled GP, ``thrust_factor``): the parameter at k >= 1 is g_k, the
 GP part from its precomputed table, and d_k = s(sum(u_k)) g_k, the node's own thrust again; s is
-a square root of the node's collective thrust, no GP evaluation.
+a square root of the node's collective thrust, no GP evaluation. gp-ref's first-order table
+(``gp_ref_table = "linear"``): the table also holds the diagonal Jacobian J_k = dg/dv_body and the
+body velocity vb_ref,k it was taken at (a per-node parameter block after e), and node k's
+correction is s(sum(u_k)) (g_k + J_k (R(q_k)^T (v_k - w) - vb_ref,k)): the GP linearised around
+the reference, still no GP evaluation inside the OCP.
 
 Two more parameters, the same for every node: the estimated wind w (world, m/s), so gp-full's
 residual is evaluated at the air-relative body velocity R(q)^T (v - w), and the offset-free
@@ -38,10 +42,14 @@ log = logging.getLogger(__name__)
 ND = 3
 
 
+NL = 6     # per node in gp-ref's linear table: the diagonal Jacobian J (3) and its point vb_ref (3)
+
+
 @dataclass
 class OCPLayout:
-    """Index arithmetic of w and p."""
+    """Index arithmetic of w and p (``lin``: gp-ref's linear table, NL more parameters a node)."""
     N: int
+    lin: bool = False
 
     @property
     def nw(self) -> int:
@@ -54,12 +62,17 @@ class OCPLayout:
     @property
     def np_(self) -> int:
         # x_ref nodes 0..N, u_ref nodes 0..N-1, d nodes 0..N-1, wind (3), offset e (3)
-        return NX * (self.N + 1) + NU * self.N + ND * self.N + 6
+        return NX * (self.N + 1) + NU * self.N + ND * self.N + 6 + (NL * self.N if self.lin else 0)
 
     @property
     def o_wind(self) -> int:
         """Offset of the wind (3) in p; the offset-free correction e follows it."""
         return NX * (self.N + 1) + (NU + ND) * self.N
+
+    @property
+    def o_lin(self) -> int:
+        """Offset of the linear table's (J, vb_ref) rows (N x NL), after the offset e."""
+        return self.o_wind + 6
 
     def x_idx(self) -> np.ndarray:
         """(N+1, 13) indices of the states in w."""
@@ -88,14 +101,29 @@ def thrust_factor(residual):
     return lambda T: rotor_speed_factor(T, hover, tmax, ca.fmin, ca.fmax, ca.sqrt)
 
 
+def table_correction(x, u, g, lin, wind, scaling):
+    """gp-ref's correction at a node k >= 1 from its table row: g, or with ``lin`` = [J, vb_ref]
+    (the linear table) g + J (R(q)^T (v - wind) - vb_ref), times s(sum(u)) (``scaling``, a scaled
+    residual; None: no factor). J is the diagonal of dg/dv_body: the GP is per axis."""
+    if lin is not None:
+        g = g + lin[:3] * (quat.rotate_inv(x[3:7], x[7:10] - wind) - lin[3:])
+    return g if scaling is None else scaling(ca.sum1(u)) * g
+
+
 def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None, wind=None, e=None):
     """One RK4 step of the nominal model with d = residual(R(q)^T (v - wind)) re-evaluated at every
     stage: the GP inside the dynamics, as Torrente et al.'s ERK integrator has it; the thrust
     sum(u) is held over the interval as u is. ``d_x``: the
     residual at x already built (the same expression, so it is evaluated once). ``e``: a world
     acceleration added at every stage (the offset-free correction)."""
+    return rk4_with_correction(model, lambda xs: residual_at(residual, xs, wind, u), x, u, dt, d_x, e)
+
+
+def rk4_with_correction(model: NominalModel, correction, x, u, dt: float, d_x=None, e=None):
+    """One RK4 step with the body correction ``correction(x_stage)`` re-evaluated at every stage
+    (gp-full's residual, gp-ref's linear table); ``d_x`` and ``e`` as in ``rk4_with_residual``."""
     def f(xs, d=None):
-        d = residual_at(residual, xs, wind, u) if d is None else d
+        d = correction(xs) if d is None else d
         if e is not None:
             d = d + quat.rotate_inv(xs[3:7], e)
         return model.f(xs, u, d)
@@ -107,7 +135,8 @@ def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None, 
 
 
 def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
-                  residual_in_stages: bool = True, table_scaling=None) -> tuple[ca.Function, ca.DM]:
+                  residual_in_stages: bool = True, table_scaling=None,
+                  table_linear: bool = False) -> tuple[ca.Function, ca.DM]:
     """SX function qp_data(w, p) -> (g, A, b, lbx, ubx) and the constant Hessian H.
 
     ``residual`` given: gp-full, for k >= 1 the residual of the predicted state inside the
@@ -118,12 +147,13 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
 
     ``table_scaling`` given (gp-ref, ``thrust_factor``): for k >= 1 the node's parameter is g_k
     and its correction s(sum(u_k)) g_k, held over the interval; the sixth output ``d`` is that
-    product at the iterate's nodes 1..N-1, as gp-full's.
+    product at the iterate's nodes 1..N-1, as gp-full's. ``table_linear`` (gp-ref's linear table,
+    ``table_correction``): the same with g_k + J_k (vb_k - vb_ref,k), scaled or not.
     """
-    L = OCPLayout(N)
+    L = OCPLayout(N, table_linear)
     w = ca.SX.sym("w", L.nw)
     p = ca.SX.sym("p", L.np_)
-    xs, us, xr, ur, ds, wind, e = _split(L, N, w, p)
+    xs, us, xr, ur, ds, wind, e, ls = _split(L, N, w, p)
     F = model.casadi_rk4(dt)
     gaps, d_nodes = [], []
     for k in range(N):
@@ -133,8 +163,12 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
                 gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1], wind, e)
                             - xs[k + 1])
                 continue
-        elif table_scaling is not None and k >= 1:
-            d_nodes.append(table_scaling(ca.sum1(us[k])) * ds[k])
+        elif (table_scaling is not None or table_linear) and k >= 1:
+            d_nodes.append(table_correction(xs[k], us[k], ds[k], ls[k], wind, table_scaling))
+            if table_linear:             # the linearised GP at every RK4 stage, as gp-full's GP
+                gaps.append(_rk4_linear_table(model, xs[k], us[k], ds[k], ls[k], wind, e, dt, table_scaling,
+                                              d_nodes[-1]) - xs[k + 1])
+                continue
         d = d_nodes[-1] if d_nodes and k >= 1 else ds[k]
         gaps.append(F(xs[k], us[k], d + quat.rotate_inv(xs[k][3:7], e)) - xs[k + 1])
     G = ca.vertcat(*gaps)
@@ -152,6 +186,17 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     return f, H
 
 
+def _rk4_linear_table(model, x, u, g, lin, wind, e, dt, scaling, d_x):
+    """gp-ref's linear table inside the dynamics: node k's row (g_k, J_k, vb_ref,k) and s(sum(u_k))
+    held over the interval, the linearised GP evaluated at every RK4 stage's body velocity (held
+    at the node instead, it flew worse than the value table: docs/mpc.md); the offset e held at
+    the node's attitude, as nominal's node holds it (one rotation a stage fewer)."""
+    s = 1.0 if scaling is None else scaling(ca.sum1(u))
+    sg, sj, e_b = s * (g - lin[:3] * lin[3:]), s * lin[:3], quat.rotate_inv(x[3:7], e)
+    corr = lambda xs: sg + sj * quat.rotate_inv(xs[3:7], xs[7:10] - wind) + e_b     # noqa: E731
+    return rk4_with_correction(model, corr, x, u, dt, None if d_x is None else d_x + e_b)
+
+
 def _bounds(model: NominalModel, N: int, us):
     """The step's bounds in w layout: dx_0 fixed (the estimate), the rotor thrusts within the
     vehicle's range, every other state free."""
@@ -167,18 +212,20 @@ def _bounds(model: NominalModel, N: int, us):
 
 def _split(L: "OCPLayout", N: int, w, p):
     """w and p (SX or MX) cut into their parts: states, inputs, reference states and inputs, the
-    held residuals, the wind estimate and the offset (the layout of OCPLayout)."""
+    held residuals, the wind estimate, the offset and the linear table's rows (None per node
+    without it) (the layout of OCPLayout)."""
     xs = [w[k * (NX + NU): k * (NX + NU) + NX] for k in range(N + 1)]
     us = [w[k * (NX + NU) + NX: (k + 1) * (NX + NU)] for k in range(N)]
     o_u, o_d = NX * (N + 1), NX * (N + 1) + NU * N
     xr = [p[k * NX:(k + 1) * NX] for k in range(N + 1)]
     ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
     ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
-    return xs, us, xr, ur, ds, p[L.o_wind:L.o_wind + 3], p[L.o_wind + 3:L.o_wind + 6]
+    ls = [p[L.o_lin + k * NL: L.o_lin + (k + 1) * NL] if L.lin else None for k in range(N)]
+    return xs, us, xr, ur, ds, p[L.o_wind:L.o_wind + 3], p[L.o_wind + 3:L.o_wind + 6], ls
 
 
 def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
-                    residual_in_stages: bool = True, table_scaling=None) -> ca.Function:
+                    residual_in_stages: bool = True, table_scaling=None, table_linear: bool = False) -> ca.Function:
     """The QP data of ``build_qp_data`` for the compiled step, with the Jacobian as HPIPM takes it:
     ``ab`` = the N dense blocks [A_k | B_k] = d x_{k+1} / d(x_k, u_k), column-major, one after
     the other (the shim scatters nothing). Built as an MX function calling one SX function per
@@ -186,7 +233,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     ``build_qp_data`` is 560 kB of straight-line code for nominal (2.3 MB for gp-full with a GP),
     more than this machine's 512 kB L2 per core, and ran from L3 on every step. The same
     expressions node by node (the Jacobian's entries may sum in another order: rounding)."""
-    L = OCPLayout(N)
+    L = OCPLayout(N, table_linear)
     x, u, d = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("d", ND)
     sw, se = ca.SX.sym("wind", 3), ca.SX.sym("e", 3)
     F = model.casadi_rk4(dt)
@@ -200,20 +247,25 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
               else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
         gp = ca.Function("node_gp", [x, u, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])
     scaled = None
-    if table_scaling is not None:      # gp-ref, nodes 1..N-1: d = s(sum(u)) g, g the table's
-        dx = table_scaling(ca.sum1(u)) * d
-        xn = F(x, u, dx + quat.rotate_inv(x[3:7], se))
-        scaled = ca.Function("node_scaled", [x, u, d, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])
+    if table_scaling is not None or table_linear:   # gp-ref, nodes 1..N-1: the table's row (+ [J, vb_ref])
+        lin = [ca.SX.sym("lin", NL)] if table_linear else []
+        dx = table_correction(x, u, d, lin[0] if lin else None, sw, table_scaling)
+        xn = (_rk4_linear_table(model, x, u, d, lin[0], sw, se, dt, table_scaling, dx) if lin
+              else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
+        outs = [xn, ca.densify(ca.jacobian(xn, z)), dx]
+        # the linear table's stages repeat subexpressions (s(T), the rotations) that SX keeps apart:
+        # shared, its node is 6.7k operations instead of 10.0k (the value node's 5.9k)
+        scaled = ca.Function("node_scaled", [x, u, d, sw, se] + lin, ca.cse(outs) if lin else outs)
     w = ca.MX.sym("w", L.nw)
     p = ca.MX.sym("p", L.np_)
-    xs, us, xr, ur, ds, wind, e = _split(L, N, w, p)
+    xs, us, xr, ur, ds, wind, e, ls = _split(L, N, w, p)
     gaps, blocks, d_nodes = [], [], []
     for k in range(N):
         if gp is not None and k >= 1:
             xk_next, J, dk = gp(xs[k], us[k], wind, e)
             d_nodes.append(dk)
         elif scaled is not None and k >= 1:
-            xk_next, J, dk = scaled(xs[k], us[k], ds[k], wind, e)
+            xk_next, J, dk = scaled(xs[k], us[k], ds[k], wind, e, *([ls[k]] if table_linear else []))
             d_nodes.append(dk)
         else:
             xk_next, J = param(xs[k], us[k], ds[k], wind, e)
@@ -228,7 +280,8 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     if d_nodes:
         outs.append(ca.vertcat(*d_nodes))
         names.append("d")
-    name = "qp_blocks_gpfull" if residual is not None else "qp_blocks_gpref" if scaled is not None else "qp_blocks"
+    name = ("qp_blocks_gpfull" if residual is not None else "qp_blocks_gpref_lin" if table_linear
+            else "qp_blocks_gpref" if scaled is not None else "qp_blocks")
     return ca.Function(name, [w, p], outs, ["w", "p"], names)
 
 

@@ -227,7 +227,7 @@ def test_scaled_residual_takes_each_nodes_thrust():
     res = scaled_gp()
     ref = lemniscate(P, 8.0, laps_at_peak=0.5)
     body = lambda X: _rotate_inv_batch(X[:, 3:7], X[:, 7:10])     # noqa: E731
-    gr = MPC(MODEL, controller="gp-ref", residual=res)
+    gr = MPC(MODEL, MPCSettings.load(gp_ref_table="value"), controller="gp-ref", residual=res)
     gr.prepare(ref)
     assert np.abs(gr.d_table - res.predict_batch(body(ref.x_ref))).max() < 1e-12    # g, no thrust
     fu = MPC(MODEL, controller="gp-full", residual=res)
@@ -262,6 +262,65 @@ def test_scaled_residual_takes_each_nodes_thrust():
             ucols = np.ravel(nominal.layout.u_idx()[1:])
             assert np.abs(a_ref[:, xcols] - a_nom[:, xcols]).max() < 1e-12
             assert np.abs(a_ref[:, ucols] - a_nom[:, ucols]).max() > 1e-4
+
+
+def test_linear_table_is_the_gp_linearised_around_the_reference():
+    """gp_ref_table = "linear": each table row holds g, J = diag(dg/dv_body) (checked against
+    finite differences of the numpy evaluator) and vb_ref; node k's correction is
+    s(T_k) (g_k + J_k (vb_k - vb_ref,k)) at the iterate's own body velocity, and the QP's state
+    Jacobian has it (the value table's has not)."""
+    from offboard.mpc import _rotate_inv_batch
+    from offboard.reference.trajectory import lemniscate
+    res = scaled_gp()
+    ref = lemniscate(P, 8.0, laps_at_peak=0.5)
+    body = lambda X: _rotate_inv_batch(X[:, 3:7], X[:, 7:10])     # noqa: E731
+    lin = MPC(MODEL, MPCSettings.load(gp_ref_table="linear"), controller="gp-ref", residual=res)
+    val = MPC(MODEL, MPCSettings.load(gp_ref_table="value"), controller="gp-ref", residual=res)
+    for m in (lin, val):
+        m.prepare(ref)
+    tab, off = lin.d_table, 0.0
+    vb = body(ref.x_ref)
+    assert tab.shape == (ref.t.size, 9) and np.abs(tab[:, 6:] - vb).max() < 1e-12
+    assert np.abs(tab[:, :3] - val.d_table).max() < 1e-12
+    h = 1e-5
+    fd = np.stack([(res.predict_batch(vb + h * e) - res.predict_batch(vb - h * e))[:, i] / (2 * h)
+                   for i, e in enumerate(np.eye(3))], axis=1)
+    assert np.abs(tab[:, 3:6] - fd).max() < 1e-6 and np.abs(fd).max() > 0.1
+    for e in np.eye(3):                       # the off-diagonal derivatives are zero: J is diagonal
+        cross = (res.predict_batch(vb + h * e) - res.predict_batch(vb - h * e)) * (1 - e)
+        assert np.abs(cross).max() == 0.0
+    for k in range(3):
+        t = 2.0 + 0.02 * k
+        x = ref.states_at(np.array([t]))[0] + np.r_[0.05, 0.0, 0.0, np.zeros(7), 0.4, -0.2, 0.0]
+        cmd = lin.step(x, t)
+        assert cmd.ok and cmd.d_source == "reference"
+        w_it = lin.w - lin.dw
+        W = w_it[:(13 + 4) * lin.N].reshape(lin.N, 17)
+        T = W[1:, 13:].sum(axis=1)
+        tk = t + lin.dt * np.arange(1, lin.N)
+        row = np.stack([np.interp(tk, ref.t, tab[:, i]) for i in range(9)], axis=1)
+        expect = res.scale(T)[:, None] * (row[:, :3] + row[:, 3:6] * (body(W[1:, :13]) - row[:, 6:]))
+        assert np.abs(cmd.d[1:] - expect).max() < 1e-9
+        off = max(off, np.abs(body(W[1:, :13]) - row[:, 6:]).max())
+    assert off > 0.05                         # after the first step the plan is off vb_ref: J matters
+    x = ref.states_at(np.array([3.0]))[0]
+    lin.reset(), val.reset()
+    lin.step(x, 3.0), val.step(x, 3.0)
+    w_it, p_val = lin.w - lin.dw, val.p.copy()
+    a_lin = np.array(lin.compiled.function(w_it, lin.p)[1].full())
+    a_val = np.array(val.compiled.function(w_it, p_val)[1].full())
+    vcols = np.ravel(lin.layout.x_idx()[1:lin.N, 7:10])
+    assert np.abs(a_lin[:, vcols] - a_val[:, vcols]).max() > 1e-3       # dd/dv enters the QP
+
+
+def test_linear_table_needs_a_per_axis_residual():
+    class Coupled(AnalyticDragResidual):
+        def casadi(self, v_body, thrust=None):
+            return super().casadi(v_body, thrust) + 0.1 * v_body[[1, 0, 2]]
+    with pytest.raises(MPCError, match="per axis"):
+        MPC(MODEL, MPCSettings.load(gp_ref_table="linear"), controller="gp-ref", residual=Coupled(P))
+    with pytest.raises(MPCError, match="gp_ref_table"):
+        MPCSettings.load(gp_ref_table="quadratic")
 
 
 def test_gp_full_reports_the_residual_its_dynamics_used():
@@ -354,12 +413,12 @@ def test_residuals_take_the_air_relative_velocity():
         assert c.d[1, 0] > 0.4                    # the in-horizon corrections feel the wind too
     gr = MPC(MODEL, controller="gp-ref", residual=res)
     gr.prepare(ref, wind=wind)                    # a wind known before flight: the table has it
-    assert gr.d_table[0] == pytest.approx(res.predict(-wind), abs=1e-9)
+    assert gr.d_table[0, :3] == pytest.approx(res.predict(-wind), abs=1e-9)     # g (then J, vb_ref)
     gr.step(x, 0.0, wind=wind + [0.3, 0.0, 0.0])  # within the tolerance: the same table
     assert gr.table_rebuilds == 0
     gr.step(x, 0.02, wind=wind + [1.0, 0.0, 0.0])  # further: rebuilt once for the new wind
     assert gr.table_rebuilds == 1 and gr.table_wind == pytest.approx(wind + [1.0, 0.0, 0.0])
-    assert gr.d_table[0] == pytest.approx(res.predict(-(wind + [1.0, 0.0, 0.0])), abs=1e-9)
+    assert gr.d_table[0, :3] == pytest.approx(res.predict(-(wind + [1.0, 0.0, 0.0])), abs=1e-9)
 
 
 # --- the compiled step (issue #15 item 4) ------------------------------------------------------
@@ -401,10 +460,11 @@ def test_compiled_step_gives_the_python_steps_commands():
     commands (1e-9; measured ~1e-13: only the shift's two products are summed in another order)."""
     ref, inputs = _replay_inputs()
     analytic = AnalyticDragResidual(P)
-    cases = [("nominal", None), ("gp-full", analytic), ("gp-ref", analytic),
-             ("gp-full", scaled_gp()), ("gp-ref", scaled_gp())]     # the GP's s(T) at each node's thrust
-    for controller, res in cases:
-        pair = [MPC(MODEL, MPCSettings.load(step=s, offset_free=True), controller, res)
+    cases = [("nominal", None, "value"), ("gp-full", analytic, "value"), ("gp-ref", analytic, "value"),
+             ("gp-full", scaled_gp(), "value"), ("gp-ref", scaled_gp(), "value"),   # s(T) at each node's thrust
+             ("gp-ref", analytic, "linear"), ("gp-ref", scaled_gp(), "linear")]     # the linear table
+    for controller, res, table in cases:
+        pair = [MPC(MODEL, MPCSettings.load(step=s, offset_free=True, gp_ref_table=table), controller, res)
                 for s in ("python", "compiled")]
         assert [m.step_route for m in pair] == ["python", "compiled"]
         for m in pair:
