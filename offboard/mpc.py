@@ -483,7 +483,7 @@ class MPC:
         """Write d_0..d_{N-1} into p (nominal: left at zero; gp-full: only d_0 is a parameter)."""
         if self.controller == "nominal":
             return "none"
-        N, d = self.N, self._p_dr
+        d = self._p_dr
         self._n0_run()                            # d[0] = residual(R(q_0)^T (v_0 - wind))
         if self.controller == "gp-full":
             return "symbolic"                     # d_1.. are the residual inside the dynamics
