@@ -79,7 +79,7 @@ class EstimatorSettings:
     accel_noise: float = 0.02              # m/s^2/sqrt(Hz): white acceleration the model misses
     accel_noise_unknown: float = 2.0       # the same while the input is only roughly known (the
                                            # vehicle flies itself: take-off, hold, land)
-    disturbance_noise: float = 0.5         # m/s^3/sqrt(Hz): how fast the disturbance b may change
+    disturbance_noise: float = 1.5         # m/s^3/sqrt(Hz): how fast the disturbance b may change
     disturbance_init: float = 2.0          # m/s^2, initial standard deviation of b
     thrust_error_noise: float = 3.0        # m/s^3/sqrt(Hz): how fast the thrust error c may change
     thrust_error_init: float = 1.0         # m/s^2, initial standard deviation of c

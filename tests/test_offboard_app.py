@@ -34,7 +34,7 @@ def test_a_vehicle_s_bundled_settings_differ_from_the_default_only_where_they_sa
     assert changed == {("estimator", "disturbance_noise")}
     assert {sec: set(v) for sec, v in base.items()} == {sec: set(v) for sec, v in mine.items()}
     assert read_settings(None, "rotorpy_hummingbird")[1].disturbance_noise == 3.0
-    assert read_settings(None, "hummingbird")[1].disturbance_noise == 0.5
+    assert read_settings(None, "hummingbird")[1].disturbance_noise == 1.5
 
 
 def test_bad_settings_say_what_is_wrong(tmp_path):

@@ -188,10 +188,10 @@ def test_the_page_shows_what_a_settings_file_changed(tmp_path):
     from offboard.settings import DEFAULT_SETTINGS
     from tools.results_cmd import settings_diff
     f = tmp_path / "s.toml"
-    f.write_text(Path(DEFAULT_SETTINGS).read_text().replace("disturbance_noise = 0.5", "disturbance_noise = 3.0"))
+    f.write_text(Path(DEFAULT_SETTINGS).read_text().replace("disturbance_noise = 1.5", "disturbance_noise = 3.0"))
     lines = settings_diff(f)
     changed = [x.strip() for x in lines if x.startswith("    ")]
-    assert len(changed) == 2 and changed[0].startswith("-disturbance_noise = 0.5")
+    assert len(changed) == 2 and changed[0].startswith("-disturbance_noise = 1.5")
     assert changed[1].startswith("+disturbance_noise = 3.0")
     assert settings_diff(None) == []
 
