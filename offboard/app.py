@@ -49,7 +49,8 @@ from .companion import Companion, HoldRequired
 from .estimator import build_estimator
 from .flightlog import FlightLog
 from .link import LinkError, VehicleLink
-from .session import Background, Session
+from .references import ReferenceBuilder
+from .session import Background, Session, stored_items
 from .settings import (DEFAULT_SETTINGS, OffboardError, bundled_settings, choose_controller, load_residual,
                        read_settings)
 from .verdict import EXIT_CRASH, FlightVerdict
@@ -107,6 +108,7 @@ class OffboardProcess:
             opts.controller, opts.model, self.params, allow_other_vehicle=opts.allow_model_mismatch,
             warn=None if opts.quiet else lambda text: print(f"offboard: {text}", file=sys.stderr))
         self.upload_items = _read_upload(opts.mission) if opts.mission else None   # before any vehicle
+        self.references = ReferenceBuilder(opts.params, self.params)   # run() starts its worker process
         self.period = 1.0 / self.mpc_settings.rate
         # the same estimator for every controller (a fair comparison): the known drag law, not the GP
         self.est = build_estimator(self.params, self.est_settings)
@@ -115,9 +117,8 @@ class OffboardProcess:
             "params": self.params.name, "dt": self.period, "horizon": self.mpc_settings.nodes,
             "drop_telemetry": opts.drop_telemetry, "seed": opts.seed, "code": code_digest()})
         self.session = Session(self.s, self.log, self.est, opts.quiet)
-        self.mpc = None
+        self.mpc = self.plan = None
         self.companion: Companion | None = None
-        self.plan = None
         self.t_start: float | None = None   # simulated time at which the flight reference started
         self._offboard_seen = False
         self.mission: FlightMission | None = None
@@ -170,11 +171,12 @@ class OffboardProcess:
     def _fly(self) -> int:
         building = Background(self._build_mpc, "MPC built")   # needs no vehicle: not with the SITL frozen
         self.session.wait_vehicle(self.opts.connect)
+        self.references.speculate(stored_items(self.upload_items, 0), self.link.status.home, self.est)  # as it uploads
         self.session.upload(self.upload_items, self.opts.mission)   # this first turn, as the MPC build ends
         self.mpc = self.session.finish(building)
         self.companion = Companion(self.mpc, self.est, self.s.fallback_max, on_event=self.session.event)
         items = self.session.mission(self.upload_items, self.opts.mission_timeout)
-        self.mission = FlightMission(self.session, self.params, self.est, self.session.home(), self.opts.mission_timeout)
+        self.mission = FlightMission(self.session, self.references, self.est, self.session.home(), self.opts.mission_timeout)
         self.mission.plan(items)
         self._arm()
         while self.mission.replaced_before_takeoff():   # a new upload (or a clear) before take-off
@@ -371,8 +373,7 @@ class OffboardProcess:
         return 130
 
     def _finish(self, code: int) -> None:
-        link = self.link
-        self.log.meta.update({"exit_code": code, "mode": px4.mode_name(link.status.custom_mode) if link else None,
+        self.log.meta.update({"exit_code": code, "mode": px4.mode_name(self.link.status.custom_mode) if self.link else None,
                               "link": asdict(self.link.status) if self.link else None,
                               "estimator": asdict(self.est.stats),
                               "solver_failures": getattr(self.mpc, "failures", None),
@@ -383,7 +384,7 @@ class OffboardProcess:
             path = self.log.save(self.opts.log)
             self.session.say(f"flight log {path} ({self.log.n_steps} control steps)")
         summary = {"exit_code": code, "log": self.opts.log, "tlog": self.opts.tlog, **_step_stats(self.log),
-                   "timing": self.session.timing_summary(self.mpc)}
+                   "timing": self.session.timing_summary(self.mpc, self.references)}
         print(json.dumps(summary), flush=True)
 
 
@@ -393,22 +394,20 @@ class FlightMission:
     landing) and the take-off altitude. Until take-off a new upload replaces them; after it, a
     change is only reported."""
 
-    def __init__(self, session: Session, params: VehicleParams, estimator, home, wait_timeout: float | None):
-        self.session, self.params, self.est, self.home = session, params, estimator, home
+    def __init__(self, session: Session, references: ReferenceBuilder, estimator, home, wait_timeout: float | None):
+        self.session, self.references, self.est, self.home = session, references, estimator, home
         self.wait_timeout = wait_timeout
         self.reference = None
         self.takeoff_alt = 0.0
         self._late_change_told = False
 
     def plan(self, items) -> None:
-        from .reference.mission import flown_reference
         from .reference.trajectory import TrajectoryError
         try:
             # in a thread with keep-alives: on a loaded machine the build can outlast the SITL's
             # lockstep timeout, and a real-time fallback would change the flight
             start = self.est.estimate()[0:3]
-            ref = self.session.busy(lambda: flown_reference(items, self.params, self.home, start),
-                                    "mission reference built")
+            ref = self.references.build(self.session, items, self.home, start)
         except (TrajectoryError, ValueError) as exc:
             raise OffboardError(f"cannot build a reference from the mission: {exc}") from exc
         takeoff_alt = float(ref.x_ref[0, 2])
@@ -544,8 +543,12 @@ def run(args) -> int:
     except OffboardError as exc:
         print(f"offboard: {exc}", file=sys.stderr)
         return 2
-    preload()
-    return proc.run()
+    # the mission reference's module (scipy) in the worker process; in this one only without it
+    preload(PRELOAD if not proc.references.start_worker() else PRELOAD[1:])
+    try:
+        return proc.run()
+    finally:
+        proc.references.close()
 
 
 def main(argv: list[str] | None = None) -> int:

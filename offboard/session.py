@@ -149,12 +149,13 @@ class Session:
         return job.result.get("value")
 
     # -- before flight ---------------------------------------------------------------------------
-    def timing_summary(self, mpc) -> dict:
+    def timing_summary(self, mpc, references=None) -> dict:
         """Wall seconds per stage (docs/performance.md): ours (``busy``: waiting for background work
         in the flight, the MPC build's rest and the references), the sends (all sendto: setpoints,
         acks, commands), the control steps (estimate, corrections, solve, send; from the log), the
         flight's untimed rest, the MPC's build and gp-ref preparation, and this process's CPU
-        seconds, whole and since the vehicle's first tick (``flight_cpu``)."""
+        seconds, whole and since the vehicle's first tick (``flight_cpu``); ``reference_worker_cpu``:
+        the reference worker process's (offboard.reference.worker), imports included."""
         steps = float(sum(self.log.arrays()["step_time"]))
         wall0, cpu0 = self._flight0 or (time.perf_counter(), time.process_time())
         flight_wall = time.perf_counter() - wall0
@@ -164,7 +165,7 @@ class Session:
                    untimed=max(0.0, flight_wall - steps - sum(self.timing.values())),
                    flight_wall=flight_wall, flight_cpu=time.process_time() - cpu0,
                    mpc_build=getattr(mpc, "build_time", None) or 0.0, prepare=getattr(mpc, "precompute_time", None) or 0.0,
-                   process_cpu=time.process_time())
+                   process_cpu=time.process_time(), reference_worker_cpu=getattr(references, "worker_cpu", 0.0))
         return {k: round(v, 6) for k, v in out.items()}
 
     def wait_vehicle(self, connect: str) -> None:
@@ -255,11 +256,9 @@ class Session:
         does not depend on wall-clock time): the download of the same plan, as a ground station
         that has the plan skips it (QGC's plan id), costs 0.2 s of a frozen lockstep flight."""
         from models.mavlink_ext import plan_id
-        from .mission_client import as_sent
         st = self.link.status
         announced = st.mission
-        # the current item marked as a download marks it: the one MISSION_CURRENT names
-        items = [replace(it, current=int(it.seq == st.mission_seq)) for it in as_sent(upload_items)]
+        items = stored_items(upload_items, st.mission_seq)
         if not items or announced != (plan_id(items), len(items)):
             return None
         self.plans.downloaded(items, announced)
@@ -346,6 +345,16 @@ class Background:
 
         self.thread = threading.Thread(target=target, name=what, daemon=True)
         self.thread.start()
+
+
+def stored_items(upload_items, current_seq: int | None) -> list | None:
+    """The uploaded items as the vehicle stores them (offboard.mission_client.as_sent: each through
+    its MISSION_ITEM_INT frame), the current one marked as a download marks it: the item
+    MISSION_CURRENT names (``current_seq``). None for no upload."""
+    if upload_items is None:
+        return None
+    from .mission_client import as_sent
+    return [replace(it, current=int(it.seq == current_seq)) for it in as_sent(upload_items)]
 
 
 def _x13(o) -> np.ndarray:

@@ -20,8 +20,8 @@ def test_bench_flight_json_shape(tmp_path):
     # the flight is the lemniscate of `quadgp fly`, landed: about 29 s simulated at 100 Hz ticks
     assert 20.0 < r["sim_time_s"] < 60.0 and run["per_tick_ms"]["ticks"] == round(r["sim_time_s"] * 100)
     assert r["rms_error"] < 0.1
-    assert set(run["cpu_s"]) == {"sitl", "offboard", "sitl_flight", "offboard_flight"}
-    assert all(v > 0 for v in run["cpu_s"].values())
+    assert set(run["cpu_s"]) == {"sitl", "offboard", "sitl_flight", "offboard_flight", "offboard_reference_worker"}
+    assert all(v > 0 for v in run["cpu_s"].values())    # the reference worker built the mission's reference
     assert run["cpu_s"]["sitl_flight"] < run["cpu_s"]["sitl"] and run["cpu_s"]["offboard_flight"] < run["cpu_s"]["offboard"]
     assert set(run["sitl_s"]) == {"physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait_other"}
     assert set(run["offboard_s"]) == {"decode", "wait", "estimator", "mission", "busy", "send", "control_step", "untimed",

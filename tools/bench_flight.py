@@ -62,12 +62,16 @@ def fly_once(out: Path, max_speed: float, seed: int, controller: str) -> dict:
                    # start-up turn (the rest of the MPC build, mission transfer, reference)
                    "start_up_turn": round(sitl["longest_gap_s"], 3)},
         "sitl_s": {k: sitl[k] for k in ("physics", "vehicle", "telemetry", "truth_log", "serve", "send", "wait_other")},
-        "offboard_s": {k: v for k, v in off.items() if k not in ("process_cpu", "flight_cpu", "flight_wall")},
+        "offboard_s": {k: v for k, v in off.items()
+                       if k not in ("process_cpu", "flight_cpu", "flight_wall", "reference_worker_cpu")},
         # CPU seconds of each whole process (start-up included) and of its flight phase (the SITL's
         # first to last tick; the offboard's first tick to its summary): robust on a shared
         # machine, where wall time also counts the other processes' turns
         "cpu_s": {"sitl": sitl["process_cpu_s"], "offboard": off["process_cpu"],
-                  "sitl_flight": sitl["flight_cpu_s"], "offboard_flight": off["flight_cpu"]},
+                  "sitl_flight": sitl["flight_cpu_s"], "offboard_flight": off["flight_cpu"],
+                  # the offboard's reference worker (offboard.reference.worker: scipy's import and the
+                  # mission reference, on the other core), whole process
+                  "offboard_reference_worker": off.get("reference_worker_cpu", 0.0)},
         "per_tick_ms": {
             "ticks": sitl["ticks"],
             "sitl_physics": round(1e3 * sitl["physics"] / sitl["ticks"], 4),
