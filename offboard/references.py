@@ -9,6 +9,7 @@ reference is built in this process, as ``flown_reference`` always was.
 """
 from __future__ import annotations
 
+import os
 import sys
 from typing import TYPE_CHECKING
 
@@ -23,6 +24,23 @@ if TYPE_CHECKING:      # offboard.reference.trajectory pulls in casadi: not at t
     from .reference.trajectory import Reference
 
 
+WORKER_ENV = "QUADGP_REFERENCE_WORKER"     # "1": always a worker, "0": never, unset/"auto": worker_pays' rule
+
+
+def worker_pays() -> bool:
+    """Whether the worker process pays: it runs scipy's import and the build on a core this
+    process does not use, which helps only where one is idle. On a busy machine (the 1-minute
+    load average within half a core of the cores) it is only more CPU (its own interpreter, numpy
+    and casadi imports: about 0.3 s CPU net) and a wait for it in the start-up turn, so the
+    reference is built in this process there, as before (the same arrays either way).
+    ``$QUADGP_REFERENCE_WORKER`` = 1 / 0 overrides."""
+    choice = os.environ.get(WORKER_ENV, "auto").strip().lower()
+    if choice in ("1", "0"):
+        return choice == "1"
+    cores = os.cpu_count() or 1
+    return cores > 1 and os.getloadavg()[0] < cores - 0.5
+
+
 class ReferenceBuilder:
     """flown_reference for the offboard process: in the worker if it runs, else in-process."""
 
@@ -33,7 +51,9 @@ class ReferenceBuilder:
         self.worker_cpu = 0.0        # the worker's CPU seconds at its last answer (quadgp bench flight)
 
     def start_worker(self) -> bool:
-        """Start the worker process (True), or say why not and stay in-process (False)."""
+        """Start the worker process if it pays (:func:`worker_pays`): True, or False (in-process)."""
+        if not worker_pays():
+            return False
         try:
             self.worker = ReferenceWorker()
         except OSError as exc:

@@ -481,8 +481,11 @@ class Sitl:
         socks = [ep.sock for ep in self.links]
         clock = self.clock
         lockstep = isinstance(clock, LockstepClock)
+        serve = True
         while not self.stop:
-            self.serve()
+            if serve:
+                self.serve()
+            serve = True
             if end_us is not None and self.t_us >= end_us:
                 break
             nxt = self.t_us + self.tick_us
@@ -490,6 +493,11 @@ class Sitl:
                 self.step_tick()
                 if not lockstep or not clock.in_lockstep or self.t_us + self.tick_us > clock.allowed_until(self.t_us):
                     self.flush()   # in lockstep the frames of a period leave together at the sync, at once
+                # in lockstep the links are served once per period, after the wait: the peer sends
+                # only in its turn (before its ack), so a serve between a period's ticks or right
+                # after its flush finds nothing of it, and what it sends after an ack (a HOLD
+                # request) is read at the next sync, not at a tick set by wall-clock timing
+                serve = not (lockstep and clock.in_lockstep)
                 continue
             self.flush()
             if isinstance(clock, LockstepClock):

@@ -10,7 +10,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_bench_flight_json_shape(tmp_path):
-    env = dict(os.environ, MAVLINK20="1", PYTHONPATH=str(REPO))
+    # the reference worker forced on (offboard.references.worker_pays: a busy machine would not start it)
+    env = dict(os.environ, MAVLINK20="1", PYTHONPATH=str(REPO), QUADGP_REFERENCE_WORKER="1")
     p = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "flight", "--json", "--repeats", "1",
                         "--out", str(tmp_path)], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]

@@ -98,7 +98,23 @@ class _Estimator:
         return np.concatenate([self.p, [1.0, 0, 0, 0], np.zeros(6)])
 
 
-def test_the_builder_uses_its_speculation_only_for_the_same_items_home_and_start():
+def test_the_worker_is_started_where_it_pays(monkeypatch):
+    from offboard import references
+    monkeypatch.setenv(references.WORKER_ENV, "0")
+    assert not references.worker_pays() and not ReferenceBuilder("hummingbird", P).start_worker()
+    monkeypatch.setenv(references.WORKER_ENV, "auto")
+    monkeypatch.setattr(references.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(references.os, "getloadavg", lambda: (1.2, 0.0, 0.0))
+    assert references.worker_pays()                 # a core idle
+    monkeypatch.setattr(references.os, "getloadavg", lambda: (1.6, 0.0, 0.0))
+    assert not references.worker_pays()             # busy: in-process
+    monkeypatch.setattr(references.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(references.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert not references.worker_pays()
+
+
+def test_the_builder_uses_its_speculation_only_for_the_same_items_home_and_start(monkeypatch):
+    monkeypatch.setenv("QUADGP_REFERENCE_WORKER", "1")
     b = ReferenceBuilder("hummingbird", P)
     assert b.start_worker()
     calls = []
@@ -119,7 +135,8 @@ def test_the_builder_uses_its_speculation_only_for_the_same_items_home_and_start
         b.close()
 
 
-def test_without_a_worker_the_builder_builds_in_process(capsys):
+def test_without_a_worker_the_builder_builds_in_process(capsys, monkeypatch):
+    monkeypatch.setenv("QUADGP_REFERENCE_WORKER", "1")
     items = _missions()["sparse"]
     b = ReferenceBuilder("hummingbird", P)
     b.speculate(items, (HOME.lat, HOME.lon, HOME.alt), _Estimator([0.0, 0.0, 0.0]))     # no worker: nothing
