@@ -302,7 +302,7 @@ class OffboardProcess:
         self.link.send_rates(self.t, step.thrust, step.rates)   # the lockstep ack: last message of the step
         step_time = time.perf_counter() - t0
         cmd = step.command
-        self.log.step(self.t, phase, self.plan.reference.states_at(t_ref)[0], step.x_est, step.thrust, step.rates,
+        self.log.step(self.t, phase, None, step.x_est, step.thrust, step.rates,   # x_ref: the plan's at t_ref, at the end
                       step.ok, step.fallback, cmd.d, cmd.solve_time, step_time, t_ref=t_ref, on_ground=on_ground)
         bad = self.verdict.check(step.x_est, self.est.stats.restarts, self.link.status.armed, self.t_start is not None)
         if bad is not None:

@@ -62,7 +62,9 @@ class FlightLog:
         s["on_ground"].append(bool(on_ground))
         s["t"].append(t)
         s["phase"].append(PHASES[phase])
-        s["x_ref"].append(np.asarray(x_ref, dtype=float))
+        # None: the flight plan's reference at t_ref, filled in when the arrays are made (one
+        # vectorised Reference.states_at for the whole flight instead of one call per step)
+        s["x_ref"].append(None if x_ref is None else np.asarray(x_ref, dtype=float))
         s["x_est"].append(np.asarray(x_est, dtype=float))
         s["cmd_thrust"].append(thrust)
         s["cmd_rates"].append(np.asarray(rates, dtype=float))
@@ -113,7 +115,7 @@ class FlightLog:
         out = {
             "t": np.asarray(s["t"], dtype=float),
             "phase": np.asarray(s["phase"], dtype=np.int8),
-            "x_ref": np.asarray(s["x_ref"], dtype=float).reshape(n, 13),
+            "x_ref": np.asarray(self._x_ref_rows(), dtype=float).reshape(n, 13),
             "x_est": np.asarray(s["x_est"], dtype=float).reshape(n, 13),
             "cmd_thrust": np.asarray(s["cmd_thrust"], dtype=float),
             "cmd_rates": np.asarray(s["cmd_rates"], dtype=float).reshape(n, 3),
@@ -140,6 +142,23 @@ class FlightLog:
             "meta": np.asarray(json.dumps({"schema": SCHEMA_VERSION, "phases": PHASES, "outcomes": OUTCOMES,
                                            **self.meta}, default=str)),
         }
+        return out
+
+    def _x_ref_rows(self) -> list:
+        """The steps' x_ref, those logged as None the reference (``set_reference``) at their t_ref:
+        ``Reference.states_at`` on all of them at once, the same bits as one call per step."""
+        rows = self._steps["x_ref"]
+        missing = [i for i, r in enumerate(rows) if r is None]
+        if not missing:
+            return rows
+        if not self.reference:
+            raise ValueError("flight log: steps without x_ref need the reference (set_reference)")
+        from offboard.reference.trajectory import Reference
+        ref = Reference(t=self.reference["ref_t"], x_ref=self.reference["ref_x"], u_ref=self.reference["ref_u"])
+        filled = ref.states_at(np.asarray(self._steps["t_ref"], dtype=float)[missing])
+        out = list(rows)
+        for i, row in zip(missing, filled):
+            out[i] = row
         return out
 
     def save(self, path: str | Path) -> Path:

@@ -209,6 +209,7 @@ def _process(mpc):
     proc.companion = Companion(mpc, proc.est, proc.s.fallback_max, on_event=proc.session.event)
     ref = hover(PARAMS, (0, 0, 2), 5.0)
     proc.plan = FlightPlan(ref, 0.0, 5.0, "hover")
+    proc.log.set_reference(ref.t, ref.x_ref, ref.u_ref)     # as _prepare does: the log's x_ref rows come from it
     proc.est.update(Odometry(0.0, np.array([0, 0, 2.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)))
     return proc
 

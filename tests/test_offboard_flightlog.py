@@ -61,3 +61,24 @@ def test_bad_files(tmp_path):
     np.savez(tmp_path / "other.npz", a=np.zeros(3))
     with pytest.raises(FlightLogError, match="missing arrays"):
         load_flight_log(tmp_path / "other.npz")
+
+
+def test_steps_logged_without_x_ref_get_the_plans_reference_at_their_t_ref():
+    """The process logs x_ref as None (no states_at per control step); the arrays hold the
+    reference at each step's t_ref, the same bits as one call per step."""
+    import pytest
+    from models.params import load_params
+    from offboard.reference.trajectory import lemniscate
+    ref = lemniscate(load_params("hummingbird"), 8.0)
+    t_refs = [0.0, 0.013, 1.0 / 3.0, 5.0, ref.duration, ref.duration + 1.0]
+    log = FlightLog(horizon=4)
+    x = np.zeros(13)
+    log.step(0.0, "ground", x, x, 7.0, [0, 0, 0], True, 0, None, 0.0, 0.0, t_ref=0.0)   # an explicit row stays
+    for k, tr in enumerate(t_refs):
+        log.step(0.02 * (k + 1), "track", None, x, 7.0, [0, 0, 0], True, 0, None, 0.0, 0.0, t_ref=tr)
+    with pytest.raises(ValueError, match="set_reference"):
+        log.arrays()
+    log.set_reference(ref.t, ref.x_ref, ref.u_ref)
+    a = log.arrays()
+    assert a["x_ref"][0].tobytes() == x.tobytes()
+    assert a["x_ref"][1:].tobytes() == np.array([ref.states_at(tr)[0] for tr in t_refs]).tobytes()
