@@ -528,7 +528,8 @@ def preload(modules=PRELOAD) -> threading.Thread:
     return th
 
 
-def run(args) -> int:
+def run(args, worker=None) -> int:
+    """The process; ``worker``: a reference worker already started (offboard.reference.worker)."""
     opts = Options(**{f.name: getattr(args, f.name) for f in fields(Options)})
 
     def _term(signum, frame):
@@ -542,18 +543,20 @@ def run(args) -> int:
         proc = OffboardProcess(opts)
     except OffboardError as exc:
         print(f"offboard: {exc}", file=sys.stderr)
+        if worker is not None:
+            worker.close()
         return 2
     # the mission reference's module (scipy) in the worker process; in this one only without it
-    preload(PRELOAD if not proc.references.start_worker() else PRELOAD[1:])
+    preload(PRELOAD if not proc.references.start_worker(worker) else PRELOAD[1:])
     try:
         return proc.run()
     finally:
         proc.references.close()
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, worker=None) -> int:
     import argparse
     p = argparse.ArgumentParser(prog="python -m offboard", description=DESCRIPTION,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     configure(p)
-    return run(p.parse_args(argv))
+    return run(p.parse_args(argv), worker)

@@ -9,7 +9,6 @@ reference is built in this process, as ``flown_reference`` always was.
 """
 from __future__ import annotations
 
-import os
 import sys
 from typing import TYPE_CHECKING
 
@@ -17,28 +16,11 @@ import numpy as np
 
 from models.mission import Home
 
-from .reference.worker import ReferenceWorker, WorkerUnavailable, request
+from .reference.worker import WORKER_ENV, ReferenceWorker, WorkerUnavailable, request, spawn_if_it_pays, worker_pays  # noqa: F401
 from .session import Background
 
 if TYPE_CHECKING:      # offboard.reference.trajectory pulls in casadi: not at the process's start-up
     from .reference.trajectory import Reference
-
-
-WORKER_ENV = "QUADGP_REFERENCE_WORKER"     # "1": always a worker, "0": never, unset/"auto": worker_pays' rule
-
-
-def worker_pays() -> bool:
-    """Whether the worker process pays: it runs scipy's import and the build on a core this
-    process does not use, which helps only where one is idle. On a busy machine (the 1-minute
-    load average within half a core of the cores) it is only more CPU (its own interpreter, numpy
-    and casadi imports: about 0.3 s CPU net) and a wait for it in the start-up turn, so the
-    reference is built in this process there, as before (the same arrays either way).
-    ``$QUADGP_REFERENCE_WORKER`` = 1 / 0 overrides."""
-    choice = os.environ.get(WORKER_ENV, "auto").strip().lower()
-    if choice in ("1", "0"):
-        return choice == "1"
-    cores = os.cpu_count() or 1
-    return cores > 1 and os.getloadavg()[0] < cores - 0.5
 
 
 class ReferenceBuilder:
@@ -50,16 +32,11 @@ class ReferenceBuilder:
         self._speculated = None      # (items, home, here, Background job)
         self.worker_cpu = 0.0        # the worker's CPU seconds at its last answer (quadgp bench flight)
 
-    def start_worker(self) -> bool:
-        """Start the worker process if it pays (:func:`worker_pays`): True, or False (in-process)."""
-        if not worker_pays():
-            return False
-        try:
-            self.worker = ReferenceWorker()
-        except OSError as exc:
-            print(f"offboard: no reference worker ({exc}); the reference is built in this process", file=sys.stderr)
-            return False
-        return True
+    def start_worker(self, worker: ReferenceWorker | None = None) -> bool:
+        """Use ``worker`` (started by `python -m offboard` before its imports), or start one if it
+        pays (offboard.reference.worker.worker_pays): True, or False (in-process)."""
+        self.worker = worker or spawn_if_it_pays()
+        return self.worker is not None
 
     def _work(self, items, home, here):
         def work():

@@ -99,7 +99,7 @@ class _Estimator:
 
 
 def test_the_worker_is_started_where_it_pays(monkeypatch):
-    from offboard import references
+    from offboard.reference import worker as references
     monkeypatch.setenv(references.WORKER_ENV, "0")
     assert not references.worker_pays() and not ReferenceBuilder("hummingbird", P).start_worker()
     monkeypatch.setenv(references.WORKER_ENV, "auto")

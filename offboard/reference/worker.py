@@ -33,13 +33,9 @@ import time
 from dataclasses import astuple, fields
 from pathlib import Path
 
-import numpy as np
-
-from models.mission import Home, MissionItem
-
-# offboard.reference.trajectory (casadi, through flatness) is imported where it is needed: this
-# module is imported at the offboard process's start-up, before the MPC build imports casadi
-_ITEM_FIELDS = [f.name for f in fields(MissionItem)]
+# numpy, models.mission and offboard.reference.trajectory (casadi) are imported where they are
+# needed: `python -m offboard` imports this module first, to start the worker before its own imports
+WORKER_ENV = "QUADGP_REFERENCE_WORKER"     # "1": always a worker, "0": never, unset/"auto": worker_pays' rule
 _ROOT = Path(__file__).resolve().parents[2]      # the tree this module is in: the worker runs the same code
 
 
@@ -47,8 +43,34 @@ class WorkerUnavailable(RuntimeError):
     """The worker is not running or broke the protocol: build in-process instead."""
 
 
-def request(params: str, items, home: Home | None, here) -> bytes:
+def worker_pays() -> bool:
+    """Whether the worker process pays: it runs scipy's import and the build on a core the
+    offboard process does not use, which helps only where one is idle. On a busy machine (the
+    1-minute load average within half a core of the cores) it is only more CPU (its own
+    interpreter, numpy and casadi imports: about 0.3 s CPU net) and a wait for it in the start-up
+    turn, so the reference is built in the offboard process there, as before (the same arrays
+    either way). ``$QUADGP_REFERENCE_WORKER`` = 1 / 0 overrides."""
+    choice = os.environ.get(WORKER_ENV, "auto").strip().lower()
+    if choice in ("1", "0"):
+        return choice == "1"
+    cores = os.cpu_count() or 1
+    return cores > 1 and os.getloadavg()[0] < cores - 0.5
+
+
+def spawn_if_it_pays() -> "ReferenceWorker | None":
+    """The worker, started now if :func:`worker_pays` (None otherwise, or if it cannot start)."""
+    if not worker_pays():
+        return None
+    try:
+        return ReferenceWorker()
+    except OSError as exc:
+        print(f"offboard: no reference worker ({exc}); the reference is built in this process", file=sys.stderr)
+        return None
+
+
+def request(params: str, items, home, here) -> bytes:
     """One request line (see the module docstring)."""
+    import numpy as np
     return (json.dumps({"params": params, "items": [list(astuple(it)) for it in items],
                         "home": None if home is None else [home.lat, home.lon, home.alt],
                         "here": [float(v) for v in np.asarray(here, float)]}) + "\n").encode()
@@ -56,14 +78,18 @@ def request(params: str, items, home: Home | None, here) -> bytes:
 
 def decode_request(line: bytes):
     """(params, items, home, here) of a request line."""
+    import numpy as np
+    from models.mission import Home, MissionItem
     r = json.loads(line)
-    items = [MissionItem(**dict(zip(_ITEM_FIELDS, row))) for row in r["items"]]
+    names = [f.name for f in fields(MissionItem)]
+    items = [MissionItem(**dict(zip(names, row))) for row in r["items"]]
     home = None if r["home"] is None else Home(*r["home"])
     return r["params"], items, home, np.array(r["here"], dtype=float)
 
 
 def encode_reference(ref) -> bytes:
     """The answer to a request that built ``ref``: header line and npz bytes."""
+    import numpy as np
     arrays = {"t": ref.t, "x_ref": ref.x_ref, "u_ref": ref.u_ref}
     if ref.acc is not None:
         arrays["acc"] = ref.acc
@@ -78,6 +104,7 @@ def encode_reference(ref) -> bytes:
 def read_answer(stream):
     """(Reference, the worker's CPU s) of one answer on ``stream``; the worker's TrajectoryError / ValueError raised
     again; WorkerUnavailable for anything else (EOF, garbage, another error)."""
+    import numpy as np
     from .trajectory import Reference, Segment, TrajectoryError
     line = stream.readline()
     try:
