@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+from pathlib import Path
 import json
 
 import numpy as np
@@ -44,11 +45,41 @@ def worker():
     w.close()
 
 
+_IN_PROCESS = """
+import sys
+from models.params import load_params
+from offboard.reference.mission import flown_reference
+from offboard.reference.worker import decode_request, encode_reference
+name, items, home, here = decode_request(sys.stdin.buffer.readline())
+sys.stdout.buffer.write(encode_reference(flown_reference(items, load_params(name), home, here)))
+"""
+
+
+def _built_in_a_process_like_the_workers(line: bytes):
+    """flown_reference run directly (no worker loop) in a fresh process with the worker's environment:
+    the reference's last bits depend on the BLAS thread count (offboard.one_blas_thread), which this
+    pytest process fixed when it imported numpy, so the comparison is made between equal processes."""
+    import os
+    import subprocess
+    import sys
+
+    from offboard.reference.worker import read_answer
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+                                                        os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run([sys.executable, "-c", _IN_PROCESS], input=line, capture_output=True, env=env,
+                         timeout=120, check=True).stdout
+    return read_answer(io.BytesIO(out))[0]
+
+
 @pytest.mark.parametrize("name", ["lemniscate", "sparse"])
 def test_the_worker_builds_the_in_process_reference_bit_for_bit(worker, name):
     items = _missions()[name]
     here = np.array([0.1, -0.2, 0.03])
-    _same(worker.call(request("hummingbird", items, HOME, here)), flown_reference(items, P, HOME, here))
+    line = request("hummingbird", items, HOME, here)
+    got = worker.call(line)
+    _same(got, _built_in_a_process_like_the_workers(line))
+    ref = flown_reference(items, P, HOME, here)       # in this process: the same but for BLAS's last bits
+    assert got.segments == ref.segments and np.allclose(got.x_ref, ref.x_ref, rtol=0, atol=1e-9)
 
 
 def test_requests_carry_items_home_and_start_exactly():

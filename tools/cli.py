@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     name = argv[0]
     module_name, help_text = COMMANDS[name]
+    if name == "offboard":                  # the process by hand: as `python -m offboard` (offboard/__init__.py)
+        from offboard import one_blas_thread  # noqa: PLC0415
+        one_blas_thread()
     module = importlib.import_module(module_name)
     sub = argparse.ArgumentParser(prog=f"quadgp {name}", description=getattr(module, "DESCRIPTION", help_text),
                                   formatter_class=argparse.ArgumentDefaultsHelpFormatter)
