@@ -87,7 +87,7 @@ class MPCSettings:
     qp_solver: str = "direct"          # "direct" (offboard.hpipm_direct) | "casadi" (the HPIPM conic)
     step: str = "compiled"             # "compiled" (offboard.mpc_step, one C call) | "python" (numpy)
     hpipm: dict = field(default_factory=lambda: {"mode": "speed_abs", "mu0": 0.01, "iter_max": 50})
-    qp_fast_path: bool = True          # direct route: the unbounded QP first, the IPM only if a bound is hit
+    qp_fast_path: bool = True          # direct route: the active set first, the IPM if it does not settle
 
     @property
     def dt(self) -> float:
@@ -183,8 +183,8 @@ def _rotate_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 @dataclass
 class QPFastPath:
-    """The QP solves of a flight (direct route): ``solves``, ``fast`` (the unbounded minimiser
-    satisfied every bound, so it was the solution and no interior point ran) and the interior
+    """The QP solves of a flight (direct route): ``solves``, ``fast`` (the fast path's active
+    set met the KKT conditions, so it was the solution and no interior point ran) and the interior
     point's iterations over the others; all visible, nothing folded into another count."""
     solves: int = 0
     fast: int = 0

@@ -437,29 +437,33 @@ def test_step_route_is_a_setting(caplog):
 
 
 def test_qp_fast_path_is_the_bounded_optimum_and_counted():
-    """The unbounded minimiser (the shim's Riccati) is taken only where it keeps every rotor bound,
-    and there it is the bounded QP's optimum: the IPM's solution of the same QP agrees to the
-    IPM's tolerance. Where a bound is active the IPM runs, and both are counted."""
+    """The fast path (the shim's active-set Riccati) solves the QP where it settles on a working
+    set whose KKT conditions hold, with no bound active (near) or some (mid: fixed at their
+    bounds), and there it is the bounded QP's optimum: the IPM's solution of the same QP agrees
+    to the IPM's tolerance. Where it does not settle in its passes (far: most rotors saturated)
+    the IPM runs, and both are counted. tests/test_hpipm_direct.py checks it on flown QPs."""
     ref = hover(P, (0.0, 0.0, 2.0), 3.0)
     pair = [MPC(MODEL, MPCSettings.load(qp_fast_path=f)) for f in (True, False)]
     for m in pair:
         m.prepare(ref)
-    near, far = ref.x_ref[0].copy(), ref.x_ref[0].copy()
-    near[0:3] += [0.05, -0.03, 0.02]
-    far[0:3] += [3.0, -2.0, 2.5]                          # saturates rotors: bounds active
-    for x, expect_fast in ((near, True), (far, False)):
+    u = np.array([k * 17 + 13 + np.arange(4) for k in range(pair[1].N)]).ravel()
+    for scale, expect_fast, bounds in ((0.02, True, False), (0.25, True, True), (1.0, False, True)):
+        x = ref.x_ref[0].copy()
+        x[0:3] += scale * np.array([3.0, -2.0, 2.5])             # far: saturates rotors
         for m in pair:
             m.reset()
+            m._direct.clear_working_set()
             m.prepare(ref)
         a, b = (m.step(x, 0.0) for m in pair)
         assert a.ok and b.ok
         assert pair[0].qp_fast.fast == int(expect_fast) and pair[0].qp_fast.solves == 1
         assert pair[1].qp_fast.fast == 0 and pair[1].qp_iterations > 0
         assert (pair[0].qp_iterations == 0) == expect_fast
+        if expect_fast:                                      # the set it settled on
+            assert np.any(pair[0]._direct.working_set) == bounds
         lo, hi = pair[0].lbx, pair[0].ubx
         assert np.all(pair[0].dw >= lo - 1e-12) and np.all(pair[0].dw <= hi + 1e-12)
         assert np.abs(pair[0].dw - pair[1].dw).max() < 1e-2 * max(1.0, np.abs(pair[1].dw).max())
-        # the IPM's solution: a rotor bound active where the fast path was refused, none where taken
-        u = np.array([k * 17 + 13 + np.arange(4) for k in range(pair[1].N)]).ravel()
+        # the IPM's solution: a rotor bound active where one is, none where none is
         slack = min((pair[1].dw[u] - pair[1].lbx[u]).min(), (pair[1].ubx[u] - pair[1].dw[u]).min())
-        assert (slack > 1e-3) == expect_fast
+        assert (slack > 1e-3) == (not bounds)

@@ -60,7 +60,7 @@ class ControllerTiming:
     mean_error_m: float
     build_s: float             # construction incl. compilation (0-ish on a cache hit)
     paper_ms: float
-    qp_fast_path_share: float  # QPs solved by the unbounded minimiser (no bound hit: exact, no IPM)
+    qp_fast_path_share: float  # QPs solved by the fast path (active set, KKT checked: exact, no IPM)
     ipm_solves: int            # QPs that needed HPIPM's interior point
     ipm_iterations_mean: float # its iterations per such QP
 
