@@ -79,6 +79,7 @@ class MPCSettings:
     R: tuple = (0.01,) * 4
     gp_ref_deviation: float = 0.5
     rate_lead: float = 0.045           # s: the body rates sent are the prediction at t + rate_lead
+    thrust_lead: float = 1.0           # motor time constants: the planned thrust profile read that far ahead
     gp_full_in_stages: bool = True
     offset_free: bool = False          # the filter's unexplained acceleration held over the horizon
     wind_table_tolerance: float = 0.5  # m/s: gp-ref rebuilds its table when the wind moved this much
@@ -125,6 +126,9 @@ class MPCSettings:
         if not 0.0 < self.rate_lead <= self.dt:
             raise MPCError(f"{where}: rate_lead must be in (0, {self.dt:g}] s (0 < lead <= horizon/nodes), "
                            f"got {self.rate_lead}")
+        if not (isinstance(self.thrust_lead, (int, float)) and 0.0 <= self.thrust_lead <= 4.0):
+            raise MPCError(f"{where}: thrust_lead must be a number of motor time constants in [0, 4], "
+                           f"got {self.thrust_lead!r}")
         if self.qp_solver not in ("direct", "casadi"):
             raise MPCError(f"{where}: qp_solver must be 'direct' or 'casadi', got {self.qp_solver!r}")
         if not isinstance(self.qp_fast_path, bool):
@@ -144,7 +148,7 @@ class MPCSettings:
 class Command:
     """One control step's output, for the rate controller (thrust + body rates) or the rotors."""
     t: float
-    thrust_collective: float         # N
+    thrust_collective: float         # N: the plan's thrust profile at t + thrust_lead x motor time constant
     body_rates: np.ndarray           # FLU rad/s: the predicted rates at t + rate_lead
     rotor_thrusts: np.ndarray        # (4,) N, node 0
     ok: bool
@@ -305,6 +309,7 @@ class MPC:
         self._shift: dict[float, np.ndarray] = {}
         self._dev2 = self.settings.gp_ref_deviation ** 2
         self._lead_frac = self.settings.rate_lead / self.settings.dt
+        self._thrust_frac = thrust_lead_fractions(self.model.params, self.settings)
         if self._node0 is not None:
             self._n0_buf, self._n0_run = _bind_node0(self._node0.function, self._W, self._p_wind, self._p_dr)
 
@@ -421,7 +426,7 @@ class MPC:
         u0 = self._W[0, NX:].copy()
         w0, w1 = self._W[0, 10:13], (self._W[1, 10:13] if N > 1 else self._XN[10:13])
         rates = w0 + self._lead_frac * (w1 - w0)     # linear between nodes 0 and 1 (see rate_lead)
-        thrust = float(u0.sum())
+        thrust = _led_thrust(float(u0.sum()), float(self._W[1, NX:].sum()), self._thrust_frac)
         if not math.isfinite(thrust + float(rates.sum())):   # NaN and inf propagate through sums
             ok, status = False, status if status != "ok" else "non-finite command"
         d = self._p_dr.copy()
@@ -535,6 +540,7 @@ class _CompiledStep:
         d.N, d.nx, d.nu, d.nd, d.nnz = m.N, NX, NU, ND, 0     # ab is written whole: nothing to scatter
         d.controller, d.offset_free = mpc_step.CONTROLLER_CODES[m.controller], int(s.offset_free)
         d.dt, d.horizon, d.dev2, d.lead_frac = m.dt, s.horizon, m._dev2, m._lead_frac
+        d.thrust_frac_up, d.thrust_frac_down = m._thrust_frac
         d.tol2 = s.wind_table_tolerance ** 2
         self._keep = [m._direct, m._d_sym]
         for name, arr in (("rows", m._rows), ("Z", m._wpad), ("Zs", m._Zs), ("dw", D.dw), ("p_xr", m._p_xr),
@@ -606,6 +612,28 @@ class _CompiledStep:
 _STEP_STATUS = {mpc_step.OK: "ok", mpc_step.QP_NON_FINITE: "QP returned non-finite values",
                 mpc_step.COMMAND_NON_FINITE: "non-finite command",
                 mpc_step.QP_DATA_FAILED: "QP data evaluation failed"}
+
+
+def thrust_lead_fractions(params, settings: MPCSettings) -> tuple[float, float]:
+    """(rising, falling): where on the plan's thrust profile the collective thrust sent is read,
+    in node spacings from node 0's thrust (see _led_thrust). The plan holds u_k over
+    [t_k, t_k + dt], so u_0 is the plan's thrust at the interval's middle, dt/2 ahead: the profile
+    through the midpoints, read at t + lead, is u_0 + (lead - dt/2)/dt (u_1 - u_0). lead =
+    thrust_lead x the motors' time constant (the parameter set's time_constant_up while the
+    planned thrust rises, time_constant_down while it falls: what the companion knows of its
+    rotors), which a first-order lag of that constant cancels to first order (docs/mpc.md,
+    "The thrust sent: thrust_lead")."""
+    taus = (params.time_constant_up, params.time_constant_down)
+    if settings.thrust_lead * max(taus) > settings.dt:
+        raise MPCError(f"thrust_lead {settings.thrust_lead:g} x the motor time constants "
+                       f"({taus[0]:g}, {taus[1]:g} s) is beyond the node spacing {settings.dt:g} s")
+    return tuple((settings.thrust_lead * tau - 0.5 * settings.dt) / settings.dt for tau in taus)
+
+
+def _led_thrust(t0: float, t1: float, frac: tuple[float, float]) -> float:
+    """The collective thrust sent: node 0's planned thrust t0 moved along the line to node 1's t1
+    by the rising or falling fraction of thrust_lead_fractions (negative: back towards now)."""
+    return t0 + (frac[0] if t1 > t0 else frac[1]) * (t1 - t0)
 
 
 def _bind_node0(function, W: np.ndarray, p_wind: np.ndarray, p_dr: np.ndarray):

@@ -54,6 +54,38 @@ def test_rate_lead_picks_the_predicted_rates_ahead(nominal):
     assert np.abs(rates[0.1] - rates[0.025]).max() > 1e-2     # the lead changes what is sent
 
 
+def test_thrust_lead_sends_the_planned_thrust_a_motor_time_constant_ahead():
+    """The collective thrust sent is the plan's thrust profile (u_k at the middle of its interval,
+    linear between) read thrust_lead motor time constants ahead: tau_up while the plan's thrust
+    rises, tau_down while it falls."""
+    for bad in (-0.5, 5.0, float("nan"), "1"):
+        with pytest.raises(MPCError, match="thrust_lead"):
+            MPCSettings.load(thrust_lead=bad)
+    with pytest.raises(MPCError, match="node spacing"):       # 4 x 25 ms fits 0.1 s, 4 x 25 ms of 0.05 s not
+        MPC(MODEL, settings=MPCSettings.load(thrust_lead=4.0, horizon=0.5), controller="nominal")
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    seen = set()
+    for z in (1.9, 2.1):                  # below and above the hover point: one plan rises, one falls
+        x = ref.x_ref[0].copy()
+        x[2] = z
+        sent = {}
+        for lead in (0.0, 1.0, 2.0):
+            mpc = MPC(MODEL, settings=MPCSettings.load(thrust_lead=lead, step="python"), controller="nominal")
+            mpc.prepare(ref)
+            cmd = mpc.step(x, 0.0)
+            _, us = mpc.predicted()
+            t0, t1 = us[0].sum(), us[1].sum()
+            tau = P.time_constant_up if t1 > t0 else P.time_constant_down
+            seen.add(bool(t1 > t0))
+            assert cmd.ok
+            at = lead * tau - 0.5 * mpc.dt              # from the middle of node 0's interval
+            assert cmd.thrust_collective == pytest.approx(t0 + at / mpc.dt * (t1 - t0), abs=1e-12)
+            assert cmd.rotor_thrusts.sum() == pytest.approx(t0, abs=1e-12)   # the plan itself is unchanged
+            sent[lead] = cmd.thrust_collective
+        assert abs(sent[2.0] - sent[0.0]) > 1e-2                         # the lead changes what is sent
+    assert seen == {True, False}                                         # both time constants used
+
+
 def test_gp_controllers_need_a_residual():
     with pytest.raises(MPCError, match="residual"):
         MPC(MODEL, controller="gp-ref")
