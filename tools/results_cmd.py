@@ -308,7 +308,8 @@ METHOD = """\
   shared, so compare the medians (the means and p95 carry the load of other processes).
 - Same model for gp-full and gp-ref, from one data set (below). Same controller settings for all
   three (`offboard/settings/default.toml`: N = 10 nodes over 1 s, 50 Hz, the same weights; body
-  rates sent 45 ms ahead of the plan for the vehicle's rate loop, `rate_lead` in `docs/mpc.md`).
+  rates sent 45 ms ahead of the plan for the vehicle's rate loop, `rate_lead` in `docs/mpc.md`; the
+  collective thrust read off the plan one motor time constant ahead for the rotors' lag, `thrust_lead`).
 """
 
 
