@@ -34,7 +34,7 @@ def test_a_vehicle_s_bundled_settings_differ_from_the_default_only_where_they_sa
     assert changed == {("estimator", "disturbance_noise")}
     assert {sec: set(v) for sec, v in base.items()} == {sec: set(v) for sec, v in mine.items()}
     assert read_settings(None, "rotorpy_hummingbird")[1].disturbance_noise == 3.0
-    assert read_settings(None, "hummingbird")[1].disturbance_noise == 0.5
+    assert read_settings(None, "hummingbird")[1].disturbance_noise == 1.5
 
 
 def test_bad_settings_say_what_is_wrong(tmp_path):
@@ -209,6 +209,7 @@ def _process(mpc):
     proc.companion = Companion(mpc, proc.est, proc.s.fallback_max, on_event=proc.session.event)
     ref = hover(PARAMS, (0, 0, 2), 5.0)
     proc.plan = FlightPlan(ref, 0.0, 5.0, "hover")
+    proc.log.set_reference(ref.t, ref.x_ref, ref.u_ref)     # as _prepare does: the log's x_ref rows come from it
     proc.est.update(Odometry(0.0, np.array([0, 0, 2.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)))
     return proc
 
