@@ -31,8 +31,10 @@ def test_bench_flight_json_shape(tmp_path):
     # consistency of the clocks, not speed: stages fit in the flight phase, the phase in the command
     assert sum(run["sitl_s"].values()) <= w["command"] and w["flight_phase"] <= w["command"]
     assert 0.0 < w["start_up_turn"] < w["flight_phase"]
-    assert abs(r["realtime_factor"] - r["sim_time_s"] / w["flight_phase"]) < 0.01 * r["realtime_factor"]
-    assert abs(r["realtime_factor_command"] - r["sim_time_s"] / w["command"]) < 0.01 * r["realtime_factor_command"]
+    # the factors are printed to 0.01 (half of that is rounding, whatever the factor: a loaded
+    # machine's 0.28x failed a purely relative 1 %)
+    assert abs(r["realtime_factor"] - r["sim_time_s"] / w["flight_phase"]) < 0.01 * r["realtime_factor"] + 0.005
+    assert abs(r["realtime_factor_command"] - r["sim_time_s"] / w["command"]) < 0.01 * r["realtime_factor_command"] + 0.005
     assert (tmp_path / "run0" / "truth.npz").is_file()
     # both logs record the code that flew, this tree's (models.codeid): runs of a tree that changed
     # between them are reported as such, not as a non-determinism
