@@ -176,20 +176,26 @@ def test_rests_on_the_ground_takes_off_and_lands():
 def test_harness_flight_on_rotorpy_truth():
     """The experiment layer flies the rotorpy truth in the harness backend (FlightSpec.fdm)."""
     from tools.experiments import FlightSpec, run_flight
+    # half a lap at the peak (the shortest lemniscate that crosses it): rotorpy's Python step is the cost
     res = run_flight(FlightSpec(controller="nominal", max_speed=3.0, params=PARAMS, fdm="rotorpy", backend="harness",
-                                options=(("laps_at_peak", 1.0),)))
+                                options=(("laps_at_peak", 0.5),)))
     assert res.ok, res.error
     assert res.rms_error < 0.2, res.rms_error
 
 
 @pytest.mark.timeout(300)
 def test_loopback_flight_on_rotorpy_lands(tmp_path):
-    """Real SITL (--fdm rotorpy) and offboard processes, lockstep: a slow lemniscate with the
-    nominal MPC on the converted parameter set, which knows none of rotorpy's aerodynamics."""
+    """Real SITL (--fdm rotorpy) and offboard processes, lockstep: a slow lemniscate (half a lap at
+    its 2 m/s peak) with the nominal MPC on the converted parameter set, which knows none of
+    rotorpy's aerodynamics."""
+    from models.mission import write_mission
     from sitl.truth_log import load_truth_log
     from tools.fly_cmd import FlightSetup, fly
+    from tools.missions import lemniscate_mission
     from tools.processes import FlightPaths
-    setup = FlightSetup(out=tmp_path / "rotorpy", max_speed=2.0, controller="nominal", params=PARAMS,
+    mission = tmp_path / "lemniscate.waypoints"
+    write_mission(mission, lemniscate_mission(load_params(PARAMS), 2.0, laps_at_peak=0.5))
+    setup = FlightSetup(out=tmp_path / "rotorpy", mission=mission, controller="nominal", params=PARAMS,
                         fdm="rotorpy", seed=1, timeout=240.0)
     summary = fly(setup, plot=None)
     paths = FlightPaths.of(setup.out)
@@ -199,6 +205,7 @@ def test_loopback_flight_on_rotorpy_lands(tmp_path):
     truth = load_truth_log(paths.truth)
     assert not truth["armed"][-1] and abs(truth["x"][-1, 2]) < 0.05     # landed and disarmed
     assert truth["x"][:, 2].max() > 1.0                                  # after really flying
+    assert summary["peak_speed"] > 0.9 * 2.0                             # through the peak
 
 
 def test_fdm_travels_through_the_experiment_layer(tmp_path):
