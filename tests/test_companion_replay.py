@@ -1,14 +1,14 @@
 """The offboard process and the harness fly the same control step: a proof by replay.
 
 A short lockstep flight of the real processes (``python -m sitl --lockstep`` and ``python -m
-offboard --log``, through tools.fly_cmd as `quadgp fly` runs them: a 3 m/s lemniscate mission,
-gp-ref with the shipped GP model when there is one). Its flight log holds what the process's
-estimator was given, in order (every decoded ODOMETRY, the vehicle's own input on idle ticks, each
-control step's time, t_ref and on_ground) and the reference the MPC was prepared with. Replaying
-that through a companion built as the harness builds it (tools.harness.build_companion, the
-offboard Kalman filter from offboard.estimator.build_estimator) must give the commands the process
-sent, to the float32 of the wire (SET_ATTITUDE_TARGET carries float32 normalised thrust and FRD
-rates).
+offboard --log``, through tools.fly_cmd as `quadgp fly` runs them: a 3 m/s lemniscate mission with
+half a lap at the peak, gp-ref with the shipped GP model when there is one). Its flight log holds
+what the process's estimator was given, in order (every decoded ODOMETRY, the vehicle's own input
+on idle ticks, each control step's time, t_ref and on_ground) and the reference the MPC was
+prepared with. Replaying that through a companion built as the harness builds it
+(tools.harness.build_companion, the offboard Kalman filter from offboard.estimator.build_estimator)
+must give the commands the process sent, to the float32 of the wire (SET_ATTITUDE_TARGET carries
+float32 normalised thrust and FRD rates).
 """
 from dataclasses import replace
 from pathlib import Path
@@ -19,6 +19,7 @@ import pytest
 from models import frames
 from models.dynamics import NominalModel
 from models.gp import default_model_path
+from models.mission import write_mission
 from models.params import load_params
 from offboard.estimator import Odometry, Outcome, build_estimator
 from offboard.flightlog import OUTCOMES, load_flight_log
@@ -27,6 +28,7 @@ from offboard.settings import load_residual, read_settings
 from offboard.reference.trajectory import Reference
 from tools.fly_cmd import FlightSetup, fly
 from tools.harness import build_companion
+from tools.missions import lemniscate_mission
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -111,7 +113,9 @@ def test_the_harness_companion_replays_a_process_flight(tmp_path, offset_free):
         of = tmp_path / "of.toml"
         of.write_text(default.read_text().replace("offset_free = false", "offset_free = true"))
         extra = dict(settings=str(of), wind=(3.0, 0.0, 0.0), gusts=1.0)
-    summary = fly(FlightSetup(out=tmp_path / "flight", max_speed=3.0, controller=controller, seed=1, timeout=240.0,
+    mission = tmp_path / "lemniscate.waypoints"      # half a lap at the peak: every phase, a shorter flight
+    write_mission(mission, lemniscate_mission(load_params("hummingbird"), 3.0, laps_at_peak=0.5))
+    summary = fly(FlightSetup(out=tmp_path / "flight", mission=mission, controller=controller, seed=1, timeout=240.0,
                               **extra), plot=None)
     assert summary["offboard_exit_code"] == 0, summary
     log = load_flight_log(tmp_path / "flight" / "flight.npz")
