@@ -305,7 +305,9 @@ class Compiled:
 
 
 def compile_function(f: ca.Function, mode: str = "gcc", flags: tuple[str, ...] = ("-O2",)) -> Compiled:
-    """Compile f to C with gcc, cached under cache_dir() by a hash of the generated source.
+    """Compile f to C with gcc, cached under cache_dir() by a hash of f's serialisation (its whole
+    expression graph, which determines the generated C for a casadi version: the C is generated
+    only on a cache miss).
 
     mode "vm" uses CasADi's virtual machine. If gcc is absent or fails, fall back to the VM and
     say so (a logged warning; the route is reported in ``Compiled.route`` and by the bench).
@@ -314,11 +316,16 @@ def compile_function(f: ca.Function, mode: str = "gcc", flags: tuple[str, ...] =
     if mode == "vm":
         return Compiled(f, "vm", None, 0.0)
     name = f.name()
-    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    cg.add(f)
+
+    def source() -> str:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        cg.add(f)
+        return cg.dump()
+
     t0 = time.perf_counter()
     try:
-        so, now = gcc_shared(cg.dump(), name, flags, ("-lm",), ca.__version__)
+        so, now = gcc_shared(source, name, flags, ("-lm",), f"casadi {ca.__version__} codegen with_header=0",
+                             key_source=f.serialize())
     except CompileError as exc:
         log.warning("%s: the MPC's QP data run in CasADi's VM (slower). Install gcc for the compiled route.", exc)
         return Compiled(f, "vm", None, 0.0)
