@@ -321,6 +321,7 @@ class MPC:
         self._dev2 = self.settings.gp_ref_deviation ** 2
         self._lead_frac = self.settings.rate_lead / self.settings.dt
         self._thrust_frac = thrust_lead_fractions(self.model.params, self.settings)
+        self._thrust_max = float(self.model.params.max_collective_thrust)
         if self._node0 is not None:
             self._n0_buf, self._n0_run = _bind_node0(self._node0.function, self._W, self._p_wind, self._p_dr)
 
@@ -427,7 +428,7 @@ class MPC:
         u0 = self._W[0, NX:].copy()
         w0, w1 = self._W[0, 10:13], (self._W[1, 10:13] if N > 1 else self._XN[10:13])
         rates = w0 + self._lead_frac * (w1 - w0)     # linear between nodes 0 and 1 (see rate_lead)
-        thrust = _led_thrust(float(u0.sum()), float(self._W[1, NX:].sum()), self._thrust_frac)
+        thrust = _led_thrust(float(u0.sum()), float(self._W[1, NX:].sum()), self._thrust_frac, self._thrust_max)
         if not math.isfinite(thrust + float(rates.sum())):   # NaN and inf propagate through sums
             ok, status = False, status if status != "ok" else "non-finite command"
         d = self._p_dr.copy()
@@ -544,6 +545,7 @@ class _CompiledStep:
         d.controller, d.offset_free = mpc_step.CONTROLLER_CODES[m.controller], int(s.offset_free)
         d.dt, d.horizon, d.dev2, d.lead_frac = m.dt, s.horizon, m._dev2, m._lead_frac
         d.thrust_frac_up, d.thrust_frac_down = m._thrust_frac
+        d.thrust_max = m._thrust_max
         d.tol2 = s.wind_table_tolerance ** 2
         self._keep = [m._direct, m._d_sym]
         for name, arr in (("rows", m._rows), ("Z", m._wpad), ("Zs", m._Zs), ("dw", D.dw), ("p_xr", m._p_xr),
@@ -633,10 +635,19 @@ def thrust_lead_fractions(params, settings: MPCSettings) -> tuple[float, float]:
     return tuple((settings.thrust_lead * tau - 0.5 * settings.dt) / settings.dt for tau in taus)
 
 
-def _led_thrust(t0: float, t1: float, frac: tuple[float, float]) -> float:
+def _led_thrust(t0: float, t1: float, frac: tuple[float, float], t_max: float) -> float:
     """The collective thrust sent: node 0's planned thrust t0 moved along the line to node 1's t1
-    by the rising or falling fraction of thrust_lead_fractions (negative: back towards now)."""
-    return t0 + (frac[0] if t1 > t0 else frac[1]) * (t1 - t0)
+    by the rising or falling fraction of thrust_lead_fractions (negative: back towards now), kept
+    in the vehicle's [0, t_max]: the line leaves it where the plan's thrust jumps near a bound
+    (a negative fraction read from t0 = 0 towards a rising t1), and the vehicle would get the
+    clipped value while the filter was told the unclipped one (rotorpy at 12 m/s: -2.2 N sent,
+    four filter restarts). NaN stays NaN (the caller's finiteness check)."""
+    t = t0 + (frac[0] if t1 > t0 else frac[1]) * (t1 - t0)
+    if t < 0.0:
+        t = 0.0
+    elif t > t_max:
+        t = t_max
+    return t
 
 
 def _bind_node0(function, W: np.ndarray, p_wind: np.ndarray, p_dr: np.ndarray):

@@ -35,7 +35,7 @@ FIELDS = (
     [(n, "int") for n in ("N", "nx", "nu", "nd", "controller", "stride", "i_max", "has_last",
                           "offset_free", "nnz", "status", "iterations", "qp_fast", "nlin")]
     + [(n, "double") for n in ("t0", "inv_dt", "f_max", "dt", "horizon", "t_last", "tol2", "dev2",
-                               "lead_frac", "thrust_frac_up", "thrust_frac_down")]
+                               "lead_frac", "thrust_frac_up", "thrust_frac_down", "thrust_max")]
     + [(n, "double *") for n in ("table", "node_offsets", "rows", "Z", "Zs", "dw", "p_xr", "p_ur",
                                  "p_dr", "p_wind", "p_e", "x_in", "accel_in", "table_wind",
                                  "d_sym", "out", "ab", "gap", "g", "lb", "ub", "a", "b", "p_lin")]
@@ -201,6 +201,7 @@ int quadgp_mpc_finish(step_data *s, int flags)
     thrust = ((Z[s->nx] + Z[s->nx + 1]) + Z[s->nx + 2]) + Z[s->nx + 3];
     t1 = ((Z[nz + s->nx] + Z[nz + s->nx + 1]) + Z[nz + s->nx + 2]) + Z[nz + s->nx + 3];
     thrust = thrust + (t1 > thrust ? s->thrust_frac_up : s->thrust_frac_down) * (t1 - thrust);  /* _led_thrust */
+    if (thrust < 0.0) thrust = 0.0; else if (thrust > s->thrust_max) thrust = s->thrust_max;
     s->out[0] = thrust; s->out[1] = r0; s->out[2] = r1; s->out[3] = r2;
     if (code == 0 && !isfinite(thrust + ((r0 + r1) + r2))) code = 3;
     memcpy(s->out + 4, Z + s->nx, s->nu * sizeof(double));

@@ -1,4 +1,6 @@
 """The MPC: settings, hover, a position step, failures reported, the three controllers' corrections."""
+import math
+
 import numpy as np
 import pytest
 
@@ -84,6 +86,29 @@ def test_thrust_lead_sends_the_planned_thrust_a_motor_time_constant_ahead():
             sent[lead] = cmd.thrust_collective
         assert abs(sent[2.0] - sent[0.0]) > 1e-2                         # the lead changes what is sent
     assert seen == {True, False}                                         # both time constants used
+
+
+def test_the_led_thrust_stays_in_the_vehicles_range_on_both_step_routes():
+    """Read back towards now (a negative fraction) from a plan at zero thrust that rises, the line
+    goes below 0: the thrust sent is clipped to [0, max collective] in the command itself, so the
+    filter is told what the vehicle gets (the SITL refuses thrust outside 0..1)."""
+    from offboard.mpc import _led_thrust
+    assert _led_thrust(0.0, 5.0, (-0.45, -0.25), 50.0) == 0.0            # unclipped: -2.25
+    assert _led_thrust(50.0, 40.0, (-0.45, -0.25), 50.0) == 50.0         # unclipped: 52.5
+    assert _led_thrust(2.0, 4.0, (-0.25, 0.0), 50.0) == 1.5              # inside: the line
+    assert math.isnan(_led_thrust(float("nan"), 1.0, (-0.45, -0.25), 50.0))
+    ref = hover(P, (0.0, 0.0, 2.0), 3.0)
+    x = ref.x_ref[0].copy()
+    x[2], x[9] = 2.05, 1.0                # 5 cm above and climbing at 1 m/s: the plan cuts the rotors, then rises
+    sent = {}
+    for route in ("python", "compiled"):
+        mpc = MPC(MODEL, settings=MPCSettings.load(step=route), controller="nominal")
+        mpc.prepare(ref)
+        cmd = mpc.step(x, 0.0)
+        _, us = mpc.predicted()
+        assert cmd.ok and us[0].sum() < 1e-6 < us[1].sum()   # the case: node 0 at zero, node 1 above
+        sent[route] = cmd.thrust_collective
+    assert sent == {"python": 0.0, "compiled": 0.0}
 
 
 def test_gp_controllers_need_a_residual():
