@@ -16,7 +16,7 @@ import numpy as np
 
 from models.mission import Home
 
-from .reference.worker import WORKER_ENV, ReferenceWorker, WorkerUnavailable, request, spawn_if_it_pays, worker_pays  # noqa: F401
+from .reference.worker import ReferenceWorker, WorkerUnavailable, request, spawn_if_it_pays
 from .session import Background
 
 if TYPE_CHECKING:      # offboard.reference.trajectory pulls in casadi: not at the process's start-up
