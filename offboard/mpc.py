@@ -16,7 +16,9 @@ The three controllers differ only in the per-node corrections d_k (body-frame ac
   table row also holds the GP's (diagonal) Jacobian J = dg/dv_body and the body velocity vb_ref
   it was taken at, and node k's g is g_k + J_k (R(q_k)^T (v_k - w) - vb_ref,k): the GP
   linearised around the reference, so the QP sees the correction change as the plan leaves the
-  reference (``offboard.ocp.table_correction``; no GP evaluation online). Extension the paper
+  reference (``offboard.ocp.table_correction``; no GP evaluation online). ``"linear-gaps"``: the
+  same dynamics, but the QP's Jacobian is the value table's (the linear term's derivatives left
+  out: an inexact RTI Jacobian, ~5 us a step less; ``offboard.ocp.table_node``). Extension the paper
   proposed but never tested: when the position is further than ``gp_ref_deviation`` from the
   reference, the table's part comes from the previous solution's predicted trajectory instead
   (counted in ``MPC.deviation_steps``);
@@ -55,7 +57,7 @@ from models.residual import ResidualModel
 from .hpipm_direct import STATUS as HPIPM_STATUS
 from . import mpc_step
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
-from .ocp import (ND, NL, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver, residual_at,
+from .ocp import (ND, TABLE_COLUMNS, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver, residual_at,
                   thrust_factor)
 from .reference.trajectory import Reference
 
@@ -87,7 +89,8 @@ class MPCSettings:
     gp_full_in_stages: bool = True
     offset_free: bool = False          # the filter's unexplained acceleration held over the horizon
     wind_table_tolerance: float = 0.5  # m/s: gp-ref rebuilds its table when the wind moved this much
-    gp_ref_table: str = "linear"       # "linear" (g + J (vb - vb_ref), each RK4 stage) | "value" (g at the reference)
+    gp_ref_table: str = "linear"       # "linear" (g + J (vb - vb_ref), each RK4 stage) | "linear-gaps" (its
+                                       # dynamics, the value table's Jacobian) | "value" (g at the reference)
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
     qp_solver: str = "direct"          # "direct" (offboard.hpipm_direct) | "casadi" (the HPIPM conic)
@@ -143,8 +146,9 @@ class MPCSettings:
         if not (self.wind_table_tolerance > 0 and math.isfinite(self.wind_table_tolerance)):
             raise MPCError(f"{where}: wind_table_tolerance must be a positive number of m/s, "
                            f"got {self.wind_table_tolerance!r}")
-        if self.gp_ref_table not in ("value", "linear"):
-            raise MPCError(f"{where}: gp_ref_table must be 'value' or 'linear', got {self.gp_ref_table!r}")
+        if self.gp_ref_table not in TABLE_COLUMNS:
+            raise MPCError(f"{where}: gp_ref_table must be one of {', '.join(map(repr, TABLE_COLUMNS))}, "
+                           f"got {self.gp_ref_table!r}")
         if self.step not in ("compiled", "python"):
             raise MPCError(f"{where}: step must be 'compiled' or 'python', got {self.step!r}")
         if self.compile not in ("gcc", "vm"):
@@ -228,12 +232,13 @@ class MPC:
         # gp-ref with a scaled residual: s(T) of each node's thrust applied to the table's g
         self.table_scaling = thrust_factor(residual) if controller == "gp-ref" else None
         # gp-ref's linear table: dg/dv_body along the reference too (None: the value table)
+        self.table = s.gp_ref_table if controller == "gp-ref" else "value"
         self._table_jac = _table_jacobian(residual, self.table_scaling is None) if (
-            controller == "gp-ref" and s.gp_ref_table == "linear") else None
-        self.layout = OCPLayout(self.N, self._table_jac is not None)
+            self.table in ("linear", "linear-gaps")) else None
+        self.layout = OCPLayout(self.N, TABLE_COLUMNS[self.table])
         f, H = build_qp_data(model, self.N, self.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
                              residual if controller == "gp-full" else None, s.gp_full_in_stages,
-                             self.table_scaling, self.layout.lin)
+                             self.table_scaling, self.table)
         if controller == "gp-full":     # its own name: its own compiled library in the cache
             f = _renamed(f, "qp_data_gpfull")
         elif self.table_scaling is not None or self.layout.lin:
@@ -311,12 +316,12 @@ class MPC:
         self._p_xr = self.p[:o_u].reshape(N + 1, NX)
         self._p_ur = self.p[o_u:o_d].reshape(N, NU)
         self._p_dr = self.p[o_d:o_d + ND * N].reshape(N, ND)
-        self._p_lin = self.p[L.o_lin:L.o_lin + NL * N].reshape(N, NL) if L.lin else None   # gp-ref linear
+        self._p_lin = self.p[L.o_lin:L.o_lin + L.nlin * N].reshape(N, L.nlin) if L.lin else None   # gp-ref's extra
         self._Z = self._wpad.reshape(N + 1, NX + NU)
         self._W = self._Z[:N]
         self._XN = self.w[(NX + NU) * N:]
         self._Zs = np.empty_like(self._Z)
-        self._rows = np.empty((N + 1, NX + NU + ND + (NL if L.lin else 0)))
+        self._rows = np.empty((N + 1, NX + NU + ND + L.nlin))
         self._shift: dict[float, np.ndarray] = {}
         self._dev2 = self.settings.gp_ref_deviation ** 2
         self._lead_frac = self.settings.rate_lead / self.settings.dt
@@ -350,7 +355,7 @@ class MPC:
             t0 = time.perf_counter()
             self.table_wind = np.zeros(3) if wind is None else np.asarray(wind, float).reshape(3).copy()
             self.d_table = _table_corrections(self.residual, reference, self.table_wind,
-                                              self.table_scaling is None, self._table_jac)
+                                              self.table_scaling is None, self._table_jac, self.table)
             self.precompute_time = time.perf_counter() - t0
         ref = reference
         d_tab = self.d_table if self.d_table is not None else np.zeros((ref.t.size, ND))
@@ -379,7 +384,7 @@ class MPC:
             return
         self.table_wind[:] = wind           # in place: the compiled step reads this array
         self.d_table = _table_corrections(self.residual, self.reference, self.table_wind,
-                                          self.table_scaling is None, self._table_jac)
+                                          self.table_scaling is None, self._table_jac, self.table)
         self._table[:, NX + NU:] = self.d_table
         self.table_rebuilds += 1
 
@@ -532,16 +537,17 @@ class _CompiledStep:
         self.x_in, self.accel, self.out = np.zeros(NX), np.zeros(3), np.zeros(4 + NU + 3 + ND * m.N)
         blocks = compile_function(build_qp_blocks(m.model, m.N, m.dt, np.asarray(s.Q), np.asarray(s.R),
                                                   np.asarray(s.Q_T), m.residual if m.controller == "gp-full" else None,
-                                                  s.gp_full_in_stages, m.table_scaling, m.layout.lin),
+                                                  s.gp_full_in_stages, m.table_scaling, m.table),
                                   "gcc", tuple(s.gcc_flags))
         if blocks.path is None:
             raise mpc_step.CompileError("the node-wise QP data did not compile")
         outs = [m.g, D.ab, m.b, m.lbx, m.ubx] + ([m._d_sym] if m._d_sym is not None else [])
         self._qp = mpc_step.CasadiEntry(blocks.function, blocks.path, (m.w, m.p), outs)
+        self._qp_function = blocks.function       # callable from Python too (tests)
         self._n0 = mpc_step.CasadiEntry(m._node0.function, m._node0.path) if m._node0 is not None else None
         d = self.data = mpc_step.StepData()
         d.N, d.nx, d.nu, d.nd, d.nnz = m.N, NX, NU, ND, 0     # ab is written whole: nothing to scatter
-        d.nlin = NL if m.layout.lin else 0                      # gp-ref's linear table: [J, vb_ref] columns
+        d.nlin = m.layout.nlin                                  # gp-ref's table columns after g
         d.controller, d.offset_free = mpc_step.CONTROLLER_CODES[m.controller], int(s.offset_free)
         d.dt, d.horizon, d.dev2, d.lead_frac = m.dt, s.horizon, m._dev2, m._lead_frac
         d.thrust_frac_up, d.thrust_frac_down = m._thrust_frac
@@ -725,16 +731,17 @@ def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, ha
 
 
 def _table_corrections(residual, reference: Reference, wind: np.ndarray, with_thrust: bool,
-                       jacobian=None) -> np.ndarray:
+                       jacobian=None, table: str = "value") -> np.ndarray:
     """gp-ref's table: the residual along the reference at the air-relative v_ref - wind, at the
     reference's feed-forward thrust sum(u_ref) (``with_thrust``: a residual that does not factor)
-    or without (the GP part g(v) of d = s(T) g(v): the OCP applies each node's s(sum(u_k))).
-    ``jacobian`` (``_table_jacobian``, the linear table): the columns [g, J, vb_ref], J the
-    diagonal of dg/dv_body at vb_ref = R(q_ref)^T (v_ref - wind); else g alone."""
+    or without (the GP part g(v) of d = s(T) g(v): the OCP applies each node's s(sum(u_k))), then
+    the columns of ``table`` (``offboard.ocp.table_node``): "linear" [J, vb_ref], J the diagonal
+    of dg/dv_body at vb_ref = R(q_ref)^T (v_ref - wind) (``jacobian``: ``_table_jacobian``), the
+    same for "linear-gaps"."""
     vb = _rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind)
     thrust = reference.u_ref.sum(axis=1)
     d = residual.predict_batch(vb, thrust if with_thrust else None)
-    if jacobian is not None:
+    if table in ("linear", "linear-gaps"):
         d = np.hstack([d, np.asarray(jacobian.map(len(vb))(vb.T, thrust[None]).full()).T, vb])
     if not np.all(np.isfinite(d)):
         raise MPCError("the residual model gave non-finite corrections along the reference")

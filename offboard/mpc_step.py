@@ -151,7 +151,7 @@ int quadgp_mpc_step(step_data *s, double t, int flags)
         double e0 = x0[0] - R[0], e1 = x0[1] - R[1], e2 = x0[2] - R[2];
         if (e0 * e0 + e1 * e1 + e2 * e2 > s->dev2) return 11;
         for (k = 1; k < N; k++) memcpy(s->p_dr + k * s->nd, R + k * nc + nz, s->nd * sizeof(double));
-        for (k = 1; k < N && s->nlin; k++)    /* _from_table: the linear table's [J, vb_ref] */
+        for (k = 1; k < N && s->nlin; k++)    /* _from_table: the table's columns after g */
             memcpy(s->p_lin + k * s->nlin, R + k * nc + nz + s->nd, s->nlin * sizeof(double));
     }
     return quadgp_mpc_finish(s, flags);

@@ -42,14 +42,20 @@ log = logging.getLogger(__name__)
 ND = 3
 
 
-NL = 6     # per node in gp-ref's linear table: the diagonal Jacobian J (3) and its point vb_ref (3)
+# gp-ref's tables (``[mpc] gp_ref_table``): the parameters per node after g_k (docs/mpc.md)
+TABLE_COLUMNS = {"value": 0, "linear": 6, "linear-gaps": 6}
 
 
 @dataclass
 class OCPLayout:
-    """Index arithmetic of w and p (``lin``: gp-ref's linear table, NL more parameters a node)."""
+    """Index arithmetic of w and p (``nlin``: gp-ref's table columns per node after g_k, a block
+    of N x nlin after the offset e; 0 for the value table and the other controllers)."""
     N: int
-    lin: bool = False
+    nlin: int = 0
+
+    @property
+    def lin(self) -> bool:
+        return self.nlin > 0
 
     @property
     def nw(self) -> int:
@@ -62,7 +68,7 @@ class OCPLayout:
     @property
     def np_(self) -> int:
         # x_ref nodes 0..N, u_ref nodes 0..N-1, d nodes 0..N-1, wind (3), offset e (3)
-        return NX * (self.N + 1) + NU * self.N + ND * self.N + 6 + (NL * self.N if self.lin else 0)
+        return NX * (self.N + 1) + NU * self.N + ND * self.N + 6 + self.nlin * self.N
 
     @property
     def o_wind(self) -> int:
@@ -71,7 +77,7 @@ class OCPLayout:
 
     @property
     def o_lin(self) -> int:
-        """Offset of the linear table's (J, vb_ref) rows (N x NL), after the offset e."""
+        """Offset of the table's extra rows (N x nlin), after the offset e."""
         return self.o_wind + 6
 
     def x_idx(self) -> np.ndarray:
@@ -136,7 +142,7 @@ def rk4_with_correction(model: NominalModel, correction, x, u, dt: float, d_x=No
 
 def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
                   residual_in_stages: bool = True, table_scaling=None,
-                  table_linear: bool = False) -> tuple[ca.Function, ca.DM]:
+                  table: str = "value") -> tuple[ca.Function, ca.DM]:
     """SX function qp_data(w, p) -> (g, A, b, lbx, ubx) and the constant Hessian H.
 
     ``residual`` given: gp-full, for k >= 1 the residual of the predicted state inside the
@@ -147,36 +153,38 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
 
     ``table_scaling`` given (gp-ref, ``thrust_factor``): for k >= 1 the node's parameter is g_k
     and its correction s(sum(u_k)) g_k, held over the interval; the sixth output ``d`` is that
-    product at the iterate's nodes 1..N-1, as gp-full's. ``table_linear`` (gp-ref's linear table,
-    ``table_correction``): the same with g_k + J_k (vb_k - vb_ref,k), scaled or not.
+    product at the iterate's nodes 1..N-1, as gp-full's. ``table`` (gp-ref's table kind other than
+    "value", ``table_node``): node k's dynamics with the table's extra columns, scaled or not.
     """
-    L = OCPLayout(N, table_linear)
+    L = OCPLayout(N, TABLE_COLUMNS[table])
     w = ca.SX.sym("w", L.nw)
     p = ca.SX.sym("p", L.np_)
     xs, us, xr, ur, ds, wind, e, ls = _split(L, N, w, p)
     F = model.casadi_rk4(dt)
-    gaps, d_nodes = [], []
+    gaps, d_nodes, jgaps = [], [], []      # jgaps: the gaps the Jacobian is taken of, where they differ
     for k in range(N):
         if residual is not None and k >= 1:
             d_nodes.append(residual_at(residual, xs[k], wind, us[k]))
             if residual_in_stages:
                 gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1], wind, e)
                             - xs[k + 1])
+                jgaps.append(gaps[-1])
                 continue
-        elif (table_scaling is not None or table_linear) and k >= 1:
-            d_nodes.append(table_correction(xs[k], us[k], ds[k], ls[k], wind, table_scaling))
-            if table_linear:             # the linearised GP at every RK4 stage, as gp-full's GP
-                gaps.append(_rk4_linear_table(model, xs[k], us[k], ds[k], ls[k], wind, e, dt, table_scaling,
-                                              d_nodes[-1]) - xs[k + 1])
-                continue
+        elif (table_scaling is not None or table != "value") and k >= 1:
+            xn, dk, xj = table_node(model, F, xs[k], us[k], ds[k], ls[k], wind, e, dt, table_scaling, table)
+            d_nodes.append(dk)
+            gaps.append(xn - xs[k + 1])
+            jgaps.append(xj - xs[k + 1])
+            continue
         d = d_nodes[-1] if d_nodes and k >= 1 else ds[k]
         gaps.append(F(xs[k], us[k], d + quat.rotate_inv(xs[k][3:7], e)) - xs[k + 1])
+        jgaps.append(gaps[-1])
     G = ca.vertcat(*gaps)
     wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
     hdiag = np.concatenate([np.concatenate([Q, R])] * N + [Q_T]).astype(float)
     H = ca.DM(ca.Sparsity.diag(L.nw), hdiag)
     g = ca.DM(hdiag) * (w - wref)
-    A = ca.jacobian(G, w)
+    A = ca.jacobian(ca.vertcat(*jgaps), w)
     lo, hi = _bounds(model, N, us)
     outs, names = [g, A, -G, lo, hi], ["g", "a", "b", "lbx", "ubx"]
     if d_nodes:
@@ -184,6 +192,32 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
         names.append("d")
     f = ca.Function("qp_data", [w, p], outs, ["w", "p"], names)
     return f, H
+
+
+def table_node(model, F, x, u, g, lin, wind, e, dt, scaling, table: str):
+    """gp-ref's node k >= 1: (x_{k+1}, the body correction at the node, the x_{k+1} whose
+    derivatives the QP takes: x_{k+1} itself but for "linear-gaps") from its table row g_k
+    and the table's extra columns ``lin`` (``TABLE_COLUMNS[table]``), s(sum(u_k)) held over the
+    interval (``scaling`` None: no factor), the offset e held at the node's attitude, as nominal's
+    node holds it. ``F``: the nominal RK4 with d held (``NominalModel.casadi_rk4``).
+
+    - "value": d = s g_k held (the paper's table);
+    - "linear": d = s (g_k + J_k (R(q)^T (v - w) - vb_ref,k)) at every RK4 stage's state
+      (``_rk4_linear_table``);
+    - "linear-gaps": the linear table's x_{k+1} (the gaps, the prediction) with the value table's
+      derivatives (the QP's A_k, B_k: the linear term's are left out, an inexact RTI Jacobian)."""
+    e_b = quat.rotate_inv(x[3:7], e)
+    if table == "value":
+        d = table_correction(x, u, g, None, wind, scaling)
+        xn = F(x, u, d + e_b)
+        return xn, d, xn
+    if table in ("linear", "linear-gaps"):
+        d = table_correction(x, u, g, lin, wind, scaling)
+        xn = _rk4_linear_table(model, x, u, g, lin, wind, e, dt, scaling, d)
+        if table == "linear":
+            return xn, d, xn
+        return xn, d, F(x, u, table_correction(x, u, g, None, wind, scaling) + e_b)
+    raise ValueError(f"unknown gp-ref table {table!r}: one of {', '.join(TABLE_COLUMNS)}")
 
 
 def _rk4_linear_table(model, x, u, g, lin, wind, e, dt, scaling, d_x):
@@ -220,12 +254,12 @@ def _split(L: "OCPLayout", N: int, w, p):
     xr = [p[k * NX:(k + 1) * NX] for k in range(N + 1)]
     ur = [p[o_u + k * NU: o_u + (k + 1) * NU] for k in range(N)]
     ds = [p[o_d + k * ND: o_d + (k + 1) * ND] for k in range(N)]
-    ls = [p[L.o_lin + k * NL: L.o_lin + (k + 1) * NL] if L.lin else None for k in range(N)]
+    ls = [p[L.o_lin + k * L.nlin: L.o_lin + (k + 1) * L.nlin] if L.lin else None for k in range(N)]
     return xs, us, xr, ur, ds, p[L.o_wind:L.o_wind + 3], p[L.o_wind + 3:L.o_wind + 6], ls
 
 
 def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=None,
-                    residual_in_stages: bool = True, table_scaling=None, table_linear: bool = False) -> ca.Function:
+                    residual_in_stages: bool = True, table_scaling=None, table: str = "value") -> ca.Function:
     """The QP data of ``build_qp_data`` for the compiled step, with the Jacobian as HPIPM takes it:
     ``ab`` = the N dense blocks [A_k | B_k] = d x_{k+1} / d(x_k, u_k), column-major, one after
     the other (the shim scatters nothing). Built as an MX function calling one SX function per
@@ -233,7 +267,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     ``build_qp_data`` is 560 kB of straight-line code for nominal (2.3 MB for gp-full with a GP),
     more than this machine's 512 kB L2 per core, and ran from L3 on every step. The same
     expressions node by node (the Jacobian's entries may sum in another order: rounding)."""
-    L = OCPLayout(N, table_linear)
+    L = OCPLayout(N, TABLE_COLUMNS[table])
     x, u, d = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("d", ND)
     sw, se = ca.SX.sym("wind", 3), ca.SX.sym("e", 3)
     F = model.casadi_rk4(dt)
@@ -247,15 +281,13 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
               else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
         gp = ca.Function("node_gp", [x, u, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])
     scaled = None
-    if table_scaling is not None or table_linear:   # gp-ref, nodes 1..N-1: the table's row (+ [J, vb_ref])
-        lin = [ca.SX.sym("lin", NL)] if table_linear else []
-        dx = table_correction(x, u, d, lin[0] if lin else None, sw, table_scaling)
-        xn = (_rk4_linear_table(model, x, u, d, lin[0], sw, se, dt, table_scaling, dx) if lin
-              else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
-        outs = [xn, ca.densify(ca.jacobian(xn, z)), dx]
+    if table_scaling is not None or table != "value":   # gp-ref, nodes 1..N-1: the table's row (+ extra columns)
+        lin = [ca.SX.sym("lin", L.nlin)] if L.lin else []
+        xn, dx, xj = table_node(model, F, x, u, d, lin[0] if lin else None, sw, se, dt, table_scaling, table)
+        outs = [xn, ca.densify(ca.jacobian(xj, z)), dx]
         # the linear table's stages repeat subexpressions (s(T), the rotations) that SX keeps apart:
         # shared, its node is 6.7k operations instead of 10.0k (the value node's 5.9k)
-        scaled = ca.Function("node_scaled", [x, u, d, sw, se] + lin, ca.cse(outs) if lin else outs)
+        scaled = ca.Function("node_scaled", [x, u, d, sw, se] + lin, ca.cse(outs) if table in ("linear", "linear-gaps") else outs)
     w = ca.MX.sym("w", L.nw)
     p = ca.MX.sym("p", L.np_)
     xs, us, xr, ur, ds, wind, e, ls = _split(L, N, w, p)
@@ -265,7 +297,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
             xk_next, J, dk = gp(xs[k], us[k], wind, e)
             d_nodes.append(dk)
         elif scaled is not None and k >= 1:
-            xk_next, J, dk = scaled(xs[k], us[k], ds[k], wind, e, *([ls[k]] if table_linear else []))
+            xk_next, J, dk = scaled(xs[k], us[k], ds[k], wind, e, *([ls[k]] if L.lin else []))
             d_nodes.append(dk)
         else:
             xk_next, J = param(xs[k], us[k], ds[k], wind, e)
@@ -280,7 +312,8 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     if d_nodes:
         outs.append(ca.vertcat(*d_nodes))
         names.append("d")
-    name = ("qp_blocks_gpfull" if residual is not None else "qp_blocks_gpref_lin" if table_linear
+    name = ("qp_blocks_gpfull" if residual is not None else
+            "qp_blocks_gpref_" + {"linear": "lin", "linear-gaps": "lingaps"}[table] if L.lin
             else "qp_blocks_gpref" if scaled is not None else "qp_blocks")
     return ca.Function(name, [w, p], outs, ["w", "p"], names)
 

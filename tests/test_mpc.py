@@ -370,6 +370,39 @@ def test_linear_table_is_the_gp_linearised_around_the_reference():
     assert np.abs(a_lin[:, vcols] - a_val[:, vcols]).max() > 1e-3       # dd/dv enters the QP
 
 
+def test_linear_gaps_table_is_the_linear_tables_dynamics_with_the_value_tables_jacobian():
+    """gp_ref_table = "linear-gaps": the linear table's columns, gaps and corrections (the
+    prediction: its x_{k+1}) and the value table's constraint Jacobian, on both QP data functions
+    (the Python step's whole-horizon one and the compiled step's node-wise blocks)."""
+    from offboard.reference.trajectory import lemniscate
+    res = scaled_gp()
+    ref = lemniscate(P, 8.0, laps_at_peak=0.5)
+    mk = lambda table: MPC(MODEL, MPCSettings.load(gp_ref_table=table), controller="gp-ref", residual=res)  # noqa: E731
+    gaps, lin, val = mk("linear-gaps"), mk("linear"), mk("value")
+    for m in (gaps, lin, val):
+        m.prepare(ref)
+    assert np.array_equal(gaps.d_table, lin.d_table)
+    x = ref.states_at(np.array([2.0]))[0] + np.r_[0.05, 0.0, 0.0, np.zeros(7), 0.4, -0.2, 0.0]
+    for t in (2.0, 2.02):
+        cmd = gaps.step(x, t)
+        assert cmd.ok and cmd.d_source == "reference"
+    w_it, p = gaps.w - gaps.dw, gaps.p.copy()
+    o = gaps.layout.o_lin
+    p_val = np.concatenate([p[:o], p[o + 6 * gaps.N:]])        # the value table's layout: no [J, vb_ref]
+    for name in ("compiled", "blocks"):
+        if name == "compiled":
+            fg, fl, fv = (m.compiled.function for m in (gaps, lin, val))
+        else:
+            fg, fl, fv = (m._cstep._qp_function for m in (gaps, lin, val))
+        og, ol, ov = ([np.array(o.full()) for o in f(w_it, q)] for f, q in ((fg, p), (fl, p), (fv, p_val)))
+        diff = lambda a, b: np.abs(np.subtract(a, b, out=np.zeros_like(a), where=a != b)).max()  # noqa: E731 (infs)
+        for i in (0, 2, 3, 4, 5):                              # g, b, bounds, d: the linear table's
+            assert diff(og[i], ol[i]) < 1e-12
+        assert diff(og[2], ov[2]) > 1e-4                       # the gaps are not the value table's
+        assert diff(og[1], ov[1]) < 1e-12                      # its Jacobian is
+        assert diff(og[1], ol[1]) > 1e-4
+
+
 def test_linear_table_needs_a_per_axis_residual():
     class Coupled(AnalyticDragResidual):
         def casadi(self, v_body, thrust=None):
@@ -519,7 +552,8 @@ def test_compiled_step_gives_the_python_steps_commands():
     analytic = AnalyticDragResidual(P)
     cases = [("nominal", None, "value"), ("gp-full", analytic, "value"), ("gp-ref", analytic, "value"),
              ("gp-full", scaled_gp(), "value"), ("gp-ref", scaled_gp(), "value"),   # s(T) at each node's thrust
-             ("gp-ref", analytic, "linear"), ("gp-ref", scaled_gp(), "linear")]     # the linear table
+             ("gp-ref", analytic, "linear"), ("gp-ref", scaled_gp(), "linear"),     # the linear table
+             ("gp-ref", analytic, "linear-gaps"), ("gp-ref", scaled_gp(), "linear-gaps")]
     for controller, res, table in cases:
         pair = [MPC(MODEL, MPCSettings.load(step=s, offset_free=True, gp_ref_table=table), controller, res)
                 for s in ("python", "compiled")]
