@@ -12,7 +12,8 @@ one_blas_thread()                        # before numpy is imported: same refere
 # another core while this process imports its own (offboard.reference.worker, docs/performance.md)
 from offboard.reference.worker import spawn_if_it_pays  # noqa: E402
 
-_WORKER = spawn_if_it_pays()
+# not for --help: a worker started only to be told the process is ending costs a second of CPU
+_WORKER = None if {"-h", "--help"} & set(sys.argv[1:]) else spawn_if_it_pays()
 
 from offboard.app import main  # noqa: E402
 
