@@ -238,8 +238,9 @@ class MPC:
             f = _renamed(f, "qp_data_gpfull")
         elif self.table_scaling is not None or self.layout.lin:
             f = _renamed(f, "qp_data_gpref")
-        self.compiled = compile_function(f, s.compile, tuple(s.gcc_flags))
-        self.route = self.compiled.route
+        # compiled only for the Python step (_bind_qp): the compiled step runs its node-wise blocks
+        # instead, and gp-full's whole-horizon C (2.3 MB) took gcc 85 s for every new GP model
+        self.qp_function, self.compiled = f, None
         # d_0 = residual(R(q_0)^T v_0) of the current state, compiled like the QP data: a call
         # costs ~0.4 us, the same in numpy ~5 us (a tenth of the Python side of a step)
         self._node0 = (compile_function(_node0_function(residual), s.compile, tuple(s.gcc_flags))
@@ -251,6 +252,7 @@ class MPC:
         self.qp_fast = QPFastPath()        # how often the unbounded minimiser was the solution
         self._bind(H)
         self._cstep = _CompiledStep.build(self) if s.step == "compiled" else None
+        self.route = "gcc" if self._cstep is not None else _bind_qp(self, compile_function(f, s.compile, tuple(s.gcc_flags)))
         self.step_route = "compiled" if self._cstep is not None else "python"
         self.build_time = time.perf_counter() - t0
         self.reference: Reference | None = None
@@ -278,7 +280,7 @@ class MPC:
         self._wpad = np.zeros((N + 1) * (NX + NU))
         self.w = self._wpad[:L.nw]
         self.p = np.zeros(L.np_)
-        f = self.compiled.function
+        f = self.qp_function
         D = self._direct
         # the direct route's padded arrays are written by the QP-data function in place
         self.g = D.g[:L.nw] if D else np.zeros(L.nw)
@@ -290,12 +292,6 @@ class MPC:
         # the nodes 1..N-1 of the iterate (the values its dynamics use, shared subexpressions):
         # the reported corrections cost nothing
         self._d_sym = np.zeros(ND * (N - 1)) if f.n_out() > 5 else None
-        self._qp_buf, self._qp_run = f.buffer()
-        for i, arr in enumerate((self.w, self.p)):
-            self._qp_buf.set_arg(i, memoryview(arr))
-        outs = (self.g, self.a, self.b, self.lbx, self.ubx) + ((self._d_sym,) if self._d_sym is not None else ())
-        for i, arr in enumerate(outs):
-            self._qp_buf.set_res(i, memoryview(arr))
         self.h = np.asarray(H.nonzeros(), float)
         self.dw = D.dw[:L.nw] if D else np.zeros(L.nw)
         if D:
@@ -517,7 +513,7 @@ class _CompiledStep:
     def build(cls, m: "MPC") -> "_CompiledStep | None":
         """None, with a warning, where it cannot run: the Python step then runs (``step_route``)."""
         why = ("the QP is solved by CasADi's conic (qp_solver = 'casadi')" if m._direct is None else
-               "the QP data run in CasADi's VM" if m.compiled.path is None or
+               "the QP data run in CasADi's VM" if m.settings.compile != "gcc" or
                (m._node0 is not None and m._node0.path is None) else None)
         if why is None:
             try:
@@ -617,6 +613,19 @@ class _CompiledStep:
 _STEP_STATUS = {mpc_step.OK: "ok", mpc_step.QP_NON_FINITE: "QP returned non-finite values",
                 mpc_step.COMMAND_NON_FINITE: "non-finite command",
                 mpc_step.QP_DATA_FAILED: "QP data evaluation failed"}
+
+
+def _bind_qp(m: MPC, compiled) -> str:
+    """The Python step's QP data: ``compiled`` (offboard.ocp.compile_function of m.qp_function)
+    bound to m's arrays once (Function.buffer()); its route ("gcc" or "vm")."""
+    m.compiled = compiled
+    m._qp_buf, m._qp_run = compiled.function.buffer()
+    for i, arr in enumerate((m.w, m.p)):
+        m._qp_buf.set_arg(i, memoryview(arr))
+    outs = (m.g, m.a, m.b, m.lbx, m.ubx) + ((m._d_sym,) if m._d_sym is not None else ())
+    for i, arr in enumerate(outs):
+        m._qp_buf.set_res(i, memoryview(arr))
+    return compiled.route
 
 
 def thrust_lead_fractions(params, settings: MPCSettings) -> tuple[float, float]:

@@ -234,7 +234,7 @@ def test_every_step_solves_its_own_qp(nominal):
     import casadi as ca
     ref = hover(P, (0.0, 0.0, 2.0), 3.0)
     nominal.prepare(ref)
-    f = nominal.compiled.function
+    f = nominal.qp_function
     A_sp = f.sparsity_out("a")
     check = ca.conic("check", "qrqp", {"h": ca.Sparsity.diag(nominal.layout.nw), "a": A_sp},
                      {"print_iter": False, "print_header": False})
@@ -313,8 +313,8 @@ def test_scaled_residual_takes_each_nodes_thrust():
             p = m.p.copy()
             o_d = 13 * (m.N + 1) + 4 * m.N
             p[o_d + 3:o_d + 3 * m.N] = cmd.d[1:].ravel()
-            a_ref = np.array(m.compiled.function(w_it, m.p)[1].full())
-            a_nom = np.array(nominal.compiled.function(w_it, p)[1].full())
+            a_ref = np.array(m.qp_function(w_it, m.p)[1].full())
+            a_nom = np.array(nominal.qp_function(w_it, p)[1].full())
             xcols = np.ravel(nominal.layout.x_idx())
             ucols = np.ravel(nominal.layout.u_idx()[1:])
             assert np.abs(a_ref[:, xcols] - a_nom[:, xcols]).max() < 1e-12
@@ -364,8 +364,8 @@ def test_linear_table_is_the_gp_linearised_around_the_reference():
     lin.reset(), val.reset()
     lin.step(x, 3.0), val.step(x, 3.0)
     w_it, p_val = lin.w - lin.dw, val.p.copy()
-    a_lin = np.array(lin.compiled.function(w_it, lin.p)[1].full())
-    a_val = np.array(val.compiled.function(w_it, p_val)[1].full())
+    a_lin = np.array(lin.qp_function(w_it, lin.p)[1].full())
+    a_val = np.array(val.qp_function(w_it, p_val)[1].full())
     vcols = np.ravel(lin.layout.x_idx()[1:lin.N, 7:10])
     assert np.abs(a_lin[:, vcols] - a_val[:, vcols]).max() > 1e-3       # dd/dv enters the QP
 
@@ -551,6 +551,8 @@ def test_step_route_is_a_setting(caplog):
     conic = MPC(MODEL, MPCSettings.load(qp_solver="casadi"))     # the compiled step needs the direct QP
     assert conic.step_route == "python"
     assert "compiled MPC step unavailable" in caplog.text         # said, not silent
+    # the whole-horizon QP data are compiled for the Python step only (gp-full's took gcc 85 s)
+    assert MPC(MODEL).compiled is None and (conic.compiled.route, conic.route) == ("gcc", "gcc")
 
 
 def test_qp_fast_path_is_the_bounded_optimum_and_counted():
