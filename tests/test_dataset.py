@@ -216,3 +216,26 @@ def test_collect_in_process_backend(tmp_path, capsys):
     assert np.abs(ds.est.v_body - ds.truth.v_body).max() < 0.05
     for i in range(2):
         assert np.corrcoef(ds.est.label[:, i], ds.truth.label[:, i])[0, 1] > 0.8
+
+
+def test_collect_workers_give_the_same_data_set(tmp_path):
+    """--workers 2 flies two flights at once; each lockstep flight is a function of its seed, so the
+    data set is the serial one, and a flight still in the air when --samples was reached is dropped."""
+    from tools.cli import main
+
+    def collect(name, workers, samples, flights):
+        out = tmp_path / f"{name}.npz"
+        assert main(["collect", "-o", str(out), "--plan", "random:6", "--random-waypoints", "2", "--samples",
+                     str(samples), "--max-flights", str(flights), "--seed", "5", "--workers", str(workers),
+                     "--timeout", "240", "--no-progress"]) == 0
+        return load_dataset(out)
+
+    serial, parallel = collect("serial", 1, 10**6, 2), collect("parallel", 2, 10**6, 2)
+    assert [f["seed"] for f in parallel.metadata["flights"]] == [5, 6]
+    for name in ("v_body", "label"):
+        assert np.array_equal(getattr(serial.est, name), getattr(parallel.est, name))
+        assert np.array_equal(getattr(serial.truth, name), getattr(parallel.truth, name))
+    first = collect("first", 2, 50, 3)                  # flight 1 flew beside flight 0 and was dropped
+    assert [f["seed"] for f in first.metadata["flights"]] == [5]
+    n0 = serial.metadata["flights"][0]["samples"]
+    assert len(first) == n0 and np.array_equal(first.est.label, serial.est.label[:n0])

@@ -4,7 +4,7 @@ write the GP training data (eq. 8 labels from the offboard estimate, the SITL's 
 Each flight is two real processes, as on a vehicle and its companion computer: `python -m sitl
 --lockstep --truth-log ...` and `python -m offboard --controller nominal --mission ... --arm
 --log ...`, on free UDP ports (tools.processes, one folder per flight). Lockstep makes a flight
-a function of its seed. For quick development `--backend harness` flies the same simulator,
+a function of its seed, so `--workers` (default 2) flights at once give the serial data set. For quick development `--backend harness` flies the same simulator,
 Kalman filter and MPC in this process (tools.harness: no MAVLink, no take-off; the MPC's own
 node-0 rotor thrusts for the labels). Flights are flown from a plan (default: the
 lemniscate ramped up to 12 m/s at the crossing, the top of the paper's Fig. 5 sweep, i.e. about
@@ -19,6 +19,7 @@ import math
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,6 +75,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="keep each flight's folder (mission, flight log, truth log, process logs) here "
                         "(default: a temp dir)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall seconds allowed per flight")
+    p.add_argument("--workers", type=int, default=2,
+                   help="flights at once (processes backend; each lockstep flight is a function of its seed, so "
+                        "the data set is the same for any value: a flight flown past --samples is dropped)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs and scripts)")
     p.add_argument("--backend", choices=("processes", "harness"), default="processes",
                    help="the real SITL + offboard processes, or the in-process harness (development)")
@@ -201,9 +205,23 @@ def run(args: argparse.Namespace) -> int:
     else:
         tmp = tempfile.TemporaryDirectory(prefix="quadgp-collect-")
         logdir = Path(tmp.name)
+    if args.workers < 1:
+        print("error: --workers must be >= 1", file=sys.stderr)
+        return 2
+
+    def fly(i: int):
+        item, seed = plan[i % len(plan)], args.seed + i
+        if args.backend == "harness":
+            return fly_harness(item, args, seed, i, nominal)
+        paths = fly_once(item, args, seed, logdir / f"flight{i:03d}_{item.kind}")
+        return dataset_from_logs(nominal, load_flight_log(paths.log), load_truth_log(paths.truth), flight=i)
+
     parts, flown, n = [], [], 0
     bar = tqdm(total=args.samples, desc="samples", unit="sample", disable=getattr(args, "no_progress", False))
     started = time.time()
+    workers = 1 if args.backend == "harness" else args.workers    # the harness flies in this process
+    pool = ThreadPoolExecutor(max_workers=workers)                # threads: each flight waits on its processes
+    running = {i: pool.submit(fly, i) for i in range(min(workers, args.max_flights))}
     try:
         for i in range(args.max_flights):
             if n >= args.samples:
@@ -211,15 +229,13 @@ def run(args: argparse.Namespace) -> int:
             item, seed = plan[i % len(plan)], args.seed + i
             bar.set_postfix_str(f"flight {i}: {item.kind} {item.speed:g} m/s")
             try:
-                if args.backend == "harness":
-                    ds = fly_harness(item, args, seed, i, nominal)
-                else:
-                    paths = fly_once(item, args, seed, logdir / f"flight{i:03d}_{item.kind}")
-                    ds = dataset_from_logs(nominal, load_flight_log(paths.log), load_truth_log(paths.truth), flight=i)
+                ds = running.pop(i).result()
             except (RuntimeError, FlightLogError, ValueError, OSError) as exc:
                 print(f"\nerror: flight {i} ({item.kind} {item.speed:g} m/s, seed {seed}) failed: {exc}",
                       file=sys.stderr)
                 return 1
+            if i + workers < args.max_flights and n + len(ds) < args.samples:
+                running[i + workers] = pool.submit(fly, i + workers)
             parts.append(ds)
             flown.append({"flight": i, "kind": item.kind, "speed": item.speed, "seed": seed, "samples": len(ds),
                           "v_body_max": np.abs(ds.v_body).max(axis=0).round(2).tolist()})
@@ -227,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
             bar.update(len(ds))
     finally:
         bar.close()
+        pool.shutdown(wait=True, cancel_futures=True)   # waits for a flight still in the air (dropped)
         if tmp is not None:
             tmp.cleanup()
     if n < args.samples:
