@@ -52,6 +52,17 @@ def test_recovers_known_function(model):
         assert np.abs(dense - model.predict_batch(G)[:, i]).max() < 0.05
 
 
+def test_axes_fitted_in_threads_are_the_serial_fits(model, data):
+    """train fits the three axes in parallel threads: the model is that of the axes fitted one
+    after the other, bit for bit."""
+    from models.gp import GPResidual, fit_axis
+    v, a = data
+    serial = GPResidual.from_axes([fit_axis(v[:, i], a[:, i], FAST) for i in range(3)], TrainInfo(), "none")
+    got, want = model.arrays(), serial.arrays()
+    for name in want:
+        assert np.array_equal(got[name], want[name]), name
+
+
 def test_learned_noise_is_the_label_noise(model):
     # the bin medians are weighted by their sample counts, so sn is the noise of one label
     sn = np.sqrt(model.noise_var)
