@@ -613,22 +613,37 @@ class GPResidual:
             raise ValueError(f"thrust must have one value per point: {s.shape} for {n} points")
         return s[:, None]
 
-    def casadi(self, v_body, thrust=None):
-        """Symbolic (3,1) [and the collective thrust, scalar] -> (3,1) for the gp-full MPC (SX or MX)."""
-        import casadi as ca
-
-        out = []
+    def casadi_numbers(self) -> np.ndarray:
+        """The model's numbers in its CasADi expression, in the order ``casadi(..., numbers)``
+        reads them: per axis the inducing points, the weights, -1/(2 l^2), the mean's
+        coefficients; then (scaled) hover and maximum thrust. As inputs of a compiled function
+        they make its C the same for every model of this shape (offboard.ocp: gp-full)."""
+        parts = []
         for i in range(3):
             m = int(self.count[i])
-            d = v_body[i] - ca.DM(self.Z[i, :m])
-            k = ca.exp(d * d * float(self._nhl2[i, 0]))
-            c = [float(ci) for ci in self.mean_coef[i]]
-            out.append(ca.dot(k, ca.DM(self._w[i, :m])) + prior_mean(c, v_body[i], ca.fabs))
+            parts += [self.Z[i, :m], self._w[i, :m], self._nhl2[i], self.mean_coef[i]]
+        if self.scaled:
+            parts.append(self.thrust_scale)
+        return np.concatenate(parts).astype(float)
+
+    def casadi(self, v_body, thrust=None, numbers=None):
+        """Symbolic (3,1) [and the collective thrust, scalar] -> (3,1) for the gp-full MPC (SX or MX).
+        ``numbers``: a symbolic vector laid out as :meth:`casadi_numbers` (None: the model's own
+        values as constants)."""
+        import casadi as ca
+
+        th = ca.DM(self.casadi_numbers()) if numbers is None else numbers
+        out, o = [], 0
+        for i in range(3):
+            m, nc = int(self.count[i]), self.mean_coef.shape[1]
+            z, w, nhl2, c = th[o:o + m], th[o + m:o + 2 * m], th[o + 2 * m], th[o + 2 * m + 1:o + 2 * m + 1 + nc]
+            o += 2 * m + 1 + nc
+            d = v_body[i] - z
+            out.append(ca.dot(ca.exp(d * d * nhl2), w) + prior_mean([c[j] for j in range(nc)], v_body[i], ca.fabs))
         g = ca.vertcat(*out)
         if not self.scaled or thrust is None:
             return g
-        return g * rotor_speed_factor(thrust, float(self.thrust_scale[0]), float(self.thrust_scale[1]),
-                                      ca.fmin, ca.fmax, ca.sqrt)
+        return g * rotor_speed_factor(thrust, th[o], th[o + 1], ca.fmin, ca.fmax, ca.sqrt)
 
     def variance_batch(self, v_body: np.ndarray, include_noise: bool = False,
                        thrust: np.ndarray | None = None) -> np.ndarray:

@@ -25,7 +25,8 @@ from .params import VehicleParams
 class ResidualModel(Protocol):
     def predict(self, v_body: np.ndarray, thrust=None) -> np.ndarray: ...        # (3,) -> (3,)
     def predict_batch(self, v_body: np.ndarray, thrust=None) -> np.ndarray: ...  # (n,3), (n,) -> (n,3)
-    def casadi(self, v_body, thrust=None): ...                                    # symbolic (3,1)
+    def casadi(self, v_body, thrust=None, numbers=None): ...                      # symbolic (3,1)
+    def casadi_numbers(self) -> np.ndarray: ...   # the numbers `casadi` reads from ``numbers``
     def variance_batch(self, v_body: np.ndarray) -> np.ndarray: ...              # (n,3)
 
 
@@ -67,9 +68,12 @@ class AnalyticDragResidual:
         v = np.asarray(v_body, dtype=float).reshape(-1, 3)
         return -self.linear * v - self.quadratic * v * np.abs(v)
 
-    def casadi(self, v_body, thrust=None):
-        lin, quad = ca.DM(self.linear), ca.DM(self.quadratic)
-        return -lin * v_body - quad * v_body * ca.fabs(v_body)
+    def casadi_numbers(self) -> np.ndarray:
+        return np.concatenate([self.linear, self.quadratic]).astype(float)
+
+    def casadi(self, v_body, thrust=None, numbers=None):
+        th = ca.DM(self.casadi_numbers()) if numbers is None else numbers
+        return -th[0:3] * v_body - th[3:6] * v_body * ca.fabs(v_body)
 
     def variance_batch(self, v_body: np.ndarray) -> np.ndarray:
         return np.zeros_like(np.asarray(v_body, dtype=float).reshape(-1, 3))
