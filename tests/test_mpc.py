@@ -389,9 +389,9 @@ def test_linear_gaps_table_is_the_linear_tables_dynamics_with_the_value_tables_j
     w_it, p = gaps.w - gaps.dw, gaps.p.copy()
     o = gaps.layout.o_lin
     p_val = np.concatenate([p[:o], p[o + 6 * gaps.N:]])        # the value table's layout: no [J, vb_ref]
-    for name in ("compiled", "blocks"):
-        if name == "compiled":
-            fg, fl, fv = (m.compiled.function for m in (gaps, lin, val))
+    for name in ("whole horizon", "blocks"):
+        if name == "whole horizon":
+            fg, fl, fv = (m.qp_function for m in (gaps, lin, val))
         else:
             fg, fl, fv = (m._cstep._qp_function for m in (gaps, lin, val))
         og, ol, ov = ([np.array(o.full()) for o in f(w_it, q)] for f, q in ((fg, p), (fl, p), (fv, p_val)))
