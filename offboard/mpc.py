@@ -89,7 +89,7 @@ class MPCSettings:
     gp_full_in_stages: bool = True
     offset_free: bool = False          # the filter's unexplained acceleration held over the horizon
     wind_table_tolerance: float = 0.5  # m/s: gp-ref rebuilds its table when the wind moved this much
-    gp_ref_table: str = "linear"       # "linear" (g + J (vb - vb_ref), each RK4 stage) | "linear-gaps" (its
+    gp_ref_table: str = "linear-gaps"  # "linear" (g + J (vb - vb_ref), each RK4 stage) | "linear-gaps" (its
                                        # dynamics, the value table's Jacobian) | "value" (g at the reference)
     compile: str = "gcc"
     gcc_flags: tuple = ("-O2",)
