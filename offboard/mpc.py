@@ -57,8 +57,8 @@ from models.residual import ResidualModel
 from .hpipm_direct import STATUS as HPIPM_STATUS
 from . import mpc_step
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
-from .ocp import (ND, TABLE_COLUMNS, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver, residual_at,
-                  thrust_factor)
+from .ocp import (ND, TABLE_COLUMNS, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver,
+                  residual_at, thrust_factor)
 from .reference.trajectory import Reference
 
 if sys.version_info >= (3, 11):
