@@ -339,9 +339,11 @@ class Endpoint:
 # Frame conversions: internal (ENU world, FLU body) <-> wire (NED world, FRD body).
 # ------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class WireState:
-    """One measurement in wire frames, ready for the telemetry encoders (no conversion there)."""
+    """One measurement in wire frames, ready for the telemetry encoders (no conversion there).
+    Never changed once built (the tick's snapshot and the encoders share it); not ``frozen`` only
+    because a frozen dataclass's constructor costs 3 us more, and one is built every tick."""
     t_us: int
     pos_ned: tuple[float, float, float]
     vel_ned: tuple[float, float, float]
@@ -359,13 +361,19 @@ class WireState:
 _S = math.sqrt(0.5)   # models.frames' ENU->NED quaternion (0, S, S, 0)
 
 
+def _floats(a) -> list:
+    """A measurement vector as Python floats: ``tolist`` of a numpy array (the same values as
+    float() of each element, a tenth of the cost), float() of anything else."""
+    return a.tolist() if isinstance(a, np.ndarray) else [float(c) for c in a]
+
+
 def wire_state(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
     """The measurement in wire frames. Scalar Python floats: the same operations in the same order
     as ``wire_state_reference`` (models.frames, models.quaternion on numpy arrays, whose per-call
     overhead on 3- and 4-vectors was most of the cost); tests/test_sitl_tick.py checks they are equal."""
-    px, py, pz = (float(c) for c in p)
-    qw, qx, qy, qz = (float(c) for c in q)
-    vx, vy, vz = (float(c) for c in v)
+    px, py, pz = _floats(p)
+    qw, qx, qy, qz = _floats(q)
+    vx, vy, vz = _floats(v)
     # frames.q_enu_flu_to_ned_frd: (0, S, S, 0) * q * (0, 1, 0, 0), w kept >= 0
     S = _S
     aw = 0.0 * qw - S * qx - S * qy - 0.0 * qz
@@ -387,7 +395,7 @@ def wire_state(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
     sp = 2 * (nw * ny - nz * nx)
     pitch = math.asin(-1.0 if sp < -1.0 else 1.0 if sp > 1.0 else sp)
     yaw = math.atan2(2 * (nw * nz + nx * ny), 1 - 2 * (ny * ny + nz * nz))
-    wx, wy, wz = (float(c) for c in w)
+    wx, wy, wz = _floats(w)
     lat, lon, alt = frames.enu_to_geodetic((px, py, pz), home.lat, home.lon, home.alt)
     return WireState(
         t_us=t_us,
@@ -457,11 +465,11 @@ def decode_attitude_target(msg, max_collective_thrust: float) -> RateSetpoint:
     if mask & 128:
         if mask & 3:
             raise SetpointError(f"type_mask {mask}: attitude and roll/pitch rate both ignored")
-        rates = [float(msg.body_roll_rate), float(msg.body_pitch_rate),
-                 0.0 if mask & 4 else float(msg.body_yaw_rate)]
-        if not all(math.isfinite(r) and abs(r) <= MAX_BODY_RATE for r in rates):
-            raise SetpointError(f"body rates {rates!r} not finite or beyond {MAX_BODY_RATE} rad/s")
-        return RateSetpoint(thrust_n, tuple(frames.frd_to_flu(rates).tolist()), None)
+        r0, r1, r2 = float(msg.body_roll_rate), float(msg.body_pitch_rate), 0.0 if mask & 4 else float(msg.body_yaw_rate)
+        # every lockstep period: written out (abs(NaN or inf) <= limit is False, as "not finite")
+        if not (abs(r0) <= MAX_BODY_RATE and abs(r1) <= MAX_BODY_RATE and abs(r2) <= MAX_BODY_RATE):
+            raise SetpointError(f"body rates {[r0, r1, r2]!r} not finite or beyond {MAX_BODY_RATE} rad/s")
+        return RateSetpoint(thrust_n, (r0, -r1, -r2), None)   # frames.frd_to_flu on floats
     q = [float(c) for c in msg.q]
     n = math.sqrt(sum(c * c for c in q)) if all(math.isfinite(c) for c in q) else math.nan
     if not (abs(n - 1.0) < 0.05):
