@@ -87,6 +87,16 @@ class FlightLog:
         self._meas.append(np.asarray(x13, dtype=float))
         self._meas_outcome.append(OUTCOMES[outcome])
 
+    def odometry(self, t: float, odo, outcome: str) -> None:
+        """``measurement`` of an offboard.estimator.Odometry (p, q, v, w: x13's order), joined into
+        its row when the arrays are made: two a lockstep period are logged before the control step,
+        where a concatenation costs a few microseconds of the period (its arrays are not changed
+        after decoding: the estimator copies them)."""
+        self._meas_seq.append(self._next())
+        self._meas_t.append(t)
+        self._meas.append((odo.p, odo.q, odo.v, odo.w))
+        self._meas_outcome.append(OUTCOMES[outcome])
+
     def estimator_input(self, t: float, thrust: float, rates, known: bool, on_ground: bool) -> None:
         """An input given to the estimator outside a control step (the vehicle's own command)."""
         s = self._input
@@ -136,7 +146,8 @@ class FlightLog:
             "input_seq": np.asarray(self._input["seq"], dtype=np.int64),
             **self.reference,
             "meas_t": np.asarray(self._meas_t, dtype=float),
-            "meas": np.asarray(self._meas, dtype=float).reshape(len(self._meas_t), 13),
+            "meas": np.asarray([np.concatenate(m) if isinstance(m, tuple) else m for m in self._meas],
+                               dtype=float).reshape(len(self._meas_t), 13),
             "meas_outcome": np.asarray(self._meas_outcome, dtype=np.int8),
             "events": np.asarray(json.dumps(self.events)),
             "meta": np.asarray(json.dumps({"schema": SCHEMA_VERSION, "phases": PHASES, "outcomes": OUTCOMES,

@@ -104,27 +104,34 @@ def decode_odometry(msg) -> Odometry | None:
 
     The conversions of models.frames (q_ned_frd_to_enu_flu, ned_to_enu, frd_to_flu) and
     models.quaternion.rotate written out on floats: the same operations in the same order, so
-    the same bits (tests/test_offboard_link.py), without some twenty numpy calls per packet."""
+    the same bits (tests/test_offboard_link.py), without some twenty numpy calls per packet.
+    Two packets a lockstep period, on the offboard's side of it: each numpy array built here
+    costs about a microsecond, so the floats become arrays once, at the end."""
     qw, qx, qy, qz = msg.q
     # finite on the wire <=> finite after the rotation (|products| <= 1.5 float32 max: no overflow)
     finite = math.isfinite(qw) and math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)
-    q = _q_ned_frd_to_enu_flu(float(qw), float(qx), float(qy), float(qz)) if finite else np.full(4, np.nan)
-    p = np.array([float(msg.y), float(msg.x), -float(msg.z)])
-    vel = (float(msg.vx), -float(msg.vy), -float(msg.vz))         # FRD -> FLU, or NED as sent
-    if msg.child_frame_id == MAV_FRAME_BODY_FRD:
-        v = _rot(q) @ np.array(vel) if finite else np.full(3, np.nan)   # R(q) v: numpy's product, its bits
-    elif msg.child_frame_id == MAV_FRAME_LOCAL_NED:
-        v = np.array([float(msg.vy), float(msg.vx), -float(msg.vz)])
+    child = msg.child_frame_id
+    if child == MAV_FRAME_BODY_FRD:
+        if finite:
+            qt = _q_ned_frd_to_enu_flu(float(qw), float(qx), float(qy), float(qz))
+            # R(q) v: numpy's product (its BLAS sums with FMA: a Python sum is not the same bits)
+            v = _rot(qt) @ np.array((float(msg.vx), -float(msg.vy), -float(msg.vz)))   # FRD -> FLU first
+        else:
+            qt, v = _NAN4, np.full(3, np.nan)
+    elif child == MAV_FRAME_LOCAL_NED:
+        qt = _q_ned_frd_to_enu_flu(float(qw), float(qx), float(qy), float(qz)) if finite else _NAN4
+        v = np.array((float(msg.vy), float(msg.vx), -float(msg.vz)))
     else:
         return None
-    w = np.array([float(msg.rollspeed), -float(msg.pitchspeed), -float(msg.yawspeed)])
-    return Odometry(t=msg.time_usec * 1e-6, p=p, q=q, v=v, w=w)
+    return Odometry(t=msg.time_usec * 1e-6, p=np.array((float(msg.y), float(msg.x), -float(msg.z))), q=np.array(qt),
+                    v=v, w=np.array((float(msg.rollspeed), -float(msg.pitchspeed), -float(msg.yawspeed))))
 
 
 _S = math.sqrt(0.5)
+_NAN4 = (math.nan,) * 4
 
 
-def _q_ned_frd_to_enu_flu(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
+def _q_ned_frd_to_enu_flu(qw: float, qx: float, qy: float, qz: float) -> tuple[float, float, float, float]:
     """models.frames.q_ned_frd_to_enu_flu: conj(q_enu_to_ned) * q * conj(q_flu_to_frd), the two
     Hamilton products of models.quaternion.q_mul term by term (zeros included: the same bits)."""
     aw, ax, ay, az = 0.0, -_S, -_S, -0.0                  # conj of (0, s, s, 0)
@@ -133,19 +140,19 @@ def _q_ned_frd_to_enu_flu(qw: float, qx: float, qy: float, qz: float) -> np.ndar
     by = aw * qy - ax * qz + ay * qw + az * qx
     bz = aw * qz + ax * qy - ay * qx + az * qw
     cw, cx, cy, cz = 0.0, -1.0, -0.0, -0.0                # conj of (0, 1, 0, 0)
-    out = np.array([bw * cw - bx * cx - by * cy - bz * cz,
-                    bw * cx + bx * cw + by * cz - bz * cy,
-                    bw * cy - bx * cz + by * cw + bz * cx,
-                    bw * cz + bx * cy - by * cx + bz * cw])
-    return out if out[0] >= 0 else -out
+    ow = bw * cw - bx * cx - by * cy - bz * cz
+    ox = bw * cx + bx * cw + by * cz - bz * cy
+    oy = bw * cy - bx * cz + by * cw + bz * cx
+    oz = bw * cz + bx * cy - by * cx + bz * cw
+    return (ow, ox, oy, oz) if ow >= 0 else (-ow, -ox, -oy, -oz)
 
 
-def _rot(q: np.ndarray) -> np.ndarray:
-    """models.quaternion.rot_matrix on floats."""
-    w, x, y, z = q.tolist()
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+def _rot(q) -> np.ndarray:
+    """models.quaternion.rot_matrix on floats (a C-ordered 3x3, as np.array of its rows)."""
+    w, x, y, z = q
+    return np.array((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))).reshape(3, 3)
 
 
 def _parse_url(url: str) -> tuple[str, str, int]:
@@ -294,12 +301,13 @@ class VehicleLink:
 
     def send_rates(self, t: float, thrust_n: float, rates_flu) -> None:
         """SET_ATTITUDE_TARGET at simulated time t (its time_boot_ms is the lockstep ack)."""
-        r = frames.flu_to_frd(rates_flu)
+        # frames.flu_to_frd on floats: this is the turn's last work before the SITL may run on
+        r0, r1, r2 = rates_flu.tolist() if isinstance(rates_flu, np.ndarray) else [float(c) for c in rates_flu]
         thrust = min(1.0, max(0.0, frames.thrust_to_normalized(thrust_n, self.max_collective_thrust)))
-        self._acked_us = max(self._acked_us, self._t_ms(t) * 1000)
+        t_ms = self._t_ms(t)
+        self._acked_us = max(self._acked_us, t_ms * 1000)
         wire.send_set_attitude_target(   # mav.set_attitude_target_send without the message object
-            self.mav, self._t_ms(t), VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0],
-            float(r[0]), float(r[1]), float(r[2]), thrust)
+            self.mav, t_ms, VEHICLE_SYSID, VEHICLE_COMPID, 128, [1.0, 0.0, 0.0, 0.0], r0, -r1, -r2, thrust)
 
     def send_timesync_ack(self, t_us: int) -> None:
         """TIMESYNC with tc1 = 0: acknowledges simulated time t_us (docs/interfaces.md)."""

@@ -4,10 +4,10 @@ Two ODOMETRY frames arrive every 20 ms tick and are nearly all the offboard link
 generic path (a byte-at-a-time parser state machine, then ``decode``: the full 233-byte payload
 unpacked, 42 covariance floats regrouped, a message object built) costs more than the rest of
 the tick's link work. Here a clean ODOMETRY frame (MAVLink 2, no incompatibility flags: unsigned)
-is checked the same way (length, CRC-16/MCRF4XX with the message's CRC extra, pymavlink's own
-``x25crc``) and only the fields the link reads are unpacked into an :class:`OdometryFrame` that
-answers what offboard.link asks of a pymavlink message. Every other frame goes to pymavlink's
-parser one frame at a time, and a datagram that does not split cleanly into frames (garbage, a
+is checked the same way (length, CRC-16/MCRF4XX with the message's CRC extra: models.mavdecode.crc16,
+pymavlink's ``x25crc`` without its object) and only the fields the link reads are unpacked into an
+:class:`OdometryFrame` that answers what offboard.link asks of a pymavlink message. Every other
+frame goes to pymavlink's parser one frame at a time, and a datagram that does not split cleanly into frames (garbage, a
 truncated frame, MAVLink 1, a bad ODOMETRY CRC) goes to it whole, exactly as before, so every
 error is counted where it was. tests/test_offboard_link.py checks the fields against pymavlink's.
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 import struct
 
 from pymavlink.dialects.v20 import common as mavlink
-from pymavlink.generator.mavcrc import x25crc
 
 from models import mavdecode, mavlink_ext
 from models.mavdecode import MAGIC_V2
@@ -78,7 +77,7 @@ def _odometry(frame: bytes, msg_id: int, flags: int):
 
 def decode_odometry_frame(frame: bytes) -> OdometryFrame | None:
     """The frame (one unsigned MAVLink 2 ODOMETRY, whole) decoded, or None if its CRC is wrong."""
-    crc = x25crc(frame[1:-CRC] + _CRC_EXTRA).crc
+    crc = mavdecode.crc16(frame[1:-CRC] + _CRC_EXTRA)    # pymavlink's x25crc, without its object
     if crc != (frame[-2] | frame[-1] << 8):
         return None
     return OdometryFrame(frame)
@@ -132,7 +131,7 @@ def _send(mav, msg_cls, payload: bytes, mtype: str) -> None:
     msg_id = msg_cls.id
     body = _HEADER_V2.pack(MAGIC_V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
                            msg_id & 0xFFFF, msg_id >> 16) + payload[:plen]
-    buf = body + _CRC16.pack(x25crc(body[1:] + bytes([msg_cls.crc_extra])).crc)
+    buf = body + _CRC16.pack(mavdecode.crc16(body[1:] + bytes([msg_cls.crc_extra])))
     mav.file.write(buf)
     mav.seq = (mav.seq + 1) % 256
     mav.total_packets_sent += 1
