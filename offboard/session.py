@@ -19,8 +19,6 @@ import threading
 import time
 from dataclasses import replace
 
-import numpy as np
-
 from models import px4
 
 from .estimator import Outcome
@@ -66,11 +64,11 @@ class Session:
     def ingest(self, odos) -> None:
         """Feed the estimator every packet (in arrival order; it sorts them out by time) and log them."""
         for o in self.link.take_dropped():
-            self.log.measurement(o.t, _x13(o), "dropped")
+            self.log.odometry(o.t, o, "dropped")
         t0 = time.perf_counter()
         for o in odos:
             out = self.est.update(o)
-            self.log.measurement(o.t, _x13(o), out.value)
+            self.log.odometry(o.t, o, out.value)
             if out is Outcome.RESTARTED:
                 self.event(f"estimator restarted at a packet of t={o.t:.3f} (long gap or a run of outliers)")
         self.timing["estimator"] += time.perf_counter() - t0
@@ -353,9 +351,20 @@ def stored_items(upload_items, current_seq: int | None) -> list | None:
     MISSION_CURRENT names (``current_seq``). None for no upload."""
     if upload_items is None:
         return None
-    from .mission_client import as_sent
-    return [replace(it, current=int(it.seq == current_seq)) for it in as_sent(upload_items)]
+    return [replace(it, current=int(it.seq == current_seq)) for it in _as_sent(upload_items)]
 
 
-def _x13(o) -> np.ndarray:
-    return np.concatenate([o.p, o.q, o.v, o.w])
+_SENT: list = [None, None]      # the upload last converted (a tuple of its items), and its as_sent
+
+
+def _as_sent(upload_items) -> list:
+    """as_sent of the upload, converted once: a flight asks twice (the reference worker's speculation,
+    then the check of the vehicle's announcement), both in the lockstep start-up turn, at 25-30 ms
+    each for the 405-item lemniscate (two pymavlink frames per item). The same items (MissionItems
+    are frozen; tuple equality tries identity first) give the same conversion."""
+    key = tuple(upload_items)
+    if _SENT[0] != key:
+        from .mission_client import as_sent
+        _SENT[:] = [key, as_sent(key)]
+    return _SENT[1]
+
