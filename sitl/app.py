@@ -435,7 +435,7 @@ class Sitl:
         reached += self.progress.reached     # an OFFBOARD flight of the mission (sitl.mission_progress)
         self.progress.reached.clear()
         for seq in reached:
-            self.telemetry.broadcast(lambda m, s=seq: m.mission_item_reached_encode(s))
+            self.telemetry.send_fields_all(mav.MAVLINK_MSG_ID_MISSION_ITEM_REACHED, (seq,))
         if reached:
             self.telemetry.send_all(mav.MAVLINK_MSG_ID_MISSION_CURRENT, self.snapshot())
         reached.clear()

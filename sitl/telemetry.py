@@ -226,6 +226,16 @@ class Telemetry:
         for link in self.links:
             self.send(link, msg_id, snap)
 
+    def send_fields_all(self, msg_id: int, args) -> None:
+        """One message of these field values (its ``*_encode`` arguments) on every link, framed as
+        the streams are (the payload packed once, each link its header and CRC): the same frames as
+        ``broadcast`` of its encoder, without two pymavlink message objects (MISSION_ITEM_REACHED:
+        one every other lockstep period of the lemniscate)."""
+        lay = layout(msg_id)
+        payload = lay.payload(args)
+        for link in self.links:
+            link.send_payload(lay, payload, args)
+
     def broadcast(self, msg_factory) -> None:
         """Send a message built per link (encoders need the link's own MAVLink object)."""
         for link in self.links:

@@ -125,3 +125,31 @@ def test_snapshot_status_is_built_only_when_read():
     snap = Snapshot(0, None, build)
     assert not calls
     assert snap.status.armed and snap.status.armed and len(calls) == 1
+
+
+def test_fields_sent_on_every_link_are_pymavlinks_frames():
+    """Telemetry.send_fields_all (MISSION_ITEM_REACHED as a mission flies) frames what broadcast of
+    pymavlink's encoder sends, on each link with its own sequence number (over a wrap; seq 0: a
+    payload of zeros, trimmed to one byte)."""
+    links, sent = [], []
+    for k in range(2):
+        ep = Endpoint("gcs", "udpout:127.0.0.1:9")
+        ep.mav.seq = 254 + k
+        links.append(ep)
+    tel = Telemetry(links, {}, 100, HOME)
+    refs = []
+    for ep in links:
+        frames = []
+        ref = mav.MAVLink(type("W", (), {"write": lambda self, b, f=frames: f.append(bytes(b))})(), srcSystem=1, srcComponent=1)
+        ref.seq = ep.mav.seq
+        refs.append((ref, frames))
+    for seq in (0, 1, 255, 256, 65535, 404):
+        tel.send_fields_all(mav.MAVLINK_MSG_ID_MISSION_ITEM_REACHED, (seq,))
+        for ref, _ in refs:
+            ref.send(ref.mission_item_reached_encode(seq))
+    for ep, (ref, frames) in zip(links, refs):
+        assert ep._out == frames and ep.mav.seq == ref.seq and ep.mav.total_bytes_sent == ref.total_bytes_sent
+        sent.append(len(frames))
+        ep._out.clear()
+        ep.close()
+    assert sent == [6, 6]
