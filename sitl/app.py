@@ -271,7 +271,8 @@ class Sitl:
         key = read_signing_key(args.signing_key) if args.signing_key else None
         try:
             self.offboard = Endpoint("offboard", cfg.offboard, key, cfg.partner_timeout_s)
-            self.gcs = Endpoint("gcs", cfg.gcs, key, cfg.partner_timeout_s)
+            # deferred: its frames are made at the flush, after the offboard link's have left
+            self.gcs = Endpoint("gcs", cfg.gcs, key, cfg.partner_timeout_s, deferred=True)
         except LinkError as exc:
             raise SitlError(str(exc)) from exc
         self.links = [self.offboard, self.gcs]

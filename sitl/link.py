@@ -117,8 +117,13 @@ class LinkStats:
 
 
 class Endpoint:
+    """``deferred``: messages are kept as given and framed (sequence numbers, CRC; a framed
+    stream's payload packed) at the next ``flush``, in the order given, so the same bytes leave.
+    The SITL defers its ground-station link: flushed after the offboard link, its encoding then
+    runs while the lockstep peer takes its turn instead of before the sync's frames leave."""
+
     def __init__(self, name: str, connection: str, signing_key: bytes | None = None,
-                 partner_timeout: float = PARTNER_TIMEOUT_S, clock=time.monotonic):
+                 partner_timeout: float = PARTNER_TIMEOUT_S, clock=time.monotonic, deferred: bool = False):
         self.name = name
         self.address = parse_connection(connection)
         a = self.address
@@ -154,6 +159,9 @@ class Endpoint:
         self.signed = signing_key is not None
         if signing_key is not None:
             self._setup_signing(signing_key)
+        # (message object, None) or (layout, payload or None, args) to frame at the next flush;
+        # None: framed at once (a signed link too: its signatures read the moment's timestamp)
+        self._later: list | None = [] if deferred and not self.signed else None
 
     # -- signing -----------------------------------------------------------------------------
     def _setup_signing(self, key: bytes) -> None:
@@ -179,6 +187,8 @@ class Endpoint:
     def flush(self) -> None:
         """Send what is queued, several frames per datagram as PX4 does: a send costs far more
         than its bytes on a loaded machine, and every MAVLink parser takes a datagram of frames."""
+        if self._later:
+            self._frame_later()
         if not self._out:
             return
         chunk: list[bytes] = []
@@ -202,14 +212,39 @@ class Endpoint:
             # nobody listening (ICMP port unreachable) or a full buffer: telemetry is best effort
             self.stats.send_errors += 1
 
+    @property
+    def deferred(self) -> bool:
+        return self._later is not None
+
+    def _frame_later(self) -> None:
+        """Frame what a deferred link was given, in order (``flush``)."""
+        later, self._later = self._later, None      # framing queues at once, auto-flush included
+        try:
+            for what, payload, *args in later:
+                if args:
+                    self.send_payload(what, payload if payload is not None else what.payload(args[0]), args[0])
+                else:
+                    self.mav.send(what)
+        finally:
+            later.clear()
+            self._later = later
+
     def send(self, msg) -> None:
         """Queue a message; it leaves with the next flush() (the main loop flushes every pass)."""
+        if self._later is not None:
+            self._later.append((msg, None))
+            return
         self.mav.send(msg)
 
-    def send_payload(self, layout: Layout, payload: bytes, args) -> None:
+    def send_payload(self, layout: Layout, payload: bytes | None, args) -> None:
         """Queue a message given as its packed payload (sitl.mavframe; ``args`` its field values,
-        for a link pymavlink must sign): the same frame as ``send`` of the message, built directly,
-        with this link's sequence number and counters."""
+        for a link pymavlink must sign; payload None: to be packed from them): the same frame as
+        ``send`` of the message, built directly, with this link's sequence number and counters."""
+        if self._later is not None:
+            self._later.append((layout, payload, args))
+            return
+        if payload is None:
+            payload = layout.payload(args)
         mav = self.mav
         if mav.signing.sign_outgoing or mav.send_callback is not None:
             mav.send(layout.message(args))

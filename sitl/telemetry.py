@@ -213,11 +213,14 @@ class Telemetry:
             self._payloads = (snap, cache)
         got = cache.get(msg_id)
         if got is None:
-            args = self._enc[msg_id](None, snap)
+            args = self._enc[msg_id](None, snap)      # the values now (the status is this instant's)
             if args is None:
                 return False
             lay = layout(msg_id)
-            got = cache[msg_id] = (lay, lay.payload(args), args)
+            # a deferred link (the SITL's ground station) packs its own streams' payloads later
+            got = (lay, None if link.deferred else lay.payload(args), args)
+            if got[1] is not None:
+                cache[msg_id] = got
         link.send_payload(*got)
         return True
 

@@ -153,3 +153,48 @@ def test_fields_sent_on_every_link_are_pymavlinks_frames():
         ep._out.clear()
         ep.close()
     assert sent == [6, 6]
+
+
+def test_a_deferred_link_sends_the_same_datagrams():
+    """Endpoint(deferred=True) (the SITL's ground-station link) frames at flush what it was given:
+    the datagrams of a link that frames at once, byte for byte and cut in the same places (the
+    streams' payloads packed late, pymavlink's messages, a sequence wrap, the 1200-byte cut)."""
+    rxs, eps = [], []
+    for deferred in (False, True):
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(2.0)
+        ep = Endpoint("gcs", f"udpout:127.0.0.1:{rx.getsockname()[1]}", deferred=deferred)
+        ep.mav.seq = 200
+        rxs.append(rx)
+        eps.append(ep)
+    assert [ep.deferred for ep in eps] == [False, True]
+    tels = [Telemetry([ep], {}, 100, HOME) for ep in eps]
+    tels[1].boot_unix_us = tels[0].boot_unix_us          # SYSTEM_TIME's wall clock at start
+    got = [[], []]
+    for k, x in enumerate(_states(30)):
+        x = np.asarray(x)
+        ws = wire_state(10_000 * k, x[0:3], x[3:7] / np.linalg.norm(x[3:7]), x[7:10], x[10:13],
+                        (0.007, 0.01 * k, 0.007, 0.007), HOME)
+        snap = Snapshot(10_000 * k, ws, _status(k % 2 == 0))
+        for i, (ep, tel) in enumerate(zip(eps, tels)):
+            for msg_id in sorted(FRAMED):
+                tel.send(ep, msg_id, snap)
+            ep.send(ep.mav.statustext_encode(6, f"tick {k}".encode()))
+            tel.send_fields_all(mav.MAVLINK_MSG_ID_MISSION_ITEM_REACHED, (k,))
+            if k % 3 == 0:
+                ep.flush()
+    for ep in eps:
+        ep.flush()
+    for i, rx in enumerate(rxs):
+        rx.settimeout(0.2)
+        try:
+            while True:
+                got[i].append(rx.recv(65535))
+        except socket.timeout:
+            pass
+        rx.close()
+    assert got[0] == got[1] and len(got[0]) > 10 and max(map(len, got[0])) <= 1200
+    assert eps[0].mav.seq == eps[1].mav.seq and eps[0].mav.total_bytes_sent == eps[1].mav.total_bytes_sent
+    for ep in eps:
+        ep.close()
