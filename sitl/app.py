@@ -271,7 +271,8 @@ class Sitl:
         key = read_signing_key(args.signing_key) if args.signing_key else None
         try:
             self.offboard = Endpoint("offboard", cfg.offboard, key, cfg.partner_timeout_s)
-            self.gcs = Endpoint("gcs", cfg.gcs, key, cfg.partner_timeout_s)
+            # deferred: its frames are made at the flush, after the offboard link's have left
+            self.gcs = Endpoint("gcs", cfg.gcs, key, cfg.partner_timeout_s, deferred=True)
         except LinkError as exc:
             raise SitlError(str(exc)) from exc
         self.links = [self.offboard, self.gcs]
@@ -435,7 +436,7 @@ class Sitl:
         reached += self.progress.reached     # an OFFBOARD flight of the mission (sitl.mission_progress)
         self.progress.reached.clear()
         for seq in reached:
-            self.telemetry.broadcast(lambda m, s=seq: m.mission_item_reached_encode(s))
+            self.telemetry.send_fields_all(mav.MAVLINK_MSG_ID_MISSION_ITEM_REACHED, (seq,))
         if reached:
             self.telemetry.send_all(mav.MAVLINK_MSG_ID_MISSION_CURRENT, self.snapshot())
         reached.clear()

@@ -117,8 +117,13 @@ class LinkStats:
 
 
 class Endpoint:
+    """``deferred``: messages are kept as given and framed (sequence numbers, CRC; a framed
+    stream's payload packed) at the next ``flush``, in the order given, so the same bytes leave.
+    The SITL defers its ground-station link: flushed after the offboard link, its encoding then
+    runs while the lockstep peer takes its turn instead of before the sync's frames leave."""
+
     def __init__(self, name: str, connection: str, signing_key: bytes | None = None,
-                 partner_timeout: float = PARTNER_TIMEOUT_S, clock=time.monotonic):
+                 partner_timeout: float = PARTNER_TIMEOUT_S, clock=time.monotonic, deferred: bool = False):
         self.name = name
         self.address = parse_connection(connection)
         a = self.address
@@ -154,6 +159,9 @@ class Endpoint:
         self.signed = signing_key is not None
         if signing_key is not None:
             self._setup_signing(signing_key)
+        # (message object, None) or (layout, payload or None, args) to frame at the next flush;
+        # None: framed at once (a signed link too: its signatures read the moment's timestamp)
+        self._later: list | None = [] if deferred and not self.signed else None
 
     # -- signing -----------------------------------------------------------------------------
     def _setup_signing(self, key: bytes) -> None:
@@ -179,6 +187,8 @@ class Endpoint:
     def flush(self) -> None:
         """Send what is queued, several frames per datagram as PX4 does: a send costs far more
         than its bytes on a loaded machine, and every MAVLink parser takes a datagram of frames."""
+        if self._later:
+            self._frame_later()
         if not self._out:
             return
         chunk: list[bytes] = []
@@ -202,14 +212,39 @@ class Endpoint:
             # nobody listening (ICMP port unreachable) or a full buffer: telemetry is best effort
             self.stats.send_errors += 1
 
+    @property
+    def deferred(self) -> bool:
+        return self._later is not None
+
+    def _frame_later(self) -> None:
+        """Frame what a deferred link was given, in order (``flush``)."""
+        later, self._later = self._later, None      # framing queues at once, auto-flush included
+        try:
+            for what, payload, *args in later:
+                if args:
+                    self.send_payload(what, payload if payload is not None else what.payload(args[0]), args[0])
+                else:
+                    self.mav.send(what)
+        finally:
+            later.clear()
+            self._later = later
+
     def send(self, msg) -> None:
         """Queue a message; it leaves with the next flush() (the main loop flushes every pass)."""
+        if self._later is not None:
+            self._later.append((msg, None))
+            return
         self.mav.send(msg)
 
-    def send_payload(self, layout: Layout, payload: bytes, args) -> None:
+    def send_payload(self, layout: Layout, payload: bytes | None, args) -> None:
         """Queue a message given as its packed payload (sitl.mavframe; ``args`` its field values,
-        for a link pymavlink must sign): the same frame as ``send`` of the message, built directly,
-        with this link's sequence number and counters."""
+        for a link pymavlink must sign; payload None: to be packed from them): the same frame as
+        ``send`` of the message, built directly, with this link's sequence number and counters."""
+        if self._later is not None:
+            self._later.append((layout, payload, args))
+            return
+        if payload is None:
+            payload = layout.payload(args)
         mav = self.mav
         if mav.signing.sign_outgoing or mav.send_callback is not None:
             mav.send(layout.message(args))
@@ -339,9 +374,11 @@ class Endpoint:
 # Frame conversions: internal (ENU world, FLU body) <-> wire (NED world, FRD body).
 # ------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class WireState:
-    """One measurement in wire frames, ready for the telemetry encoders (no conversion there)."""
+    """One measurement in wire frames, ready for the telemetry encoders (no conversion there).
+    Never changed once built (the tick's snapshot and the encoders share it); not ``frozen`` only
+    because a frozen dataclass's constructor costs 3 us more, and one is built every tick."""
     t_us: int
     pos_ned: tuple[float, float, float]
     vel_ned: tuple[float, float, float]
@@ -359,13 +396,19 @@ class WireState:
 _S = math.sqrt(0.5)   # models.frames' ENU->NED quaternion (0, S, S, 0)
 
 
+def _floats(a) -> list:
+    """A measurement vector as Python floats: ``tolist`` of a numpy array (the same values as
+    float() of each element, a tenth of the cost), float() of anything else."""
+    return a.tolist() if isinstance(a, np.ndarray) else [float(c) for c in a]
+
+
 def wire_state(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
     """The measurement in wire frames. Scalar Python floats: the same operations in the same order
     as ``wire_state_reference`` (models.frames, models.quaternion on numpy arrays, whose per-call
     overhead on 3- and 4-vectors was most of the cost); tests/test_sitl_tick.py checks they are equal."""
-    px, py, pz = (float(c) for c in p)
-    qw, qx, qy, qz = (float(c) for c in q)
-    vx, vy, vz = (float(c) for c in v)
+    px, py, pz = _floats(p)
+    qw, qx, qy, qz = _floats(q)
+    vx, vy, vz = _floats(v)
     # frames.q_enu_flu_to_ned_frd: (0, S, S, 0) * q * (0, 1, 0, 0), w kept >= 0
     S = _S
     aw = 0.0 * qw - S * qx - S * qy - 0.0 * qz
@@ -387,7 +430,7 @@ def wire_state(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
     sp = 2 * (nw * ny - nz * nx)
     pitch = math.asin(-1.0 if sp < -1.0 else 1.0 if sp > 1.0 else sp)
     yaw = math.atan2(2 * (nw * nz + nx * ny), 1 - 2 * (ny * ny + nz * nz))
-    wx, wy, wz = (float(c) for c in w)
+    wx, wy, wz = _floats(w)
     lat, lon, alt = frames.enu_to_geodetic((px, py, pz), home.lat, home.lon, home.alt)
     return WireState(
         t_us=t_us,
@@ -457,11 +500,11 @@ def decode_attitude_target(msg, max_collective_thrust: float) -> RateSetpoint:
     if mask & 128:
         if mask & 3:
             raise SetpointError(f"type_mask {mask}: attitude and roll/pitch rate both ignored")
-        rates = [float(msg.body_roll_rate), float(msg.body_pitch_rate),
-                 0.0 if mask & 4 else float(msg.body_yaw_rate)]
-        if not all(math.isfinite(r) and abs(r) <= MAX_BODY_RATE for r in rates):
-            raise SetpointError(f"body rates {rates!r} not finite or beyond {MAX_BODY_RATE} rad/s")
-        return RateSetpoint(thrust_n, tuple(frames.frd_to_flu(rates).tolist()), None)
+        r0, r1, r2 = float(msg.body_roll_rate), float(msg.body_pitch_rate), 0.0 if mask & 4 else float(msg.body_yaw_rate)
+        # every lockstep period: written out (abs(NaN or inf) <= limit is False, as "not finite")
+        if not (abs(r0) <= MAX_BODY_RATE and abs(r1) <= MAX_BODY_RATE and abs(r2) <= MAX_BODY_RATE):
+            raise SetpointError(f"body rates {[r0, r1, r2]!r} not finite or beyond {MAX_BODY_RATE} rad/s")
+        return RateSetpoint(thrust_n, (r0, -r1, -r2), None)   # frames.frd_to_flu on floats
     q = [float(c) for c in msg.q]
     n = math.sqrt(sum(c * c for c in q)) if all(math.isfinite(c) for c in q) else math.nan
     if not (abs(n - 1.0) < 0.05):

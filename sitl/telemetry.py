@@ -213,11 +213,14 @@ class Telemetry:
             self._payloads = (snap, cache)
         got = cache.get(msg_id)
         if got is None:
-            args = self._enc[msg_id](None, snap)
+            args = self._enc[msg_id](None, snap)      # the values now (the status is this instant's)
             if args is None:
                 return False
             lay = layout(msg_id)
-            got = cache[msg_id] = (lay, lay.payload(args), args)
+            # a deferred link (the SITL's ground station) packs its own streams' payloads later
+            got = (lay, None if link.deferred else lay.payload(args), args)
+            if got[1] is not None:
+                cache[msg_id] = got
         link.send_payload(*got)
         return True
 
@@ -225,6 +228,16 @@ class Telemetry:
         """Send one message now on every link (MISSION_CURRENT after a change, as PX4)."""
         for link in self.links:
             self.send(link, msg_id, snap)
+
+    def send_fields_all(self, msg_id: int, args) -> None:
+        """One message of these field values (its ``*_encode`` arguments) on every link, framed as
+        the streams are (the payload packed once, each link its header and CRC): the same frames as
+        ``broadcast`` of its encoder, without two pymavlink message objects (MISSION_ITEM_REACHED:
+        one every other lockstep period of the lemniscate)."""
+        lay = layout(msg_id)
+        payload = lay.payload(args)
+        for link in self.links:
+            link.send_payload(lay, payload, args)
 
     def broadcast(self, msg_factory) -> None:
         """Send a message built per link (encoders need the link's own MAVLink object)."""
