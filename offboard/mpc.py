@@ -58,7 +58,7 @@ from .hpipm_direct import STATUS as HPIPM_STATUS
 from . import mpc_step
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
 from .ocp import (ND, TABLE_COLUMNS, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver,
-                  residual_at, thrust_factor)
+                  residual_at, residual_numbers, thrust_factor)
 from .reference.trajectory import Reference
 
 if sys.version_info >= (3, 11):
@@ -235,7 +235,8 @@ class MPC:
         self.table = s.gp_ref_table if controller == "gp-ref" else "value"
         self._table_jac = _table_jacobian(residual, self.table_scaling is None) if (
             self.table in ("linear", "linear-gaps")) else None
-        self.layout = OCPLayout(self.N, TABLE_COLUMNS[self.table])
+        self.layout = OCPLayout(self.N, TABLE_COLUMNS[self.table],
+                                residual_numbers(residual).size if controller == "gp-full" else 0)
         f, H = build_qp_data(model, self.N, self.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
                              residual if controller == "gp-full" else None, s.gp_full_in_stages,
                              self.table_scaling, self.table)
@@ -313,6 +314,7 @@ class MPC:
         self._p_ur = self.p[o_u:o_d].reshape(N, NU)
         self._p_dr = self.p[o_d:o_d + ND * N].reshape(N, ND)
         self._p_lin = self.p[L.o_lin:L.o_lin + L.nlin * N].reshape(N, L.nlin) if L.lin else None   # gp-ref's extra
+        self.p[L.o_theta:] = residual_numbers(self.residual) if L.ntheta else 0.0   # gp-full's model, once
         self._Z = self._wpad.reshape(N + 1, NX + NU)
         self._W = self._Z[:N]
         self._XN = self.w[(NX + NU) * N:]

@@ -52,6 +52,7 @@ class OCPLayout:
     of N x nlin after the offset e; 0 for the value table and the other controllers)."""
     N: int
     nlin: int = 0
+    ntheta: int = 0      # gp-full: the residual model's numbers (residual_numbers) at the end of p
 
     @property
     def lin(self) -> bool:
@@ -68,7 +69,7 @@ class OCPLayout:
     @property
     def np_(self) -> int:
         # x_ref nodes 0..N, u_ref nodes 0..N-1, d nodes 0..N-1, wind (3), offset e (3)
-        return NX * (self.N + 1) + NU * self.N + ND * self.N + 6 + self.nlin * self.N
+        return NX * (self.N + 1) + NU * self.N + ND * self.N + 6 + self.nlin * self.N + self.ntheta
 
     @property
     def o_wind(self) -> int:
@@ -80,6 +81,11 @@ class OCPLayout:
         """Offset of the table's extra rows (N x nlin), after the offset e."""
         return self.o_wind + 6
 
+    @property
+    def o_theta(self) -> int:
+        """Offset of gp-full's residual numbers (ntheta), the last part of p."""
+        return self.np_ - self.ntheta
+
     def x_idx(self) -> np.ndarray:
         """(N+1, 13) indices of the states in w."""
         return np.array([[k * (NX + NU) + i for i in range(NX)] for k in range(self.N + 1)])
@@ -88,12 +94,22 @@ class OCPLayout:
         return np.array([[k * (NX + NU) + NX + i for i in range(NU)] for k in range(self.N)])
 
 
-def residual_at(residual, x, wind=None, u=None):
+def residual_at(residual, x, wind=None, u=None, numbers=None):
     """The residual model's correction at a state: d(R(q)^T (v - wind), T), body frame (the
     air-relative body velocity; ``wind`` None: still air) with T = sum(u) the node's collective
-    thrust (``u`` its rotor thrusts: the decision variable; None: no thrust given, hover)."""
+    thrust (``u`` its rotor thrusts: the decision variable; None: no thrust given, hover).
+    ``numbers``: the model's numbers as a symbolic vector (residual_numbers; None: constants)."""
     v = x[7:10] if wind is None else x[7:10] - wind
-    return residual.casadi(quat.rotate_inv(x[3:7], v), None if u is None else ca.sum1(u))
+    vb, T = quat.rotate_inv(x[3:7], v), None if u is None else ca.sum1(u)
+    return residual.casadi(vb, T) if numbers is None else residual.casadi(vb, T, numbers)
+
+
+def residual_numbers(residual) -> np.ndarray:
+    """gp-full's residual model's numbers (its ``casadi_numbers``; none for a model without it),
+    inputs of the QP data in p rather than constants in their C: the compiled functions are then
+    the same for every model of one shape (a new GP once cost gp-full's gcc 13-85 s)."""
+    get = getattr(residual, "casadi_numbers", None)
+    return np.zeros(0) if residual is None or get is None else np.asarray(get(), float).ravel()
 
 
 def thrust_factor(residual):
@@ -116,13 +132,13 @@ def table_correction(x, u, g, lin, wind, scaling):
     return g if scaling is None else scaling(ca.sum1(u)) * g
 
 
-def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None, wind=None, e=None):
+def rk4_with_residual(model: NominalModel, residual, x, u, dt: float, d_x=None, wind=None, e=None, numbers=None):
     """One RK4 step of the nominal model with d = residual(R(q)^T (v - wind)) re-evaluated at every
     stage: the GP inside the dynamics, as Torrente et al.'s ERK integrator has it; the thrust
     sum(u) is held over the interval as u is. ``d_x``: the
     residual at x already built (the same expression, so it is evaluated once). ``e``: a world
     acceleration added at every stage (the offset-free correction)."""
-    return rk4_with_correction(model, lambda xs: residual_at(residual, xs, wind, u), x, u, dt, d_x, e)
+    return rk4_with_correction(model, lambda xs: residual_at(residual, xs, wind, u, numbers), x, u, dt, d_x, e)
 
 
 def rk4_with_correction(model: NominalModel, correction, x, u, dt: float, d_x=None, e=None):
@@ -156,17 +172,18 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
     product at the iterate's nodes 1..N-1, as gp-full's. ``table`` (gp-ref's table kind other than
     "value", ``table_node``): node k's dynamics with the table's extra columns, scaled or not.
     """
-    L = OCPLayout(N, TABLE_COLUMNS[table])
+    L = OCPLayout(N, TABLE_COLUMNS[table], residual_numbers(residual).size)
     w = ca.SX.sym("w", L.nw)
     p = ca.SX.sym("p", L.np_)
     xs, us, xr, ur, ds, wind, e, ls = _split(L, N, w, p)
+    th = p[L.o_theta:] if L.ntheta else None
     F = model.casadi_rk4(dt)
     gaps, d_nodes, jgaps = [], [], []      # jgaps: the gaps the Jacobian is taken of, where they differ
     for k in range(N):
         if residual is not None and k >= 1:
-            d_nodes.append(residual_at(residual, xs[k], wind, us[k]))
+            d_nodes.append(residual_at(residual, xs[k], wind, us[k], th))
             if residual_in_stages:
-                gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1], wind, e)
+                gaps.append(rk4_with_residual(model, residual, xs[k], us[k], dt, d_nodes[-1], wind, e, th)
                             - xs[k + 1])
                 jgaps.append(gaps[-1])
                 continue
@@ -267,7 +284,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     ``build_qp_data`` is 560 kB of straight-line code for nominal (2.3 MB for gp-full with a GP),
     more than this machine's 512 kB L2 per core, and ran from L3 on every step. The same
     expressions node by node (the Jacobian's entries may sum in another order: rounding)."""
-    L = OCPLayout(N, TABLE_COLUMNS[table])
+    L = OCPLayout(N, TABLE_COLUMNS[table], residual_numbers(residual).size)
     x, u, d = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("d", ND)
     sw, se = ca.SX.sym("wind", 3), ca.SX.sym("e", 3)
     F = model.casadi_rk4(dt)
@@ -276,10 +293,11 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     param = ca.Function("node_param", [x, u, d, sw, se], [xn, ca.densify(ca.jacobian(xn, z))])
     gp = None
     if residual is not None:
-        dx = residual_at(residual, x, sw, u)
-        xn = (rk4_with_residual(model, residual, x, u, dt, dx, sw, se) if residual_in_stages
-              else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
-        gp = ca.Function("node_gp", [x, u, sw, se], [xn, ca.densify(ca.jacobian(xn, z)), dx])
+        th = ca.SX.sym("theta", L.ntheta)
+        dx = residual_at(residual, x, sw, u, th if L.ntheta else None)
+        xn = (rk4_with_residual(model, residual, x, u, dt, dx, sw, se, th if L.ntheta else None)
+              if residual_in_stages else F(x, u, dx + quat.rotate_inv(x[3:7], se)))
+        gp = ca.Function("node_gp", [x, u, sw, se, th], [xn, ca.densify(ca.jacobian(xn, z)), dx])
     scaled = None
     if table_scaling is not None or table != "value":   # gp-ref, nodes 1..N-1: the table's row (+ extra columns)
         lin = [ca.SX.sym("lin", L.nlin)] if L.lin else []
@@ -295,7 +313,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
     gaps, blocks, d_nodes = [], [], []
     for k in range(N):
         if gp is not None and k >= 1:
-            xk_next, J, dk = gp(xs[k], us[k], wind, e)
+            xk_next, J, dk = gp(xs[k], us[k], wind, e, p[L.o_theta:L.np_])
             d_nodes.append(dk)
         elif scaled is not None and k >= 1:
             xk_next, J, dk = scaled(xs[k], us[k], ds[k], wind, e, *([ls[k]] if L.lin else []))

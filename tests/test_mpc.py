@@ -620,3 +620,20 @@ def test_qp_fast_path_is_the_bounded_optimum_and_counted():
         # the IPM's solution: a rotor bound active where one is, none where none is
         slack = min((pair[1].dw[u] - pair[1].lbx[u]).min(), (pair[1].ubx[u] - pair[1].dw[u]).min())
         assert (slack > 1e-3) == (not bounds)
+
+
+def test_gp_full_compiles_once_per_model_shape():
+    """gp-full's residual numbers are inputs of its QP data (the end of p), not constants in its C:
+    two models of one shape share one function (one cache entry, no gcc for a new GP), and each
+    MPC's p carries its own model's numbers."""
+    from offboard.ocp import build_qp_blocks, residual_numbers
+    s = MPCSettings.load()
+    a, b = AnalyticDragResidual(P), AnalyticDragResidual(P)
+    b.linear, b.quadratic = 2.0 * a.linear + 0.1, a.quadratic + 0.01
+    fa, fb = (build_qp_blocks(MODEL, s.nodes, s.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T), r)
+              for r in (a, b))
+    assert fa.serialize() == fb.serialize()
+    ma, mb = (MPC(MODEL, s, "gp-full", r) for r in (a, b))
+    L = ma.layout
+    assert L.ntheta == residual_numbers(a).size == 6
+    assert np.array_equal(ma.p[L.o_theta:], residual_numbers(a)) and np.array_equal(mb.p[L.o_theta:], residual_numbers(b))
