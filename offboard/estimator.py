@@ -36,7 +36,8 @@ newer than the last one used is stale (duplicate or out of order) and is dropped
 means a longer prediction; a gap longer than ``max_gap`` restarts the filter from the next packet.
 Measurements whose innovation fails a chi-square (Mahalanobis) gate are rejected; after
 ``max_rejections`` rejections in a row the filter restarts, so a real jump is followed rather
-than ignored forever.
+than ignored forever. A restart takes p, v, attitude and rates from the packet and keeps b, c, the
+wind and d_w (see ``StateEstimator._restart``).
 """
 from __future__ import annotations
 
@@ -303,8 +304,20 @@ class StateEstimator(Estimator):
         self._rejections = 0
 
     def _restart(self, m: Odometry) -> Outcome:
+        """Re-initialise p, v, attitude and rates from this packet; carry the disturbances.
+
+        What a run of outliers or a long gap puts in doubt is where the vehicle is and how fast it
+        moves, not the forces on it: b, c, the wind and d_w are kept (their variances back to the
+        init values, uncorrelated, so they can move at once). Zeroing them made the next
+        prediction miss by all of them: on rotorpy's truth (no drag law in the set, b several
+        m/s^2 at 12 m/s) the packets after a restart failed the gate again and the restarts
+        cascaded (four in 0.4 s, HOLD)."""
         self.stats.restarts += 1
+        f, s = self._f, self.s
+        bc, d_w = f.x[6:10, 0].copy(), f.rate_disturbance
         self._init(m)
+        f.x[6:10, 0] = bc
+        f.reset_rate_disturbance(s.rate_disturbance_init**2, d_w)
         return Outcome.RESTARTED
 
 
@@ -351,11 +364,12 @@ class NumpyFilter:
         """(3,) rad/s^2 body: the rate loop's unmodelled angular acceleration d_w (zeros without it)."""
         return self._kf_w.x[3:6, 0].copy() if self._rate_dist else np.zeros(3)
 
-    def reset_rate_disturbance(self, var: float) -> None:
-        """d_w afresh: zero, variance var, uncorrelated (lift-off, touch-down)."""
+    def reset_rate_disturbance(self, var: float, value=None) -> None:
+        """d_w afresh: ``value`` (default zero), variance var, uncorrelated (lift-off, touch-down:
+        zero; a restart: the value carried)."""
         if self._rate_dist:
             kw = self._kf_w
-            kw.x[3:6, 0] = 0.0
+            kw.x[3:6, 0] = 0.0 if value is None else value
             kw.P[3:6, :] = 0.0
             kw.P[:, 3:6] = 0.0
             kw.P[3:6, 3:6] = np.eye(3) * var

@@ -440,10 +440,11 @@ class CFilter:
         """(3,) rad/s^2 body: the rate loop's unmodelled angular acceleration d_w (zeros without it)."""
         return self.st[XW + 3:XW + 6].copy()
 
-    def reset_rate_disturbance(self, var: float) -> None:
-        """d_w afresh: zero, variance var, uncorrelated (lift-off, touch-down)."""
+    def reset_rate_disturbance(self, var: float, value=None) -> None:
+        """d_w afresh: ``value`` (default zero), variance var, uncorrelated (lift-off, touch-down:
+        zero; a restart: the value carried)."""
         Pw = self.st[PW:PW + 36].reshape(6, 6)
-        self.st[XW + 3:XW + 6] = 0.0
+        self.st[XW + 3:XW + 6] = 0.0 if value is None or not self._rate_dist else value
         Pw[3:6, :] = 0.0
         Pw[:, 3:6] = 0.0
         if self._rate_dist:
