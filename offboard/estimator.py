@@ -85,7 +85,9 @@ class EstimatorSettings:
     thrust_error_noise: float = 3.0        # m/s^3/sqrt(Hz): how fast the thrust error c may change
     thrust_error_init: float = 1.0         # m/s^2, initial standard deviation of c
     rate_tau: float = 0.03                 # s, time constant of the vehicle's rate loop
-    thrust_tau: float = 0.01               # s, lag of the produced thrust behind the command (motors)
+    thrust_tau: float | str = "motors"     # lag of the produced thrust behind the command: "motors",
+                                           # the parameter set's time_constant_up (rising) / _down
+                                           # (falling), or one number in s (0: none)
     rate_noise: float = 2.0                # rad/s^2/sqrt(Hz): rate changes the lag model misses
     rate_disturbance_noise: float = 5.0    # rad/s^3/sqrt(Hz): drift of the angular-acceleration
                                            # disturbance d_w of the rate loop (0: no such state)
@@ -109,15 +111,17 @@ class EstimatorSettings:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"[estimator]: unknown keys {sorted(unknown)}; known: {sorted(names)}")
-        values = {k: (int(v) if k == "max_rejections" else v if k in _WORDS else float(v))
-                  for k, v in d.items()}
+        word = lambda k, v: k in _WORDS or k == "thrust_tau" and isinstance(v, str)   # noqa: E731
+        values = {k: (int(v) if k == "max_rejections" else v if word(k, v) else float(v)) for k, v in d.items()}
         s = cls(**values)
         if s.drag_model not in ("analytic", "none"):
             raise ValueError(f"[estimator] drag_model must be 'analytic' or 'none', got {s.drag_model!r}")
         if s.implementation not in IMPLEMENTATIONS:
             raise ValueError(f"[estimator] implementation must be one of {IMPLEMENTATIONS}, got {s.implementation!r}")
+        if isinstance(s.thrust_tau, str) and s.thrust_tau != "motors":
+            raise ValueError(f"[estimator] thrust_tau must be \"motors\" or a number of seconds, got {s.thrust_tau!r}")
         for f in fields(cls):
-            if f.name in _WORDS:
+            if f.name in _WORDS or f.name == "thrust_tau" and s.thrust_tau == "motors":
                 continue
             val = getattr(s, f.name)
             if not math.isfinite(val) or val < 0:
@@ -324,13 +328,25 @@ class StateEstimator(Estimator):
 IMPLEMENTATIONS = ("c", "numpy")
 
 
+def thrust_lags(params: VehicleParams, s: EstimatorSettings) -> tuple[float, float]:
+    """(rising, falling) s: the first-order lag of the produced thrust behind the command the filter
+    is told. "motors": the parameter set's rotor time constants (what the companion knows of its
+    motors, as [mpc] thrust_lead reads them; to first order thrust lags as rotor speed does). A
+    fixed 10 ms on rotorpy's 5 ms motors put each jump of the sent thrust late in the prediction:
+    at 12 m/s the led thrust moves 3-5 N between 20 ms steps, ~0.03 m/s of velocity error per jump
+    (sigma_v 7 mm/s), runs of outliers and restarts."""
+    if s.thrust_tau == "motors":
+        return float(params.time_constant_up), float(params.time_constant_down)
+    return float(s.thrust_tau), float(s.thrust_tau)
+
+
 def _make_filter(params: VehicleParams, s: EstimatorSettings, residual):
     """(filter, its name): the compiled one if asked for and buildable (a warning otherwise), or numpy."""
     if s.implementation == "c":
         from . import estimator_c
         from models.cbuild import CompileError
         try:
-            return estimator_c.CFilter(params, s, residual), "c"
+            return estimator_c.CFilter(params, s, residual, thrust_lags(params, s)), "c"
         except CompileError as exc:
             log.warning("the compiled estimator is unavailable (%s): the numpy one runs (slower, "
                         "the same filter to about 1e-13)", exc)
@@ -358,6 +374,7 @@ class NumpyFilter:
         self._wind_on = (self.s.wind_time_constant > 0 and residual is not None
                          and hasattr(residual, "linear"))
         self._rate_dist = self.s.rate_disturbance_noise > 0
+        self._thrust_lag = thrust_lags(params, settings)
 
     @property
     def rate_disturbance(self) -> np.ndarray:
@@ -485,8 +502,9 @@ class NumpyFilter:
         q_mid = quat.normalize(self.q + 0.5 * dt * quat.q_dot(self.q, self._kf_w.x[0:3, 0]))
         F, B, Q = self._matrices(dt, q_mid)
         self._kf_pv.predict(u=self._accel_cmd(q_mid).reshape(3, 1), B=B, F=F, Q=Q)
-        if self.s.thrust_tau > 0:
-            self.thrust_eff += (1.0 - math.exp(-dt / self.s.thrust_tau)) * (self._thrust - self.thrust_eff)
+        tau = self._thrust_lag[0] if self._thrust > self.thrust_eff else self._thrust_lag[1]
+        if tau > 0:
+            self.thrust_eff += (1.0 - math.exp(-dt / tau)) * (self._thrust - self.thrust_eff)
         else:
             self.thrust_eff = self._thrust
         self._kf_w.predict(u=self._rates_cmd.reshape(3, 1), **self._rate_matrices(dt))

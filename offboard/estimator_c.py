@@ -35,7 +35,8 @@ enum { X = 0, P = 10, XW = 110, PW = 116, Q = 152, WIND = 156, THR_EFF = 159, TH
        KNOWN = 164, GROUND = 165 };
 enum { C_MASS = 0, C_G = 1, C_LIN = 2, C_QUAD = 5, C_RESID = 8, C_WIND_ON = 9, C_SP2 = 10, C_SV2 = 11,
        C_SW2 = 12, C_QA = 13, C_QA_UNK = 14, C_QB = 15, C_QC = 16, C_RATE_TAU = 17, C_THRUST_TAU = 18,
-       C_RATE_Q = 19, C_ATT_GAIN = 20, C_GATE = 21, C_ATT_GATE = 22, C_WTC = 23, C_MAX_WIND = 24, C_RATE_QD = 25 };
+       C_RATE_Q = 19, C_ATT_GAIN = 20, C_GATE = 21, C_ATT_GATE = 22, C_WTC = 23, C_MAX_WIND = 24, C_RATE_QD = 25,
+       C_THRUST_TAU_DOWN = 26 };
 
 static void rot(const double *q, double *R)   /* body-to-world, models.quaternion.rot_matrix */
 {
@@ -227,7 +228,8 @@ static void est_predict(double *st, const double *cfg, double dt)
     mul_sparse_left(10, 10, F, st + P, FP);
     mul_sparse_right_t(10, 10, FP, F, st + P);
     for (i = 0; i < 100; i++) st[P + i] = st[P + i] + Qm[i];
-    if (cfg[C_THRUST_TAU] > 0) st[THR_EFF] += (1.0 - exp(-dt / cfg[C_THRUST_TAU])) * (st[THR] - st[THR_EFF]);
+    double tau = st[THR] > st[THR_EFF] ? cfg[C_THRUST_TAU] : cfg[C_THRUST_TAU_DOWN];   /* rising, falling */
+    if (tau > 0) st[THR_EFF] += (1.0 - exp(-dt / tau)) * (st[THR] - st[THR_EFF]);
     else st[THR_EFF] = st[THR];
     rate_predict(st, cfg, dt);
     propagate(st + Q, st + XW, dt);
@@ -394,31 +396,34 @@ def library() -> C.CDLL:
     return _LIB
 
 
-def _config(params, s, residual) -> np.ndarray:
-    """The settings buffer (the C enum's order); noise densities squared as the numpy path squares them."""
+def _config(params, s, residual, thrust_lag) -> np.ndarray:
+    """The settings buffer (the C enum's order); noise densities squared as the numpy path squares
+    them; ``thrust_lag`` (rising, falling) s as offboard.estimator.thrust_lags resolves it."""
     lin = residual.linear if residual is not None else np.zeros(3)
+    up, down = thrust_lag
     quad = residual.quadratic if residual is not None else np.zeros(3)
     wind_on = s.wind_time_constant > 0 and residual is not None
     return np.array([params.mass, params.gravity, *lin, *quad, float(residual is not None), float(wind_on),
                      s.sigma_p**2, s.sigma_v**2, s.sigma_w**2, s.accel_noise**2, s.accel_noise_unknown**2,
-                     s.disturbance_noise**2, s.thrust_error_noise**2, s.rate_tau, s.thrust_tau, s.rate_noise**2,
+                     s.disturbance_noise**2, s.thrust_error_noise**2, s.rate_tau, up, s.rate_noise**2,
                      s.attitude_gain, s.gate_chi2, s.attitude_gate, s.wind_time_constant or 1.0, s.max_wind,
-                     s.rate_disturbance_noise**2],
+                     s.rate_disturbance_noise**2, down],
                     dtype=float)
 
 
 class CFilter:
     """The filter's state in one buffer and its arithmetic in C (the interface of
     offboard.estimator.NumpyFilter). ``residual``: None or a drag law with ``linear`` and
-    ``quadratic`` coefficients (models.residual.AnalyticDragResidual); ValueError for others."""
+    ``quadratic`` coefficients (models.residual.AnalyticDragResidual); ValueError for others.
+    ``thrust_lag``: (rising, falling) s, offboard.estimator.thrust_lags(params, settings)."""
 
-    def __init__(self, params, settings, residual=None):
+    def __init__(self, params, settings, residual, thrust_lag):
         if residual is not None and not (hasattr(residual, "linear") and hasattr(residual, "quadratic")):
             raise ValueError(f"the compiled estimator knows the analytic drag law only, not {type(residual).__name__}: "
                              "use [estimator] implementation = \"numpy\"")
         self._lib = library()
         self.st = np.zeros(NST)
-        self.cfg = _config(params, settings, residual)
+        self.cfg = _config(params, settings, residual, thrust_lag)
         self._z = np.zeros(13)            # a measurement: p v w q
         self._out = np.zeros(13)
         self._a = np.zeros(3)

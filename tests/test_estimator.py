@@ -188,6 +188,30 @@ def test_settings_validation():
     assert EstimatorSettings.from_dict({"implementation": "numpy"}).implementation == "numpy"
     with pytest.raises(ValueError, match="implementation"):
         EstimatorSettings.from_dict({"implementation": "fortran"})
+    assert EstimatorSettings.from_dict({"thrust_tau": "motors"}).thrust_tau == "motors"
+    assert EstimatorSettings.from_dict({"thrust_tau": 0.02}).thrust_tau == 0.02
+    with pytest.raises(ValueError, match="thrust_tau"):
+        EstimatorSettings.from_dict({"thrust_tau": "rotors"})
+
+
+@pytest.mark.parametrize("implementation", ["numpy", "c"])
+def test_the_thrust_lags_as_the_parameter_sets_motors(implementation):
+    """thrust_tau = "motors": the thrust the filter uses follows the command told with the set's
+    time_constant_up while it rises, time_constant_down while it falls (Hummingbird 12.5 / 25 ms);
+    a number: that one lag both ways."""
+    from offboard.estimator import thrust_lags
+    assert thrust_lags(PARAMS, EstimatorSettings()) == (PARAMS.time_constant_up, PARAMS.time_constant_down)
+    assert thrust_lags(PARAMS, EstimatorSettings(thrust_tau=0.01)) == (0.01, 0.01)
+    t, p, v, q, w, thrust, meas = synthetic_flight(duration=1.0)
+    est = StateEstimator(PARAMS, EstimatorSettings(implementation=implementation))
+    est.update(meas[0])
+    hover = PARAMS.mass * PARAMS.gravity
+    for target, tau in ((hover + 2.0, PARAMS.time_constant_up), (hover - 2.0, PARAMS.time_constant_down)):
+        start = est._f.thrust_eff
+        est.set_input(target, np.zeros(3))
+        est.update(meas[1 if target > hover else 2])      # one 10 ms prediction
+        expected = start + (1.0 - math.exp(-0.01 / tau)) * (target - start)
+        assert est._f.thrust_eff == pytest.approx(expected, rel=1e-12)
 
 
 # --- the compiled arithmetic (offboard.estimator_c) against the numpy reference -------------------
