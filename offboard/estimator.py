@@ -34,7 +34,8 @@ harness's default flights.
 Packets are ordered by their own timestamps (ODOMETRY.time_usec, simulated time): a packet not
 newer than the last one used is stale (duplicate or out of order) and is dropped; a gap simply
 means a longer prediction; a gap longer than ``max_gap`` restarts the filter from the next packet.
-Measurements whose innovation fails a chi-square (Mahalanobis) gate are rejected; after
+Measurements whose innovation fails a chi-square (Mahalanobis) gate are rejected, and each
+rejection grows b's variance by its init value (the forces may have jumped); after
 ``max_rejections`` rejections in a row the filter restarts, so a real jump is followed rather
 than ignored forever. A restart takes p, v, attitude and rates from the packet and keeps b, c, the
 wind and d_w (see ``StateEstimator._restart``).
@@ -251,6 +252,7 @@ class StateEstimator(Estimator):
         if not used:
             self.stats.outliers += 1
             self._rejections += 1
+            self._reopen_disturbance()
             if self._rejections >= self.s.max_rejections:
                 return self._restart(m)
             return Outcome.OUTLIER
@@ -306,6 +308,17 @@ class StateEstimator(Estimator):
         self._f.reset(m.p, m.v, m.w, quat.normalize(np.asarray(m.q, dtype=float)), P0, np.eye(3) * s.sigma_w**2)
         self._t = float(m.t)
         self._rejections = 0
+
+    def _reopen_disturbance(self) -> None:
+        """A packet failed the gate: a bad packet, or the forces changed faster than b's random
+        walk allows (on rotorpy's truth the rotors stop at zero thrust and restart, and their
+        drag, proportional to rotor speed, goes and comes back: ~4 m/s^2 in 40 ms). b's variance
+        grows by its init value per rejection, so if the vehicle really accelerates otherwise the
+        next packets pass and correct b instead of drifting to a restart; after a single bad
+        packet the good ones shrink it again. f.P is the filter's own covariance in numpy and C."""
+        P, var = self._f.P, self.s.disturbance_init**2
+        for i in range(6, 9):
+            P[i, i] += var
 
     def _restart(self, m: Odometry) -> Outcome:
         """Re-initialise p, v, attitude and rates from this packet; carry the disturbances.

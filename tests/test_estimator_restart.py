@@ -16,15 +16,18 @@ from test_estimator import PARAMS, SIG_A, SIG_P, SIG_V, SIG_W, _attitude, _small
 IMPLS = ("numpy", "c")
 
 
-def _disturbed_flight(D, duration=6.0, seed=0):
+def _disturbed_flight(D, duration=6.0, seed=0, step=None):
     """The figure of eight flown against a world acceleration the filter is not told of, rising
-    to D over the first 2 s (as drag grows with speed) and constant after: the thrust (told
-    exactly) points along a + g - D(t), so the vehicle accelerates a. Measured at 100 Hz with the
-    paper's noise."""
+    to D over the first 2 s (as drag grows with speed) and constant after; ``step`` = (t, dD): it
+    jumps by dD at t. The thrust (told exactly) points along a + g - D(t), so the vehicle
+    accelerates a. Measured at 100 Hz with the paper's noise."""
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, duration, 0.01)
     p, v, a = _truth(t)
-    f = a + np.array([0.0, 0.0, PARAMS.gravity]) - np.minimum(1.0, t / 2.0)[:, None] * np.asarray(D, float)
+    Dt = np.minimum(1.0, t / 2.0)[:, None] * np.asarray(D, float)
+    if step is not None:
+        Dt = Dt + (t >= step[0])[:, None] * np.asarray(step[1], float)
+    f = a + np.array([0.0, 0.0, PARAMS.gravity]) - Dt
     q = np.array([_attitude(fi) for fi in f])
     thrust = PARAMS.mass * np.linalg.norm(f, axis=1)
     dq = np.gradient(q, t, axis=0)
@@ -86,7 +89,8 @@ def test_a_restart_on_a_vehicle_with_a_large_disturbance_does_not_cascade(implem
     rotorpy's truth, where b + c z_b reaches ~9 m/s^2 at 12 m/s) is moved 0.5 m (a real jump):
     max_rejections outliers, one restart, and the packets after it are accepted. With b zeroed at
     the restart the prediction missed by 11.2 m/s^2 and the packets after it failed the gate
-    again: 24 restarts in the 3 s left (a run of max_rejections outliers, a restart, ...)."""
+    again: 24 restarts in the 3 s left (a run of max_rejections outliers, a restart, ...); with
+    the rejections' variance growth (below) still 3 outliers right after the restart."""
     D = np.array([8.0, -6.0, 5.0])
     thrust, w, meas = _disturbed_flight(D)
     s = EstimatorSettings(implementation=implementation, drag_model="none")
@@ -103,5 +107,25 @@ def test_a_restart_on_a_vehicle_with_a_large_disturbance_does_not_cascade(implem
     assert outcomes[300:300 + s.max_rejections] == [Outcome.OUTLIER] * (s.max_rejections - 1) + [Outcome.RESTARTED]
     after = outcomes[300 + s.max_rejections:]
     assert est.stats.restarts == 1
+    assert after[:50] == [Outcome.ACCEPTED] * 50                    # the carried b fits at once
     assert after.count(Outcome.ACCEPTED) >= len(after) - 2
     assert np.linalg.norm(est.unmodelled_acceleration() - D) < 1.0
+
+
+@pytest.mark.parametrize("implementation", IMPLS)
+def test_a_sudden_change_of_the_disturbance_is_followed_without_a_restart(implementation):
+    """The push jumps by 6.8 m/s^2 at t = 3 s (on rotorpy's truth the rotors stop at zero thrust
+    and start again, taking their drag away and bringing it back about as fast: 4-5 m/s^2 in
+    40 ms): the first packet after it fails the gate, the rejection grows b's variance by
+    disturbance_init^2, the next packets pass and b follows: no restart, and b + c z_b within
+    1 m/s^2 of the new push 0.3 s later. With b's variance left alone the predictions drifted
+    away: max_rejections outliers in a row and a restart."""
+    D, dD = np.array([3.0, -2.0, 1.0]), np.array([-4.5, 4.5, 2.25])
+    thrust, w, meas = _disturbed_flight(D, duration=4.0, step=(3.0, dD))
+    est = build_estimator(PARAMS, EstimatorSettings(implementation=implementation, drag_model="none"))
+    for k, m in enumerate(meas):
+        est.update(m)
+        est.set_input(thrust[k], w[k])
+        if k == 330:
+            assert np.linalg.norm(est.unmodelled_acceleration() - (D + dD)) < 1.0
+    assert est.stats.outliers >= 1 and est.stats.restarts == 0
