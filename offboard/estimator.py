@@ -34,9 +34,11 @@ harness's default flights.
 Packets are ordered by their own timestamps (ODOMETRY.time_usec, simulated time): a packet not
 newer than the last one used is stale (duplicate or out of order) and is dropped; a gap simply
 means a longer prediction; a gap longer than ``max_gap`` restarts the filter from the next packet.
-Measurements whose innovation fails a chi-square (Mahalanobis) gate are rejected; after
+Measurements whose innovation fails a chi-square (Mahalanobis) gate are rejected, and each
+rejection grows b's variance by its init value (the forces may have jumped); after
 ``max_rejections`` rejections in a row the filter restarts, so a real jump is followed rather
-than ignored forever.
+than ignored forever. A restart takes p, v, attitude and rates from the packet and keeps b, c, the
+wind and d_w (see ``StateEstimator._restart``).
 """
 from __future__ import annotations
 
@@ -84,7 +86,9 @@ class EstimatorSettings:
     thrust_error_noise: float = 3.0        # m/s^3/sqrt(Hz): how fast the thrust error c may change
     thrust_error_init: float = 1.0         # m/s^2, initial standard deviation of c
     rate_tau: float = 0.03                 # s, time constant of the vehicle's rate loop
-    thrust_tau: float = 0.01               # s, lag of the produced thrust behind the command (motors)
+    thrust_tau: float | str = "motors"     # lag of the produced thrust behind the command: "motors",
+                                           # the parameter set's time_constant_up (rising) / _down
+                                           # (falling), or one number in s (0: none)
     rate_noise: float = 2.0                # rad/s^2/sqrt(Hz): rate changes the lag model misses
     rate_disturbance_noise: float = 5.0    # rad/s^3/sqrt(Hz): drift of the angular-acceleration
                                            # disturbance d_w of the rate loop (0: no such state)
@@ -108,15 +112,17 @@ class EstimatorSettings:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"[estimator]: unknown keys {sorted(unknown)}; known: {sorted(names)}")
-        values = {k: (int(v) if k == "max_rejections" else v if k in _WORDS else float(v))
-                  for k, v in d.items()}
+        word = lambda k, v: k in _WORDS or k == "thrust_tau" and isinstance(v, str)   # noqa: E731
+        values = {k: (int(v) if k == "max_rejections" else v if word(k, v) else float(v)) for k, v in d.items()}
         s = cls(**values)
         if s.drag_model not in ("analytic", "none"):
             raise ValueError(f"[estimator] drag_model must be 'analytic' or 'none', got {s.drag_model!r}")
         if s.implementation not in IMPLEMENTATIONS:
             raise ValueError(f"[estimator] implementation must be one of {IMPLEMENTATIONS}, got {s.implementation!r}")
+        if isinstance(s.thrust_tau, str) and s.thrust_tau != "motors":
+            raise ValueError(f"[estimator] thrust_tau must be \"motors\" or a number of seconds, got {s.thrust_tau!r}")
         for f in fields(cls):
-            if f.name in _WORDS:
+            if f.name in _WORDS or f.name == "thrust_tau" and s.thrust_tau == "motors":
                 continue
             val = getattr(s, f.name)
             if not math.isfinite(val) or val < 0:
@@ -246,6 +252,7 @@ class StateEstimator(Estimator):
         if not used:
             self.stats.outliers += 1
             self._rejections += 1
+            self._reopen_disturbance()
             if self._rejections >= self.s.max_rejections:
                 return self._restart(m)
             return Outcome.OUTLIER
@@ -302,13 +309,48 @@ class StateEstimator(Estimator):
         self._t = float(m.t)
         self._rejections = 0
 
+    def _reopen_disturbance(self) -> None:
+        """A packet failed the gate: a bad packet, or the forces changed faster than b's random
+        walk allows (on rotorpy's truth the rotors stop at zero thrust and restart, and their
+        drag, proportional to rotor speed, goes and comes back: ~4 m/s^2 in 40 ms). b's variance
+        grows by its init value per rejection, so if the vehicle really accelerates otherwise the
+        next packets pass and correct b instead of drifting to a restart; after a single bad
+        packet the good ones shrink it again. f.P is the filter's own covariance in numpy and C."""
+        P, var = self._f.P, self.s.disturbance_init**2
+        for i in range(6, 9):
+            P[i, i] += var
+
     def _restart(self, m: Odometry) -> Outcome:
+        """Re-initialise p, v, attitude and rates from this packet; carry the disturbances.
+
+        What a run of outliers or a long gap puts in doubt is where the vehicle is and how fast it
+        moves, not the forces on it: b, c, the wind and d_w are kept (their variances back to the
+        init values, uncorrelated, so they can move at once). Zeroing them made the next
+        prediction miss by all of them: on rotorpy's truth (no drag law in the set, b several
+        m/s^2 at 12 m/s) the packets after a restart failed the gate again and the restarts
+        cascaded (four in 0.4 s, HOLD)."""
         self.stats.restarts += 1
+        f, s = self._f, self.s
+        bc, d_w = f.x[6:10, 0].copy(), f.rate_disturbance
         self._init(m)
+        f.x[6:10, 0] = bc
+        f.reset_rate_disturbance(s.rate_disturbance_init**2, d_w)
         return Outcome.RESTARTED
 
 
 IMPLEMENTATIONS = ("c", "numpy")
+
+
+def thrust_lags(params: VehicleParams, s: EstimatorSettings) -> tuple[float, float]:
+    """(rising, falling) s: the first-order lag of the produced thrust behind the command the filter
+    is told. "motors": the parameter set's rotor time constants (what the companion knows of its
+    motors, as [mpc] thrust_lead reads them; to first order thrust lags as rotor speed does). A
+    fixed 10 ms on rotorpy's 5 ms motors put each jump of the sent thrust late in the prediction:
+    at 12 m/s the led thrust moves 3-5 N between 20 ms steps, ~0.03 m/s of velocity error per jump
+    (sigma_v 7 mm/s), runs of outliers and restarts."""
+    if s.thrust_tau == "motors":
+        return float(params.time_constant_up), float(params.time_constant_down)
+    return float(s.thrust_tau), float(s.thrust_tau)
 
 
 def _make_filter(params: VehicleParams, s: EstimatorSettings, residual):
@@ -317,7 +359,7 @@ def _make_filter(params: VehicleParams, s: EstimatorSettings, residual):
         from . import estimator_c
         from models.cbuild import CompileError
         try:
-            return estimator_c.CFilter(params, s, residual), "c"
+            return estimator_c.CFilter(params, s, residual, thrust_lags(params, s)), "c"
         except CompileError as exc:
             log.warning("the compiled estimator is unavailable (%s): the numpy one runs (slower, "
                         "the same filter to about 1e-13)", exc)
@@ -345,17 +387,19 @@ class NumpyFilter:
         self._wind_on = (self.s.wind_time_constant > 0 and residual is not None
                          and hasattr(residual, "linear"))
         self._rate_dist = self.s.rate_disturbance_noise > 0
+        self._thrust_lag = thrust_lags(params, settings)
 
     @property
     def rate_disturbance(self) -> np.ndarray:
         """(3,) rad/s^2 body: the rate loop's unmodelled angular acceleration d_w (zeros without it)."""
         return self._kf_w.x[3:6, 0].copy() if self._rate_dist else np.zeros(3)
 
-    def reset_rate_disturbance(self, var: float) -> None:
-        """d_w afresh: zero, variance var, uncorrelated (lift-off, touch-down)."""
+    def reset_rate_disturbance(self, var: float, value=None) -> None:
+        """d_w afresh: ``value`` (default zero), variance var, uncorrelated (lift-off, touch-down:
+        zero; a restart: the value carried)."""
         if self._rate_dist:
             kw = self._kf_w
-            kw.x[3:6, 0] = 0.0
+            kw.x[3:6, 0] = 0.0 if value is None else value
             kw.P[3:6, :] = 0.0
             kw.P[:, 3:6] = 0.0
             kw.P[3:6, 3:6] = np.eye(3) * var
@@ -471,8 +515,9 @@ class NumpyFilter:
         q_mid = quat.normalize(self.q + 0.5 * dt * quat.q_dot(self.q, self._kf_w.x[0:3, 0]))
         F, B, Q = self._matrices(dt, q_mid)
         self._kf_pv.predict(u=self._accel_cmd(q_mid).reshape(3, 1), B=B, F=F, Q=Q)
-        if self.s.thrust_tau > 0:
-            self.thrust_eff += (1.0 - math.exp(-dt / self.s.thrust_tau)) * (self._thrust - self.thrust_eff)
+        tau = self._thrust_lag[0] if self._thrust > self.thrust_eff else self._thrust_lag[1]
+        if tau > 0:
+            self.thrust_eff += (1.0 - math.exp(-dt / tau)) * (self._thrust - self.thrust_eff)
         else:
             self.thrust_eff = self._thrust
         self._kf_w.predict(u=self._rates_cmd.reshape(3, 1), **self._rate_matrices(dt))
