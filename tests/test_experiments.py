@@ -232,6 +232,9 @@ def test_grid_flies_a_flight_the_seed_does_not_enter_once():
     off = [s for s in specs if s.noise == "off"]
     assert [(s.controller, s.seed) for s in off] == [("nominal", 4), ("gp-ref", 4)]
     assert len([s for s in specs if s.noise == "paper"]) == 6
+    # the controllers' order alternates from group to group (groups 3, 4, 5: reversed, given, reversed)
+    paper = [(s.controller, s.seed) for s in specs if s.noise == "paper"]
+    assert paper == [("gp-ref", 4), ("nominal", 4), ("nominal", 5), ("gp-ref", 5), ("gp-ref", 6), ("nominal", 6)]
     gusty = ex.specs_grid(["nominal"], [3.0], ["off"], [0, 1], backend="synthetic", wind=(3.0, 0.0, 0.0), gusts=1.0)
     assert [s.seed for s in gusty] == [0, 1]          # the gusts are drawn from the seed
 

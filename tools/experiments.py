@@ -479,15 +479,22 @@ def paired_reduction(results: Sequence[FlightResult], controller: str, noise: st
 
 
 def specs_grid(controllers: Sequence[str], speeds: Sequence[float], noises: Sequence[str],
-               seeds: Sequence[int], **common: Any) -> list[FlightSpec]:
+               seeds: Sequence[int], group_offset: int = 0, **common: Any) -> list[FlightSpec]:
     """Every combination, ordered noise > speed > seed > controller (so one seed's controllers
-    fly side by side in time, and share whatever load the machine had then).
+    fly side by side in time, and share whatever load the machine had then), the controllers in
+    the given order in even groups and reversed in odd ones (counted from ``group_offset``): a
+    flight later in a sequence runs slower (measured in the harness table: ~2 % of gp-ref's
+    solve-time ratio when it always flew last, docs/performance.md), so no controller always
+    takes the same place.
 
     A flight the seed does not enter (no noise, no gusts: ``FlightSpec.seeded``) is flown for the
     first seed only: the other seeds would repeat it bit for bit, so its group has one flight and
     its spread over seeds is none, which the tables say."""
-    specs = [FlightSpec(controller=c, max_speed=float(v), noise=n, seed=int(s), **common)
-             for n in noises for v in speeds for s in seeds for c in controllers]
     first = min((int(s) for s in seeds), default=0)
-    return [s for s in specs if s.seeded or s.seed == first]
+    specs: list[FlightSpec] = []
+    for g, (n, v, sd) in enumerate((n, v, sd) for n in noises for v in speeds for sd in seeds):
+        order = controllers if (g + group_offset) % 2 == 0 else list(reversed(controllers))
+        group = [FlightSpec(controller=c, max_speed=float(v), noise=n, seed=int(sd), **common) for c in order]
+        specs += [s for s in group if s.seeded or s.seed == first]
+    return specs
 

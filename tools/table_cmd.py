@@ -106,8 +106,9 @@ def build_specs(args: argparse.Namespace, speeds: Sequence[float], noises: Seque
     seeds = range(args.seed_base, args.seed_base + args.seeds)
     options = settings_options(getattr(args, "settings", None))
     specs: list[ex.FlightSpec] = []
-    for noise in noises:
-        specs += ex.specs_grid(controllers, speeds, [noise], seeds, model=model_for(args, noise),
+    for i, noise in enumerate(noises):
+        specs += ex.specs_grid(controllers, speeds, [noise], seeds, group_offset=i * len(speeds) * len(seeds),
+                               model=model_for(args, noise),
                                params=args.params or default_params(args.fdm), fdm=args.fdm,
                                wind=getattr(args, "wind", None), gusts=getattr(args, "gusts", 0.0),
                                backend=args.backend, options=options)
