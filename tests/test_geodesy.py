@@ -57,6 +57,8 @@ def test_projection_is_not_the_old_equirectangular_one():
 
 class _Link:
     """Stands in for a SITL endpoint: the encoder and the messages sent."""
+    deferred = False      # frames at once (sitl.link.Endpoint's ground-station link defers)
+
     def __init__(self):
         self.mav = mav.MAVLink(None, srcSystem=1, srcComponent=1)
         self.sent = []
