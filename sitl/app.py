@@ -234,6 +234,33 @@ def vehicle_status(sitl: "Sitl") -> VehicleStatus:
 
 
 # -- the process ------------------------------------------------------------------------------
+class KeepaliveTelemetry(Telemetry):
+    """Telemetry that remembers, per link, the snapshot of the HEARTBEAT and ODOMETRY it sent last:
+    the lockstep keep-alive (``Sitl._keepalive``) repeats exactly those. A keep-alive goes out on
+    wall-clock time, so it must tell the peer nothing its streams have not: a HEARTBEAT of the
+    frozen instant carries an arming or a mode change that the 1 Hz stream reports only at its
+    next due tick, and the offboard process, waiting for "armed" (offboard.app ``_arm``), then took
+    off at a tick set by how long the SITL happened to be frozen (a stalled peer on a loaded
+    machine): a different flight of the same seed."""
+
+    REPEATED = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_ODOMETRY)
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.last_sent: dict[tuple[int, int], Snapshot] = {}
+
+    def send(self, link: Endpoint, msg_id: int, snap: Snapshot) -> bool:
+        sent = super().send(link, msg_id, snap)
+        if sent and msg_id in self.REPEATED:
+            self.last_sent[(id(link), msg_id)] = snap     # its status, if read, was built in the send
+        return sent
+
+    def repeat(self, link: Endpoint, now: Snapshot) -> None:
+        """HEARTBEAT and ODOMETRY as ``link`` was last sent them (this instant's if never)."""
+        for msg_id in self.REPEATED:
+            self.send(link, msg_id, self.last_sent.get((id(link), msg_id), now))
+
+
 def send_passed_on(gcs: Endpoint, passed_on: list) -> None:
     """Payload mission items: the COMMAND_LONG their component (camera, gimbal, ...) would get,
     on the ground-station link, as PX4 forwards them."""
@@ -283,7 +310,7 @@ class Sitl:
         self.vehicle.fs.use_wall_clock(time.monotonic, cfg.speed)   # stale setpoints: not a catch-up burst
         self.missions.on_set_current = self.vehicle.nav.on_mission_set_current
         try:
-            self.telemetry = Telemetry(self.links, cfg.streams, self.sensor_rate, cfg.home)
+            self.telemetry = KeepaliveTelemetry(self.links, cfg.streams, self.sensor_rate, cfg.home)
         except StreamError as exc:
             raise SitlError(f"settings [streams]: {exc}") from exc
         self.commands = CommandHandler(self.vehicle, self.telemetry, self.missions, self.snapshot)
@@ -519,11 +546,11 @@ class Sitl:
             ep.flush()
 
     def _keepalive(self) -> None:
-        """Frozen: repeat this instant's HEARTBEAT and ODOMETRY so a peer that starts late finds us."""
+        """Frozen: repeat the HEARTBEAT and ODOMETRY last sent, so a peer that starts late finds us
+        (nothing newer: sent on wall-clock time, see KeepaliveTelemetry)."""
         snap = self.snapshot()
         for ep in self.links:
-            self.telemetry.send(ep, mav.MAVLINK_MSG_ID_HEARTBEAT, snap)
-            self.telemetry.send(ep, mav.MAVLINK_MSG_ID_ODOMETRY, snap)
+            self.telemetry.repeat(ep, snap)
         self._last_emit_wall = time.monotonic()
 
     def close(self) -> None:
