@@ -291,8 +291,9 @@ class StateEstimator(Estimator):
         """World-frame acceleration the nominal model (thrust along body z, gravity) misses, as the
         filter sees it now: the drag law at the air-relative velocity v - w, plus b, plus the
         thrust error c along body z (m/s^2). With c: in the harness, 8 m/s gp-ref offset-free,
-        3 m/s wind + 1 m/s gusts 28.6 -> 26.8 mm, calm 16.6 -> 16.7 mm (vertical gusts change
-        the thrust the rotors give, which the filter puts in c)."""
+        3 m/s wind + 1 m/s gusts 28.6 -> 26.8 mm, calm 16.6 -> 16.7 mm (c holds what changes the
+        thrust along body z: rotorpy's inflow, the motors' error; on the native truth vertical gusts
+        act only through the rotor drag of the tilted rotors, docs/mpc.md "Where the 1.6x comes from")."""
         if self._t is None:
             raise RuntimeError("estimator has no measurement yet: wait for telemetry before asking")
         return self._f.unmodelled()

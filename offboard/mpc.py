@@ -134,7 +134,8 @@ class MPCSettings:
         if not 0.0 < self.rate_lead <= self.dt:
             raise MPCError(f"{where}: rate_lead must be in (0, {self.dt:g}] s (0 < lead <= horizon/nodes), "
                            f"got {self.rate_lead}")
-        if not (isinstance(self.thrust_lead, (int, float)) and 0.0 <= self.thrust_lead <= 4.0):
+        if isinstance(self.thrust_lead, bool) or not (isinstance(self.thrust_lead, (int, float))
+                                                       and 0.0 <= self.thrust_lead <= 4.0):
             raise MPCError(f"{where}: thrust_lead must be a number of motor time constants in [0, 4], "
                            f"got {self.thrust_lead!r}")
         if self.qp_solver not in ("direct", "casadi"):

@@ -60,7 +60,7 @@ def test_thrust_lead_sends_the_planned_thrust_a_motor_time_constant_ahead():
     """The collective thrust sent is the plan's thrust profile (u_k at the middle of its interval,
     linear between) read thrust_lead motor time constants ahead: tau_up while the plan's thrust
     rises, tau_down while it falls."""
-    for bad in (-0.5, 5.0, float("nan"), "1"):
+    for bad in (-0.5, 5.0, float("nan"), "1", True):
         with pytest.raises(MPCError, match="thrust_lead"):
             MPCSettings.load(thrust_lead=bad)
     with pytest.raises(MPCError, match="node spacing"):       # 4 x 25 ms fits 0.1 s, 4 x 25 ms of 0.05 s not
