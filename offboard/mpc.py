@@ -234,8 +234,8 @@ class MPC:
         self.table_scaling = thrust_factor(residual) if controller == "gp-ref" else None
         # gp-ref's linear table: dg/dv_body along the reference too (None: the value table)
         self.table = s.gp_ref_table if controller == "gp-ref" else "value"
-        self._table_jac = _table_jacobian(residual, self.table_scaling is None) if (
-            self.table in ("linear", "linear-gaps")) else None
+        self._table_jac = (_table_jacobian(residual, self.table_scaling is None)
+                           if TABLE_COLUMNS[self.table] else None)
         self.layout = OCPLayout(self.N, TABLE_COLUMNS[self.table],
                                 residual_numbers(residual).size if controller == "gp-full" else 0)
         f, H = build_qp_data(model, self.N, self.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
@@ -354,7 +354,7 @@ class MPC:
             t0 = time.perf_counter()
             self.table_wind = np.zeros(3) if wind is None else np.asarray(wind, float).reshape(3).copy()
             self.d_table = _table_corrections(self.residual, reference, self.table_wind,
-                                              self.table_scaling is None, self._table_jac, self.table)
+                                              self.table_scaling is None, self._table_jac)
             self.precompute_time = time.perf_counter() - t0
         ref = reference
         d_tab = self.d_table if self.d_table is not None else np.zeros((ref.t.size, ND))
@@ -383,7 +383,7 @@ class MPC:
             return
         self.table_wind[:] = wind           # in place: the compiled step reads this array
         self.d_table = _table_corrections(self.residual, self.reference, self.table_wind,
-                                          self.table_scaling is None, self._table_jac, self.table)
+                                          self.table_scaling is None, self._table_jac)
         self._table[:, NX + NU:] = self.d_table
         self.table_rebuilds += 1
 
@@ -743,17 +743,17 @@ def _offset(out: np.ndarray, x0: np.ndarray, d0: np.ndarray, accel, on: bool, ha
 
 
 def _table_corrections(residual, reference: Reference, wind: np.ndarray, with_thrust: bool,
-                       jacobian=None, table: str = "value") -> np.ndarray:
+                       jacobian=None) -> np.ndarray:
     """gp-ref's table: the residual along the reference at the air-relative v_ref - wind, at the
     reference's feed-forward thrust sum(u_ref) (``with_thrust``: a residual that does not factor)
-    or without (the GP part g(v) of d = s(T) g(v): the OCP applies each node's s(sum(u_k))), then
-    the columns of ``table`` (``offboard.ocp.table_node``): "linear" [J, vb_ref], J the diagonal
-    of dg/dv_body at vb_ref = R(q_ref)^T (v_ref - wind) (``jacobian``: ``_table_jacobian``), the
-    same for "linear-gaps"."""
+    or without (the GP part g(v) of d = s(T) g(v): the OCP applies each node's s(sum(u_k))).
+    ``jacobian`` (``_table_jacobian``; the "linear" and "linear-gaps" tables,
+    ``offboard.ocp.table_node``): the columns [g, J, vb_ref], J the diagonal of dg/dv_body at
+    vb_ref = R(q_ref)^T (v_ref - wind); else g alone."""
     vb = _rotate_inv_batch(reference.x_ref[:, 3:7], reference.x_ref[:, 7:10] - wind)
     thrust = reference.u_ref.sum(axis=1)
     d = residual.predict_batch(vb, thrust if with_thrust else None)
-    if table in ("linear", "linear-gaps"):
+    if jacobian is not None:
         d = np.hstack([d, np.asarray(jacobian.map(len(vb))(vb.T, thrust[None]).full()).T, vb])
     if not np.all(np.isfinite(d)):
         raise MPCError("the residual model gave non-finite corrections along the reference")

@@ -305,7 +305,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
         outs = [xn, ca.densify(ca.jacobian(xj, z)), dx]
         # the linear table's stages repeat subexpressions (s(T), the rotations) that SX keeps apart:
         # shared, its node is 6.7k operations instead of 10.0k (the value node's 5.9k)
-        shared = ca.cse(outs) if table in ("linear", "linear-gaps") else outs
+        shared = ca.cse(outs) if L.lin else outs
         scaled = ca.Function("node_scaled", [x, u, d, sw, se] + lin, shared)
     w = ca.MX.sym("w", L.nw)
     p = ca.MX.sym("p", L.np_)
