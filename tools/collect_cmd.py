@@ -4,10 +4,10 @@ write the GP training data (eq. 8 labels from the offboard estimate, the SITL's 
 Each flight is two real processes, as on a vehicle and its companion computer: `python -m sitl
 --lockstep --truth-log ...` and `python -m offboard --controller nominal --mission ... --arm
 --log ...`, on free UDP ports (tools.processes, one folder per flight). Lockstep makes a flight
-a function of its seed, so `--workers` (default 2) flights at once give the serial data set. For quick development `--backend harness` flies the same simulator,
-Kalman filter and MPC in this process (tools.harness: no MAVLink, no take-off; the MPC's own
-node-0 rotor thrusts for the labels). Flights are flown from a plan (default: the
-lemniscate ramped up to 12 m/s at the crossing, the top of the paper's Fig. 5 sweep, i.e. about
+a function of its seed, so `--workers` (default 2) flights at once give the serial data set. For
+quick development `--backend harness` flies the same simulator, Kalman filter and MPC in this
+process (tools.harness: no MAVLink, no take-off; the MPC's own node-0 rotor thrusts for the
+labels). Flights are flown from a plan (default: the lemniscate ramped up to 12 m/s at the crossing, the top of the paper's Fig. 5 sweep, i.e. about
 8.5 m/s along each body axis, then 8 and 5 m/s, alternating with random point-to-point flights
 with legs up to 12 m/s, as uzh-rpg/data_driven_mpc collects: a leg along a body axis reaches the
 speeds the diagonal lemniscate does not) until the data set holds `--samples` samples.
