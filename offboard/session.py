@@ -12,6 +12,7 @@ also written to the flight log in the order it happened, so a flight can be repl
 """
 from __future__ import annotations
 
+import functools
 import gc
 import math
 import sys
@@ -354,17 +355,15 @@ def stored_items(upload_items, current_seq: int | None) -> list | None:
     return [replace(it, current=int(it.seq == current_seq)) for it in _as_sent(upload_items)]
 
 
-_SENT: list = [None, None]      # the upload last converted (a tuple of its items), and its as_sent
-
-
-def _as_sent(upload_items) -> list:
+def _as_sent(upload_items) -> tuple:
     """as_sent of the upload, converted once: a flight asks twice (the reference worker's speculation,
     then the check of the vehicle's announcement), both in the lockstep start-up turn, at 25-30 ms
-    each for the 405-item lemniscate (two pymavlink frames per item). The same items (MissionItems
-    are frozen; tuple equality tries identity first) give the same conversion."""
-    key = tuple(upload_items)
-    if _SENT[0] != key:
-        from .mission_client import as_sent
-        _SENT[:] = [key, as_sent(key)]
-    return _SENT[1]
+    each for the 405-item lemniscate (two pymavlink frames per item)."""
+    return _as_sent_of(tuple(upload_items))
+
+
+@functools.lru_cache(maxsize=1)
+def _as_sent_of(items: tuple) -> tuple:
+    from .mission_client import as_sent
+    return tuple(as_sent(items))      # MissionItems are frozen: the same items, the same conversion
 
