@@ -369,7 +369,7 @@ class DirectHPIPM:
     ``lb``, ``ub`` (the QP data function writes them), ``a`` is the caller's, ``dw`` the step.
     """
 
-    def __init__(self, N: int, h_diag: np.ndarray, a_rows: np.ndarray, a_cols: np.ndarray,
+    def __init__(self, N: int, h_diag: np.ndarray, a_rows: np.ndarray | None, a_cols: np.ndarray | None,
                  options: dict, flags: tuple[str, ...] = ("-O2",), fast_path: bool = True,
                  max_passes: int = MAX_PASSES):
         self.N = N
@@ -390,7 +390,9 @@ class DirectHPIPM:
         self.ab = np.zeros(N * NX * S)
         self.gap = np.zeros(N * NX)
         self.g, self.lb, self.ub, self.dw = (np.zeros((N + 1) * S) for _ in range(4))
-        self.a_dest = _jacobian_map(N, np.asarray(a_rows), np.asarray(a_cols))
+        self.a_dest = np.zeros(0, np.int32)    # nothing to scatter until map_jacobian
+        if a_rows is not None:
+            self.map_jacobian(a_rows, a_cols)
         self._iter, self._fast = C.c_int(0), C.c_int(0)
         self._fn = shim.quadgp_hpipm_rti
         self._fn.restype = C.c_int
@@ -455,6 +457,12 @@ class DirectHPIPM:
                 col = np.asfortranarray(m).ravel(order="F").copy()
                 self._mem.append(col)
                 fn(k, col.ctypes.data_as(C.c_void_p), qp)
+
+    def map_jacobian(self, a_rows: np.ndarray, a_cols: np.ndarray) -> None:
+        """Where the caller's Jacobian nonzeros (the triplets of A = dG/dw) go in HPIPM's blocks:
+        needed by a caller that writes A sparse (the Python step), not by one that writes the
+        blocks themselves (the compiled step); before ``bind``."""
+        self.a_dest = _jacobian_map(self.N, np.asarray(a_rows), np.asarray(a_cols))
 
     def bind(self, a: np.ndarray, b: np.ndarray) -> None:
         """The caller's arrays of the Jacobian nonzeros and of -G (written by the QP-data function)."""

@@ -57,8 +57,8 @@ from models.residual import ResidualModel
 from .hpipm_direct import STATUS as HPIPM_STATUS
 from . import mpc_step
 from .hpipm_direct import DirectHPIPM, DirectHPIPMError
-from .ocp import (ND, TABLE_COLUMNS, OCPLayout, build_qp_blocks, build_qp_data, compile_function, hpipm_solver,
-                  residual_at, residual_numbers, thrust_factor)
+from .ocp import (ND, TABLE_COLUMNS, OCPLayout, build_qp_blocks, build_qp_data, compile_function, has_node_corrections,
+                  hpipm_solver, qp_hessian, residual_at, residual_numbers, thrust_factor)
 from .reference.trajectory import Reference
 
 if sys.version_info >= (3, 11):
@@ -238,28 +238,22 @@ class MPC:
                            if TABLE_COLUMNS[self.table] else None)
         self.layout = OCPLayout(self.N, TABLE_COLUMNS[self.table],
                                 residual_numbers(residual).size if controller == "gp-full" else 0)
-        f, H = build_qp_data(model, self.N, self.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
-                             residual if controller == "gp-full" else None, s.gp_full_in_stages,
-                             self.table_scaling, self.table)
-        if controller == "gp-full":     # its own name: its own compiled library in the cache
-            f = _renamed(f, "qp_data_gpfull")
-        elif self.table_scaling is not None or self.layout.lin:
-            f = _renamed(f, "qp_data_gpref")
-        # compiled only for the Python step (_bind_qp): the compiled step runs its node-wise blocks
-        # instead, and gp-full's whole-horizon C (2.3 MB) took gcc 85 s for every new GP model
-        self.qp_function, self.compiled = f, None
+        H = qp_hessian(self.N, s.Q, s.R, s.Q_T)
+        # the whole-horizon QP data: built on first use (qp_function), by the Python step only
+        self._qp_function, self.compiled = None, None
         # d_0 = residual(R(q_0)^T v_0) of the current state, compiled like the QP data: a call
         # costs ~0.4 us, the same in numpy ~5 us (a tenth of the Python side of a step)
         self._node0 = (compile_function(_node0_function(residual), s.compile, tuple(s.gcc_flags))
                        if controller != "nominal" else None)
-        self._direct = _direct_solver(self.N, H, f, s) if s.qp_solver == "direct" else None
+        self._direct = _direct_solver(self.N, H, s) if s.qp_solver == "direct" else None
         self.qp_route = "hpipm-direct" if self._direct is not None else "casadi-conic"
-        self.solver = None if self._direct is not None else hpipm_solver(H, f.sparsity_out("a"), self.N, s.hpipm)
+        self.solver = (None if self._direct is not None else
+                       hpipm_solver(H, self.qp_function.sparsity_out("a"), self.N, s.hpipm))
         self.qp_iterations = -1            # HPIPM iterations of the last solve (direct route)
         self.qp_fast = QPFastPath()        # how often the unbounded minimiser was the solution
         self._bind(H)
         self._cstep = _CompiledStep.build(self) if s.step == "compiled" else None
-        self.route = "gcc" if self._cstep is not None else _bind_qp(self, compile_function(f, s.compile, tuple(s.gcc_flags)))
+        self.route = "gcc" if self._cstep is not None else _python_step(self)
         self.step_route = "compiled" if self._cstep is not None else "python"
         self.build_time = time.perf_counter() - t0
         self.reference: Reference | None = None
@@ -271,6 +265,15 @@ class MPC:
         self.steps = 0
         self.failures = 0
         self._t_last: float | None = None
+
+    @property
+    def qp_function(self):
+        """The whole-horizon QP data (offboard.ocp.build_qp_data), the Python step's, built on
+        first use: the compiled step runs build_qp_blocks' node functions instead, and this SX
+        graph was ~0.5 s of gp-ref's MPC build (gp-full's C, 2.3 MB, took gcc 85 s)."""
+        if self._qp_function is None:
+            self._qp_function = _whole_horizon(self)
+        return self._qp_function
 
     # Buffers ------------------------------------------------------------------------------
     def _bind(self, H) -> None:
@@ -287,18 +290,20 @@ class MPC:
         self._wpad = np.zeros((N + 1) * (NX + NU))
         self.w = self._wpad[:L.nw]
         self.p = np.zeros(L.np_)
-        f = self.qp_function
         D = self._direct
         # the direct route's padded arrays are written by the QP-data function in place
         self.g = D.g[:L.nw] if D else np.zeros(L.nw)
-        self.a = np.zeros(f.nnz_out(1))
+        # the Jacobian's nonzeros, the Python step's (the compiled step writes HPIPM's blocks):
+        # sized by _python_step on the direct route
+        self.a = np.zeros(0 if D else self.qp_function.nnz_out(1))
         self.b = np.zeros(L.nc)
         self.lbx = D.lb[:L.nw] if D else np.zeros(L.nw)
         self.ubx = D.ub[:L.nw] if D else np.zeros(L.nw)
         # gp-full's function (and gp-ref's with a scaled residual) also returns the correction at
         # the nodes 1..N-1 of the iterate (the values its dynamics use, shared subexpressions):
         # the reported corrections cost nothing
-        self._d_sym = np.zeros(ND * (N - 1)) if f.n_out() > 5 else None
+        self._d_sym = (np.zeros(ND * (N - 1)) if has_node_corrections(
+            N, self.residual if self.controller == "gp-full" else None, self.table_scaling, self.table) else None)
         self.h = np.asarray(H.nonzeros(), float)
         self.dw = D.dw[:L.nw] if D else np.zeros(L.nw)
         if D:
@@ -624,6 +629,30 @@ _STEP_STATUS = {mpc_step.OK: "ok", mpc_step.QP_NON_FINITE: "QP returned non-fini
                 mpc_step.QP_DATA_FAILED: "QP data evaluation failed"}
 
 
+def _whole_horizon(m: MPC):
+    """m's whole-horizon QP-data function (offboard.ocp.build_qp_data), named for its controller."""
+    s = m.settings
+    f, _ = build_qp_data(m.model, m.N, m.dt, np.asarray(s.Q), np.asarray(s.R), np.asarray(s.Q_T),
+                         m.residual if m.controller == "gp-full" else None, s.gp_full_in_stages,
+                         m.table_scaling, m.table)
+    if m.controller == "gp-full":     # its own name: its own compiled library in the cache
+        return _renamed(f, "qp_data_gpfull")
+    if m.table_scaling is not None or m.layout.lin:
+        return _renamed(f, "qp_data_gpref")
+    return f
+
+
+def _python_step(m: MPC) -> str:
+    """The Python step's QP data: the whole-horizon function compiled (offboard.ocp.compile_function)
+    and bound; on the direct route its Jacobian's nonzeros sized and mapped to HPIPM's blocks."""
+    f, D = m.qp_function, m._direct
+    if D is not None and m.a.size != f.nnz_out(1):
+        m.a = np.zeros(f.nnz_out(1))
+        D.map_jacobian(*(np.array(i) for i in f.sparsity_out("a").get_triplet()))
+        D.bind(m.a, m.b)
+    return _bind_qp(m, compile_function(f, m.settings.compile, tuple(m.settings.gcc_flags)))
+
+
 def _bind_qp(m: MPC, compiled) -> str:
     """The Python step's QP data: ``compiled`` (offboard.ocp.compile_function of m.qp_function)
     bound to m's arrays once (Function.buffer()); its route ("gcc" or "vm")."""
@@ -678,12 +707,11 @@ def _bind_node0(function, W: np.ndarray, p_wind: np.ndarray, p_dr: np.ndarray):
     return buf, run
 
 
-def _direct_solver(N: int, H, f, settings: MPCSettings) -> "DirectHPIPM | None":
+def _direct_solver(N: int, H, settings: MPCSettings) -> "DirectHPIPM | None":
     """HPIPM called directly (offboard.hpipm_direct); None, with a warning, if it cannot be
     set up here (no gcc, or a casadi wheel without libhpipm.so): the conic route then runs."""
     try:
-        rows, cols = f.sparsity_out("a").get_triplet()
-        return DirectHPIPM(N, np.asarray(H.nonzeros(), float), np.array(rows), np.array(cols),
+        return DirectHPIPM(N, np.asarray(H.nonzeros(), float), None, None,
                            dict(settings.hpipm), tuple(settings.gcc_flags), settings.qp_fast_path)
     except DirectHPIPMError as exc:
         log.warning("direct HPIPM route unavailable (%s): using CasADi's HPIPM conic (slower)", exc)

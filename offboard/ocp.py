@@ -198,8 +198,8 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
         jgaps.append(gaps[-1])
     G = ca.vertcat(*gaps)
     wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
-    hdiag = np.concatenate([np.concatenate([Q, R])] * N + [Q_T]).astype(float)
-    H = ca.DM(ca.Sparsity.diag(L.nw), hdiag)
+    hdiag = hessian_diagonal(N, Q, R, Q_T)
+    H = qp_hessian(N, Q, R, Q_T)
     g = ca.DM(hdiag) * (w - wref)
     A = ca.jacobian(ca.vertcat(*jgaps), w)
     lo, hi = _bounds(model, N, us)
@@ -209,6 +209,24 @@ def build_qp_data(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=No
         names.append("d")
     f = ca.Function("qp_data", [w, p], outs, ["w", "p"], names)
     return f, H
+
+
+def hessian_diagonal(N: int, Q, R, Q_T) -> np.ndarray:
+    """The diagonal of the QP's constant Hessian, (Q, R, ..., Q, R, Q_T) in w layout."""
+    return np.concatenate([np.concatenate([np.asarray(Q), np.asarray(R)])] * N + [np.asarray(Q_T)]).astype(float)
+
+
+def qp_hessian(N: int, Q, R, Q_T) -> ca.DM:
+    """The QP's constant Hessian, diagonal (the cost is quadratic in w)."""
+    hdiag = hessian_diagonal(N, Q, R, Q_T)
+    return ca.DM(ca.Sparsity.diag(hdiag.size), hdiag)
+
+
+def has_node_corrections(N: int, residual=None, table_scaling=None, table: str = "value") -> bool:
+    """Whether ``build_qp_data`` (and ``build_qp_blocks``) with these arguments have the sixth
+    output ``d``: the corrections at the iterate's nodes 1..N-1 (gp-full; gp-ref scaled or with a
+    table other than "value")."""
+    return N >= 2 and (residual is not None or table_scaling is not None or table != "value")
 
 
 def table_node(model, F, x, u, g, lin, wind, e, dt, scaling, table: str):
@@ -323,8 +341,7 @@ def build_qp_blocks(model: NominalModel, N: int, dt: float, Q, R, Q_T, residual=
         gaps.append(xk_next - xs[k + 1])
         blocks.append(ca.vec(J))
     wref = ca.vertcat(*[ca.vertcat(xr[k], ur[k]) for k in range(N)], xr[N])
-    hdiag = np.concatenate([np.concatenate([Q, R])] * N + [Q_T]).astype(float)
-    g = ca.DM(hdiag) * (w - wref)
+    g = ca.DM(hessian_diagonal(N, Q, R, Q_T)) * (w - wref)
     lo, hi = _bounds(model, N, us)
     outs = [g, ca.vertcat(*blocks), -ca.vertcat(*gaps), lo, hi]
     names = ["g", "ab", "b", "lbx", "ubx"]

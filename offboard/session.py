@@ -176,7 +176,7 @@ class Session:
         st = self.link.status
         ticked = False
         said = False
-        while st.heartbeat_wall is None or not ticked:
+        while True:
             if not said and time.monotonic() - t0 > 2.0:
                 said = True       # once, after 2 s: a vehicle started by hand may come much later
                 self.say(f"waiting for the vehicle's HEARTBEAT and telemetry on {connect}"
@@ -185,6 +185,8 @@ class Session:
                 ticked = True
                 self.t = self.link.tick_us * 1e-6
             self.ingest(self.link.take_odometry())
+            if st.heartbeat_wall is not None and ticked:
+                break                 # found: no select after it (it waited 50 ms on a frozen SITL)
             if time.monotonic() > end:
                 raise OffboardError(f"no HEARTBEAT and telemetry from the vehicle on {connect} within "
                                     f"{self.s.heartbeat_timeout:g} s: is the SITL running and sending there?")

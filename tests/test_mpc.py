@@ -589,6 +589,18 @@ def test_step_route_is_a_setting(caplog):
     assert MPC(MODEL).compiled is None and (conic.compiled.route, conic.route) == ("gcc", "gcc")
 
 
+def test_the_compiled_step_builds_no_whole_horizon_qp_data():
+    """The whole-horizon SX function is the Python step's only (built on first use: ~0.5 s of
+    gp-ref's build); the buffers sized without it match it when it is built."""
+    analytic = AnalyticDragResidual(P)
+    for controller, res in (("nominal", None), ("gp-full", analytic), ("gp-ref", analytic)):
+        m = MPC(MODEL, MPCSettings.load(), controller, res)
+        assert m.step_route == "compiled" and m._qp_function is None and m.a.size == 0
+        f = m.qp_function                                   # built now, for a caller that asks
+        assert (f.n_out() > 5) == (m._d_sym is not None) == (controller != "nominal")
+        assert m.qp_function is f
+
+
 def test_qp_fast_path_is_the_bounded_optimum_and_counted():
     """The fast path (the shim's active-set Riccati) solves the QP where it settles on a working
     set whose KKT conditions hold, with no bound active (near) or some (mid: fixed at their
