@@ -182,6 +182,7 @@ class OffboardProcess:
         while self.mission.replaced_before_takeoff():   # a new upload (or a clear) before take-off
             if not self.link.status.armed:
                 self._arm()
+        self.references.close()     # the reference is final: the worker's exit overlaps the take-off
         self._takeoff(self.mission.takeoff_alt)
         self._prepare(self.mission.reference)
         self._track()
