@@ -218,7 +218,7 @@ def vehicle_status(sitl: "Sitl") -> VehicleStatus:
     """What the streams report about the vehicle now (telemetry.VehicleStatus)."""
     v = sitl.vehicle
     state, mode = sitl.progress.mission_state() or v.nav.mission_state()
-    items = v.nav.mission_items
+    n_items = sitl.missions.count(0)
     out = v.output
     return VehicleStatus(
         armed=v.armed, custom_mode=v.mode.custom_mode,
@@ -226,11 +226,20 @@ def vehicle_status(sitl: "Sitl") -> VehicleStatus:
                        else mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY),
         landed_state=landed_state(v),
         healthy=v.healthy,
-        mission_seq=sitl.missions.current_seq, mission_total=len(items) if items else 65535,
+        mission_seq=sitl.missions.current_seq, mission_total=n_items if n_items else 65535,
         mission_state=state, mission_mode=mode,
         target=wire.attitude_target_fields(sitl.t_us, out.thrust, out.rates, sitl.params.max_collective_thrust),
         plan_ids=tuple(sitl.missions.plan_id(t) for t in (0, 1, 2)),
     )
+
+
+def log_truth(sitl: "Sitl") -> None:
+    """The truth-log row of the tick just run (nothing has changed since: the simulator, the
+    vehicle and its output stand until the next serve or tick)."""
+    if sitl.truth is not None:
+        v = sitl.vehicle
+        out = v.output
+        sitl.truth.tick(sitl.t_us / 1e6, sitl.sim.truth, out.thrust, out.rates, v.mode.custom_mode, v.armed)
 
 
 # -- the process ------------------------------------------------------------------------------
@@ -482,6 +491,12 @@ class Sitl:
         self._motors_on = out.motors_on
 
     def step_tick(self) -> None:
+        """One sensor tick with its truth-log row (``run`` takes the row after the frames left)."""
+        self.tick()
+        log_truth(self)
+
+    def tick(self) -> None:
+        """One sensor tick: physics, vehicle, telemetry queued (the truth-log row not yet)."""
         ms = self.sim.advance(self.tick_us / 1e6)
         self.t_us += self.tick_us
         if ms:
@@ -496,9 +511,6 @@ class Sitl:
         self.flush_events()
         self.telemetry.tick(self.snapshot())
         self._last_emit_wall = time.monotonic()
-        if self.truth is not None:
-            v = self.vehicle
-            self.truth.tick(self.t_us / 1e6, self.sim.truth, out.thrust, out.rates, v.mode.custom_mode, v.armed)
 
     def run(self) -> int:
         self._log(f"{self.params.name} ({self.args.fdm}{f', {self.sim.native_step} step' if self.sim.native_step else ''}), offboard {self.cfg.offboard}, gcs {self.cfg.gcs}, "
@@ -518,9 +530,11 @@ class Sitl:
                 break
             nxt = self.t_us + self.tick_us
             if nxt <= clock.allowed_until(self.t_us):
-                self.step_tick()
+                self.tick()
                 if not lockstep or not clock.in_lockstep or self.t_us + self.tick_us > clock.allowed_until(self.t_us):
                     self.flush()   # in lockstep the frames of a period leave together at the sync, at once
+                # the row says nothing the frames do: after the sync's frames it runs in the peer's turn
+                log_truth(self)
                 # in lockstep the links are served once per period, after the wait: the peer sends
                 # only in its turn (before its ack), so a serve between a period's ticks or right
                 # after its flush finds nothing of it, and what it sends after an ack (a HOLD

@@ -113,7 +113,7 @@ class StageTimes:
     truth_log, serve (poll, decode, dispatch), send (flushing the links); ``wait_other`` is the rest
     of the loop's wall time (select while frozen, loop overhead). ``summary`` adds the ticks, the
     flight phase (first to last tick), its real-time factor, the process's CPU seconds and those
-    of the flight phase, and the longest wall gap between two ticks (in lockstep the offboard's
+    of the flight phase (the first tick to the flush after the last), and the longest wall gap between two ticks (in lockstep the offboard's
     start-up turn: MPC, mission, reference, with the SITL frozen at its first sync instant); sitl.app
     prints it at exit as ``sitl: timing {json}`` (not in the truth log: identical runs keep identical files)."""
 
@@ -124,7 +124,8 @@ class StageTimes:
         self.ticks = 0
         self.first: float | None = None
         self.last: float | None = None
-        self.cpu_first = self.cpu_last = 0.0     # process CPU s at the first and last tick
+        self.cpu_first = self.cpu_last = 0.0     # process CPU s at the first tick and the flush after the last
+        self._cpu_due = False                    # a tick since cpu_last was read
         self.longest_gap = 0.0    # wall s between two ticks, longest: in lockstep the start-up turn
         self.t0 = time.perf_counter()
 
@@ -142,18 +143,30 @@ class StageTimes:
     def ticked(self, fn):
         perf = time.perf_counter
 
-        cpu = time.process_time
-
         def call():
             t0 = perf()
             if self.first is None:
-                self.first, self.cpu_first = t0, cpu()
+                self.first, self.cpu_first = t0, time.process_time()
             elif t0 - self.last > self.longest_gap:
                 self.longest_gap = t0 - self.last
             fn()
             self.last = perf()
-            self.cpu_last = cpu()
             self.ticks += 1
+            self._cpu_due = True
+        return call
+
+    def sent(self, fn):
+        """The flush, timed as stage ``send``; the process CPU of the flight phase is read after
+        the first flush that follows a tick: once per lockstep period, and after the period's
+        frames have left (a clock_gettime of the process CPU costs 1-3 us, which each tick paid
+        in the SITL's turn)."""
+        timed = self.timed(fn, "send")
+
+        def call():
+            timed()
+            if self._cpu_due:
+                self._cpu_due = False
+                self.cpu_last = time.process_time()
         return call
 
     @classmethod
@@ -161,10 +174,11 @@ class StageTimes:
         tm = cls()
         for obj, name, stage in ((sitl.sim, "advance", "physics"), (sitl.vehicle, "update", "vehicle"),
                                  (sitl, "snapshot", "telemetry"), (sitl.telemetry, "tick", "telemetry"),
-                                 (sitl.truth, "tick", "truth_log"), (sitl, "serve", "serve"), (sitl, "flush", "send")):
+                                 (sitl.truth, "tick", "truth_log"), (sitl, "serve", "serve")):
             if obj is not None:
                 setattr(obj, name, tm.timed(getattr(obj, name), stage))
-        sitl.step_tick = tm.ticked(sitl.step_tick)
+        sitl.flush = tm.sent(sitl.flush)
+        sitl.tick = tm.ticked(sitl.tick)
         tm.t0 = time.perf_counter()
         return tm
 

@@ -396,7 +396,7 @@ class WireState:
 _S = math.sqrt(0.5)   # models.frames' ENU->NED quaternion (0, S, S, 0)
 
 
-def _floats(a) -> list:
+def as_floats(a) -> list:
     """A measurement vector as Python floats: ``tolist`` of a numpy array (the same values as
     float() of each element, a tenth of the cost), float() of anything else."""
     return a.tolist() if isinstance(a, np.ndarray) else [float(c) for c in a]
@@ -406,9 +406,9 @@ def wire_state(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
     """The measurement in wire frames. Scalar Python floats: the same operations in the same order
     as ``wire_state_reference`` (models.frames, models.quaternion on numpy arrays, whose per-call
     overhead on 3- and 4-vectors was most of the cost); tests/test_sitl_tick.py checks they are equal."""
-    px, py, pz = _floats(p)
-    qw, qx, qy, qz = _floats(q)
-    vx, vy, vz = _floats(v)
+    px, py, pz = as_floats(p)
+    qw, qx, qy, qz = as_floats(q)
+    vx, vy, vz = as_floats(v)
     # frames.q_enu_flu_to_ned_frd: (0, S, S, 0) * q * (0, 1, 0, 0), w kept >= 0
     S = _S
     aw = 0.0 * qw - S * qx - S * qy - 0.0 * qz
@@ -430,7 +430,7 @@ def wire_state(t_us: int, p, q, v, w, sigma, home: Home) -> WireState:
     sp = 2 * (nw * ny - nz * nx)
     pitch = math.asin(-1.0 if sp < -1.0 else 1.0 if sp > 1.0 else sp)
     yaw = math.atan2(2 * (nw * nz + nx * ny), 1 - 2 * (ny * ny + nz * nz))
-    wx, wy, wz = _floats(w)
+    wx, wy, wz = as_floats(w)
     lat, lon, alt = frames.enu_to_geodetic((px, py, pz), home.lat, home.lon, home.alt)
     return WireState(
         t_us=t_us,
@@ -517,7 +517,16 @@ def decode_attitude_target(msg, max_collective_thrust: float) -> RateSetpoint:
 
 
 def attitude_target_fields(t_us: int, thrust_n: float, rates_flu, max_collective_thrust: float) -> dict:
-    """The applied command as ATTITUDE_TARGET fields (wire frames)."""
+    """The applied command as ATTITUDE_TARGET fields (wire frames). In every VehicleStatus: FLU ->
+    FRD on floats (frames.flu_to_frd negates y and z), as ``attitude_target_fields_reference``."""
+    r0, r1, r2 = (float(c) for c in rates_flu)
+    return dict(time_boot_ms=t_us // 1000, type_mask=128, q=[1.0, 0.0, 0.0, 0.0],
+                body_roll_rate=r0, body_pitch_rate=-r1, body_yaw_rate=-r2,
+                thrust=frames.thrust_to_normalized(thrust_n, max_collective_thrust))
+
+
+def attitude_target_fields_reference(t_us: int, thrust_n: float, rates_flu, max_collective_thrust: float) -> dict:
+    """The numpy form of ``attitude_target_fields`` (the definition)."""
     r = frames.flu_to_frd(rates_flu)
     return dict(time_boot_ms=t_us // 1000, type_mask=128, q=[1.0, 0.0, 0.0, 0.0],
                 body_roll_rate=float(r[0]), body_pitch_rate=float(r[1]), body_yaw_rate=float(r[2]),

@@ -18,6 +18,8 @@ import struct
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (as sitl.link)
 
+from models import mavlink_ext  # noqa: E402
+
 _MCRF4XX = getattr(mavlink, "mcrf4xx", None)   # None: pymavlink without fastcrc, its Python CRC
 HEADER = struct.Struct("<BBBBBBBHB")    # MAVLink 2: magic, len, incompat, compat, seq, sys, comp, id
 CRC = struct.Struct("<H")
@@ -35,6 +37,9 @@ class Layout:
         # wire order: fields sorted by type size (ordered_fieldnames), arrays flattened
         self._order = tuple((cls.fieldnames.index(name), length)
                             for name, length in zip(cls.ordered_fieldnames, cls.array_lengths))
+        # that order as one tuple display, compiled once per class (``payload_reference`` walks it
+        # field by field: a Python loop per frame, the largest part of the telemetry's cost)
+        self._flat = eval("lambda a: (" + "".join(f"*a[{i}], " if n else f"a[{i}], " for i, n in self._order) + ")")
         self._id = (cls.id & 0xFFFF, cls.id >> 16)
         # the constructor's defaults (MAVLink 2 extension fields), for args that stop before them
         params = list(inspect.signature(cls.__init__).parameters.values())[1:]
@@ -44,9 +49,20 @@ class Layout:
     def payload(self, args) -> bytes:
         """The MAVLink 2 payload of the message with these constructor-order field values."""
         if len(args) < len(self._defaults):
-            if len(args) < self._required:
-                raise TypeError(f"{self.cls.msgname}: {len(args)} field values, needs at least {self._required}")
-            args = tuple(args) + self._defaults[len(args):]
+            args = self._completed(args)
+        data = self._packer.pack(*self._flat(args))
+        return data.rstrip(b"\0") or data[:1]    # as pymavlink: trailing zeros off, at least one byte
+
+    def _completed(self, args) -> tuple:
+        """Field values that stop before the extension fields, with the constructor's defaults."""
+        if len(args) < self._required:
+            raise TypeError(f"{self.cls.msgname}: {len(args)} field values, needs at least {self._required}")
+        return tuple(args) + self._defaults[len(args):]
+
+    def payload_reference(self, args) -> bytes:
+        """``payload`` with the wire order walked field by field (the definition)."""
+        if len(args) < len(self._defaults):
+            args = self._completed(args)
         flat = []
         for i, length in self._order:
             if length:
@@ -54,7 +70,7 @@ class Layout:
             else:
                 flat.append(args[i])
         data = self._packer.pack(*flat)
-        return data.rstrip(b"\0") or data[:1]    # as pymavlink: trailing zeros off, at least one byte
+        return data.rstrip(b"\0") or data[:1]
 
     def frame(self, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
         """An unsigned MAVLink 2 frame of the payload."""
@@ -76,7 +92,8 @@ LAYOUTS: dict[int, Layout] = {}
 
 
 def layout(msg_id: int) -> Layout:
-    """The (cached) layout of a message id of the SITL's dialect."""
+    """The (cached) layout of a message id of the SITL's dialect: the class models.mavlink_ext
+    extends where it does (MISSION_CURRENT with its plan ids, as the SITL sends it), else pymavlink's."""
     if msg_id not in LAYOUTS:
-        LAYOUTS[msg_id] = Layout(mavlink.mavlink_map[msg_id])
+        LAYOUTS[msg_id] = Layout(mavlink_ext.EXTENDED.get(msg_id) or mavlink.mavlink_map[msg_id])
     return LAYOUTS[msg_id]

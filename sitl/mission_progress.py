@@ -35,7 +35,7 @@ from models import px4
 from models.mission import Cmd, Home, item_position_enu
 from models.px4 import Severity
 
-from .link import mavlink as mav
+from .link import as_floats, mavlink as mav
 
 LANDING_CMDS = (Cmd.NAV_LAND, Cmd.NAV_RETURN_TO_LAUNCH)
 HOLD_CMDS = (Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME)
@@ -80,8 +80,8 @@ class MissionProgress:
             return
         if self.active and not self.complete and not vehicle.armed:
             self.reset()                     # disarmed before the end: the flight is over
-        if vehicle.mode == px4.OFFBOARD and vehicle.armed and vehicle.meas is not None and self.missions.items(0) \
-                and (entered or not self.active):
+        if vehicle.mode == px4.OFFBOARD and vehicle.armed and vehicle.meas is not None \
+                and (entered or not self.active) and self.missions.count(0):
             self._start()
         if not self.active or self.complete or vehicle.meas is None:
             return
@@ -117,7 +117,28 @@ class MissionProgress:
         return float(self.store["NAV_ACC_RAD"])
 
     def _done(self, item, seq: int, vehicle) -> tuple[bool, bool]:
-        """(is the item done, does it have a position)."""
+        """(is the item done, does it have a position). Every OFFBOARD tick: on Python floats, the
+        same decisions as ``_done_reference`` (numpy, the definition; tests/test_sitl_tick.py)."""
+        cmd = int(item.command)
+        pos = self._positions[seq] if seq < len(self._positions) else None
+        if cmd in LANDING_CMDS:
+            return vehicle.landed and vehicle.took_off, True
+        if pos is None:
+            return True, False
+        if vehicle.mode != px4.OFFBOARD:
+            return False, True                 # in HOLD / LAND after OFFBOARD: only landings finish
+        radius = self._radius(item)
+        px, py, pz = as_floats(vehicle.meas.p)
+        ex, ey, ez = as_floats(pos)
+        if cmd == Cmd.NAV_TAKEOFF:
+            return pz >= ez - radius, True
+        if outside(px, py, pz, ex, ey, ez, radius):
+            self._at_since_us = None
+            return False, True
+        return self._held(item, cmd, vehicle), True
+
+    def _done_reference(self, item, seq: int, vehicle) -> tuple[bool, bool]:
+        """The numpy form of ``_done`` (the definition)."""
         cmd = int(item.command)
         pos = self._positions[seq] if seq < len(self._positions) else None
         p = np.asarray(vehicle.meas.p, dtype=float)
@@ -126,7 +147,7 @@ class MissionProgress:
         if pos is None:
             return True, False
         if vehicle.mode != px4.OFFBOARD:
-            return False, True                 # in HOLD / LAND after OFFBOARD: only landings finish
+            return False, True
         radius = self._radius(item)
         if cmd == Cmd.NAV_TAKEOFF:
             return bool(p[2] >= float(pos[2]) - radius), True
@@ -134,10 +155,14 @@ class MissionProgress:
         if float(np.linalg.norm(target - p)) >= radius:
             self._at_since_us = None
             return False, True
+        return self._held(item, cmd, vehicle), True
+
+    def _held(self, item, cmd: int, vehicle) -> bool:
+        """Inside the acceptance radius: has the vehicle stayed there for the item's hold time."""
         if self._at_since_us is None:
             self._at_since_us = vehicle.t_us
         hold = float(item.param1) if cmd in HOLD_CMDS and math.isfinite(float(item.param1)) else 0.0
-        return vehicle.t_us - self._at_since_us >= max(hold, 0.0) * 1e6, True
+        return vehicle.t_us - self._at_since_us >= max(hold, 0.0) * 1e6
 
     def _advance(self, seq: int, n: int, vehicle) -> None:
         self.reached.append(seq)
@@ -147,3 +172,24 @@ class MissionProgress:
         else:
             self.complete = True
             vehicle.event(Severity.INFO, "Mission finished (flown in OFFBOARD)")
+
+
+# The margin around the acceptance radius inside which ``outside`` asks numpy: a sum of three
+# squares rounds differently from numpy's BLAS dot (which may fuse multiply-adds) by a few units
+# in the last place (~1e-15 relative; the absolute term covers subnormal squares), far inside it.
+_MARGIN, _MARGIN_ABS = 1e-9, 1e-150
+
+
+def outside(px: float, py: float, pz: float, ex: float, ey: float, ez: float, radius: float) -> bool:
+    """Whether the point p is outside the acceptance radius of the item at e (a NaN component of e:
+    that axis is not checked), as ``_done_reference`` writes it:
+    ``np.linalg.norm(np.where(np.isnan(e), p, e) - p) >= radius``. On floats; a distance within the
+    margin of the radius, or not a number, is decided by that numpy expression itself, so the
+    verdict is numpy's exactly."""
+    dx = px - px if ex != ex else ex - px
+    dy = py - py if ey != ey else ey - py
+    dz = pz - pz if ez != ez else ez - pz
+    d = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if abs(d - radius) > _MARGIN * abs(radius) + _MARGIN_ABS:
+        return d >= radius
+    return float(np.linalg.norm(np.array((dx, dy, dz)))) >= radius

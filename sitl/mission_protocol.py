@@ -198,6 +198,11 @@ class MissionServer:
         with self._lock:
             return list(self._stores.get(int(mission_type), ()))
 
+    def count(self, mission_type: int = 0) -> int:
+        """len(items(mission_type)) without copying the list (the vehicle's status reads it)."""
+        with self._lock:
+            return len(self._stores.get(int(mission_type), ()))
+
     def plan_id(self, mission_type: int = 0) -> int:
         """The stored plan's id as PX4 reports it (MISSION_CURRENT.mission_id / fence_id /
         rally_points_id): a CRC32 of its items, 0 when empty; it changes with every new plan."""

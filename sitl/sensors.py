@@ -84,7 +84,7 @@ class StateSensor:
         """Scalar Python floats, the same operations in the same order as the numpy form
         (``measure_reference``): numpy's per-call overhead on 3- and 4-vectors was most of the
         measurement's cost. tests/test_sensors.py checks the two are equal, bit for bit."""
-        px, py, pz, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = (float(c) for c in x13)
+        px, py, pz, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = map(float, x13)
         n = self.noise
         if n.enabled:
             e = self.rng.standard_normal(12).tolist()

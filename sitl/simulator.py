@@ -225,11 +225,11 @@ class Simulator:
     def set_rate_command(self, thrust_collective_n: float, body_rates_flu) -> None:
         """Collective thrust (N) and body rates (FLU, rad/s) for the rate controller."""
         try:
-            rates = tuple(float(r) for r in body_rates_flu)
+            rates = tuple(map(float, body_rates_flu))     # each tick: no generator frames
             t = float(thrust_collective_n)
         except (TypeError, ValueError):
             rates, t = (), math.nan
-        if len(rates) != 3 or not all(math.isfinite(v) for v in (t, *rates)):
+        if len(rates) != 3 or not all(map(math.isfinite, (t, *rates))):
             raise ValueError(f"rate command needs a finite thrust and 3 finite rates, got "
                              f"{thrust_collective_n!r}, {body_rates_flu!r}")
         self._mode, self._thrust_cmd, self._rates_cmd = "rates", t, rates

@@ -18,7 +18,6 @@ import math
 import time
 from dataclasses import dataclass, field
 
-from models.mavlink_ext import MissionCurrent
 from models.mission import Home
 from models.px4 import MAV_AUTOPILOT_PX4, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED, MAV_TYPE_QUADROTOR
 
@@ -88,7 +87,8 @@ FRAMED = frozenset((mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_ODOMETRY, m
                     mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                     mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mav.MAVLINK_MSG_ID_GPS_RAW_INT,
                     mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mav.MAVLINK_MSG_ID_SYS_STATUS,
-                    mav.MAVLINK_MSG_ID_SYSTEM_TIME, mav.MAVLINK_MSG_ID_ATTITUDE_TARGET))
+                    mav.MAVLINK_MSG_ID_SYSTEM_TIME, mav.MAVLINK_MSG_ID_ATTITUDE_TARGET,
+                    mav.MAVLINK_MSG_ID_MISSION_CURRENT))
 _COVARIANCES: dict = {}
 
 
@@ -327,8 +327,10 @@ class Telemetry:
     @staticmethod
     def _mission_current(m, s: Snapshot):
         st = s.status
-        # with the MAVLink 2 extensions mission_id, fence_id, rally_points_id (models.mavlink_ext), as PX4
-        return MissionCurrent(st.mission_seq, st.mission_total, st.mission_state, st.mission_mode, *st.plan_ids)
+        # with the MAVLink 2 extensions mission_id, fence_id, rally_points_id (models.mavlink_ext's
+        # MissionCurrent, the class sitl.mavframe frames it with), as PX4; sent with every item
+        # reached in OFFBOARD, before the sync's frames leave
+        return (st.mission_seq, st.mission_total, st.mission_state, st.mission_mode, *(int(i) for i in st.plan_ids))
 
     @staticmethod
     def _attitude_target(m, s: Snapshot):

@@ -22,7 +22,7 @@ from models.px4 import HOLD, LAND, MISSION, OFFBOARD, RTL, TAKEOFF, Result, Seve
 
 from .failsafe import Failsafe, Failsafes
 from .land_detector import LandDetector
-from .link import RateSetpoint
+from .link import RateSetpoint, as_floats
 from .navigator import MissionRun, Navigator
 from .parameters import ParameterStore
 from .position_controller import PositionController, Target, yaw_of
@@ -86,6 +86,15 @@ class Vehicle:
 
     @property
     def healthy(self) -> bool:
+        """Sensors not failed (SIM_SENS_FAIL) and a finite measurement: in every VehicleStatus, so on
+        Python floats (numpy's isfinite on three small vectors cost 10 us); the same verdict as
+        ``healthy_reference`` (tests/test_sitl_tick.py)."""
+        m = self.meas
+        return (int(self._p("SIM_SENS_FAIL")) == 0 and m is not None
+                and all(map(math.isfinite, as_floats(m.p) + as_floats(m.q) + as_floats(m.v))))
+
+    def healthy_reference(self) -> bool:
+        """The numpy form of ``healthy`` (the definition)."""
         m = self.meas
         return (int(self._p("SIM_SENS_FAIL")) == 0 and m is not None
                 and bool(np.all(np.isfinite(m.p)) and np.all(np.isfinite(m.q)) and np.all(np.isfinite(m.v))))

@@ -9,7 +9,13 @@ import pytest
 
 from models import quaternion as quat
 from models.mission import Home
+from models.mavlink_ext import MissionCurrent
+from models.mission import Cmd, MissionItem
+from models.px4 import HOLD, OFFBOARD
+from sitl import link
 from sitl.link import Endpoint, mavlink as mav, wire_state, wire_state_reference
+from sitl.mission_progress import MissionProgress
+from sitl.vehicle import Vehicle
 from sitl import mavframe
 from sitl.mavframe import layout
 from sitl.sensors import NoiseConfig, StateSensor
@@ -54,7 +60,8 @@ def _status(armed: bool) -> VehicleStatus:
     target = dict(time_boot_ms=1234, type_mask=128, q=[1.0, 0.0, 0.0, 0.0], body_roll_rate=0.1,
                   body_pitch_rate=-0.2, body_yaw_rate=0.3, thrust=0.55)
     return VehicleStatus(armed=armed, custom_mode=6 << 16, system_status=4, landed_state=2, healthy=armed,
-                         mission_seq=3, mission_total=9, mission_state=4, mission_mode=1, target=target)
+                         mission_seq=3, mission_total=9, mission_state=4, mission_mode=1, target=target,
+                         plan_ids=(324047151, 0, 4294967295) if armed else (0, 0, 0))
 
 
 @pytest.mark.parametrize("signed, crc", [(False, "fastcrc"), (False, "python"), (True, "fastcrc")])
@@ -198,3 +205,137 @@ def test_a_deferred_link_sends_the_same_datagrams():
     assert eps[0].mav.seq == eps[1].mav.seq and eps[0].mav.total_bytes_sent == eps[1].mav.total_bytes_sent
     for ep in eps:
         ep.close()
+
+
+def test_mission_current_is_framed_with_its_plan_ids():
+    """MISSION_CURRENT is framed with models.mavlink_ext's class (the plan-id extensions), the
+    bytes of the MissionCurrent message the SITL sent before."""
+    snap = Snapshot(0, None, _status(True))
+    args = Telemetry([], {}, 100, HOME)._enc[mav.MAVLINK_MSG_ID_MISSION_CURRENT](None, snap)
+    ours = layout(mav.MAVLINK_MSG_ID_MISSION_CURRENT).frame(layout(mav.MAVLINK_MSG_ID_MISSION_CURRENT).payload(args), 7, 1, 1)
+    m = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    m.seq = 7
+    assert ours == bytes(MissionCurrent(3, 9, 4, 1, 324047151, 0, 4294967295).pack(m))
+
+
+def _random_rates(rng, i):
+    r = rng.standard_normal(3) * rng.uniform(0.01, 10.0)
+    if i % 5 == 0:
+        r[i % 3] = (math.nan, math.inf, -math.inf, -0.0, 0.0)[i % 5 // 1 % 5]
+    return tuple(r.tolist()) if i % 2 else r
+
+
+def test_scalar_attitude_target_fields_are_the_numpy_ones():
+    rng = np.random.default_rng(8)
+    for i in range(3000):
+        args = (10_000 * i, float(rng.uniform(0.0, 8.0)), _random_rates(rng, i), 8.5)
+        a, b = link.attitude_target_fields(*args), link.attitude_target_fields_reference(*args)
+        assert [type(v) for v in a.values()] == [type(v) for v in b.values()], i
+        # bit for bit, NaN and the sign of zero included
+        assert repr(a) == repr(b), i
+
+
+class _Store(dict):
+    pass
+
+
+def _vehicle_with(p, q, v, sens_fail=0.0):
+    store = _Store(SIM_SENS_FAIL=sens_fail)
+    veh = Vehicle.__new__(Vehicle)     # only what healthy reads: the store and the measurement
+    veh.store = store
+    veh.meas = None if p is None else type("M", (), {"p": p, "q": q, "v": v})()
+    return veh
+
+
+def test_scalar_health_is_the_numpy_one():
+    rng = np.random.default_rng(9)
+    bad = (math.nan, math.inf, -math.inf, 1e308, -0.0)
+    for i in range(3000):
+        x = rng.standard_normal(10)
+        if i % 3 == 0:
+            x[i % 10] = bad[i % 5]
+        p, q, v = x[0:3], x[3:7], x[7:10]
+        if i % 4 == 1:
+            p, q, v = p.tolist(), q.tolist(), tuple(v.tolist())
+        veh = _vehicle_with(p, q, v, sens_fail=float(i % 17 == 0))
+        assert veh.healthy is veh.healthy_reference(), i
+    veh = _vehicle_with(None, None, None)
+    assert veh.healthy is veh.healthy_reference() is False
+
+
+class _Missions:
+    def __init__(self, items):
+        self._items, self.current_seq = items, 0
+
+    def items(self, mission_type=0):
+        return self._items
+
+    def count(self, mission_type=0):
+        return len(self._items)
+
+
+def _progress_case(rng, i):
+    """A mission item, its stored position (NaN axes: not checked) and a vehicle position, many of
+    them on the acceptance radius to the last bit or next to it."""
+    radius = float(rng.choice([0.3, 0.5, 1.0, 2.0, 1e-3, 25.0]))
+    e = rng.uniform(-50, 50, 3)
+    if i % 6 == 0:
+        e[:2] = math.nan
+    if i % 9 == 0:
+        e[2] = math.nan
+    d = rng.standard_normal(3)
+    d[np.isnan(e)] = 0.0
+    n = np.linalg.norm(d)
+    scale = radius * (1 + float(rng.choice([0.0, 1e-16, -1e-16, 2.2e-16, -2.2e-16, 1e-10, -1e-10, 0.3, -0.3, 5.0])))
+    p = np.where(np.isnan(e), rng.uniform(-50, 50, 3), e) - d / n * scale if n > 0 else e.copy()
+    if i % 50 == 0:
+        p[i % 3] = math.nan
+    cmd = (Cmd.NAV_WAYPOINT, Cmd.NAV_LOITER_TIME, Cmd.NAV_TAKEOFF, Cmd.NAV_LAND)[i % 4]
+    item = MissionItem(seq=0, frame=1, command=int(cmd), param1=float(i % 3) * 0.5,
+                       param2=radius if i % 2 else 0.0)
+    return item, e, p, radius
+
+
+def test_scalar_mission_progress_is_the_numpy_one():
+    """MissionProgress._done on floats decides as _done_reference (numpy: its BLAS dot of the
+    distance may fuse multiply-adds) over positions on the acceptance radius to the last bit."""
+    rng = np.random.default_rng(10)
+    agree = 0
+    for i in range(20000):
+        item, e, p, radius = _progress_case(rng, i)
+        store = {"NAV_ACC_RAD": radius}
+        progs = []
+        for _ in range(2):
+            prog = MissionProgress(_Missions([item]), HOME, store)
+            prog._positions = [e]
+            prog._at_since_us = None if i % 3 else 0
+            progs.append(prog)
+        veh = type("V", (), dict(mode=OFFBOARD if i % 13 else HOLD, landed=bool(i % 2), took_off=bool(i % 3),
+                                 t_us=10_000 * i, meas=type("M", (), {"p": p if i % 2 else p.tolist()})()))()
+        a, b = progs[0]._done(item, 0, veh), progs[1]._done_reference(item, 0, veh)
+        assert a == b and type(a[0]) is type(b[0]) is bool, i
+        assert progs[0]._at_since_us == progs[1]._at_since_us, i
+        agree += 1
+    assert agree == 20000
+
+
+def test_compiled_payload_order_is_the_field_walk():
+    """Layout.payload (the wire order compiled to one expression) packs what payload_reference's
+    field-by-field walk packs, for every framed stream, and for field values that stop before the
+    extension fields (the constructor's defaults then)."""
+    tel = Telemetry([], {}, 100, HOME)
+    n = 0
+    for k, x in enumerate(_states(40)):
+        x = np.asarray(x)
+        ws = wire_state(10_000 * k, x[0:3], x[3:7] / np.linalg.norm(x[3:7]), x[7:10], x[10:13],
+                        (0.007, 0.01 * k, 0.007, 0.007), HOME)
+        snap = Snapshot(10_000 * k, ws, _status(k % 2 == 0))
+        for msg_id in sorted(FRAMED):
+            lay, args = layout(msg_id), tel._enc[msg_id](None, snap)
+            assert lay.payload(args) == lay.payload_reference(args), (msg_id, k)
+            short = args[:lay._required]
+            assert lay.payload(short) == lay.payload_reference(short), (msg_id, k)
+            n += 1
+    assert n == 40 * len(FRAMED)
+    with pytest.raises(TypeError):
+        layout(mav.MAVLINK_MSG_ID_ODOMETRY).payload((1, 2))
