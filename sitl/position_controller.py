@@ -16,6 +16,8 @@ import numpy as np
 from models import quaternion as quat
 from models.params import VehicleParams
 
+from .link import as_floats
+
 
 @dataclass(frozen=True)
 class Gains:
@@ -72,7 +74,68 @@ class PositionController:
         return v
 
     def update(self, p, v, q, target: Target, limits: Limits, dt: float = 0.01) -> tuple[float, tuple[float, float, float]]:
-        """Collective thrust (N) and body rates (FLU) steering towards target; dt since the last call."""
+        """Collective thrust (N) and body rates (FLU) steering towards target; dt since the last call.
+        Every tick in HOLD, TAKEOFF, LAND, MISSION, RTL: on Python floats, the same operations in
+        the same order as ``update_reference`` (numpy on 3-vectors cost most of its 56 us); the sums
+        numpy hands to BLAS (R(q) e_z, a . z_b, the quaternion's norm) stay numpy's, or are taken
+        where they are exact. tests/test_sitl_tick.py checks the two are equal bit for bit."""
+        g = self.g
+        px, py, pz = as_floats(p)
+        vx, vy, vz = as_floats(v)
+        # velocity_setpoint: P on the position error (a NaN axis: velocity only), then the limits
+        tx, ty, tz = as_floats(target.p)
+        fx, fy, fz = as_floats(target.v_ff)
+        ex, ey, ez = tx - px, ty - py, tz - pz
+        sx = (0.0 if ex != ex else ex * g.pos_xy) + fx
+        sy = (0.0 if ey != ey else ey * g.pos_xy) + fy
+        sz = (0.0 if ez != ez else ez * g.pos_z) + fz
+        n_xy = math.hypot(sx, sy)
+        if n_xy > limits.xy:
+            k = limits.xy / n_xy
+            sx, sy = sx * k, sy * k
+        sz = min(max(sz, -limits.down), limits.up)
+        ex, ey, ez = sx - vx, sy - vy, sz - vz
+        ix, iy, iz = as_floats(self._i)
+        ix = min(max(ix + ex * g.int_xy * dt, -g.max_int), g.max_int)    # np.clip's order and NaN
+        iy = min(max(iy + ey * g.int_xy * dt, -g.max_int), g.max_int)
+        iz = min(max(iz + ez * g.int_z * dt, -g.max_int), g.max_int)
+        self._i = np.array((ix, iy, iz))
+        ax, ay, az = ex * g.vel_xy + ix, ey * g.vel_xy + iy, ez * g.vel_z + iz
+        n = math.hypot(ax, ay)
+        if n > g.max_acc_xy:
+            k = g.max_acc_xy / n
+            ax, ay = ax * k, ay * k
+        az = max(az + self.params.gravity, 0.3 * self.params.gravity)
+        n = math.hypot(ax, ay)
+        n_max = az * math.tan(g.max_tilt)
+        if n > n_max:
+            k = n_max / n
+            ax, ay = ax * k, ay * k
+        a = np.array((ax, ay, az))
+        thrust = min(max(self.params.mass * float(a @ _body_z(q)), 0.0), 0.9 * self._t_max)   # np.clip
+        q_d = attitude_from_thrust_dir((ax, ay, az), target.yaw)
+        return float(thrust), self.attitude_rates(q, q_d)
+
+    def attitude_rates(self, q, q_d, yaw_rate_ff: float = 0.0) -> tuple[float, float, float]:
+        """Body rates (FLU) that turn attitude q towards q_d: P on the quaternion error. On floats:
+        quat.q_mul(quat.q_conj(q), q_d) written out, as ``attitude_rates_reference``."""
+        g = self.g
+        pw, px, py, pz = as_floats(q)
+        px, py, pz = -px, -py, -pz
+        qw, qx, qy, qz = as_floats(q_d)
+        ew = pw * qw - px * qx - py * qy - pz * qz
+        ex = pw * qx + px * qw + py * qz - pz * qy
+        ey = pw * qy - px * qz + py * qw + pz * qx
+        ez = pw * qz + px * qy - py * qx + pz * qw
+        if ew < 0:
+            ex, ey, ez = -ex, -ey, -ez
+        wx = min(max(2.0 * g.att * ex, -g.max_rate_xy), g.max_rate_xy)
+        wy = min(max(2.0 * g.att * ey, -g.max_rate_xy), g.max_rate_xy)
+        wz = min(max(2.0 * g.yaw * ez + yaw_rate_ff, -g.max_rate_z), g.max_rate_z)
+        return float(wx), float(wy), float(wz)
+
+    def update_reference(self, p, v, q, target: Target, limits: Limits, dt: float = 0.01) -> tuple[float, tuple[float, float, float]]:
+        """The numpy form of ``update`` (the definition)."""
         g, m = self.g, self.params.mass
         v_sp = self.velocity_setpoint(np.asarray(p, float), target, limits)
         err = v_sp - v
@@ -89,11 +152,11 @@ class PositionController:
             a[:2] *= n_max / n
         z_b = quat.rotate(q, [0.0, 0.0, 1.0])
         thrust = float(np.clip(m * float(a @ z_b), 0.0, 0.9 * self._t_max))
-        q_d = attitude_from_thrust_dir(a, target.yaw)
-        return thrust, self.attitude_rates(q, q_d)
+        q_d = attitude_from_thrust_dir_reference(a, target.yaw)
+        return thrust, self.attitude_rates_reference(q, q_d)
 
-    def attitude_rates(self, q, q_d, yaw_rate_ff: float = 0.0) -> tuple[float, float, float]:
-        """Body rates (FLU) that turn attitude q towards q_d: P on the quaternion error."""
+    def attitude_rates_reference(self, q, q_d, yaw_rate_ff: float = 0.0) -> tuple[float, float, float]:
+        """The numpy form of ``attitude_rates`` (the definition)."""
         g = self.g
         q_e = quat.q_mul(quat.q_conj(q), q_d)
         if q_e[0] < 0:
@@ -135,8 +198,59 @@ class PositionController:
         return 0.05 * self._t_max, (0.0, 0.0, 0.0)
 
 
-def attitude_from_thrust_dir(a: np.ndarray, yaw: float) -> np.ndarray:
-    """The attitude whose body z is along a and whose heading is yaw (ENU, from east)."""
+def attitude_from_thrust_dir(a, yaw: float) -> np.ndarray:
+    """The attitude whose body z is along a and whose heading is yaw (ENU, from east). The rotation
+    matrix to a quaternion on floats (quat.from_rot_matrix written out; its norm stays numpy's);
+    a degenerate direction (a zero division or root) takes ``attitude_from_thrust_dir_reference``."""
+    try:
+        n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        z = (a[0] / n, a[1] / n, a[2] / n)
+        c, s = math.cos(yaw), math.sin(yaw)
+        y = _cross(z, (c, s, 0.0))
+        n = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+        y = (y[0] / n, y[1] / n, y[2] / n)
+        x = _cross(y, z)
+        return _quat_of_columns(x, y, z)
+    except (ZeroDivisionError, ValueError):
+        return attitude_from_thrust_dir_reference(np.asarray(a, dtype=float), yaw)
+
+
+def _quat_of_columns(x, y, z) -> np.ndarray:
+    """quat.from_rot_matrix of the matrix with columns x, y, z, on floats (its branches, order)."""
+    r00, r01, r02 = x[0], y[0], z[0]
+    r10, r11, r12 = x[1], y[1], z[1]
+    r20, r21, r22 = x[2], y[2], z[2]
+    tr = r00 + r11 + r22
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = [(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s]
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = [(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def _body_z(q) -> np.ndarray:
+    """quat.rotate(q, [0, 0, 1]): R(q)'s third column where the product is exactly it (a finite
+    quaternion and no zero in the column: the other terms are signed zeros, which cannot change a
+    nonzero sum whatever BLAS's order), else numpy's product itself."""
+    w, x, y, z = as_floats(q)
+    col = (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+    if abs(w) < 1e100 and abs(x) < 1e100 and abs(y) < 1e100 and abs(z) < 1e100 and 0 not in col:   # NaN: False
+        return np.array(col)
+    return quat.rotate(q, [0.0, 0.0, 1.0])
+
+
+def attitude_from_thrust_dir_reference(a: np.ndarray, yaw: float) -> np.ndarray:
+    """The numpy form of ``attitude_from_thrust_dir`` (the definition)."""
     n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
     z = (a[0] / n, a[1] / n, a[2] / n)
     c, s = math.cos(yaw), math.sin(yaw)

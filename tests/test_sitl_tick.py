@@ -3,6 +3,7 @@ their numpy definitions bit for bit, and the streams framed by sitl.mavframe are
 frames byte for byte (docs/performance.md, "The SITL tick")."""
 import math
 import socket
+import struct
 
 import numpy as np
 import pytest
@@ -11,10 +12,13 @@ from models import quaternion as quat
 from models.mission import Home
 from models.mavlink_ext import MissionCurrent
 from models.mission import Cmd, MissionItem
+from models.params import load_params
 from models.px4 import HOLD, OFFBOARD
 from sitl import link
 from sitl.link import Endpoint, mavlink as mav, wire_state, wire_state_reference
 from sitl.mission_progress import MissionProgress
+from sitl.position_controller import (Limits, PositionController, Target, attitude_from_thrust_dir,
+                                      attitude_from_thrust_dir_reference)
 from sitl.vehicle import Vehicle
 from sitl import mavframe
 from sitl.mavframe import layout
@@ -339,3 +343,64 @@ def test_compiled_payload_order_is_the_field_walk():
     assert n == 40 * len(FRAMED)
     with pytest.raises(TypeError):
         layout(mav.MAVLINK_MSG_ID_ODOMETRY).payload((1, 2))
+
+
+def _bits(values) -> list:
+    """Floats as their bit patterns (NaN and the sign of zero included)."""
+    return [struct.pack("<d", float(c)) for c in values]
+
+
+def _pc_case(rng, i):
+    p = rng.standard_normal(3) * rng.uniform(0.1, 80.0)
+    v = rng.standard_normal(3) * rng.uniform(0.0, 12.0)
+    q = quat.normalize(rng.standard_normal(4))
+    if i % 9 == 0:
+        q = np.array([1.0, 0.0, 0.0, 0.0]) if i % 18 else -q          # level; w < 0
+    if i % 13 == 0:
+        q = np.array([math.cos(0.25 * math.pi), math.sin(0.25 * math.pi), 0.0, 0.0])   # 90 deg: zeros in R e_z
+    tp = p + rng.standard_normal(3) * rng.choice([0.01, 1.0, 30.0])
+    if i % 5 == 0:
+        tp[:2] = math.nan                 # velocity only on x, y (LAND, TAKEOFF)
+    if i % 7 == 0:
+        tp[2] = math.nan
+    ff = rng.standard_normal(3) * (i % 3)
+    if i % 97 == 0:
+        p[i % 3] = math.nan               # a broken measurement: NaN through both paths
+    lim = Limits(float(rng.uniform(0.5, 12.0)), float(rng.uniform(0.5, 3.0)), float(rng.uniform(0.5, 1.5)))
+    return p, v, q, Target(tp, float(rng.uniform(-4, 4)), ff), lim, float(rng.choice([0.01, 0.0, 0.05]))
+
+
+def test_scalar_position_controller_is_the_numpy_one_bit_for_bit():
+    """PositionController.update on floats against update_reference (numpy) over flights of random
+    states: thrust, rates and the carried integral the same bits (NaN, signed zeros, limits hit)."""
+    params = load_params("hummingbird")
+    rng = np.random.default_rng(11)
+    with np.errstate(all="ignore"):
+        for flight in range(40):
+            a, b = PositionController(params), PositionController(params)
+            for i in range(250):
+                p, v, q, tg, lim, dt = _pc_case(rng, flight * 250 + i)
+                ta, ra = a.update(p, v, q, tg, lim, dt)
+                tb, rb = b.update_reference(p, v, q, tg, lim, dt)
+                assert _bits((ta, *ra)) == _bits((tb, *rb)), (flight, i)
+                assert type(ta) is float and all(type(c) is float for c in ra)
+                assert _bits(a._i) == _bits(b._i), (flight, i)
+
+
+def test_scalar_attitude_pieces_are_the_numpy_ones():
+    params = load_params("hummingbird")
+    pc = PositionController(params)
+    rng = np.random.default_rng(12)
+    with np.errstate(all="ignore"):
+        for i in range(5000):
+            q, q_d = quat.normalize(rng.standard_normal(4)), quat.normalize(rng.standard_normal(4))
+            ff = float(rng.standard_normal()) * (i % 2)
+            assert _bits(pc.attitude_rates(q, q_d, ff)) == _bits(pc.attitude_rates_reference(q, q_d, ff)), i
+            a = rng.standard_normal(3) * rng.uniform(0.1, 30.0)
+            yaw = float(rng.uniform(-4, 4))
+            if i % 50 == 0:
+                a = np.zeros(3)                                    # degenerate: the numpy fallback
+            if i % 50 == 1:
+                a = np.array([math.cos(yaw), math.sin(yaw), 0.0])  # along the heading: no y axis
+            got, ref = attitude_from_thrust_dir(a, yaw), attitude_from_thrust_dir_reference(a, yaw)
+            assert _bits(got) == _bits(ref), i
