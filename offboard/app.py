@@ -284,12 +284,11 @@ class OffboardProcess:
                 return
 
     def _check_mode(self) -> None:
-        st = self.link.status
-        if st.custom_mode == px4.OFFBOARD.custom_mode:
+        if self.link.status.custom_mode == px4.OFFBOARD.custom_mode:
             self._offboard_seen = True
         elif self._offboard_seen:
-            raise FlightEnded(f"the vehicle left OFFBOARD (now {st.mode}); setpoints stopped, it flies itself",
-                              land=False)
+            raise FlightEnded(f"the vehicle left OFFBOARD (now {self.link.status.mode}); setpoints stopped, it flies "
+                              "itself", land=False)
 
     def control_step(self, t_ref: float, phase: str) -> None:
         """The companion's step, sent as this turn's ack and logged; HOLD when it gives up."""
