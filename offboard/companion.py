@@ -58,6 +58,14 @@ class Step:
     ok: bool                 # the MPC's own solution (not a fallback)
     fallback: int            # 0, or the number of fallback steps in a row so far
     command: Command         # the MPC's output as it came (d, solve_time, status, ...)
+    t_ref: float = math.nan  # s into the reference (Companion.commit keeps the solution at it)
+    on_ground: bool = False  # the vehicle rested on the ground (the estimator's input)
+
+
+def _finite3(v) -> bool:
+    """np.all(np.isfinite(v)) of a 3-vector on its floats (a few numpy calls fewer per step)."""
+    a, b, c = v.tolist() if isinstance(v, np.ndarray) else v
+    return math.isfinite(a) and math.isfinite(b) and math.isfinite(c)
 
 
 class Companion:
@@ -80,15 +88,23 @@ class Companion:
 
     def step(self, t: float, t_ref: float, on_ground: bool = False) -> Step:
         """The command for simulated time t, t_ref into the reference. ``on_ground``: the vehicle
-        rests on the ground (the estimator's input then accelerates nothing). Raises HoldRequired."""
+        rests on the ground (the estimator's input then accelerates nothing). Raises HoldRequired.
+        :meth:`decide`, then :meth:`commit`."""
+        s = self.decide(t, t_ref, on_ground)
+        self.commit(s)
+        return s
+
+    def decide(self, t: float, t_ref: float, on_ground: bool = False) -> Step:
+        """The command alone (what must be known before it is sent): the step without its
+        bookkeeping. The caller sends it, then calls :meth:`commit` with it before anything else
+        touches the estimator or the MPC, so the offboard process's lockstep ack leaves before the
+        work only the next step needs (docs/performance.md "The offboard turn")."""
         x = self.est.estimate(t)
         wind, accel = self._disturbance()
         cmd = self.mpc.step(x, t_ref, wind, accel)
         thrust, rates, fb = cmd.thrust_collective, cmd.body_rates, 0
-        ok = cmd.ok and math.isfinite(thrust) and bool(np.all(np.isfinite(rates)))   # never send NaN
+        ok = cmd.ok and math.isfinite(thrust) and _finite3(rates)   # never send NaN
         if ok:
-            Xp, Up = self.mpc.predicted()
-            self._good = Good(t_ref, Xp, Up)
             if self._fallback_since is not None:
                 self._on_event(f"solver recovered after {self._fallback_steps} fallback steps", t)
             self._fallback_since, self._fallback_steps = None, 0
@@ -98,8 +114,17 @@ class Companion:
         # not in MPC.step, so the Python and compiled steps stay one computation
         if self.mpc.settings.offset_free and hasattr(self.est, "rate_feedforward") and not on_ground:
             rates = rates + self.est.rate_feedforward()
-        self.est.set_input(thrust, rates, on_ground=on_ground)
-        return Step(x, thrust, rates, ok, fb, cmd)
+        return Step(x, thrust, rates, ok, fb, cmd, t_ref, on_ground)
+
+    def commit(self, s: Step) -> None:
+        """What the next step needs of this one (after :meth:`decide`, before the next measurement):
+        the command goes to the estimator as the input in force from now on (the rates as sent),
+        and a good solution is kept for the fallback (the MPC's prediction is unchanged until its
+        next step)."""
+        if s.ok:
+            Xp, Up = self.mpc.predicted()
+            self._good = Good(s.t_ref, Xp, Up)
+        self.est.set_input(s.thrust, s.rates, on_ground=s.on_ground)
 
     def _disturbance(self):
         """The estimator's wind and unmodelled acceleration (offboard.estimator.StateEstimator),

@@ -282,18 +282,29 @@ class VehicleLink:
         self._heartbeat_due_us = 0
         self._on_text = on_text                 # callback(t, text) for STATUSTEXT and link notes
         self._tlog = None
+        self._tlog_pending: list = []           # (wall us, message) received, not yet in the tlog
         if tlog:
             self._tlog = open(tlog, "wb")
             self.mav.set_send_callback(self._log_sent)
 
     # -- output ------------------------------------------------------------------------------
-    def _log(self, msg, sent: bool) -> None:
+    def _log(self, msg, sent: bool, usec: int | None = None) -> None:
         # tlog record: 8-byte big-endian wall-clock microseconds, then the packet (pymavlink's
         # format); the two low bits tell directions apart as MAVProxy does (0 in, 3 out)
-        usec = (int(time.time() * 1e6) & ~3) | (3 if sent else 0)
+        usec = ((int(time.time() * 1e6) if usec is None else usec) & ~3) | (3 if sent else 0)
         self._tlog.write(struct.pack(">Q", usec) + msg.get_msgbuf())
 
+    def _log_received(self) -> None:
+        """The received messages' records, stamped when their datagram was read, written before
+        the next sent one (in the file's order): a lockstep turn's reads are recorded after its
+        ack has left, not before it."""
+        pending, self._tlog_pending = self._tlog_pending, []
+        for usec, m in pending:
+            self._log(m, sent=False, usec=usec)
+
     def _log_sent(self, msg) -> None:
+        if self._tlog_pending:
+            self._log_received()
         self._log(msg, sent=True)
 
     def _t_ms(self, t: float) -> int:
@@ -392,10 +403,9 @@ class VehicleLink:
         if found is None and self.udp.vehicle_address is not None:
             host, port = self.udp.vehicle_address
             self._note(self.status.t, f"vehicle at {host}:{port}")
-        if self._tlog is not None:
-            for m in msgs:
-                if m.get_type() != "BAD_DATA":
-                    self._log(m, sent=False)
+        if self._tlog is not None:      # written with the next message sent (_log_received)
+            usec = int(time.time() * 1e6)
+            self._tlog_pending.extend((usec, m) for m in msgs if m.get_type() != "BAD_DATA")
         return msgs
 
     def select(self, timeout: float) -> None:
@@ -537,6 +547,7 @@ class VehicleLink:
             self.udp.close()
         finally:
             if self._tlog is not None:
+                self._log_received()
                 self._tlog.close()
                 self._tlog = None
 

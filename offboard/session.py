@@ -89,13 +89,15 @@ class Session:
         """End this turn without a setpoint (the vehicle flies itself): TIMESYNC acknowledges the
         time; then wait for the next tick."""
         st = self.link.status
+        if pace_wall:
+            self._pace()
+        self.link.send_timesync_ack(self.link.tick_us)
+        # after the ack (the SITL runs on meanwhile): nothing was read since the turn began, and
+        # the estimator's next measurement comes with the next tick
         if st.applied is not None:          # what the vehicle's own controller commands
             on_ground = st.landed_state == px4.LandedState.ON_GROUND
             self.est.set_input(*st.applied, known=False, on_ground=on_ground)
             self.log.estimator_input(self.t, st.applied[0], st.applied[1], known=False, on_ground=on_ground)
-        if pace_wall:
-            self._pace()
-        self.link.send_timesync_ack(self.link.tick_us)
         self.wait_tick()
 
     def end_turn_without_setpoint(self) -> None:
