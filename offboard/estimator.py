@@ -45,7 +45,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from .kalman import KalmanFilter   # filterpy's arithmetic without its import chain
@@ -65,6 +65,10 @@ class Odometry:
     q: np.ndarray       # (4,) body-to-world
     v: np.ndarray       # (3,) m/s, world
     w: np.ndarray       # (3,) rad/s, body
+    # [p v w q] in one array (the filter's measurement) of which p, q, v, w are views (the
+    # link's decoding: one array a packet, no join in StateEstimator.update); None: joined there
+    z: np.ndarray | None = field(default=None, repr=False, compare=False)
+
 
 
 _WORDS = ("drag_model", "implementation")     # the settings that are words, not numbers
@@ -234,7 +238,7 @@ class StateEstimator(Estimator):
         self._f.set_input(self._thrust, self._rates_cmd, self._known, self._on_ground)
 
     def update(self, m: Odometry) -> Outcome:
-        zm = np.concatenate([m.p, m.v, m.w, m.q])        # the filter's measurement: p v w q
+        zm = m.z if m.z is not None else np.concatenate([m.p, m.v, m.w, m.q])   # the filter's measurement: p v w q
         if not (np.isfinite(zm).all() and math.isfinite(m.t)) or math.sqrt(zm[9:13] @ zm[9:13]) < 0.5:
             self.stats.nonfinite += 1
             return Outcome.NONFINITE

@@ -106,7 +106,8 @@ def decode_odometry(msg) -> Odometry | None:
     models.quaternion.rotate written out on floats: the same operations in the same order, so
     the same bits (tests/test_offboard_link.py), without some twenty numpy calls per packet.
     Two packets a lockstep period, on the offboard's side of it: each numpy array built here
-    costs about a microsecond, so the floats become arrays once, at the end."""
+    costs about a microsecond, so the floats become one array at the end, in the filter's
+    measurement order (Odometry.z), which StateEstimator.update takes as it is."""
     qw, qx, qy, qz = msg.q
     # finite on the wire <=> finite after the rotation (|products| <= 1.5 float32 max: no overflow)
     finite = math.isfinite(qw) and math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)
@@ -115,16 +116,18 @@ def decode_odometry(msg) -> Odometry | None:
         if finite:
             qt = _q_ned_frd_to_enu_flu(float(qw), float(qx), float(qy), float(qz))
             # R(q) v: numpy's product (its BLAS sums with FMA: a Python sum is not the same bits)
-            v = _rot(qt) @ np.array((float(msg.vx), -float(msg.vy), -float(msg.vz)))   # FRD -> FLU first
+            v = (_rot(qt) @ np.array((float(msg.vx), -float(msg.vy), -float(msg.vz)))).tolist()   # FRD -> FLU first
         else:
-            qt, v = _NAN4, np.full(3, np.nan)
+            qt, v = _NAN4, _NAN4[:3]
     elif child == MAV_FRAME_LOCAL_NED:
         qt = _q_ned_frd_to_enu_flu(float(qw), float(qx), float(qy), float(qz)) if finite else _NAN4
-        v = np.array((float(msg.vy), float(msg.vx), -float(msg.vz)))
+        v = (float(msg.vy), float(msg.vx), -float(msg.vz))
     else:
         return None
-    return Odometry(t=msg.time_usec * 1e-6, p=np.array((float(msg.y), float(msg.x), -float(msg.z))), q=np.array(qt),
-                    v=v, w=np.array((float(msg.rollspeed), -float(msg.pitchspeed), -float(msg.yawspeed))))
+    # one array in the filter's measurement order p v w q; the Odometry's p, q, v, w are its views
+    z = np.array((float(msg.y), float(msg.x), -float(msg.z), *v, float(msg.rollspeed), -float(msg.pitchspeed),
+                  -float(msg.yawspeed), *qt))
+    return Odometry(t=msg.time_usec * 1e-6, p=z[0:3], q=z[9:13], v=z[3:6], w=z[6:9], z=z)
 
 
 _S = math.sqrt(0.5)
@@ -282,7 +285,7 @@ class VehicleLink:
         self._heartbeat_due_us = 0
         self._on_text = on_text                 # callback(t, text) for STATUSTEXT and link notes
         self._tlog = None
-        self._tlog_pending: list = []           # (wall us, message) received, not yet in the tlog
+        self._tlog_pending: list = []           # (wall us, a datagram's messages) received, not yet in the tlog
         if tlog:
             self._tlog = open(tlog, "wb")
             self.mav.set_send_callback(self._log_sent)
@@ -299,8 +302,10 @@ class VehicleLink:
         the next sent one (in the file's order): a lockstep turn's reads are recorded after its
         ack has left, not before it."""
         pending, self._tlog_pending = self._tlog_pending, []
-        for usec, m in pending:
-            self._log(m, sent=False, usec=usec)
+        for usec, msgs in pending:
+            for m in msgs:
+                if m.get_type() != "BAD_DATA":
+                    self._log(m, sent=False, usec=usec)
 
     def _log_sent(self, msg) -> None:
         if self._tlog_pending:
@@ -404,8 +409,7 @@ class VehicleLink:
             host, port = self.udp.vehicle_address
             self._note(self.status.t, f"vehicle at {host}:{port}")
         if self._tlog is not None:      # written with the next message sent (_log_received)
-            usec = int(time.time() * 1e6)
-            self._tlog_pending.extend((usec, m) for m in msgs if m.get_type() != "BAD_DATA")
+            self._tlog_pending.append((int(time.time() * 1e6), msgs))
         return msgs
 
     def select(self, timeout: float) -> None:

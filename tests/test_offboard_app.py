@@ -249,6 +249,23 @@ def test_solver_recovers_within_the_bound():
     assert not any(m[0] == "cmd" for m in proc.link.sent)
 
 
+def test_the_setpoint_leaves_before_the_steps_bookkeeping():
+    """The lockstep ack first (the SITL runs on), then Companion.commit: the estimator's input and
+    the solution kept for the fallback; the same as Companion.step once the turn is over."""
+    proc = _process(_MPC(fail_from=100))
+    hover = proc.est._thrust
+    seen = []
+    send = proc.link.send_rates
+    proc.link.send_rates = lambda t, thrust, rates: (seen.append((proc.est._thrust, proc.companion._good)),
+                                                     send(t, thrust, rates))
+    proc.control_step(0.0, "track")
+    assert seen == [(hover, None)]
+    assert proc.est._thrust == 7.0 and proc.companion._good is not None and proc.companion._good.t_ref == 0.0
+    ref = _process(_MPC(fail_from=100))
+    ref.companion.step(0.0, 0.0)
+    assert ref.est._thrust == 7.0 and np.array_equal(ref.companion._good.X, proc.companion._good.X)
+
+
 def test_bad_mission_file_fails_before_any_vehicle(tmp_path):
     bad = tmp_path / "bad.waypoints"
     bad.write_text("QGC WPL 110\n0\t1\t3\t16\tnot-a-number\n")

@@ -165,6 +165,8 @@ def test_tlog_holds_both_directions(pair):
     link.wait_tick(1.0)
     link.send_rates(0.02, 5.0, [0, 0, 0])
     link.send_command(400, 1.0)
+    veh.odometry(40_000)
+    link.wait_tick(1.0)                 # read, never followed by a send: written at close
     link.close()
     types = []
     mlog = mavutil.mavlink_connection(str(path))
@@ -174,6 +176,10 @@ def test_tlog_holds_both_directions(pair):
             break
         types.append(m.get_type())
     assert {"HEARTBEAT", "ODOMETRY", "SET_ATTITUDE_TARGET", "COMMAND_LONG"} <= set(types)
+    # in the order of the link: what was read before a send is written before it (the records of
+    # a turn's reads are written with its first send, after it has left), the last read at close
+    sent = types.index("SET_ATTITUDE_TARGET")
+    assert "ODOMETRY" in types[:sent] and types[-1] == "ODOMETRY" and types[-2] == "COMMAND_LONG"
     # and the standard tool reads it
     import shutil
     import subprocess
@@ -333,7 +339,42 @@ def test_fast_odometry_decode_matches_pymavlink_bit_for_bit():
         a, b, c = decode_odometry(fast), decode_odometry(ref), _reference_decode(ref)
         for f in ("t", "p", "q", "v", "w"):
             assert _same(getattr(a, f), getattr(b, f)) and _same(getattr(a, f), getattr(c, f)), f
+        # the filter's measurement, one array of which p, q, v, w are views (StateEstimator.update
+        # takes it instead of joining them)
+        assert _same(a.z, np.concatenate([c.p, c.v, c.w, c.q]))
+        assert all(np.shares_memory(getattr(a, f), a.z) for f in "pqvw")
     assert short > 100
+
+
+def test_estimator_takes_the_decoded_measurement_as_the_joined_one():
+    """StateEstimator.update on the decoded Odometry (z given) and on the same arrays without z
+    (joined there): the same outcomes, estimates and covariance, bit for bit."""
+    from offboard.estimator import Odometry, build_estimator
+    rng = np.random.default_rng(11)
+    mav = _encoder()
+    params = load_params("hummingbird")
+    with_z, joined = build_estimator(params), build_estimator(params)
+    t_us = 1_000_000
+    for k in range(300):
+        t_us += 10_000 if k % 37 else 0                      # a duplicate now and then: stale
+        q = quat.from_euler(*rng.normal(0, 0.1, 3))
+        frame = mav.odometry_encode(t_us, 1, 12, *rng.normal(0, 0.01, 3), list(frames.q_enu_flu_to_ned_frd(q)),
+                                    *rng.normal(0, 0.01, 3), *rng.normal(0, 0.01, 3), [0.0] * 21, [0.0] * 21,
+                                    0, 0, 0).pack(mav)
+        (msg,) = _wire_parse(frame)
+        o = decode_odometry(msg)
+        plain = Odometry(o.t, o.p.copy(), o.q.copy(), o.v.copy(), o.w.copy())
+        assert with_z.update(o) is joined.update(plain)
+        with_z.set_input(params.mass * params.gravity, [0.1, 0.0, -0.1])
+        joined.set_input(params.mass * params.gravity, [0.1, 0.0, -0.1])
+    assert with_z.estimate().tobytes() == joined.estimate().tobytes()
+    assert with_z.covariance_pv.tobytes() == joined.covariance_pv.tobytes()
+    assert with_z.stats == joined.stats and with_z.stats.stale > 0
+
+
+def _wire_parse(frame):
+    from offboard import wire
+    return wire.parse_datagram(frame, _parser())
 
 
 def test_datagrams_give_pymavlink_messages_in_order():
