@@ -239,7 +239,7 @@ class StateEstimator(Estimator):
 
     def update(self, m: Odometry) -> Outcome:
         zm = m.z if m.z is not None else np.concatenate([m.p, m.v, m.w, m.q])   # the filter's measurement: p v w q
-        if not (np.isfinite(zm).all() and math.isfinite(m.t)) or math.sqrt(zm[9:13] @ zm[9:13]) < 0.5:
+        if not (math.isfinite(m.t) and measurable(zm)):
             self.stats.nonfinite += 1
             return Outcome.NONFINITE
         if self._t is None:
@@ -341,6 +341,27 @@ class StateEstimator(Estimator):
         f.x[6:10, 0] = bc
         f.reset_rate_disturbance(s.rate_disturbance_init**2, d_w)
         return Outcome.RESTARTED
+
+
+def measurable(zm: np.ndarray) -> bool:
+    """``np.isfinite(zm).all() and math.sqrt(zm[9:13] @ zm[9:13]) >= 0.5`` (every value finite, the
+    quaternion's norm at least 0.5: ``measurable_numpy``, the reference) on the floats: the same
+    answer for every zm, without four numpy calls (two measurements a lockstep period, before the
+    control step). numpy's dot may sum with FMA, a Python sum not: the two differ by a few ulps,
+    which can change the answer only for a squared norm next to 0.25, decided numpy's way."""
+    z = zm.tolist()
+    if not all(map(math.isfinite, z)):
+        return False
+    q0, q1, q2, q3 = z[9:13]
+    n2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
+    if abs(n2 - 0.25) <= 1e-9:
+        return measurable_numpy(zm)
+    return n2 > 0.25
+
+
+def measurable_numpy(zm: np.ndarray) -> bool:
+    """The packet check as numpy writes it (``measurable`` must agree: tests/test_estimator.py)."""
+    return bool(np.isfinite(zm).all()) and math.sqrt(zm[9:13] @ zm[9:13]) >= 0.5
 
 
 IMPLEMENTATIONS = ("c", "numpy")

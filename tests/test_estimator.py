@@ -171,6 +171,40 @@ def test_nonfinite_is_rejected_and_long_gap_restarts():
     assert np.all(np.isfinite(est.estimate(meas[200].t + 0.02)))
 
 
+def test_the_packet_check_on_floats_is_numpys():
+    """offboard.estimator.measurable (floats) against measurable_numpy (the check as numpy wrote
+    it) on packets of every kind: NaN or inf anywhere, huge values (squares overflowing), zero
+    quaternions, and squared norms at 0.25 and within a few ulps of it, where numpy's dot (BLAS,
+    maybe with FMA) and a Python sum can round apart."""
+    from offboard.estimator import measurable, measurable_numpy
+    rng = np.random.default_rng(5)
+    cases = []
+    for k in range(4000):
+        z = rng.normal(0, 5, 13)
+        z[9:13] = rng.normal(0, 1, 4)
+        z[9:13] *= rng.choice([0.5, 1.0, 1e-3, 0.4999999, 0.5000001]) / np.linalg.norm(z[9:13])
+        if k % 7 == 0:
+            z[rng.integers(0, 13)] = rng.choice([np.nan, np.inf, -np.inf])
+        if k % 11 == 0:
+            z[rng.integers(0, 13)] = rng.choice([1e155, -1e200, 1e308])
+        if k % 13 == 0:
+            z[9:13] = 0.0
+        cases.append(z)
+    # squared norms a few ulps either side of 0.25
+    for k in range(2000):
+        q = rng.normal(0, 1, 4)
+        q *= 0.5 / math.sqrt(float(q @ q))
+        q[rng.integers(0, 4)] += rng.integers(-4, 5) * np.spacing(0.5)
+        z = np.concatenate([rng.normal(0, 1, 9), q])
+        cases.append(z)
+    cases.append(np.concatenate([np.zeros(9), [0.5, 0.0, 0.0, 0.0]]))
+    cases.append(np.concatenate([np.zeros(9), [np.nextafter(0.5, 0), 0.0, 0.0, 0.0]]))
+    with np.errstate(over="ignore"):       # the squares of 1e155 and more overflow to inf in numpy
+        answers = [measurable_numpy(z) for z in cases]
+    assert [measurable(z) for z in cases] == answers
+    assert 0.2 < np.mean(answers) < 0.9          # both answers well represented
+
+
 def test_estimate_predicts_forward():
     t, p, v, q, w, thrust, meas = synthetic_flight(duration=3.0)
     est, _ = _run(meas[:150], thrust, w)
