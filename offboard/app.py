@@ -300,8 +300,8 @@ class OffboardProcess:
             self._request_hold(exc.why)
             raise FlightEnded(str(exc)) from exc
         self.link.send_rates(self.t, step.thrust, step.rates)   # the lockstep ack: last message of the step
-        self.companion.commit(step)      # after the ack (the SITL runs on), as the log and the verdict
         step_time, cmd = time.perf_counter() - t0, step.command
+        self.companion.commit(step)      # after the ack (the SITL runs on), as the log and the verdict
         self.log.step(self.t, phase, None, step.x_est, step.thrust, step.rates,   # x_ref: the plan's at t_ref, at the end
                       step.ok, step.fallback, cmd.d, cmd.solve_time, step_time, t_ref=t_ref, on_ground=on_ground)
         bad = self.verdict.check(step.x_est, self.est.stats.restarts, self.link.status.armed, self.t_start is not None)
