@@ -56,9 +56,11 @@ from models.params import VehicleParams
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Odometry:
-    """One state measurement in internal frames (ENU world, FLU body), as the link decodes it."""
+    """One state measurement in internal frames (ENU world, FLU body), as the link decodes it.
+    Not changed once built (not frozen: two are built every lockstep turn, and a frozen
+    dataclass's per-field setattr costs about 2 us more each)."""
 
     t: float            # s, simulated time of the sample (ODOMETRY.time_usec)
     p: np.ndarray       # (3,) m, world

@@ -208,6 +208,8 @@ class VehicleSocket:
         # the common dialect, decoding MISSION_CURRENT with its mission_id extension
         self.mav = mavlink_ext.MAVLink(self, srcSystem=OWN_SYSID, srcComponent=OWN_COMPID)
         self.mav.robust_parsing = True
+        self._poller = select.poll()
+        self._poller.register(self.sock, select.POLLIN)
 
     def recv(self) -> list | None:
         """The messages of the next datagram from the vehicle ([] for a stranger's, None when
@@ -238,6 +240,10 @@ class VehicleSocket:
         except OSError:
             pass   # the vehicle gone (ICMP port unreachable) or a full buffer: its silence tells
         self.send_s += time.perf_counter() - t0   # quadgp bench flight's stage timers
+
+    def waiting(self) -> bool:
+        """Something to read (a datagram, or an error recvfrom reports), without waiting."""
+        return bool(self._poller.poll(0))
 
     def select(self, timeout: float) -> None:
         """Wait up to timeout wall seconds for a datagram to read."""
@@ -382,6 +388,8 @@ class VehicleLink:
                 odo = self._handle(msg)
                 if odo is not None:
                     self._pending.append(odo)
+            if not self.udp.waiting():
+                return True     # empty: found without a recvfrom's BlockingIOError (~1 us more)
         return False
 
     def drain(self) -> None:
