@@ -240,7 +240,9 @@ class StateEstimator(Estimator):
         self._f.set_input(self._thrust, self._rates_cmd, self._known, self._on_ground)
 
     def update(self, m: Odometry) -> Outcome:
-        zm = m.z if m.z is not None else np.concatenate([m.p, m.v, m.w, m.q])   # the filter's measurement: p v w q
+        zm = getattr(m, "z", None)        # the filter's measurement p v w q, decoded as one (Odometry.z)
+        if zm is None:                    # or joined here (a sitl Measurement has no z)
+            zm = np.concatenate([m.p, m.v, m.w, m.q])
         if not (math.isfinite(m.t) and measurable(zm)):
             self.stats.nonfinite += 1
             return Outcome.NONFINITE
