@@ -72,7 +72,6 @@ class Odometry:
     z: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
-
 _WORDS = ("drag_model", "implementation")     # the settings that are words, not numbers
 
 

@@ -389,7 +389,7 @@ class VehicleLink:
                 if odo is not None:
                     self._pending.append(odo)
             if not self.udp.waiting():
-                return True     # empty: found without a recvfrom's BlockingIOError (~1 us more)
+                return True     # empty (poll(0): 1 us less than a recvfrom raising BlockingIOError)
         return False
 
     def drain(self) -> None:
