@@ -53,7 +53,7 @@ class Good:
 class Step:
     """What one control step decided: the command to send (always finite) and how it came about.
     Not changed once built (not frozen: its constructor is on the lockstep turn, and a frozen
-    one's per-field setattr costs some 3 us more)."""
+    one's per-field setattr costs some 2 us more)."""
     x_est: np.ndarray        # (13,) the estimate the MPC was given
     thrust: float            # N, collective
     rates: np.ndarray        # (3,) rad/s FLU
