@@ -45,7 +45,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from .kalman import KalmanFilter   # filterpy's arithmetic without its import chain
@@ -56,15 +56,20 @@ from models.params import VehicleParams
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Odometry:
-    """One state measurement in internal frames (ENU world, FLU body), as the link decodes it."""
+    """One state measurement in internal frames (ENU world, FLU body), as the link decodes it.
+    Not changed once built (not frozen: two are built every lockstep turn, and a frozen
+    dataclass's per-field setattr costs about 2 us more each)."""
 
     t: float            # s, simulated time of the sample (ODOMETRY.time_usec)
     p: np.ndarray       # (3,) m, world
     q: np.ndarray       # (4,) body-to-world
     v: np.ndarray       # (3,) m/s, world
     w: np.ndarray       # (3,) rad/s, body
+    # [p v w q] in one array (the filter's measurement) of which p, q, v, w are views (the
+    # link's decoding: one array a packet, no join in StateEstimator.update); None: joined there
+    z: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
 _WORDS = ("drag_model", "implementation")     # the settings that are words, not numbers
@@ -234,8 +239,10 @@ class StateEstimator(Estimator):
         self._f.set_input(self._thrust, self._rates_cmd, self._known, self._on_ground)
 
     def update(self, m: Odometry) -> Outcome:
-        zm = np.concatenate([m.p, m.v, m.w, m.q])        # the filter's measurement: p v w q
-        if not (np.isfinite(zm).all() and math.isfinite(m.t)) or math.sqrt(zm[9:13] @ zm[9:13]) < 0.5:
+        zm = getattr(m, "z", None)        # the filter's measurement p v w q, decoded as one (Odometry.z)
+        if zm is None:                    # or joined here (a sitl Measurement has no z)
+            zm = np.concatenate([m.p, m.v, m.w, m.q])
+        if not (math.isfinite(m.t) and measurable(zm)):
             self.stats.nonfinite += 1
             return Outcome.NONFINITE
         if self._t is None:
@@ -337,6 +344,27 @@ class StateEstimator(Estimator):
         f.x[6:10, 0] = bc
         f.reset_rate_disturbance(s.rate_disturbance_init**2, d_w)
         return Outcome.RESTARTED
+
+
+def measurable(zm: np.ndarray) -> bool:
+    """``np.isfinite(zm).all() and math.sqrt(zm[9:13] @ zm[9:13]) >= 0.5`` (every value finite, the
+    quaternion's norm at least 0.5: ``measurable_numpy``, the reference) on the floats: the same
+    answer for every zm, without four numpy calls (two measurements a lockstep period, before the
+    control step). numpy's dot may sum with FMA, a Python sum not: the two differ by a few ulps,
+    which can change the answer only for a squared norm next to 0.25, decided numpy's way."""
+    z = zm.tolist()
+    if not all(map(math.isfinite, z)):
+        return False
+    q0, q1, q2, q3 = z[9:13]
+    n2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
+    if abs(n2 - 0.25) <= 1e-9:
+        return measurable_numpy(zm)
+    return n2 > 0.25
+
+
+def measurable_numpy(zm: np.ndarray) -> bool:
+    """The packet check as numpy writes it (``measurable`` must agree: tests/test_estimator.py)."""
+    return bool(np.isfinite(zm).all()) and math.sqrt(zm[9:13] @ zm[9:13]) >= 0.5
 
 
 IMPLEMENTATIONS = ("c", "numpy")
