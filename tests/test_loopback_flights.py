@@ -169,7 +169,7 @@ def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
             assert flight.offboard.poll() is None, log.read_text()
             assert time.monotonic() < end, "never reached OFFBOARD"
             time.sleep(0.05)
-        time.sleep(1.0)
+        time.sleep(IN_FLIGHT_S)
         flight.offboard.send_signal(signal.SIGKILL)
         flight.offboard.wait(10)
         # the SITL now runs in real time: wait (bounded) until its truth says landed and disarmed
@@ -190,6 +190,12 @@ def test_offboard_killed_mid_flight_vehicle_fails_safe(tmp_path):
     assert truth["x"][:, 9].min() > -3.0
 
 
+# wall seconds from "flying the reference" to the kill: inside OFFBOARD at any speed. A lockstep
+# flight runs 15-25x real time, so 1 s of wall time was the whole 3 m/s mission (then the kill
+# found the vehicle landed and the test failed on its timing, not on the vehicle).
+IN_FLIGHT_S = 0.15
+
+
 def _until_flying(flight, timeout=120.0) -> None:
     log = flight.paths.offboard_log
     end = time.monotonic() + timeout
@@ -205,7 +211,7 @@ def test_ctrl_c_leaves_the_vehicle_hovering_in_hold(tmp_path):
     with flight:
         flight.start()
         _until_flying(flight)
-        time.sleep(1.0)
+        time.sleep(IN_FLIGHT_S)
         flight.offboard.send_signal(signal.SIGINT)
         assert flight.offboard.wait(30) == 130
         # the SITL runs on by itself (real time after the lockstep timeout); on a loaded machine it
@@ -224,7 +230,7 @@ def test_lost_link_stops_setpoints_and_is_reported(tmp_path):
     with flight:
         flight.start()
         _until_flying(flight)
-        time.sleep(0.5)
+        time.sleep(IN_FLIGHT_S)
         flight.sitl.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()
         assert flight.offboard.wait(30) == 3
