@@ -249,3 +249,22 @@ def test_without_noise_or_gusts_the_seed_changes_nothing():
     assert [getattr(a, k) for k in NUMBER_FIELDS] == [getattr(b, k) for k in NUMBER_FIELDS]
     c = ex.run_flight(ex.FlightSpec(controller="nominal", max_speed=2.0, noise="paper", seed=9, backend="harness"))
     assert c.rms_error != a.rms_error                  # and with noise it does (the test can fail)
+
+
+@pytest.mark.skipif(not _harness_available(), reason="needs tools/harness.py and offboard/mpc.py")
+def test_serial_harness_flights_of_one_seed_fly_side_by_side_as_the_same_flights(tmp_path):
+    """The serial executor flies a seed's calm harness controllers one step of each in turn (their
+    solve times under the same load); each flight is still fly_harness's, bit for bit. A windy or
+    processes spec flies alone, and a controller whose model is missing fails alone."""
+    specs = ex.specs_grid(["nominal", "gp-ref"], [3.0], ["paper"], [4], backend="harness", model="analytic")
+    windy = ex.FlightSpec("nominal", 3.0, "paper", 4, backend="harness", wind=(1.0, 0.0, 0.0))
+    assert ex.side_by_side(specs + [windy]) == [[0, 1], [2]]
+    assert ex.side_by_side([ex.replace(s, backend="processes") for s in specs]) == [[0], [1]]
+    together = ex.run_flights(specs, workers=1, progress=False)
+    alone = [ex.run_flight(s) for s in specs]
+    assert [r.numbers() for r in together] == [r.numbers() for r in alone]
+    assert all(r.ok and len(r.solve_times) == r.n_steps > 100 for r in together)
+    missing = ex.replace(specs[1], model=str(tmp_path / "no_such_model.npz"))
+    res = ex.fly_harness_side_by_side([specs[0], missing])
+    assert res[0].ok and res[0].numbers() == alone[0].numbers()
+    assert not res[1].ok and "no_such_model" in res[1].error

@@ -29,7 +29,7 @@ import socket
 import tempfile
 import time
 import traceback
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -230,13 +230,67 @@ def fly_harness(spec: FlightSpec) -> FlightResult:
     one loop, no MAVLink. In calm air the MPC is fed the newest raw measurement (no Kalman
     filter); in wind (spec.wind / gusts) the offboard Kalman filter (build_estimator), because
     the wind estimate and the offset-free correction come from it (result extra "estimator")."""
+    from tools.harness import fly  # noqa: PLC0415
+    mpc, ref, sim, estimator = _harness_setup(spec)
+    return _harness_result(spec, fly(mpc, ref, sim, estimator=estimator), estimator)
+
+
+def fly_harness_side_by_side(specs: Sequence[FlightSpec]) -> list[FlightResult]:
+    """Calm harness flights that differ only in their controller (``side_by_side``), one control
+    step of each in turn (tools.harness.fly_together, as ``quadgp bench mpc`` flies them): each
+    the same flight as ``fly_harness``'s, bit for bit, but their solve times measured under the
+    same load. Flown one after the other, a controller's few seconds met whatever speed the shared
+    VM had then: the harness table's gp-ref/nominal solve ratio spread 0.98-1.09 over four runs of
+    the same code (docs/performance.md). A spec whose setup fails (a missing model) comes back with
+    its error and the others fly; an error in flight is every one's."""
+    from tools.harness import fly_together  # noqa: PLC0415
+    results: list[FlightResult | None] = [None] * len(specs)
+    ready = []
+    for i, spec in enumerate(specs):
+        try:
+            ready.append((i, _harness_setup(spec)))
+        except Exception as exc:  # reported per flight, as run_flight reports a failed one
+            results[i] = FlightResult(spec=spec, error=f"{type(exc).__name__}: {exc}")
+    if ready:
+        try:
+            flights = fly_together([r[1][0] for r in ready], ready[0][1][1], [r[1][2] for r in ready])
+            for (i, _), r in zip(ready, flights):
+                results[i] = _harness_result(specs[i], r, None)
+        except Exception as exc:  # noqa: BLE001 -- the flights shared every step: all failed
+            for i, _ in ready:
+                results[i] = FlightResult(spec=specs[i], error=f"{type(exc).__name__} (side by side): {exc}\n"
+                                          f"{traceback.format_exc(limit=4)}")
+    return list(results)  # type: ignore[arg-type]
+
+
+def side_by_side(specs: Sequence[FlightSpec]) -> list[list[int]]:
+    """``specs``' indices in runs of neighbours that ``fly_harness_side_by_side`` flies together:
+    calm harness flights equal but for the controller and its model (one reference, one truth
+    configuration, one seed); every other spec alone."""
+    def key(spec: FlightSpec):
+        if spec.backend != "harness" or spec.windy:
+            return None
+        return replace(spec, controller=CONTROLLERS[0], model=None, keep_trace=False)
+    groups: list[list[int]] = []
+    last = None
+    for i, spec in enumerate(specs):
+        k = key(spec)
+        if k is not None and k == last and groups:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+        last = k
+    return groups
+
+
+def _harness_setup(spec: FlightSpec):
+    """The harness flight's MPC, reference, simulator and estimator (None in calm air)."""
     from models.dynamics import NominalModel  # noqa: PLC0415
     from models.params import load_params  # noqa: PLC0415
     from offboard.mpc import MPC  # noqa: PLC0415
     from offboard.reference.trajectory import lemniscate  # noqa: PLC0415
     from offboard.settings import load_residual, settings_file  # noqa: PLC0415
     from sitl.simulator import Simulator  # noqa: PLC0415
-    from tools.harness import fly  # noqa: PLC0415
 
     params = load_params(spec.params)
     opts = spec.option_dict
@@ -250,10 +304,13 @@ def fly_harness(spec: FlightSpec) -> FlightResult:
         from offboard.settings import read_settings  # noqa: PLC0415
         estimator = build_estimator(params, read_settings(settings)[1])
     sim = Simulator(params, fdm=spec.fdm, noise=spec.noise, seed=spec.seed, wind=spec.wind_config())
-    r = fly(mpc, ref, sim, estimator=estimator)
-    return result_from_arrays(spec, r.t, r.x_true[:, 0:3], r.x_ref[:, 0:3], r.x_true[:, 7:10], r.solve_time,
-                              solver_failures=r.failures, deviation_steps=int(r.deviation_steps), route=r.route,
-                              estimator="kalman" if estimator is not None else "raw")
+    return mpc, ref, sim, estimator
+
+
+def _harness_result(spec: FlightSpec, r, estimator) -> FlightResult:
+    return result_from_arrays(spec, r.t, r.x_true[:, 0:3], r.x_ref[:, 0:3], r.x_true[:, 7:10],
+                              r.solve_time, solver_failures=r.failures, deviation_steps=int(r.deviation_steps),
+                              route=r.route, estimator="kalman" if estimator is not None else "raw")
 
 
 def fly_processes(spec: FlightSpec) -> FlightResult:
@@ -312,6 +369,21 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     return res
 
 
+def run_side_by_side(specs: Sequence[FlightSpec]) -> list[FlightResult]:
+    """A group of ``side_by_side``: one spec flown by ``run_flight``, more together (harness), each
+    result's ``wall_time`` the group's share."""
+    if len(specs) == 1:
+        return [run_flight(specs[0])]
+    _limit_threads()
+    t0 = time.perf_counter()
+    results = fly_harness_side_by_side(specs)
+    share = (time.perf_counter() - t0) / len(specs)
+    for res in results:
+        res.wall_time = share
+        res.worker = f"{socket.gethostname()}:{os.getpid()}"
+    return results
+
+
 # --------------------------------------------------------------------------------------------
 # Executors
 # --------------------------------------------------------------------------------------------
@@ -330,9 +402,10 @@ def run_local(specs: Sequence[FlightSpec], workers: int = 1, progress: bool = Tr
     results: list[FlightResult | None] = [None] * len(specs)
     with _progress(len(specs), desc, progress) as bar:
         if workers <= 1:
-            for i, spec in enumerate(specs):
-                results[i] = run_flight(spec)
-                bar.update(1)
+            for group in side_by_side(specs):
+                for i, res in zip(group, run_side_by_side([specs[i] for i in group])):
+                    results[i] = res
+                    bar.update(1)
             return list(results)  # type: ignore[arg-type]
         import multiprocessing as mp  # noqa: PLC0415
         from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: PLC0415
