@@ -203,16 +203,21 @@ def attitude_from_thrust_dir(a, yaw: float) -> np.ndarray:
     matrix to a quaternion on floats (quat.from_rot_matrix written out; its norm stays numpy's);
     a degenerate direction (a zero division or root) takes ``attitude_from_thrust_dir_reference``."""
     try:
-        n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-        z = (a[0] / n, a[1] / n, a[2] / n)
-        c, s = math.cos(yaw), math.sin(yaw)
-        y = _cross(z, (c, s, 0.0))
-        n = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
-        y = (y[0] / n, y[1] / n, y[2] / n)
-        x = _cross(y, z)
-        return _quat_of_columns(x, y, z)
+        return _quat_of_columns(*_frame_of_thrust_dir(a, yaw))
     except (ZeroDivisionError, ValueError):
         return attitude_from_thrust_dir_reference(np.asarray(a, dtype=float), yaw)
+
+
+def _frame_of_thrust_dir(a, yaw: float):
+    """The body axes x, y, z (world columns) with z along a and x at heading yaw. On Python floats a
+    zero direction raises ZeroDivisionError; on numpy's it gives NaN, as the numpy form always did."""
+    n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    z = (a[0] / n, a[1] / n, a[2] / n)
+    c, s = math.cos(yaw), math.sin(yaw)
+    y = _cross(z, (c, s, 0.0))
+    n = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+    y = (y[0] / n, y[1] / n, y[2] / n)
+    return _cross(y, z), y, z
 
 
 def _quat_of_columns(x, y, z) -> np.ndarray:
@@ -251,13 +256,7 @@ def _body_z(q) -> np.ndarray:
 
 def attitude_from_thrust_dir_reference(a: np.ndarray, yaw: float) -> np.ndarray:
     """The numpy form of ``attitude_from_thrust_dir`` (the definition)."""
-    n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-    z = (a[0] / n, a[1] / n, a[2] / n)
-    c, s = math.cos(yaw), math.sin(yaw)
-    y = _cross(z, (c, s, 0.0))
-    n = math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
-    y = (y[0] / n, y[1] / n, y[2] / n)
-    x = _cross(y, z)
+    x, y, z = _frame_of_thrust_dir(a, yaw)
     return quat.from_rot_matrix(np.array([[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]]))
 
 

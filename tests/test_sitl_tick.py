@@ -40,6 +40,15 @@ def _states(n: int, seed: int = 3):
         yield x.tolist() if i % 2 else x
 
 
+def _snapshots(n: int):
+    """(k, Snapshot) of the k-th of ``_states(n)`` at k ticks, its wire state and a status."""
+    for k, x in enumerate(_states(n)):
+        x = np.asarray(x)
+        ws = wire_state(10_000 * k, x[0:3], x[3:7] / np.linalg.norm(x[3:7]), x[7:10], x[10:13],
+                        (0.007, 0.01 * k, 0.007, 0.007), HOME)
+        yield k, Snapshot(10_000 * k, ws, _status(k % 2 == 0))
+
+
 @pytest.mark.parametrize("noise", [NoiseConfig(), NoiseConfig.off(), NoiseConfig(attitude=0.0),
                                    NoiseConfig(0.1, 0.8, 0.2, 0.3)], ids=["paper", "off", "no-attitude", "large"])
 def test_scalar_measurement_is_the_numpy_one_bit_for_bit(noise):
@@ -88,11 +97,7 @@ def test_framed_streams_are_pymavlinks_frames(signed, crc, monkeypatch):
     ep.mav.seq = ref.seq = 250
     tel = Telemetry([ep], {}, 100, HOME)
     got = b""
-    for k, x in enumerate(_states(12)):
-        x = np.asarray(x)
-        ws = wire_state(10_000 * k, x[0:3], x[3:7] / np.linalg.norm(x[3:7]), x[7:10], x[10:13],
-                        (0.007, 0.01 * k, 0.007, 0.007), HOME)
-        snap = Snapshot(10_000 * k, ws, _status(k % 2 == 0))
+    for k, snap in _snapshots(12):
         for msg_id in sorted(FRAMED):
             assert tel.send(ep, msg_id, snap)
             ref.send(layout(msg_id).message(tel._enc[msg_id](None, snap)))
@@ -329,11 +334,7 @@ def test_compiled_payload_order_is_the_field_walk():
     extension fields (the constructor's defaults then)."""
     tel = Telemetry([], {}, 100, HOME)
     n = 0
-    for k, x in enumerate(_states(40)):
-        x = np.asarray(x)
-        ws = wire_state(10_000 * k, x[0:3], x[3:7] / np.linalg.norm(x[3:7]), x[7:10], x[10:13],
-                        (0.007, 0.01 * k, 0.007, 0.007), HOME)
-        snap = Snapshot(10_000 * k, ws, _status(k % 2 == 0))
+    for k, snap in _snapshots(40):
         for msg_id in sorted(FRAMED):
             lay, args = layout(msg_id), tel._enc[msg_id](None, snap)
             assert lay.payload(args) == lay.payload_reference(args), (msg_id, k)
