@@ -420,3 +420,15 @@ def test_scaled_model_roundtrip(scaled, tmp_path):
     V, T = interior_grid(30), np.linspace(-1.0, 30.0, 30)
     assert back.output_scaling == "rotor_speed" and back.thrust_scale.tolist() == [HOVER, TMAX]
     assert np.array_equal(back.predict_batch(V, T), scaled.predict_batch(V, T))
+
+
+def test_gp_default_prints_each_step_as_it_runs_it(tmp_path, capsys):
+    """`quadgp gp-default --no-progress` says each step's command with the flag it adds, so the
+    line can be run by hand; a failing step stops the recipe with its exit code."""
+    from tools.cli import main
+    rc = main(["gp-default", "-o", str(tmp_path / "m.npz"), "--workdir", str(tmp_path / "w"),
+               "--params", str(tmp_path / "no_such_vehicle.toml"), "--no-progress"])
+    out = capsys.readouterr().out
+    first = next(line for line in out.splitlines() if line.startswith("$ quadgp collect"))
+    assert rc != 0 and first.endswith("--no-progress"), out
+    assert "the shipped model was not changed" in out and not (tmp_path / "m.npz").exists()

@@ -48,8 +48,9 @@ def run(args: argparse.Namespace) -> int:
     ]
     quiet = ["--no-progress"] if args.no_progress else []
     for argv in steps:
-        print("$ quadgp " + " ".join(argv), flush=True)
-        rc = main(argv + (quiet if argv[0] in ("collect", "train") else []))
+        argv = argv + (quiet if argv[0] in ("collect", "train") else [])
+        print("$ quadgp " + " ".join(argv), flush=True)     # the command as run, to repeat it by hand
+        rc = main(argv)
         if rc != 0:
             print(f"error: `quadgp {argv[0]}` failed (exit {rc}); the shipped model was not changed"
                   if argv[0] != "plot" else f"error: the figure failed (exit {rc})")
