@@ -113,9 +113,10 @@ class StageTimes:
     truth_log, serve (poll, decode, dispatch), send (flushing the links); ``wait_other`` is the rest
     of the loop's wall time (select while frozen, loop overhead). ``summary`` adds the ticks, the
     flight phase (first to last tick), its real-time factor, the process's CPU seconds and those
-    of the flight phase (the first tick to the flush after the last), and the longest wall gap between two ticks (in lockstep the offboard's
-    start-up turn: MPC, mission, reference, with the SITL frozen at its first sync instant); sitl.app
-    prints it at exit as ``sitl: timing {json}`` (not in the truth log: identical runs keep identical files)."""
+    of the flight phase (the first tick to the flush after the last), and the longest wall gap
+    between two ticks (in lockstep the offboard's start-up turn: MPC, mission, reference, with the
+    SITL frozen at its first sync instant); sitl.app prints it at exit as ``sitl: timing {json}``
+    (not in the truth log: identical runs keep identical files)."""
 
     STAGES = ("physics", "vehicle", "telemetry", "truth_log", "serve", "send")
 

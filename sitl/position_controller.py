@@ -134,7 +134,8 @@ class PositionController:
         wz = min(max(2.0 * g.yaw * ez + yaw_rate_ff, -g.max_rate_z), g.max_rate_z)
         return float(wx), float(wy), float(wz)
 
-    def update_reference(self, p, v, q, target: Target, limits: Limits, dt: float = 0.01) -> tuple[float, tuple[float, float, float]]:
+    def update_reference(self, p, v, q, target: Target, limits: Limits,
+                         dt: float = 0.01) -> tuple[float, tuple[float, float, float]]:
         """The numpy form of ``update`` (the definition)."""
         g, m = self.g, self.params.mass
         v_sp = self.velocity_setpoint(np.asarray(p, float), target, limits)

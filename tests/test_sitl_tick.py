@@ -221,7 +221,8 @@ def test_mission_current_is_framed_with_its_plan_ids():
     bytes of the MissionCurrent message the SITL sent before."""
     snap = Snapshot(0, None, _status(True))
     args = Telemetry([], {}, 100, HOME)._enc[mav.MAVLINK_MSG_ID_MISSION_CURRENT](None, snap)
-    ours = layout(mav.MAVLINK_MSG_ID_MISSION_CURRENT).frame(layout(mav.MAVLINK_MSG_ID_MISSION_CURRENT).payload(args), 7, 1, 1)
+    lay = layout(mav.MAVLINK_MSG_ID_MISSION_CURRENT)
+    ours = lay.frame(lay.payload(args), 7, 1, 1)
     m = mav.MAVLink(None, srcSystem=1, srcComponent=1)
     m.seq = 7
     assert ours == bytes(MissionCurrent(3, 9, 4, 1, 324047151, 0, 4294967295).pack(m))
